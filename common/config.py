@@ -1,0 +1,158 @@
+"""One run's settings: a dataclass with a docstring per field, resolved to the paper's
+section-5 meta-parameters wherever the user left a field unset."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+
+from common.errors import require
+
+ALGOS = ("sarsa", "dsarsa", "dsarsa-k", "dsarsa-x", "mbs-rmax")
+
+# Section 5: (alpha, gamma, lambda, policy, policy for Schuitema's dSARSA(λ), K1, kmax).
+_PAPER = {
+    # 5.1.1: greedy, but softmax beta=0.1 for dSARSA(λ); MBS+R-max T=10, K1=1; kmax 15.
+    ("maze", False): dict(alpha=1.0, gamma=0.5, lam=0.5, policy="greedy",
+                          dsarsa_policy="softmax:0.1", rmax_k1=1, kmax=15),
+    # 5.1.2: greedy for all; K1=10; kmax 5.
+    ("maze", True): dict(alpha=0.1, gamma=0.5, lam=0.5, policy="greedy",
+                         dsarsa_policy="greedy", rmax_k1=10, kmax=5),
+    # 5.2.1: softmax beta=0.2 (the paper names no policy for dSARSA(λ): we use the same).
+    ("cliff", False): dict(alpha=0.3, gamma=0.2, lam=0.4, policy="softmax:0.2",
+                           dsarsa_policy="softmax:0.2", rmax_k1=1, kmax=15),
+    # 5.2.2: softmax beta=0.5.
+    ("cliff", True): dict(alpha=0.05, gamma=0.2, lam=0.4, policy="softmax:0.5",
+                          dsarsa_policy="softmax:0.5", rmax_k1=10, kmax=15),
+}
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything that decides a run. `None` means "the paper's value for this world"."""
+
+    world: str = "wmaze"
+    """wmaze, wmaze-noisy, cliff, cliff-noisy, or maze:PATH."""
+    slip: float | None = None
+    """Probability that an action is replaced by a random other one (0.3 noisy maze, 0.1 noisy cliff)."""
+    h: int = 10
+    """Number of cliff states s_1..s_h (our reconstruction; the paper does not give it)."""
+    delay: str = "5"
+    """True control delay k of the env's delay line: K, or a schedule K@STEP,K@STEP."""
+    prefill: str = "hold"
+    """What the world applies before the first command arrives: hold, random or an action index."""
+    algo: str = "dsarsa-x"
+    """sarsa, dsarsa (Schuitema), dsarsa-k, dsarsa-x or mbs-rmax."""
+    k: int | None = None
+    """The delay a known-delay learner is told (dsarsa, dsarsa-k, mbs-rmax); default: the initial --delay."""
+    kmax: int | None = None
+    """dsarsa-x's bound: slaves k = 0..kmax (paper: 15, or 5 on the noisy maze)."""
+    alpha: float | None = None
+    """Learning rate α."""
+    gamma: float | None = None
+    """Discount factor γ."""
+    lam: float | None = None
+    """Trace-decay parameter λ."""
+    policy: str | None = None
+    """greedy, softmax:BETA or egreedy:EPS."""
+    confidence_scope: str = "episode"
+    """Reset a slave's t and T each episode (the paper) or keep them for the whole run."""
+    confidence_window: int = 0
+    """If > 0: confidence over the last W predictions only (a forgetting variant; not the paper's)."""
+    early_predict: bool = False
+    """Predict from step 0 instead of acting on Q(s_n) until n >= k+2 (needs the hold prefill)."""
+    terminal_update: bool = True
+    """Learn an episode's last transitions when it terminates (Algorithm 1 as written does not)."""
+    rmax_t: int = 10
+    """MBS+R-max: planning horizon T of value iteration."""
+    rmax_k1: int | None = None
+    """MBS+R-max: visits after which a pair is known (paper: 1 noiseless, 10 noisy)."""
+    episodes: int | None = None
+    """Episodes per run (the maze's default: 100). Exclusive with --steps."""
+    max_steps: int | None = None
+    """Truncate an episode after this many steps (default 10000 in episodic worlds)."""
+    steps: int | None = None
+    """Steps per run in all, episodes restarting on termination (the cliff's default: 3000)."""
+    runs: int = 10
+    """Independent runs; run r uses seed + r."""
+    seed: int = 0
+    """Root seed."""
+
+    @property
+    def family(self) -> str:
+        return "cliff" if self.world.startswith("cliff") else "maze"
+
+    def resolve(self) -> "RunConfig":
+        """Fill every unset field from the paper and check every rule."""
+        from envsvc.delayline import DelaySchedule, parse_prefill
+        from envsvc.worlds import DEFAULT_SLIP
+        from slave.policies import Policy
+
+        require(self.algo in ALGOS, f"--algo must be one of {', '.join(ALGOS)}, got {self.algo!r}")
+        slip = self.slip if self.slip is not None else DEFAULT_SLIP.get(self.world, 0.0)
+        require(0.0 <= slip <= 1.0, f"--slip must be in [0, 1], got {slip}")
+        paper = _PAPER[(self.family, slip > 0)]
+        schedule = DelaySchedule.parse(self.delay)
+        parse_prefill(self.prefill)
+        require(self.runs >= 1, f"--runs must be >= 1, got {self.runs}")
+        require(self.seed >= 0, f"--seed must be >= 0, got {self.seed}")
+        require(self.h >= 2, f"--h must be >= 2, got {self.h}")
+        require(self.rmax_t >= 1, f"--rmax-t must be >= 1, got {self.rmax_t}")
+        require(not (self.episodes is not None and self.steps is not None),
+                "--episodes and --steps are exclusive, got both")
+        episodic = self.family == "maze"
+        episodes, steps = self.episodes, self.steps
+        if episodes is None and steps is None:
+            episodes, steps = (100, None) if episodic else (None, 3000)
+        require(episodes is None or episodes >= 1, f"--episodes must be >= 1, got {episodes}")
+        require(steps is None or steps >= 1, f"--steps must be >= 1, got {steps}")
+        max_steps = self.max_steps if self.max_steps is not None else (10_000 if episodic else None)
+        require(max_steps is None or max_steps >= 1, f"--max-steps must be >= 1, got {max_steps}")
+
+        if self.algo == "sarsa":
+            require(self.k in (None, 0), f"--k does not apply to --algo sarsa (k = 0), got {self.k}")
+            k = 0
+        elif self.algo == "dsarsa-x":
+            require(self.k is None, "--k does not apply to --algo dsarsa-x (use --kmax)")
+            k = None
+        else:
+            k = schedule.initial if self.k is None else self.k
+            require(k >= 0, f"--k must be >= 0, got {k}")
+        if self.algo == "dsarsa-x":
+            kmax = paper["kmax"] if self.kmax is None else self.kmax
+            require(kmax >= 0, f"--kmax must be >= 0, got {kmax}")
+        else:
+            require(self.kmax is None, f"--kmax applies only to --algo dsarsa-x, got {self.kmax}")
+            kmax = None
+        policy = self.policy or (paper["dsarsa_policy"] if self.algo == "dsarsa" else paper["policy"])
+        policy = str(Policy.parse(policy))
+        rmax_k1 = paper["rmax_k1"] if self.rmax_k1 is None else self.rmax_k1
+        require(rmax_k1 >= 1, f"--rmax-k1 must be >= 1, got {rmax_k1}")
+        require(self.confidence_scope in ("episode", "run"),
+                f"--confidence-scope must be episode or run, got {self.confidence_scope!r}")
+        require(self.confidence_window >= 0,
+                f"--confidence-window must be >= 0, got {self.confidence_window}")
+        out = replace(
+            self, slip=slip, delay=str(schedule), k=k, kmax=kmax, policy=policy,
+            alpha=paper["alpha"] if self.alpha is None else self.alpha,
+            gamma=paper["gamma"] if self.gamma is None else self.gamma,
+            lam=paper["lam"] if self.lam is None else self.lam,
+            rmax_k1=rmax_k1, episodes=episodes, steps=steps, max_steps=max_steps)
+        require(0 < out.alpha <= 1, f"--alpha must be in (0, 1], got {out.alpha}")
+        require(0 <= out.gamma <= 1, f"--gamma must be in [0, 1], got {out.gamma}")
+        require(0 <= out.lam <= 1, f"--lam must be in [0, 1], got {out.lam}")
+        return out
+
+    @property
+    def slave_ks(self) -> list[int]:
+        """The delays the slaves assume: 0..kmax for dsarsa-x, else the one k."""
+        return list(range(self.kmax + 1)) if self.algo == "dsarsa-x" else [self.k]
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "RunConfig":
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - names)
+        require(not unknown, f"unknown config keys {unknown}")
+        return cls(**d)

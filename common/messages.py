@@ -1,0 +1,67 @@
+"""The per-step messages of Algorithm 2, shared by the in-process engine and the service.
+
+One step n of an episode, as the engine and the Zenoh service both run it:
+
+    env    -> master : Observation(n, s_n, r_n, done, truncated)
+    master -> slaves : Feedback(n, a_{n-1}, r_n, s_n, done, truncated)   (Alg. 2 line 9)
+    slaves -> master : Proposal(n, k, proposed action, confidence)       (Alg. 2 line 7)
+    master -> env    : Command(n, a_n)                                   (Alg. 2 line 8)
+
+Step 0 of an episode carries no action (NO_ACTION) and reward 0. Nothing here tells a
+learner the true delay: the env service keeps its measured lags to itself.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+NO_ACTION = -1
+
+
+@dataclass(frozen=True, slots=True)
+class Observation:
+    """What the env service reports after applying the action due at step n-1."""
+
+    episode: int
+    step: int
+    state: int
+    reward: float
+    done: bool = False
+    truncated: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class Feedback:
+    """What every slave receives: the executed a_{n-1} and the observation of step n."""
+
+    episode: int
+    step: int
+    action: int
+    reward: float
+    state: int
+    done: bool = False
+    truncated: bool = False
+
+    @property
+    def last(self) -> bool:
+        return self.done or self.truncated
+
+
+@dataclass(frozen=True, slots=True)
+class Proposal:
+    """A slave's answer at step n: the action it proposes and its confidence t/T."""
+
+    episode: int
+    step: int
+    k: int
+    action: int
+    confidence: float
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    """The action the master executes at step n."""
+
+    episode: int
+    step: int
+    action: int

@@ -1,0 +1,41 @@
+"""The `dsarsa` command. Each subcommand is a module with add_arguments(parser) and main(args)."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+from common.errors import ConfigError
+from deploy.runargs import ArgumentParser
+
+#: subcommand -> (module, one-line help). Modules are imported only when used.
+COMMANDS = {
+    "run": ("deploy.runcmd", "run a batch of experiments in one process tree, write FILE.json"),
+}
+
+
+def build_parser() -> ArgumentParser:
+    p = ArgumentParser(prog="dsarsa", description="Reinforcement learning under control delay "
+                       "(Saito, Narisawa & Shinohara, ICAART 2012).")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=ArgumentParser)
+    sub.required = True
+    for name, (module, help_text) in COMMANDS.items():
+        sp = sub.add_parser(name, help=help_text, description=help_text)
+        importlib.import_module(module).add_arguments(sp)
+        sp.set_defaults(_module=module)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        return int(importlib.import_module(args._module).main(args) or 0)
+    except ConfigError as exc:
+        print(f"dsarsa: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

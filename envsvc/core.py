@@ -1,0 +1,76 @@
+"""The environment side of a run: a world behind a delay line, with time limits.
+
+Pure and synchronous; the env service process wraps exactly this object.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.errors import require
+from common.messages import Command, Observation
+from envsvc.delayline import DelayLine, DelaySchedule
+
+
+class EnvCore:
+    """Steps a world through the delay line and measures the delay each action met.
+
+    An episode is truncated at `max_steps` steps, and the run at `budget` steps in all
+    (None: no limit). `lags[g]` is the measured delay of the action applied at global step
+    g (applied step minus sent step), or -1 where the prefill supplied it.
+    """
+
+    def __init__(self, world, schedule: DelaySchedule, prefill: str | int,
+                 world_rng: np.random.Generator, delay_rng: np.random.Generator,
+                 max_steps: int | None = None, budget: int | None = None):
+        require(max_steps is None or max_steps >= 1, f"--max-steps must be >= 1, got {max_steps}")
+        require(budget is None or budget >= 1, f"--steps must be >= 1, got {budget}")
+        self.world = world
+        self.line = DelayLine(schedule, prefill, world.n_actions, delay_rng)
+        self.rng = world_rng
+        self.max_steps = max_steps
+        self.budget = budget
+        self.episode = -1
+        self.step_index = 0
+        self.state = -1
+        self.global_step = 0
+        self.lags: list[int] = []
+
+    @property
+    def exhausted(self) -> bool:
+        """The run's step budget is spent."""
+        return self.budget is not None and self.global_step >= self.budget
+
+    def reset(self, episode: int) -> Observation:
+        """Start an episode: s_0 from the world, nothing in flight on the line."""
+        self.episode = episode
+        self.step_index = 0
+        self.line.reset()
+        self.state = self.world.initial(self.rng)
+        return Observation(episode, 0, self.state, 0.0, self.world.terminal(self.state),
+                           self._truncated())
+
+    def _truncated(self) -> bool:
+        return ((self.max_steps is not None and self.step_index >= self.max_steps)
+                or self.exhausted)
+
+    def valid_action(self, action: int) -> bool:
+        return isinstance(action, int) and 0 <= action < self.world.n_actions
+
+    def step(self, command: Command) -> Observation:
+        """Apply the action due now (sent k steps ago, or the prefill); report step n+1."""
+        require(command.episode == self.episode and command.step == self.step_index,
+                f"command for episode {command.episode} step {command.step}, "
+                f"expected episode {self.episode} step {self.step_index}")
+        require(self.valid_action(command.action),
+                f"action must be in [0, {self.world.n_actions}), got {command.action!r}")
+        applied, sent = self.line.send(command.action, self.step_index, self.global_step)
+        self.lags.append(-1 if sent is None else self.step_index - sent)
+        before = self.state
+        self.state = self.world.transition(before, applied, self.rng)
+        reward = self.world.reward(before, applied, self.state)
+        self.step_index += 1
+        self.global_step += 1
+        done = self.world.terminal(self.state)
+        return Observation(self.episode, self.step_index, self.state, reward, done,
+                           (not done) and self._truncated())

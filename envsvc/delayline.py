@@ -1,0 +1,116 @@
+"""The control-delay line, kept apart from the world (compare Gymnasium's DelayObservation).
+
+An action sent at step n is applied at step n + k. Until the first command reaches the
+world, each episode's applied actions come from the prefill: `hold` (no action: the world
+stays put while time and reward run), `random` (seeded) or a fixed action index.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.errors import ConfigError, require
+
+
+@dataclass(frozen=True)
+class DelaySchedule:
+    """Delay k as a function of the run's global step: `5`, or `5@0,2@1500` (k=5 from step
+    0, k=2 from global step 1500 on)."""
+
+    entries: tuple[tuple[int, int], ...]  # (first global step, k), sorted, first at 0
+
+    @classmethod
+    def parse(cls, text: str | int) -> "DelaySchedule":
+        if isinstance(text, int):
+            require(text >= 0, f"--delay must be >= 0, got {text}")
+            return cls(((0, text),))
+        entries = []
+        for part in str(text).split(","):
+            k_text, _, at_text = part.strip().partition("@")
+            try:
+                k, at = int(k_text), int(at_text or 0)
+            except ValueError:
+                raise ConfigError(f"--delay must be K or K@STEP,K@STEP,..., got {text!r}") from None
+            require(k >= 0, f"--delay must be >= 0, got {k}")
+            require(at >= 0, f"--delay step must be >= 0, got {at} in {text!r}")
+            entries.append((at, k))
+        steps = [at for at, _ in entries]
+        require(steps == sorted(set(steps)),
+                f"--delay steps must be strictly increasing, got {text!r}")
+        require(steps[0] == 0, f"--delay must start at step 0, got {text!r}")
+        return cls(tuple(entries))
+
+    def at(self, global_step: int) -> int:
+        k = self.entries[0][1]
+        for first, kk in self.entries:
+            if global_step >= first:
+                k = kk
+        return k
+
+    @property
+    def initial(self) -> int:
+        return self.entries[0][1]
+
+    @property
+    def max_delay(self) -> int:
+        return max(k for _, k in self.entries)
+
+    def __str__(self) -> str:
+        if len(self.entries) == 1:
+            return str(self.entries[0][1])
+        return ",".join(f"{k}@{at}" for at, k in self.entries)
+
+
+def parse_prefill(text: str | int, n_actions: int | None = None) -> str | int:
+    """`hold`, `random`, or an action index."""
+    if isinstance(text, int) or str(text).lstrip("-").isdigit():
+        index = int(text)
+        limit = f" < {n_actions}" if n_actions is not None else ""
+        require(index >= 0 and (n_actions is None or index < n_actions),
+                f"--prefill action index must be >= 0{limit}, got {index}")
+        return index
+    require(text in ("hold", "random"), f"--prefill must be hold, random or an action index, got {text!r}")
+    return str(text)
+
+
+class DelayLine:
+    """Holds sent actions until their step comes.
+
+    When the delay shrinks mid-run, commands whose step has already passed are dropped and
+    a later command for the same step replaces an earlier one; when it grows, the steps
+    nothing was sent for take the prefill. (The paper has a constant delay; our choice.)
+    """
+
+    __slots__ = ("schedule", "prefill", "n_actions", "rng", "_pending")
+
+    def __init__(self, schedule: DelaySchedule, prefill: str | int, n_actions: int,
+                 rng: np.random.Generator):
+        self.schedule = schedule
+        self.prefill = parse_prefill(prefill, n_actions)
+        self.n_actions = n_actions
+        self.rng = rng
+        self._pending: dict[int, tuple[int, int]] = {}  # apply step -> (action, sent step)
+
+    def reset(self) -> None:
+        """A new episode: nothing is in flight."""
+        self._pending.clear()
+
+    def send(self, action: int, step: int, global_step: int) -> tuple[int | None, int | None]:
+        """Take the command sent at `step`; return (action applied at `step`, its sent step).
+
+        The applied action is None for a `hold`; the sent step is None for any prefill.
+        """
+        k = self.schedule.at(global_step)
+        self._pending[step + k] = (action, step)
+        applied = self._pending.pop(step, None)
+        for stale in [s for s in self._pending if s < step]:
+            del self._pending[stale]
+        if applied is not None:
+            return applied
+        if self.prefill == "hold":
+            return None, None
+        if self.prefill == "random":
+            return int(self.rng.integers(self.n_actions)), None
+        return self.prefill, None

@@ -1,0 +1,244 @@
+"""The paper's worlds as small pure objects: state is an int, randomness is passed in.
+
+A world has `initial(rng)`, `transition(state, action, rng)`, `reward(state, action,
+next_state)` and `terminal(state)`, in the manner of Gymnasium's FuncEnv. `action` is an
+index, or None for "no command has arrived yet" (the delay line's `hold` prefill): the
+world stays put, and time and reward still run.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from common.errors import ConfigError, require
+
+HOLD = None
+
+_MOVES = {"UP": (-1, 0), "DOWN": (1, 0), "RIGHT": (0, 1), "LEFT": (0, -1)}
+MAZE_ACTIONS = ("UP", "DOWN", "RIGHT", "LEFT")
+CLIFF_ACTIONS = ("LEFT", "STAY", "RIGHT")
+
+
+@dataclass(frozen=True)
+class Maze:
+    """A grid maze: `#` wall, `.` free, `G` goal, `S` start. Reward -1 a step; ends on G.
+
+    With no `S` cell the start is uniform over free non-goal cells. A move into a wall
+    (or off the grid) stays put. States are the non-wall cells in row-major order.
+    """
+
+    name: str
+    rows: tuple[str, ...]
+    cells: tuple[tuple[int, int], ...]
+    goals: frozenset[int]
+    starts: tuple[int, ...]
+    table: tuple[tuple[int, ...], ...]
+    action_names: tuple[str, ...] = MAZE_ACTIONS
+    episodic: bool = True
+    #: R-max's optimistic reward for an unknown pair: 0, the value of being at the goal
+    #: (every real step costs -1). The paper does not say; this is our choice.
+    r_max: float = 0.0
+    step_reward: float = -1.0
+
+    @property
+    def n_states(self) -> int:
+        return len(self.cells)
+
+    @property
+    def n_actions(self) -> int:
+        return len(self.action_names)
+
+    def initial(self, rng: np.random.Generator) -> int:
+        return self.starts[int(rng.integers(len(self.starts)))]
+
+    def transition(self, state: int, action: int | None, rng: np.random.Generator) -> int:
+        return state if action is None else self.table[state][action]
+
+    def reward(self, state: int, action: int | None, next_state: int) -> float:
+        return self.step_reward
+
+    def terminal(self, state: int) -> bool:
+        return state in self.goals
+
+    def distances(self) -> np.ndarray:
+        """Shortest number of moves from each state to the nearest goal (BFS)."""
+        dist = np.full(self.n_states, -1, dtype=np.int64)
+        queue = deque(self.goals)
+        for g in self.goals:
+            dist[g] = 0
+        while queue:
+            s = queue.popleft()
+            for p in range(self.n_states):
+                if dist[p] < 0 and s in self.table[p]:
+                    dist[p] = dist[s] + 1
+                    queue.append(p)
+        return dist
+
+
+def parse_maze(text: str, source: str = "<string>", name: str = "maze") -> Maze:
+    """Parse a maze; a malformed one is refused with the line and column of the fault."""
+    lines = [ln.rstrip("\r") for ln in text.split("\n")]
+    while lines and not lines[-1].strip():
+        lines.pop()
+    require(bool(lines), f"maze file {source}: empty")
+    width = len(lines[0])
+    cells: list[tuple[int, int]] = []
+    index: dict[tuple[int, int], int] = {}
+    goals: list[int] = []
+    starts: list[int] = []
+    for r, line in enumerate(lines):
+        if len(line) != width:
+            raise ConfigError(
+                f"maze file {source} line {r + 1} col {min(len(line), width) + 1}: "
+                f"ragged row, length {len(line)} but line 1 has {width}")
+        for c, ch in enumerate(line):
+            if ch not in "#.GS":
+                raise ConfigError(f"maze file {source} line {r + 1} col {c + 1}: "
+                                  f"unknown character {ch!r} (allowed: # . G S)")
+            if ch == "#":
+                continue
+            index[(r, c)] = len(cells)
+            cells.append((r, c))
+            if ch == "G":
+                goals.append(index[(r, c)])
+            elif ch == "S":
+                starts.append(index[(r, c)])
+    require(bool(goals), f"maze file {source}: no goal cell 'G'")
+    if not starts:
+        starts = [i for i in range(len(cells)) if i not in goals]
+    require(bool(starts), f"maze file {source}: no free cell to start from")
+    table = []
+    for (r, c) in cells:
+        row = []
+        for a in MAZE_ACTIONS:
+            dr, dc = _MOVES[a]
+            row.append(index.get((r + dr, c + dc), index[(r, c)]))
+        table.append(tuple(row))
+    maze = Maze(name=name, rows=tuple(lines), cells=tuple(cells), goals=frozenset(goals),
+                starts=tuple(starts), table=tuple(table))
+    dist = maze.distances()
+    for s in starts:
+        if dist[s] < 0:
+            r, c = cells[s]
+            raise ConfigError(f"maze file {source} line {r + 1} col {c + 1}: "
+                              "goal unreachable from this start cell")
+    return maze
+
+
+def load_maze(path: str | Path) -> Maze:
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"maze file {path}: cannot read ({exc.__class__.__name__}: {exc})") from None
+    return parse_maze(text, source=str(path), name=f"maze:{path}")
+
+
+def wmaze() -> Maze:
+    """The W-maze: our reconstruction (the paper's Figure 1 cannot be recovered)."""
+    text = resources.files("envsvc").joinpath("data/wmaze.txt").read_text(encoding="utf-8")
+    return parse_maze(text, source="wmaze.txt", name="wmaze")
+
+
+@dataclass(frozen=True)
+class Cliff:
+    """The cliff edge: states s_1..s_h, actions LEFT, STAY, RIGHT, start s_1.
+
+    Reward is +i on arriving in (or holding at) s_i: the paper says "a reward of +i when
+    agent is in state s_i"; we read it as the state after the step. RIGHT at s_h returns
+    to s_1. LEFT at s_1 stays. One endless episode (the run's step budget truncates it).
+    """
+
+    h: int = 10
+    name: str = "cliff"
+    action_names: tuple[str, ...] = CLIFF_ACTIONS
+    episodic: bool = False
+
+    def __post_init__(self) -> None:
+        require(self.h >= 2, f"--h must be >= 2, got {self.h}")
+
+    @property
+    def n_states(self) -> int:
+        return self.h
+
+    @property
+    def n_actions(self) -> int:
+        return 3
+
+    @property
+    def r_max(self) -> float:
+        return float(self.h)
+
+    def initial(self, rng: np.random.Generator) -> int:
+        return 0
+
+    def transition(self, state: int, action: int | None, rng: np.random.Generator) -> int:
+        if action is None or action == 1:
+            return state
+        if action == 0:
+            return max(state - 1, 0)
+        return 0 if state == self.h - 1 else state + 1
+
+    def reward(self, state: int, action: int | None, next_state: int) -> float:
+        return float(next_state + 1)
+
+    def terminal(self, state: int) -> bool:
+        return False
+
+
+@dataclass(frozen=True)
+class Slippery:
+    """Noise: with probability `slip` the chosen action is replaced by a uniformly random
+    *other* action. A hold (no command yet) never slips."""
+
+    base: Maze | Cliff
+    slip: float
+    name: str = field(default="")
+
+    def __post_init__(self) -> None:
+        require(0.0 <= self.slip <= 1.0, f"--slip must be in [0, 1], got {self.slip}")
+
+    n_states = property(lambda self: self.base.n_states)
+    n_actions = property(lambda self: self.base.n_actions)
+    action_names = property(lambda self: self.base.action_names)
+    episodic = property(lambda self: self.base.episodic)
+    r_max = property(lambda self: self.base.r_max)
+
+    def initial(self, rng: np.random.Generator) -> int:
+        return self.base.initial(rng)
+
+    def transition(self, state: int, action: int | None, rng: np.random.Generator) -> int:
+        if action is not None and self.slip > 0.0 and rng.random() < self.slip:
+            other = int(rng.integers(self.base.n_actions - 1))
+            action = other if other < action else other + 1
+        return self.base.transition(state, action, rng)
+
+    def reward(self, state: int, action: int | None, next_state: int) -> float:
+        return self.base.reward(state, action, next_state)
+
+    def terminal(self, state: int) -> bool:
+        return self.base.terminal(state)
+
+
+WORLD_NAMES = ("wmaze", "wmaze-noisy", "cliff", "cliff-noisy")
+#: The paper's noise levels (section 5.1.2 and 5.2.2).
+DEFAULT_SLIP = {"wmaze": 0.0, "wmaze-noisy": 0.3, "cliff": 0.0, "cliff-noisy": 0.1}
+
+
+def make_world(spec: str, slip: float | None = None, h: int = 10):
+    """Build a world from its CLI name: wmaze, wmaze-noisy, cliff, cliff-noisy or maze:PATH."""
+    if spec.startswith("maze:"):
+        base, default_slip = load_maze(spec[len("maze:"):]), 0.0
+    elif spec in ("wmaze", "wmaze-noisy"):
+        base, default_slip = wmaze(), DEFAULT_SLIP[spec]
+    elif spec in ("cliff", "cliff-noisy"):
+        base, default_slip = Cliff(h=h), DEFAULT_SLIP[spec]
+    else:
+        raise ConfigError(f"--world must be one of {', '.join(WORLD_NAMES)} or maze:PATH, got {spec!r}")
+    p = default_slip if slip is None else slip
+    return Slippery(base, p, name=spec) if p > 0 else base

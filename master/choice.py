@@ -1,0 +1,32 @@
+"""The master's choice (Algorithm 2, line 8): the proposal of the most confident slave."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from common.messages import Proposal
+
+
+class Master:
+    """Picks the proposal with the highest confidence; ties are broken uniformly at random
+    from the master's own Generator. The chosen slave's k is the predicted delay."""
+
+    __slots__ = ("rng",)
+
+    def __init__(self, rng: np.random.Generator):
+        self.rng = rng
+
+    def choose(self, proposals: Sequence[Proposal]) -> Proposal:
+        if not proposals:
+            raise ValueError("no proposal to choose from")
+        if len(proposals) == 1:
+            return proposals[0]
+        # Proposals are taken in order of k, so the draw does not depend on arrival order.
+        ordered = sorted(proposals, key=lambda p: p.k)
+        best = max(p.confidence for p in ordered)
+        tied = [p for p in ordered if p.confidence == best]
+        if len(tied) == 1:
+            return tied[0]
+        return tied[int(self.rng.integers(len(tied)))]

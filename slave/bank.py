@@ -1,0 +1,225 @@
+"""dSARSA(λ)k slaves (Algorithm 1 with the slave changes of section 4), as stacked arrays.
+
+A bank holds one or more slaves, each assuming its own delay k. All of them see the same
+Feedback stream, so the history of states, executed actions and rewards is shared and a
+slave's k is only an offset into it: the bank runs every slave with a handful of numpy
+operations per step. A bank of one is a single learner; a bank of kmax+1 is the whole
+slave side of dSARSA(λ)X in one process. Tests hold the two equal, slave for slave.
+
+Variants, all on the same code:
+  * dSARSA(λ)k        predict=True,  clear_traces=True
+  * Sarsa(λ)          dSARSA(λ)k with k = 0 (the paper, section 5 (1))
+  * Schuitema dSARSA(λ)  predict=False (line 23 reads Q(s_n, a)), clear_traces=False:
+                      the footnote's "subtle difference" in lines 13-17 read as plain
+                      replacing traces, without clearing the other actions (our reading).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.errors import require
+from common.messages import NO_ACTION, Feedback, Proposal
+from slave.policies import Policy, UniformStream
+
+
+@dataclass(frozen=True)
+class LearnerOptions:
+    """The paper's inputs to Algorithm 1 plus the choices it leaves open."""
+
+    alpha: float
+    gamma: float
+    lam: float
+    policy: Policy
+    #: act on Q(ŝ_{n+k}, ·) (dSARSA(λ)k) rather than on Q(s_n, ·) (Schuitema's dSARSA(λ)).
+    predict: bool = True
+    #: lines 14-15: clear the traces of the other actions of s_{n-2}.
+    clear_traces: bool = True
+    #: reset t and T every episode ("insert before line 9"), or keep them for the run.
+    confidence_scope: str = "episode"
+    #: if > 0, confidence is the hit rate over the last W predictions (forgetting).
+    confidence_window: int = 0
+    #: predict from step 0 when the pending actions are known (the `hold` prefill).
+    early_predict: bool = False
+    #: learn the episode's last transitions when it terminates (Algorithm 1 never does).
+    terminal_update: bool = True
+
+    def __post_init__(self) -> None:
+        require(0 < self.alpha <= 1, f"--alpha must be in (0, 1], got {self.alpha}")
+        require(0 <= self.gamma <= 1, f"--gamma must be in [0, 1], got {self.gamma}")
+        require(0 <= self.lam <= 1, f"--lam must be in [0, 1], got {self.lam}")
+        require(self.confidence_scope in ("episode", "run"),
+                f"--confidence-scope must be episode or run, got {self.confidence_scope!r}")
+        require(self.confidence_window >= 0,
+                f"--confidence-window must be >= 0, got {self.confidence_window}")
+
+
+class DSarsaBank:
+    """A stack of dSARSA(λ)k slaves with delays `ks` (strictly increasing)."""
+
+    def __init__(self, n_states: int, n_actions: int, ks: list[int], options: LearnerOptions,
+                 rngs: list[np.random.Generator]):
+        ks = [int(k) for k in ks]
+        require(len(ks) >= 1 and all(k >= 0 for k in ks), f"slave delays must be >= 0, got {ks}")
+        require(ks == sorted(set(ks)), f"slave delays must be strictly increasing, got {ks}")
+        require(len(rngs) == len(ks), "one Generator per slave")
+        self.n_states, self.n_actions = n_states, n_actions
+        self.ks = ks
+        self.opt = options
+        K, S, A = len(ks), n_states, n_actions
+        self._k = np.array(ks, dtype=np.int64)
+        self._rows = np.arange(K)
+        self.Q = np.zeros((K, S, A))                     # lines 1-3
+        self.e = np.zeros((K, S, A))
+        self.counts = np.zeros((K, S, A, S), dtype=np.int64)   # Memorize's tallies
+        # Most likely successor of (s, a). Unseen pairs predict s itself (our choice, the
+        # paper is silent); ties in P̂ go to the lowest state index (our choice).
+        self.ml = np.broadcast_to(np.arange(S)[None, :, None], (K, S, A)).copy()
+        self._ml_list = self.ml.tolist()                 # Python mirror for fast rollouts
+        self.hits = np.zeros(K, dtype=np.int64)          # t
+        self.tries = np.zeros(K, dtype=np.int64)         # T
+        self._window = (np.zeros((K, options.confidence_window), dtype=bool)
+                        if options.confidence_window else None)
+        self._uniforms = UniformStream(rngs)
+        self._gl = options.gamma * options.lam
+        self._states: list[int] = []
+        self._actions: list[int] = []
+        self._rewards: list[float] = []
+        self._acts = np.zeros(1024, dtype=np.int64)     # executed actions as an array
+        self.episode = -1
+
+    # -- public ----------------------------------------------------------------------
+    @property
+    def confidence(self) -> np.ndarray:
+        """conf_n = t / T for every slave (0 before its first prediction)."""
+        if self._window is not None:
+            n = np.minimum(self.tries, self._window.shape[1])
+            return np.where(n > 0, self._window.sum(axis=1) / np.maximum(n, 1), 0.0)
+        return np.where(self.tries > 0, self.hits / np.maximum(self.tries, 1), 0.0)
+
+    def observe(self, fb: Feedback) -> list[Proposal]:
+        """Take step n's feedback; return each slave's proposal (none on an episode's end)."""
+        n = self._record(fb)
+        if fb.last:
+            if self.opt.terminal_update:
+                self._learn(n)
+                if fb.done:
+                    self._terminal(n)
+            return []
+        self._learn(n)
+        actions = self._choose(n)
+        conf = self.confidence.tolist()
+        ep = fb.episode
+        return [Proposal(ep, n, k, a, c) for k, a, c in zip(self.ks, actions.tolist(), conf)]
+
+    # -- steps of Algorithm 1 ---------------------------------------------------------
+    def _record(self, fb: Feedback) -> int:
+        n = fb.step
+        if n == 0:                                        # lines 4-7 (and the slave's t, T)
+            self.episode = fb.episode
+            self.e.fill(0.0)
+            self._states, self._actions, self._rewards = [fb.state], [], [0.0]
+            if self.opt.confidence_scope == "episode":
+                self.hits.fill(0)
+                self.tries.fill(0)
+                if self._window is not None:
+                    self._window.fill(False)
+            return 0
+        if fb.episode != self.episode or n != len(self._states) or fb.action == NO_ACTION:
+            raise ValueError(f"feedback out of order: episode {fb.episode} step {n}, "
+                             f"expected episode {self.episode} step {len(self._states)}")
+        if n > len(self._acts):
+            self._acts = np.concatenate([self._acts, np.zeros_like(self._acts)])
+        self._acts[n - 1] = fb.action                     # a_{n-1}, executed by the master
+        self._actions.append(fb.action)
+        self._rewards.append(fb.reward)                   # r_n
+        self._states.append(fb.state)                     # s_n
+        return n
+
+    def _active(self, n: int) -> int:
+        """How many slaves (a prefix, as ks is sorted) have n >= k + 2 (line 10)."""
+        return int(np.searchsorted(self._k, n - 2, side="right"))
+
+    def _learn(self, n: int) -> None:
+        """Lines 11-21 and the confidence update, for every slave with n >= k + 2."""
+        m = self._active(n)
+        if m == 0:
+            return
+        o = self.opt
+        rows, k = self._rows[:m], self._k[:m]
+        s2, s1, s0 = self._states[n - 2], self._states[n - 1], self._states[n]
+        b = self._acts[n - k - 2]                         # a_{n-k-2}
+        c = self._acts[n - k - 1]                         # a_{n-k-1}
+        e = self.e[:m]
+        e *= self._gl                                     # line 17 (s != s_{n-2})
+        if o.clear_traces:
+            e[:, s2, :] = 0.0                             # lines 14-15
+        e[rows, s2, b] = 1.0                              # lines 12-13
+        delta = self._rewards[n - 1] + o.gamma * self.Q[rows, s1, c] - self.Q[rows, s2, b]  # line 18
+        self.Q[:m] += (o.alpha * delta)[:, None, None] * e                                 # lines 19-20
+        if not o.predict:
+            return
+        guess = self.ml[rows, s1, c]                      # ŝ_n = Predict(s_{n-1}, {a_{n-k-1}})
+        hit = guess == s0
+        self.hits[:m] += hit                              # if ŝ_n = s_n then t <- t + 1
+        self.tries[:m] += 1                               # T <- T + 1
+        if self._window is not None:
+            self._window[:m] = np.roll(self._window[:m], -1, axis=1)
+            self._window[:m, -1] = hit
+        self._memorize(rows, s1, c, s0)                   # line 21
+
+    def _memorize(self, rows: np.ndarray, s: int, a: np.ndarray, s_next: int) -> None:
+        """Memorize(s, a, s'): count it, and keep the arg-max successor current."""
+        self.counts[rows, s, a, s_next] += 1
+        old = self.ml[rows, s, a]
+        c_new = self.counts[rows, s, a, s_next]
+        c_old = self.counts[rows, s, a, old]
+        take = (c_new > c_old) | ((c_new == c_old) & (s_next < old))
+        if take.any():
+            for i, ai in zip(rows[take].tolist(), a[take].tolist()):
+                self.ml[i, s, ai] = s_next
+                self._ml_list[i][s][ai] = s_next
+
+    def _terminal(self, n: int) -> None:
+        """The final transition into a terminal s_n: δ = r_n - Q(s_{n-1}, a_{n-k-1})."""
+        m = int(np.searchsorted(self._k, n - 1, side="right"))   # n >= k + 1
+        if m == 0:
+            return
+        rows, k = self._rows[:m], self._k[:m]
+        s1 = self._states[n - 1]
+        c = self._acts[n - k - 1]
+        e = self.e[:m]
+        e *= self._gl
+        if self.opt.clear_traces:
+            e[:, s1, :] = 0.0
+        e[rows, s1, c] = 1.0
+        delta = self._rewards[n] - self.Q[rows, s1, c]
+        self.Q[:m] += (self.opt.alpha * delta)[:, None, None] * e
+
+    def predicted_states(self, n: int) -> np.ndarray:
+        """ŝ_{n+k} = Predict(s_n, {a_{n-k}, ..., a_{n-1}}) per slave (line 22), or s_n where
+        the slave does not predict yet (line 25)."""
+        s_now = self._states[n]
+        out = [s_now] * len(self.ks)
+        if not self.opt.predict:
+            return np.array(out)
+        acts = self._actions
+        for i, k in enumerate(self.ks):
+            if k == 0:
+                continue
+            if n < k + 2 and not self.opt.early_predict:
+                break                                      # ks sorted: the rest wait too
+            table = self._ml_list[i]
+            s = s_now
+            for a in acts[max(0, n - k):n]:               # the pending actions
+                s = table[s][a]
+            out[i] = s
+        return np.array(out)
+
+    def _choose(self, n: int) -> np.ndarray:
+        """Lines 22-25, slave form: each slave's proposal â from Q(ŝ_{n+k}, ·) or Q(s_n, ·)."""
+        s_hat = self.predicted_states(n)
+        q = self.Q[self._rows, s_hat]
+        return self.opt.policy.select(q, self._uniforms.next())

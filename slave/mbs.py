@@ -1,0 +1,95 @@
+"""MBS+R-max (Walsh et al. 2007): R-max on the undelayed model, acting on a simulated state.
+
+The model is learned from (s_{n-1}, a_{n-k-1}, s_n): the transition the k-delayed action
+really caused. A pair is known after K1 visits; its first K1 outcomes are its model (R-max
+freezes them). Unknown pairs are worth R_max at every step (the optimistic absorbing
+state of R-max). Q comes from T steps of value iteration, redone when a pair becomes known
+or a terminal state is first seen. The action is greedy at ŝ_{n+k}, the state reached by
+rolling the most likely model through the pending actions a_{n-k}, ..., a_{n-1}.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.errors import require
+from common.messages import NO_ACTION, Feedback, Proposal
+from slave.policies import Policy, UniformStream
+
+
+class MbsRmax:
+    def __init__(self, n_states: int, n_actions: int, k: int, gamma: float, horizon: int,
+                 k1: int, r_max: float, rng: np.random.Generator):
+        require(k >= 0, f"--k must be >= 0, got {k}")
+        require(horizon >= 1, f"--rmax-t must be >= 1, got {horizon}")
+        require(k1 >= 1, f"--rmax-k1 must be >= 1, got {k1}")
+        self.ks = [k]
+        self.k, self.gamma, self.horizon, self.k1, self.r_max = k, gamma, horizon, k1, r_max
+        S, A = n_states, n_actions
+        self.counts = np.zeros((S, A, S), dtype=np.int64)
+        self.visits = np.zeros((S, A), dtype=np.int64)
+        self.reward_sum = np.zeros((S, A))
+        self.terminal = np.zeros(S, dtype=bool)    # states seen with done: value 0
+        # Unseen pairs predict s itself; ties go to the lowest state index (as in the bank).
+        self.ml = np.broadcast_to(np.arange(S)[:, None], (S, A)).copy()
+        self.Q = np.zeros((S, A))
+        self.hits = 0
+        self.tries = 0
+        self._policy = Policy("greedy")
+        self._uniforms = UniformStream([rng])
+        self._states: list[int] = []
+        self._actions: list[int] = []
+        self.plans = 0
+        self._plan()
+
+    def _plan(self) -> None:
+        """T-step value iteration on the known model, R-max values elsewhere."""
+        known = self.visits >= self.k1
+        total = np.maximum(self.visits, 1)[:, :, None]
+        P = np.where(known[:, :, None], self.counts / total, 0.0)
+        R = np.where(known, self.reward_sum / total[:, :, 0], 0.0)
+        V = np.zeros(self.Q.shape[0])
+        v_unknown = 0.0
+        for _ in range(self.horizon):
+            v_unknown = self.r_max + self.gamma * v_unknown
+            Q = np.where(known, R + self.gamma * (P @ V), v_unknown)
+            V = np.where(self.terminal, 0.0, Q.max(axis=1))
+        self.Q = Q
+        self.plans += 1
+
+    def observe(self, fb: Feedback) -> list[Proposal]:
+        n = fb.step
+        if n == 0:
+            self._states, self._actions = [fb.state], []
+            self.hits = self.tries = 0
+        else:
+            if n != len(self._states) or fb.action == NO_ACTION:
+                raise ValueError(f"feedback out of order: step {n}, expected {len(self._states)}")
+            self._actions.append(fb.action)
+            self._states.append(fb.state)
+            replan = False
+            if fb.done and not self.terminal[fb.state]:
+                self.terminal[fb.state] = True
+                replan = True
+            j = n - self.k - 1                      # the action that caused s_{n-1} -> s_n
+            if j >= 0:
+                s, a, s_next = self._states[n - 1], self._actions[j], fb.state
+                self.tries += 1
+                self.hits += int(self.ml[s, a] == s_next)
+                if self.visits[s, a] < self.k1:
+                    self.visits[s, a] += 1
+                    self.counts[s, a, s_next] += 1
+                    self.reward_sum[s, a] += fb.reward
+                    row = self.counts[s, a]
+                    self.ml[s, a] = int(row.argmax())
+                    replan |= self.visits[s, a] == self.k1
+            if replan:
+                self._plan()
+        if fb.last:
+            return []
+        s_hat = fb.state
+        for a in self._actions[max(0, n - self.k):n]:
+            s_hat = int(self.ml[s_hat, a])
+        action = int(self._policy.select(self.Q[s_hat][None, :], self._uniforms.next())[0])
+        conf = self.hits / self.tries if self.tries else 0.0
+        return [Proposal(fb.episode, n, self.k, action, conf)]
