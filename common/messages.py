@@ -9,6 +9,9 @@ One step n of an episode, as the engine and the Zenoh service both run it:
 
 Step 0 of an episode carries no action (NO_ACTION) and reward 0. Nothing here tells a
 learner the true delay: the env service keeps its measured lags to itself.
+
+Messages are slotted dataclasses, treated as immutable values. They are not frozen: a
+frozen dataclass costs four times as much to build, and the engine builds kmax+2 a step.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from dataclasses import dataclass
 NO_ACTION = -1
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Observation:
     """What the env service reports after applying the action due at step n-1."""
 
@@ -30,7 +33,7 @@ class Observation:
     truncated: bool = False
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Feedback:
     """What every slave receives: the executed a_{n-1} and the observation of step n."""
 
@@ -47,7 +50,7 @@ class Feedback:
         return self.done or self.truncated
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Proposal:
     """A slave's answer at step n: the action it proposes and its confidence t/T."""
 
@@ -58,7 +61,7 @@ class Proposal:
     confidence: float
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Command:
     """The action the master executes at step n."""
 

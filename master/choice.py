@@ -23,10 +23,10 @@ class Master:
             raise ValueError("no proposal to choose from")
         if len(proposals) == 1:
             return proposals[0]
-        # Proposals are taken in order of k, so the draw does not depend on arrival order.
-        ordered = sorted(proposals, key=lambda p: p.k)
-        best = max(p.confidence for p in ordered)
-        tied = [p for p in ordered if p.confidence == best]
+        best = max(p.confidence for p in proposals)
+        tied = [p for p in proposals if p.confidence == best]
         if len(tied) == 1:
             return tied[0]
+        # Ties are taken in order of k, so the draw does not depend on arrival order.
+        tied.sort(key=lambda p: p.k)
         return tied[int(self.rng.integers(len(tied)))]

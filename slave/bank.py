@@ -89,15 +89,24 @@ class DSarsaBank:
         self._rewards: list[float] = []
         self._acts = np.zeros(1024, dtype=np.int64)     # executed actions as an array
         self.episode = -1
+        # Flat views and per-slave offsets: one `take` beats three-array fancy indexing.
+        self._Qf, self._ef, self._mlf = self.Q.reshape(-1), self.e.reshape(-1), self.ml.reshape(-1)
+        self._cf = self.counts.reshape(-1)
+        self._base = self._rows * (S * A)
+        self._conf = np.zeros(K)
 
     # -- public ----------------------------------------------------------------------
     @property
     def confidence(self) -> np.ndarray:
         """conf_n = t / T for every slave (0 before its first prediction)."""
+        return self._conf.copy()
+
+    def _update_confidence(self, m: int) -> None:
         if self._window is not None:
-            n = np.minimum(self.tries, self._window.shape[1])
-            return np.where(n > 0, self._window.sum(axis=1) / np.maximum(n, 1), 0.0)
-        return np.where(self.tries > 0, self.hits / np.maximum(self.tries, 1), 0.0)
+            n = np.minimum(self.tries[:m], self._window.shape[1])
+            self._conf[:m] = self._window[:m].sum(axis=1) / n
+        else:
+            self._conf[:m] = self.hits[:m] / self.tries[:m]    # conf_n <- t / T
 
     def observe(self, fb: Feedback) -> list[Proposal]:
         """Take step n's feedback; return each slave's proposal (none on an episode's end)."""
@@ -110,7 +119,7 @@ class DSarsaBank:
             return []
         self._learn(n)
         actions = self._choose(n)
-        conf = self.confidence.tolist()
+        conf = self._conf.tolist()
         ep = fb.episode
         return [Proposal(ep, n, k, a, c) for k, a, c in zip(self.ks, actions.tolist(), conf)]
 
@@ -124,6 +133,7 @@ class DSarsaBank:
             if self.opt.confidence_scope == "episode":
                 self.hits.fill(0)
                 self.tries.fill(0)
+                self._conf.fill(0.0)
                 if self._window is not None:
                     self._window.fill(False)
             return 0
@@ -148,39 +158,47 @@ class DSarsaBank:
         if m == 0:
             return
         o = self.opt
-        rows, k = self._rows[:m], self._k[:m]
+        S, A = self.n_states, self.n_actions
+        k, base = self._k[:m], self._base[:m]
         s2, s1, s0 = self._states[n - 2], self._states[n - 1], self._states[n]
         b = self._acts[n - k - 2]                         # a_{n-k-2}
         c = self._acts[n - k - 1]                         # a_{n-k-1}
+        at2 = base + s2 * A + b                           # flat index of (s_{n-2}, a_{n-k-2})
+        at1 = base + s1 * A + c                           # flat index of (s_{n-1}, a_{n-k-1})
         e = self.e[:m]
         e *= self._gl                                     # line 17 (s != s_{n-2})
         if o.clear_traces:
             e[:, s2, :] = 0.0                             # lines 14-15
-        e[rows, s2, b] = 1.0                              # lines 12-13
-        delta = self._rewards[n - 1] + o.gamma * self.Q[rows, s1, c] - self.Q[rows, s2, b]  # line 18
-        self.Q[:m] += (o.alpha * delta)[:, None, None] * e                                 # lines 19-20
+        self._ef[at2] = 1.0                               # lines 12-13
+        Qf = self._Qf
+        delta = self._rewards[n - 1] + o.gamma * Qf.take(at1) - Qf.take(at2)   # line 18
+        self.Q[:m] += (o.alpha * delta)[:, None, None] * e                    # lines 19-20
         if not o.predict:
             return
-        guess = self.ml[rows, s1, c]                      # ŝ_n = Predict(s_{n-1}, {a_{n-k-1}})
+        guess = self._mlf.take(at1)                       # ŝ_n = Predict(s_{n-1}, {a_{n-k-1}})
         hit = guess == s0
         self.hits[:m] += hit                              # if ŝ_n = s_n then t <- t + 1
         self.tries[:m] += 1                               # T <- T + 1
         if self._window is not None:
             self._window[:m] = np.roll(self._window[:m], -1, axis=1)
             self._window[:m, -1] = hit
-        self._memorize(rows, s1, c, s0)                   # line 21
+        self._update_confidence(m)                        # conf_n <- t / T
+        self._memorize(at1, at1 * S, guess, s0)              # line 21
 
-    def _memorize(self, rows: np.ndarray, s: int, a: np.ndarray, s_next: int) -> None:
-        """Memorize(s, a, s'): count it, and keep the arg-max successor current."""
-        self.counts[rows, s, a, s_next] += 1
-        old = self.ml[rows, s, a]
-        c_new = self.counts[rows, s, a, s_next]
-        c_old = self.counts[rows, s, a, old]
+    def _memorize(self, at: np.ndarray, row: np.ndarray, old: np.ndarray, s_next: int) -> None:
+        """Memorize(s, a, s') for each slave's (s, a) at flat index `at` (count row `row`),
+        keeping the arg-max successor `ml` current; `old` is its value before."""
+        cf = self._cf
+        cf[row + s_next] += 1
+        c_new = cf.take(row + s_next)
+        c_old = cf.take(row + old)
         take = (c_new > c_old) | ((c_new == c_old) & (s_next < old))
         if take.any():
-            for i, ai in zip(rows[take].tolist(), a[take].tolist()):
-                self.ml[i, s, ai] = s_next
-                self._ml_list[i][s][ai] = s_next
+            S, A = self.n_states, self.n_actions
+            for flat in at[take].tolist():
+                self._mlf[flat] = s_next
+                i, rest = divmod(flat, S * A)
+                self._ml_list[i][rest // A][rest % A] = s_next
 
     def _terminal(self, n: int) -> None:
         """The final transition into a terminal s_n: δ = r_n - Q(s_{n-1}, a_{n-k-1})."""

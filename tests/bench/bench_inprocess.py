@@ -1,0 +1,43 @@
+"""Benchmark: in-process steps/s of dsarsa-x (kmax 15) on wmaze, delay 5, one core.
+
+Run: .venv/bin/python tests/bench/bench_inprocess.py [--steps N] [--repeats R]
+Prints each repeat and the median. Not a timed test: the bar (10,000 steps/s, aim
+25,000) is checked by reading the figure, recorded in the README.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+from common.config import RunConfig
+from master.engine import run_once
+
+
+def measure(cfg: RunConfig) -> float:
+    t0 = time.perf_counter()
+    out = run_once(cfg, 0)
+    return len(out.record.predicted_delay) / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=30000)
+    ap.add_argument("--repeats", type=int, default=5)
+    a = ap.parse_args()
+    cases = {
+        "dsarsa-x kmax=15": RunConfig(world="wmaze", algo="dsarsa-x", kmax=15, delay="5", steps=a.steps),
+        "dsarsa-k k=5": RunConfig(world="wmaze", algo="dsarsa-k", k=5, delay="5", steps=a.steps),
+        "mbs-rmax k=5": RunConfig(world="wmaze", algo="mbs-rmax", k=5, delay="5", steps=a.steps),
+    }
+    print(f"in-process, wmaze, delay 5, {a.steps} steps, {a.repeats} repeats (steps/s)")
+    for name, cfg in cases.items():
+        cfg = cfg.resolve()
+        rates = [measure(cfg) for _ in range(a.repeats)]
+        print(f"  {name:18s} median {statistics.median(rates):9,.0f}   "
+              f"runs: {', '.join(f'{r:,.0f}' for r in rates)}")
+
+
+if __name__ == "__main__":
+    main()
