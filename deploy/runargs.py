@@ -52,8 +52,14 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> RunConfig:
     """The resolved RunConfig; ConfigError names the first broken rule."""
+    from envsvc.delayline import parse_prefill
+    from envsvc.worlds import make_world
+
     names = RunConfig.__dataclass_fields__
-    return RunConfig(**{k: v for k, v in vars(args).items() if k in names}).resolve()
+    cfg = RunConfig(**{k: v for k, v in vars(args).items() if k in names}).resolve()
+    world = make_world(cfg.world, cfg.slip, cfg.h)        # a bad maze file fails here, once
+    parse_prefill(cfg.prefill, world.n_actions)
+    return cfg
 
 
 def check_out_path(path: str, suffix: str = ".json") -> Path:

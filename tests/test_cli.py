@@ -1,0 +1,89 @@
+"""The `dsarsa run` front door: results schema, reproducibility, and one-line errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from deploy.cli import main
+
+
+def run_cli(args, capsys):
+    rc = main(args)
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["--kmax", "-1"], "--kmax must be >= 0, got -1"),
+    (["--world", "moon"], "--world must be one of"),
+    (["--algo", "ppo"], "--algo must be one of"),
+    (["--delay", "-3"], "--delay must be >= 0, got -3"),
+    (["--delay", "5@10"], "--delay must start at step 0"),
+    (["--policy", "softmax:x"], "parameter must be a number, got 'x'"),
+    (["--alpha", "0"], "--alpha must be in (0, 1], got 0.0"),
+    (["--algo", "dsarsa-k", "--kmax", "3"], "--kmax applies only to --algo dsarsa-x"),
+    (["--episodes", "5", "--steps", "5"], "--episodes and --steps are exclusive"),
+    (["--prefill", "9"], "--prefill action index must be >= 0 < 4, got 9"),
+    (["--runs", "0"], "--runs must be >= 1, got 0"),
+    (["--kmax", "x"], "invalid int value: 'x'"),
+])
+def test_bad_argument_is_one_line_and_exit_2(args, fragment, tmp_path, capsys):
+    rc, out, err = run_cli(["run", *args, "--out", str(tmp_path / "r.json")], capsys)
+    assert rc == 2
+    assert err.count("\n") == 1 and fragment in err, err
+    assert not (tmp_path / "r.json").exists()
+
+
+def test_bad_maze_file_names_line_and_column(tmp_path, capsys):
+    maze = tmp_path / "m.txt"
+    maze.write_text("..G\n.*.\n")
+    rc, _, err = run_cli(["run", "--world", f"maze:{maze}", "--out", str(tmp_path / "r.json")], capsys)
+    assert rc == 2
+    assert f"maze file {maze} line 2 col 2: unknown character '*'" in err
+
+
+def test_out_folder_must_exist(tmp_path, capsys):
+    rc, _, err = run_cli(["run", "--out", str(tmp_path / "no" / "r.json")], capsys)
+    assert rc == 2 and "does not exist" in err
+
+
+def test_results_schema_for_steps_and_dsarsa_x(tmp_path, capsys):
+    out = tmp_path / "r.json"
+    rc, text, _ = run_cli(["run", "--world", "cliff", "--algo", "dsarsa-x", "--kmax", "3", "--steps", "150",
+                           "--runs", "2", "--jobs", "1", "--out", str(out)], capsys)
+    assert rc == 0 and "predicted delay" in text
+    data = json.loads(out.read_text())
+    cfg = data["config"]
+    assert cfg["kmax"] == 3 and cfg["alpha"] == 0.3 and cfg["policy"] == "softmax:0.2"
+    assert None not in (cfg["alpha"], cfg["gamma"], cfg["lam"], cfg["policy"], cfg["slip"])
+    assert [r["seed"] for r in data["runs"]] == [0, 1]
+    for r in data["runs"]:
+        assert len(r["step_rewards"]) == 150 and len(r["predicted_delay"]) == 150
+        assert r["episode_lengths"] == [150] and r["episode_returns"] == [sum(r["step_rewards"])]
+
+
+def test_episode_runs_omit_step_rewards_and_single_learners_omit_delay(tmp_path, capsys):
+    out = tmp_path / "r.json"
+    rc, _, _ = run_cli(["run", "--algo", "sarsa", "--episodes", "3", "--runs", "1", "--out", str(out)], capsys)
+    assert rc == 0
+    (r,) = json.loads(out.read_text())["runs"]
+    assert set(r) == {"seed", "episode_returns", "episode_lengths"}
+    assert len(r["episode_lengths"]) == 3 and r["episode_returns"] == [-n for n in r["episode_lengths"]]
+
+
+def test_same_seed_same_results_whatever_the_number_of_worker_processes(tmp_path, capsys):
+    common = ["run", "--world", "wmaze-noisy", "--algo", "dsarsa-x", "--episodes", "4", "--runs", "3"]
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    assert run_cli(common + ["--jobs", "1", "--out", str(a)], capsys)[0] == 0
+    assert run_cli(common + ["--jobs", "2", "--out", str(b)], capsys)[0] == 0
+    assert json.loads(a.read_text())["runs"] == json.loads(b.read_text())["runs"]
+
+
+def test_console_script_exit_status(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "--h", "1", "--world", "cliff",
+                           "--out", str(tmp_path / "r.json")], capture_output=True, text=True)
+    assert proc.returncode == 2 and proc.stderr.strip() == "dsarsa: error: --h must be >= 2, got 1"
