@@ -8,27 +8,31 @@ import sys
 from common.errors import ConfigError
 from deploy.runargs import ArgumentParser
 
-#: subcommand -> (module, one-line help). Modules are imported only when used.
+#: subcommand -> (module, one-line help). Only the invoked command's module is imported.
 COMMANDS = {
     "run": ("deploy.runcmd", "run a batch of experiments in one process tree, write FILE.json"),
 }
 
 
-def build_parser() -> ArgumentParser:
+def build_parser(command: str | None = None) -> ArgumentParser:
+    """The parser; only `command`'s module is imported (the others are listed by name)."""
     p = ArgumentParser(prog="dsarsa", description="Reinforcement learning under control delay "
                        "(Saito, Narisawa & Shinohara, ICAART 2012).")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=ArgumentParser)
     sub.required = True
     for name, (module, help_text) in COMMANDS.items():
         sp = sub.add_parser(name, help=help_text, description=help_text)
-        importlib.import_module(module).add_arguments(sp)
+        if name == command:
+            importlib.import_module(module).add_arguments(sp)
         sp.set_defaults(_module=module)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     try:
-        args = build_parser().parse_args(argv)
+        argv = sys.argv[1:] if argv is None else argv
+        command = next((a for a in argv if not a.startswith("-")), None)
+        args = build_parser(command).parse_args(argv)
         return int(importlib.import_module(args._module).main(args) or 0)
     except ConfigError as exc:
         print(f"dsarsa: error: {exc}", file=sys.stderr)
