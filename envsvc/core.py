@@ -59,11 +59,11 @@ class EnvCore:
 
     def step(self, command: Command) -> Observation:
         """Apply the action due now (sent k steps ago, or the prefill); report step n+1."""
-        require(command.episode == self.episode and command.step == self.step_index,
-                f"command for episode {command.episode} step {command.step}, "
-                f"expected episode {self.episode} step {self.step_index}")
-        require(self.valid_action(command.action),
-                f"action must be in [0, {self.world.n_actions}), got {command.action!r}")
+        if command.episode != self.episode or command.step != self.step_index:
+            raise ValueError(f"command for episode {command.episode} step {command.step}, "
+                             f"expected episode {self.episode} step {self.step_index}")
+        if not self.valid_action(command.action):
+            raise ValueError(f"action must be in [0, {self.world.n_actions}), got {command.action!r}")
         applied, sent = self.line.send(command.action, self.step_index, self.global_step)
         self.lags.append(-1 if sent is None else self.step_index - sent)
         before = self.state

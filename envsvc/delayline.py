@@ -43,6 +43,8 @@ class DelaySchedule:
         return cls(tuple(entries))
 
     def at(self, global_step: int) -> int:
+        if len(self.entries) == 1:
+            return self.entries[0][1]
         k = self.entries[0][1]
         for first, kk in self.entries:
             if global_step >= first:
@@ -105,8 +107,9 @@ class DelayLine:
         k = self.schedule.at(global_step)
         self._pending[step + k] = (action, step)
         applied = self._pending.pop(step, None)
-        for stale in [s for s in self._pending if s < step]:
-            del self._pending[stale]
+        if len(self._pending) > k:                    # only after the delay shrank
+            for stale in [s for s in self._pending if s < step]:
+                del self._pending[stale]
         if applied is not None:
             return applied
         if self.prefill == "hold":
