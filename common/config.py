@@ -127,6 +127,9 @@ class RunConfig:
         policy = str(Policy.parse(policy))
         rmax_k1 = paper["rmax_k1"] if self.rmax_k1 is None else self.rmax_k1
         require(rmax_k1 >= 1, f"--rmax-k1 must be >= 1, got {rmax_k1}")
+        # The early rollout treats the steps before the first command as holds.
+        require(not self.early_predict or self.prefill == "hold",
+                f"--early-predict needs --prefill hold, got {self.prefill!r}")
         require(self.confidence_scope in ("episode", "run"),
                 f"--confidence-scope must be episode or run, got {self.confidence_scope!r}")
         require(self.confidence_window >= 0,

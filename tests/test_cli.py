@@ -87,3 +87,8 @@ def test_console_script_exit_status(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "--h", "1", "--world", "cliff",
                            "--out", str(tmp_path / "r.json")], capture_output=True, text=True)
     assert proc.returncode == 2 and proc.stderr.strip() == "dsarsa: error: --h must be >= 2, got 1"
+
+
+def test_early_predict_needs_the_hold_prefill(tmp_path, capsys):
+    rc, _, err = run_cli(["run", "--early-predict", "--prefill", "random", "--out", str(tmp_path / "r.json")], capsys)
+    assert rc == 2 and "--early-predict needs --prefill hold, got 'random'" in err
