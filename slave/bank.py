@@ -16,6 +16,7 @@ Variants, all on the same code:
 
 from __future__ import annotations
 
+from bisect import bisect_right
 from dataclasses import dataclass
 
 import numpy as np
@@ -93,6 +94,7 @@ class DSarsaBank:
         self._Qf, self._ef, self._mlf = self.Q.reshape(-1), self.e.reshape(-1), self.ml.reshape(-1)
         self._cf = self.counts.reshape(-1)
         self._base = self._rows * (S * A)
+        self._minus_k = -self._k
         self._conf = np.zeros(K)
 
     # -- public ----------------------------------------------------------------------
@@ -150,7 +152,7 @@ class DSarsaBank:
 
     def _active(self, n: int) -> int:
         """How many slaves (a prefix, as ks is sorted) have n >= k + 2 (line 10)."""
-        return int(np.searchsorted(self._k, n - 2, side="right"))
+        return bisect_right(self.ks, n - 2)
 
     def _learn(self, n: int) -> None:
         """Lines 11-21 and the confidence update, for every slave with n >= k + 2."""
@@ -159,10 +161,12 @@ class DSarsaBank:
             return
         o = self.opt
         S, A = self.n_states, self.n_actions
-        k, base = self._k[:m], self._base[:m]
+        whole = m == len(self.ks)
+        base = self._base if whole else self._base[:m]
         s2, s1, s0 = self._states[n - 2], self._states[n - 1], self._states[n]
-        b = self._acts[n - k - 2]                         # a_{n-k-2}
-        c = self._acts[n - k - 1]                         # a_{n-k-1}
+        at = (self._minus_k if whole else self._minus_k[:m]) + (n - 2)
+        b = self._acts.take(at)                           # a_{n-k-2}
+        c = self._acts.take(at + 1)                       # a_{n-k-1}
         at2 = base + s2 * A + b                           # flat index of (s_{n-2}, a_{n-k-2})
         at1 = base + s1 * A + c                           # flat index of (s_{n-1}, a_{n-k-1})
         e = self.e[:m]
@@ -202,7 +206,7 @@ class DSarsaBank:
 
     def _terminal(self, n: int) -> None:
         """The final transition into a terminal s_n: δ = r_n - Q(s_{n-1}, a_{n-k-1})."""
-        m = int(np.searchsorted(self._k, n - 1, side="right"))   # n >= k + 1
+        m = bisect_right(self.ks, n - 1)                  # n >= k + 1
         if m == 0:
             return
         rows, k = self._rows[:m], self._k[:m]
