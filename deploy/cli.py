@@ -11,6 +11,8 @@ from deploy.runargs import ArgumentParser
 #: subcommand -> (module, one-line help). Only the invoked command's module is imported.
 COMMANDS = {
     "run": ("deploy.runcmd", "run a batch of experiments in one process tree, write FILE.json"),
+    "figures": ("deploy.figures", "regenerate the paper's Figures 1-14 and the ablations, "
+                "with CSVs, summary.json and the reproduction report"),
 }
 
 

@@ -1,0 +1,72 @@
+"""`dsarsa figures` end to end at a tiny budget, and the delay schedule's timing."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from common.config import RunConfig
+from deploy.cli import main as cli_main
+from deploy.figures import FIGURES
+from master.engine import run_once
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    out = tmp_path_factory.mktemp("figures")
+    report = out / "REPORT.md"
+    rc = cli_main(["figures", "--out", str(out), "--report", str(report), "--runs", "1",
+                   "--episodes", "2", "--steps", "60", "--max-steps", "150", "--jobs", "2"])
+    assert rc == 0
+    return out, report
+
+
+@pytest.mark.parametrize("key", [f.key for f in FIGURES])
+def test_every_figure_has_a_png_and_a_csv(smoke, key):
+    out, _ = smoke
+    for suffix in (".png", ".csv"):
+        path = out / f"{key}{suffix}"
+        assert path.is_file() and path.stat().st_size > 0, path
+    assert (out / f"{key}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert len((out / f"{key}.csv").read_text(encoding="utf-8").splitlines()) >= 2
+
+
+def test_summary_and_report(smoke):
+    out, report = smoke
+    summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
+    assert set(summary["figures"]) == {f.key for f in FIGURES}
+    assert summary["elapsed_seconds"] > 0 and summary["runs"] == 1
+    assert summary["claims"] and all(c["verdict"] in ("reproduced", "partly", "not")
+                                     for c in summary["claims"])
+    text = report.read_text(encoding="utf-8")
+    assert "## Claims of section 5" in text and "fig2.png" in text
+
+
+def test_only_and_bad_input(tmp_path, capsys):
+    rc = cli_main(["figures", "--out", str(tmp_path), "--runs", "1", "--only", "1,8"])
+    assert rc == 0
+    assert (tmp_path / "fig1.png").stat().st_size > 0 and not (tmp_path / "fig2.png").exists()
+    assert cli_main(["figures", "--out", str(tmp_path), "--only", "99"]) == 2
+    assert "unknown figure '99'" in capsys.readouterr().err
+    assert cli_main(["figures", "--out", str(tmp_path), "--runs", "0"]) == 2
+
+
+def test_delay_schedule_is_applied_at_the_steps_it_names():
+    cfg = RunConfig(world="cliff", algo="sarsa", delay="5@0,2@40", steps=80, runs=1).resolve()
+    lags = np.asarray(run_once(cfg, 0).lags)
+    assert lags.size == 80
+    assert (lags[:5] == -1).all()            # the prefill, before the first command arrives
+    assert (lags[5:40] == 5).all()           # k = 5 from step 0
+    assert (lags[40:42] == 5).all()          # sent before step 40, still under k = 5
+    assert (lags[42:] == 2).all()            # sent from step 40 on: k = 2
+
+
+def test_a_growing_delay_takes_the_prefill_for_the_gap():
+    cfg = RunConfig(world="cliff", algo="sarsa", delay="2@0,4@30", steps=60, runs=1).resolve()
+    lags = np.asarray(run_once(cfg, 0).lags)
+    assert (lags[:2] == -1).all() and (lags[2:30] == 2).all()
+    assert (lags[30:32] == 2).all()          # sent at 28, 29 under k = 2
+    assert (lags[32:34] == -1).all()         # nothing was sent for steps 32, 33: prefill
+    assert (lags[34:] == 4).all()
