@@ -187,7 +187,7 @@ class DSarsaBank:
             self._window[:m] = np.roll(self._window[:m], -1, axis=1)
             self._window[:m, -1] = hit
         self._update_confidence(m)                        # conf_n <- t / T
-        self._memorize(at1, at1 * S, guess, s0)              # line 21
+        self._memorize(at1, at1 * S, guess, s0)           # line 21
 
     def _memorize(self, at: np.ndarray, row: np.ndarray, old: np.ndarray, s_next: int) -> None:
         """Memorize(s, a, s') for each slave's (s, a) at flat index `at` (count row `row`),
