@@ -107,6 +107,9 @@ class RunConfig:
         require(steps is None or steps >= 1, f"--steps must be >= 1, got {steps}")
         max_steps = self.max_steps if self.max_steps is not None else (10_000 if episodic else None)
         require(max_steps is None or max_steps >= 1, f"--max-steps must be >= 1, got {max_steps}")
+        require(episodic or steps is not None or max_steps is not None,
+                f"--episodes on {self.world} needs --max-steps (the cliff never terminates), "
+                f"got --episodes {episodes}")
 
         if self.algo == "sarsa":
             require(self.k in (None, 0), f"--k does not apply to --algo sarsa (k = 0), got {self.k}")

@@ -80,9 +80,9 @@ def parse_prefill(text: str | int, n_actions: int | None = None) -> str | int:
 class DelayLine:
     """Holds sent actions until their step comes.
 
-    When the delay shrinks mid-run, commands whose step has already passed are dropped and
-    a later command for the same step replaces an earlier one; when it grows, the steps
-    nothing was sent for take the prefill. (The paper has a constant delay; our choice.)
+    When the delay shrinks mid-run, a later command due at the same step replaces the
+    earlier one (which is never applied); when it grows, the steps nothing was sent for
+    take the prefill. (The paper has a constant delay; this is our choice.)
     """
 
     __slots__ = ("schedule", "prefill", "n_actions", "rng", "_pending")
@@ -107,9 +107,6 @@ class DelayLine:
         k = self.schedule.at(global_step)
         self._pending[step + k] = (action, step)
         applied = self._pending.pop(step, None)
-        if len(self._pending) > k:                    # only after the delay shrank
-            for stale in [s for s in self._pending if s < step]:
-                del self._pending[stale]
         if applied is not None:
             return applied
         if self.prefill == "hold":

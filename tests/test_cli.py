@@ -92,3 +92,32 @@ def test_console_script_exit_status(tmp_path):
 def test_early_predict_needs_the_hold_prefill(tmp_path, capsys):
     rc, _, err = run_cli(["run", "--early-predict", "--prefill", "random", "--out", str(tmp_path / "r.json")], capsys)
     assert rc == 2 and "--early-predict needs --prefill hold, got 'random'" in err
+
+
+def test_cliff_episodes_without_a_step_cap_is_refused(tmp_path, capsys):
+    rc, _, err = run_cli(["run", "--world", "cliff", "--episodes", "2", "--out", str(tmp_path / "r.json")], capsys)
+    assert rc == 2 and "--episodes on cliff needs --max-steps" in err
+
+
+def test_a_model_too_large_to_allocate_is_refused_before_running(tmp_path, capsys):
+    rc, _, err = run_cli(["run", "--world", "cliff", "--h", "200000", "--out", str(tmp_path / "r.json")], capsys)
+    assert rc == 2 and "model too large" in err and "200000 states" in err
+
+
+def test_interrupt_keeps_the_finished_runs(tmp_path, capsys, monkeypatch):
+    import deploy.runcmd as runcmd
+
+    real, calls = runcmd.run_once, []
+
+    def interrupted_on_third(cfg, run, progress=None):
+        calls.append(run)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(cfg, run, progress)
+
+    monkeypatch.setattr(runcmd, "run_once", interrupted_on_third)
+    out = tmp_path / "r.json"
+    rc, _, err = run_cli(["run", "--episodes", "2", "--runs", "5", "--jobs", "1", "--out", str(out)], capsys)
+    data = json.loads(out.read_text())
+    assert rc == 130 and "wrote 2 finished run(s) of 5" in err
+    assert data["incomplete"] is True and [r["seed"] for r in data["runs"]] == [0, 1]
