@@ -8,7 +8,13 @@ figure is drawn (PNG, matplotlib Agg) with its data beside it (CSV), the measure
 go to `summary.json`, and the side-by-side report is rendered from that summary.
 
 This is a front end: it reads results and writes files; it changes no learning code, and
-its only randomness is the configs' seeds (run r of every curve uses seed + r).
+its only randomness is the configs' seeds (run r of every curve uses seed + r). A few
+numbers the report's reasons need (confidence ties, where dSARSA(λ)k's steps go) are not
+in a RunRecord, so `diagnostics` re-runs those configs with the same core objects and the
+same seeds, watching each step; one of them is a labelled counterfactual learner.
+
+Ctrl-C keeps what finished: the figures whose runs all completed are drawn, and
+summary.json is written marked "incomplete" (exit 130, no report).
 """
 
 from __future__ import annotations
@@ -346,6 +352,155 @@ def switch_metrics(outs_switch: Sequence[RunOutput], outs_const: Sequence[RunOut
             "constant_reward": _stats(const_reward)}
 
 
+# -- diagnostics: instrumented re-runs with the core objects ----------------------------------
+#
+# The engine's RunRecord has no per-step confidences and no start states, so the two
+# numbers below re-run a few configs in this process with the same objects the engine
+# drives (make_env, make_learner, MasterCore) and watch each step. Same seeds, same
+# results: the plain variant reproduces the engine's returns exactly.
+
+def _diagnostic_loop(cfg: RunConfig, run: int, learner=None, on_step=None):
+    """One run of cfg like `run_once`, calling on_step(fb, proposals, chosen_k, learner)
+    after each decision; returns (record, start state of each episode, world)."""
+    from common.seeding import generator, run_seed
+    from master.core import MasterCore
+    from master.engine import make_env
+    from slave.factory import make_learner
+    seed = run_seed(cfg.seed, run)
+    env = make_env(cfg, seed)
+    learner = learner(cfg, env.world, seed) if learner else make_learner(cfg, env.world, seed)
+    master = MasterCore(seed, generator(seed, "master"))
+    starts = []
+    for episode in range(cfg.episodes):
+        obs = env.reset(episode)
+        starts.append(obs.state)
+        while True:
+            fb = master.feedback(obs)                                   # Alg. 2 line 9
+            proposals = learner.observe(fb)                             # line 7
+            if fb.last:
+                break
+            command = master.decide(fb.episode, fb.step, proposals)    # line 8
+            if on_step is not None:
+                on_step(fb, proposals, master.record.predicted_delay[-1])
+            obs = env.step(command)
+    return master.record, starts, env.world
+
+
+def tie_share(cfg: RunConfig, runs: int, early: int = 10) -> dict:
+    """dsarsa-x: of the choices after warm-up (n >= k+2 for the true k) that are not slave
+    TRUE_DELAY, the share where the chosen slave's confidence equals slave TRUE_DELAY's
+    exactly (a tie the master broke at random, Algorithm 2 line 8); over all episodes and
+    over the first `early` episodes."""
+    count = {"all": [0, 0], "early": [0, 0]}       # [wrong choices, ties]
+
+    def watch(fb, proposals, chosen):
+        if fb.step < TRUE_DELAY + 2 or chosen == TRUE_DELAY:
+            return
+        conf = {p.k: p.confidence for p in proposals}
+        tie = int(conf[chosen] == conf[TRUE_DELAY])
+        for scope in ("all", "early") if fb.episode < early else ("all",):
+            count[scope][0] += 1
+            count[scope][1] += tie
+
+    for r in range(runs):
+        _diagnostic_loop(cfg, r, on_step=watch)
+    return {"early_episodes": early, **{
+        f"{scope}_{name}": v for scope, (w, t) in count.items()
+        for name, v in (("wrong_choices", w), ("ties", t), ("tie_share", t / w if w else None))}}
+
+
+def _greedy_bootstrap_bank():
+    """A counterfactual dSARSA(λ)k (diagnostic only, not an algorithm of the paper): in the
+    Sarsa updates whose bootstrapped action a_{n-k-1} was chosen in the warm-up (its step
+    n-k-1 < k+2, so chosen on Q(s_n), Algorithm 1 line 25, not for the state it met), the
+    target uses max_a Q(s_{n-1}, a) instead. Memorize still sees the executed action."""
+    from slave.bank import DSarsaBank
+
+    class GreedyBootstrapBank(DSarsaBank):
+        def _learn(self, n: int) -> None:
+            k = self.ks[0]
+            if not (k + 2 <= n < 2 * k + 3):
+                return super()._learn(n)
+            s1, c = self._states[n - 1], int(self._acts[n - k - 1])
+            held, best = self.Q[0, s1, c], self.Q[0, s1].max()
+            self.Q[0, s1, c] = best                      # line 18 reads Q(s_{n-1}, a_{n-k-1})
+            super()._learn(n)
+            self.Q[0, s1, c] += held - best              # keep the update's own change
+    return GreedyBootstrapBank
+
+
+def warmup_diagnostic(cfg: RunConfig, runs: int) -> dict:
+    """dsarsa-k on a maze: where do the steps go? For the paper's rule, the greedy-bootstrap
+    counterfactual and --early-predict: returns, the last 10 episodes' excess steps over the hold
+    optimum (k held steps + shortest path from s_0), and their long tail."""
+    from common.seeding import generator
+    from slave.factory import learner_options
+    k = cfg.k
+    out: dict = {"k": k, "runs": runs}
+    variants = (("paper", cfg, None), ("greedy_bootstrap", cfg, _greedy_bootstrap_bank()),
+                ("early_predict", replace(cfg, early_predict=True), None))
+    for name, vcfg, bank in variants:
+        make = None if bank is None else (
+            lambda c, world, seed, cls=bank: cls(world.n_states, world.n_actions, c.slave_ks,
+                                                 learner_options(c),
+                                                 [generator(seed, "slave", s) for s in c.slave_ks]))
+        rets, last10, excess, longest = [], [], [], []
+        for r in range(runs):
+            rec, starts, world = _diagnostic_loop(vcfg, r, learner=make)
+            dist = world.distances()
+            n_ep = len(rec.episode_lengths)
+            rets.append(float(np.mean(rec.episode_returns)))
+            last10.append(float(np.mean(rec.episode_returns[-10:])))
+            ex = [rec.episode_lengths[e] - k - int(dist[starts[e]]) for e in range(max(0, n_ep - 10), n_ep)]
+            excess += ex
+            longest.append(max(rec.episode_lengths[-10:]))
+        long_at = 4 * (k + int(world.distances()[list(world.starts)].max()))
+        ex = np.asarray(excess, float)
+        out[name] = {"return_all": _stats(rets), "return_last10": _stats(last10),
+                     "excess_last10_median": float(np.median(ex)), "excess_last10_mean": float(ex.mean()),
+                     "excess_last10_zero_share": float(np.mean(ex == 0)),
+                     "longest_last10": int(max(longest)), "long_at": long_at,
+                     "runs_with_long_last10": int(sum(x >= long_at for x in longest))}
+    return out
+
+
+def diagnostic_tasks(per_fig: dict[str, dict[str, RunConfig]], runs: int) -> list[tuple]:
+    """(summary key, curve label or None, function, config, runs) for the selected figures."""
+    tasks: list[tuple] = []
+    if "fig2" in per_fig:
+        tasks.append(("warmup_wmaze", None, warmup_diagnostic, per_fig["fig2"]["dSARSA(λ)k (k=5)"], runs))
+    for key in ("fig4", "fig7"):
+        for label, cfg in per_fig.get(key, {}).items():
+            tasks.append((f"ties_{key}", label, tie_share, cfg, runs))
+    return tasks
+
+
+def diagnostics(tasks: Sequence[tuple], jobs: int) -> dict:
+    """Run the diagnostic tasks on `jobs` processes; {key: result} or {key: {label: result}}."""
+    out: dict = {}
+    if not tasks:
+        return out
+    if jobs <= 1:
+        results = [fn(cfg, runs) for _, _, fn, cfg, runs in tasks]
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+            futures = [pool.submit(fn, cfg, runs) for _, _, fn, cfg, runs in tasks]
+            try:
+                results = [f.result() for f in futures]
+            except KeyboardInterrupt:
+                for f in futures:
+                    f.cancel()
+                raise
+    for (key, label, *_), res in zip(tasks, results):
+        if label is None:
+            out[key] = res
+        else:
+            out.setdefault(key, {})[label] = res
+    return out
+
+
 # -- drawing -------------------------------------------------------------------------------
 
 def _plt():
@@ -598,6 +753,34 @@ def time_one_run(cfg: RunConfig) -> float:
     return time.perf_counter() - t0
 
 
+def _figure_entry(f: Figure, cfgs: dict[str, RunConfig], by_cfg: dict, out: Path) -> dict:
+    """Draw one figure (PNG + CSV) from its finished runs and measure its curves."""
+    entry: dict = {"title": f.title, "kind": f.kind, "png": f"{f.key}.png", "csv": f"{f.key}.csv"}
+    if f.kind == "drawing":
+        entry["world"] = draw_world(f, out, RunConfig().h)
+        return entry
+    data = {label: by_cfg[cfg] for label, cfg in cfgs.items()}
+    if f.kind == "switch":
+        at = switch_step(next(iter(cfgs.values())).steps)
+        draw_switch(f, data, at, out)
+        entry["curves"] = {c.label: switch_metrics(data[f"{c.label} | switch"], data[c.label], at)
+                           for c in f.curves}
+        return entry
+    plot = {label: data[label] for label in (c.label for c in f.curves)}
+    if f.kind == "delay":
+        draw_delay(f, plot, out)
+    else:
+        draw_curves(f, plot, out)
+    entry["curves"] = {label: curve_metrics(cfgs[label], data[label]) for label in plot}
+    if f.kind == "delay":
+        entry["every"], entry["horizon"] = f.every, f.horizon
+        entry["mean_curve_settle"] = {label: mean_curve_settle(outs, f.every, f.horizon)
+                                      for label, outs in plot.items()}
+    if f.kind == "steps":
+        entry["smooth"] = f.smooth
+    return entry
+
+
 def main(args: argparse.Namespace) -> int:
     with warnings.catch_warnings():   # all-NaN columns (a tiny budget) are expected, not errors
         warnings.filterwarnings("ignore", "Mean of empty slice", RuntimeWarning)
@@ -630,57 +813,65 @@ def _main(args: argparse.Namespace) -> int:
     print(f"figures: {len(figs)} figure(s), {len(configs)} distinct curve(s), {len(tasks)} run(s) "
           f"on {min(args.jobs, max(len(tasks), 1))} process(es)", file=sys.stderr)
     bar = Progress(guess, "figures")
-    results = execute(tasks, min(args.jobs, max(len(tasks), 1)), bar.advance) if tasks else []
+    results: list[RunOutput | None] = [None] * len(tasks)
+
+    def keep(i: int, res: RunOutput) -> None:
+        results[i] = res
+
+    interrupted = False
+    try:
+        if tasks:
+            execute(tasks, min(args.jobs, max(len(tasks), 1)), bar.advance, keep)
+    except KeyboardInterrupt:
+        interrupted = True
     bar.close()
     t_pool = time.perf_counter() - t_start
-    by_cfg: dict[RunConfig, list[RunOutput]] = {}
+    by_cfg: dict[RunConfig, list[RunOutput | None]] = {}
     for (cfg, _), res in zip(tasks, results):
         by_cfg.setdefault(cfg, []).append(res)
+    complete = {cfg for cfg, outs in by_cfg.items() if all(o is not None for o in outs)}
 
     summary: dict = {"runs": budget.runs, "seed": budget.seed, "jobs": args.jobs,
                      "budget": {"episodes": budget.episodes, "steps": budget.steps,
                                 "max_steps": budget.max_steps},
-                     "figures": {}, "settings": []}
+                     "incomplete": False, "figures": {}, "settings": []}
+    skipped = []
     for f in figs:
-        entry: dict = {"title": f.title, "kind": f.kind, "png": f"{f.key}.png", "csv": f"{f.key}.csv"}
-        if f.kind == "drawing":
-            entry["world"] = draw_world(f, out, RunConfig().h)
-            summary["figures"][f.key] = entry
+        if f.kind != "drawing" and not all(cfg in complete for cfg in per_fig[f.key].values()):
+            skipped.append(f.key)            # interrupted before all its runs finished
             continue
-        cfgs = per_fig[f.key]
-        data = {label: by_cfg[cfg] for label, cfg in cfgs.items()}
-        for label, cfg in cfgs.items():
+        summary["figures"][f.key] = _figure_entry(f, per_fig.get(f.key, {}), by_cfg, out)
+        for label, cfg in per_fig.get(f.key, {}).items():
             summary["settings"].append({"figure": f.key, "curve": label, **cfg.to_dict()})
-        if f.kind == "switch":
-            at = switch_step(next(iter(cfgs.values())).steps)
-            draw_switch(f, data, at, out)
-            entry["curves"] = {c.label: switch_metrics(data[f"{c.label} | switch"], data[c.label], at)
-                               for c in f.curves}
-        else:
-            plot = {label: data[label] for label in (c.label for c in f.curves)}
-            if f.kind == "delay":
-                draw_delay(f, plot, out)
-            else:
-                draw_curves(f, plot, out)
-            entry["curves"] = {label: curve_metrics(cfgs[label], data[label]) for label in plot}
-        if f.kind == "delay":
-            entry["every"], entry["horizon"] = f.every, f.horizon
-            entry["mean_curve_settle"] = {label: mean_curve_settle(outs, f.every, f.horizon)
-                                          for label, outs in plot.items()}
-        if f.kind == "steps":
-            entry["smooth"] = f.smooth
-        summary["figures"][f.key] = entry
 
-    timing: dict = {"pool_seconds": t_pool, "tasks": len(tasks),
-                    "total_steps": int(sum(sum(r.record.episode_lengths) for r in results if r))}
-    if "fig9" in per_fig:        # the paper could not run MBS+R-max on the cliff: time it
-        alone = {}
-        for label in ("MBS+R-max", "dSARSA(λ)k (k=5)", "dSARSA(λ)X (kmax=15)"):
-            alone[label] = time_one_run(replace(per_fig["fig9"][label], runs=1))
-        timing["cliff_one_run_seconds"] = alone
-        timing["cliff_steps_per_run"] = per_fig["fig9"]["MBS+R-max"].steps
+    done = [r for r in results if r is not None]
+    timing: dict = {"pool_seconds": t_pool, "tasks": len(tasks), "finished_tasks": len(done),
+                    "total_steps": int(sum(sum(r.record.episode_lengths) for r in done))}
+    if not interrupted:
+        try:
+            t_diag = time.perf_counter()
+            summary["diagnostics"] = diagnostics(diagnostic_tasks(per_fig, budget.runs),
+                                                 min(args.jobs, 2))
+            timing["diagnostics_seconds"] = time.perf_counter() - t_diag
+            if "fig9" in per_fig:        # the paper could not run MBS+R-max on the cliff: time it
+                alone = {}
+                for label in ("MBS+R-max", "dSARSA(λ)k (k=5)", "dSARSA(λ)X (kmax=15)"):
+                    alone[label] = time_one_run(replace(per_fig["fig9"][label], runs=1))
+                timing["cliff_one_run_seconds"] = alone
+                timing["cliff_steps_per_run"] = per_fig["fig9"]["MBS+R-max"].steps
+        except KeyboardInterrupt:
+            interrupted = True
     summary["timing"] = timing
     summary["elapsed_seconds"] = time.perf_counter() - t_start   # all but writing the report
+
+    if interrupted:
+        summary["incomplete"] = True
+        summary["skipped_figures"] = skipped
+        write_json(out / "summary.json", summary)
+        print(f"figures: interrupted after {len(done)} of {len(tasks)} runs; wrote {out / 'summary.json'} "
+              f"(incomplete) and {len(summary['figures'])} figure(s) whose runs all finished"
+              + (f", skipped {', '.join(skipped)}" if skipped else "") + "; no report", file=sys.stderr)
+        return 130
 
     from deploy.reproduction import render
     report = Path(args.report) if args.report else out / "REPRODUCTION.md"

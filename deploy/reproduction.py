@@ -1,13 +1,10 @@
 """The reproduction report: the paper's section-5 claims beside our measured numbers.
 
 Everything numeric here is read from the `dsarsa figures` summary; nothing is typed in
-except the paper's own numbers (quoted, with their section) and the verdict rules below.
-
-Verdict rules (higher is better for returns and rewards):
-  * "A as good as B": mean(A) >= mean(B) - max(2 se, 10% |mean(B)|), se of the difference
-    of the two means over runs.
-  * a number the paper states: reproduced if it lies within 2 se of our mean and within
-    25% of it; partly if only within 2 se; not otherwise.
+except the paper's own numbers (quoted, with their section) and the verdict rules
+(`RULES`, printed at the top of the report). Every reason is assembled from flags and
+numbers computed here; where a reason explains a number without having measured the
+explanation, it says "Hypothesis (not measured)".
 """
 
 from __future__ import annotations
@@ -18,6 +15,24 @@ from collections.abc import Sequence
 PAPER_FIRST_EPISODE = {15: 51.3, 10: 43.7, 5: 52.0}     # section 5.1.1
 PAPER_SETTLE_STEPS = 60                                  # section 5.1.1: "before 60 steps"
 QUICK_SHARE = 0.05                                       # "quickly": within 5% of the run
+PAPER_BAND = 0.25                                        # a stated number: within ±25%
+SLOW_RATIO = 10.0                                        # "very slow": >= 10x dSARSA(λ)k's time
+VERDICTS = ("reproduced", "partly", "not", "inconclusive")
+
+RULES = f"""\
+Verdict rules (higher is better for returns and rewards; A ± B is mean ± sd over runs, se = sd/√runs):
+
+* **"A as good as B"**: mean(A) ≥ mean(B) − max(2 se, 10% |mean(B)|), with se that of the
+  difference of the two means. "Better"/"worse" means outside that tolerance.
+* **A number the paper states** (e.g. a first-episode length): **inconclusive (spread ≥ mean)**
+  if our sd over runs is at least our mean, since one run can then land anywhere;
+  otherwise **reproduced** if our mean is within ±{PAPER_BAND:.0%} of the paper's number, and
+  **not** if it is outside that band. A claim made of several such numbers is reproduced if
+  all are, partly if some are, inconclusive if all are inconclusive, and not otherwise.
+* **"Very slow"** (MBS+R-max on the cliff): reproduced if one run takes at least
+  {SLOW_RATIO:g}× as long as a dSARSA(λ)k run, partly if longer but less, not if no longer.
+* Other rows state their rule in the row. A reason labelled **Hypothesis (not measured)**
+  explains a number without our having measured the explanation."""
 
 
 def _m(st: dict | None, nd: int = 1) -> str:
@@ -35,10 +50,30 @@ def as_good(a: dict, b: dict, rel: float = 0.10) -> bool:
     return a["mean"] >= b["mean"] - tol
 
 
+def _tol(a: dict, b: dict, rel: float = 0.10) -> float:
+    return max(2 * math.hypot(_se(a), _se(b)), rel * abs(b["mean"]))
+
+
 def matches(value: float, st: dict) -> str:
-    near = abs(st["mean"] - value) <= 2 * _se(st)
-    close = abs(st["mean"] - value) <= 0.25 * abs(value)
-    return "reproduced" if near and close else "partly" if near else "not"
+    """A number the paper states against our runs' mean ± sd (see RULES)."""
+    if st["sd"] >= abs(st["mean"]):
+        return "inconclusive"
+    return "reproduced" if abs(st["mean"] - value) <= PAPER_BAND * abs(value) else "not"
+
+
+def combine(verdicts: Sequence[str]) -> str:
+    """One verdict for a claim made of several stated numbers (see RULES)."""
+    if all(x == "reproduced" for x in verdicts):
+        return "reproduced"
+    if any(x == "reproduced" for x in verdicts):
+        return "partly"
+    if all(x == "inconclusive" for x in verdicts):
+        return "inconclusive"
+    return "not"
+
+
+def _shift(st: dict, by: float) -> dict:
+    return {**st, "mean": st["mean"] + by}
 
 
 class _View:
@@ -47,6 +82,7 @@ class _View:
     def __init__(self, summary: dict):
         self.s = summary
         self.f = summary["figures"]
+        self.d = summary.get("diagnostics", {})
 
     def has(self, *keys: str) -> bool:
         return all(k in self.f for k in keys)
@@ -56,6 +92,16 @@ class _View:
 
     def metric(self, fig: str) -> str:
         return "return_all" if self.f[fig]["kind"] == "episodes" else "reward_all"
+
+    def setting(self, fig: str, label: str) -> dict:
+        return next(st for st in self.s["settings"] if st["figure"] == fig and st["curve"] == label)
+
+    def held(self, fig: str, label: str) -> int:
+        """Steps of each episode the hold prefill makes unavoidable: the initial true delay."""
+        st = self.setting(fig, label)
+        if st["prefill"] != "hold":
+            return 0
+        return int(str(st["delay"]).split(",")[0].split("@")[0])
 
 
 _WORLDS = (("fig2", "fig3", "fig4", "W-maze", 15), ("fig5", "fig6", "fig7", "noisy W-maze", 5),
@@ -68,6 +114,80 @@ def _labels(fig: str, v: _View) -> dict:
     dsarsa = [lb for lb in labels if lb.startswith("dSARSA(λ) (")]
     return {"ideal": pick("Sarsa(λ) with no delay"), "sarsa": "Sarsa(λ)", "dsarsa": dsarsa,
             "mbs": "MBS+R-max", "k": pick("dSARSA(λ)k"), "x": pick("dSARSA(λ)X")}
+
+
+def _pct(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.0%}"
+
+
+def _early(v: _View, cmp_: str) -> dict | None:
+    """The early-predict ablation's dSARSA(λ)k curve for a maze comparison figure."""
+    label = {"fig2": "dSARSA(λ)k, early predict",
+             "fig5": "noisy W-maze, dSARSA(λ)k, early predict"}.get(cmp_)
+    if label is None or not v.has("early") or label not in v.f["early"]["curves"]:
+        return None
+    return v.c("early", label)
+
+
+def _ideal_reason(v: _View, cmp_: str, name: str, k: dict, kc: dict, ref: dict, ideal_c: dict,
+                  held: int, order: bool, verdict: str, hold_opt: float | None) -> str:
+    maze = v.f[cmp_]["kind"] == "episodes"
+    gap, tol = ref["mean"] - k["mean"], _tol(k, ref)
+    if verdict == "reproduced":
+        return "dSARSA(λ)k is within the rule of the reference; Sarsa(λ) and dSARSA(λ) are not."
+    if not order:
+        return "The ordering does not hold: see the numbers."
+    head = (f"Measured: the ordering holds, but dSARSA(λ)k is {gap:.2f} below the reference "
+            f"(rule's tolerance {tol:.2f})")
+    if not maze:
+        return head + (". Hypothesis (not measured): with noise each of the k pending actions may slip, "
+                       "so the predicted state ŝ_(n+k) is often wrong." if "noisy" in name else ".")
+    parts = [head + f", {gap / max(held + 2, 1):.1f}× the k+2 = {held + 2} warm-up steps of an episode."]
+    e = _early(v, cmp_)
+    if e is not None:
+        ref10 = _shift(ideal_c["return_last10"], -held)
+        all_ok, last_ok = as_good(e["return_all"], ref), as_good(e["return_last10"], ref10)
+        same = as_good(e["return_all"], k) and as_good(k, e["return_all"])
+        parts.append(
+            f"With --early-predict (ablation) dSARSA(λ)k gets {_m(e['return_all'])} over all episodes "
+            f"({'within' if all_ok else 'outside'} the tolerance; "
+            f"{'the same as without, within the rule' if same else 'different from ' + _m(k) + ' without'}) "
+            f"and {_m(e['return_last10'], 2)} over the last 10 ({'within' if last_ok else 'outside'} the rule "
+            f"of the reference's last 10 minus {held}, {ref10['mean']:.2f}"
+            + (f"; hold optimum {-(hold_opt + held):.2f} = {held} held steps + mean shortest path "
+               f"{hold_opt:.2f}" if hold_opt is not None and "noisy" not in name else "") + ").")
+        if same:
+            parts.append("So the warm-up does not explain this gap. Hypothesis (not measured): with noise "
+                         "each of the k pending actions may slip, so the predicted state ŝ_(n+k) is often wrong.")
+    d = v.d.get("warmup_wmaze") if cmp_ == "fig2" else None
+    if d:
+        p, g, ep = d["paper"], d["greedy_bootstrap"], d["early_predict"]
+        parts.append(
+            f"Last 10 episodes of each run, steps above the hold optimum (k + shortest path from s_0): median "
+            f"{p['excess_last10_median']:.0f}, mean {p['excess_last10_mean']:.1f}; {p['runs_with_long_last10']} "
+            f"of {d['runs']} runs have an episode of ≥ {p['long_at']} steps (longest {p['longest_last10']}): "
+            f"late limit cycles. Diagnostic counterfactual (not the paper's algorithm): in the k+1 updates per "
+            f"episode whose bootstrapped action a_(n−k−1) was chosen in the warm-up (on Q(s_n), line 25, not for "
+            f"the state where it was applied), bootstrap on max_a Q(s_(n−1), a) instead: all episodes "
+            f"{_m(g['return_all'])}, last 10 {_m(g['return_last10'], 2)}, {g['runs_with_long_last10']} runs with "
+            f"an episode ≥ {g['long_at']} (longest {g['longest_last10']}), median excess "
+            f"{g['excess_last10_median']:.0f}. With --early-predict: median excess {ep['excess_last10_median']:.0f}, "
+            f"longest {ep['longest_last10']}.")
+        tail_gone = p["runs_with_long_last10"] > 0 and g["runs_with_long_last10"] == 0
+        better = not as_good(p["return_all"], g["return_all"])
+        if tail_gone and better:
+            parts.append(
+                f"So, by this counterfactual: those Sarsa targets (Algorithm 1 line 18 reads Q(s_(n−1), a_(n−k−1)) with a "
+                f"misdirected action) cause the long tail and {g['return_all']['mean'] - p['return_all']['mean']:.1f} "
+                f"of the {gap:.1f}; the warm-up actions themselves cost the remaining median "
+                f"{g['excess_last10_median']:.0f} steps per late episode, which early predict removes. "
+                "Hypothesis (not traced step by step): with α = 1 one such target overwrites a good pair's value, "
+                "and greedy Sarsa(λ) (γ = 0.5, so values of nearby states differ little) then prefers a "
+                "worse action and can cycle until the cycle's values fall.")
+        else:
+            parts.append("Hypothesis (not supported by the counterfactual above): the misdirected warm-up "
+                         "actions as Sarsa targets cause the gap.")
+    return " ".join(parts)
 
 
 def claims(summary: dict) -> list[dict]:
@@ -85,50 +205,25 @@ def claims(summary: dict) -> list[dict]:
         what = (f"mean return over the {cfg0['episodes']} episodes" if maze else
                 f"mean reward per step over the {cfg0['steps']} steps")
         kc = v.c(cmp_, L["k"])
-        ideal, k = v.c(cmp_, L["ideal"])[met], kc[met]
-        ref = dict(ideal)
-        if maze:                       # the hold prefill: k steps of every episode are lost
-            ref["mean"] = ideal["mean"] - 5
+        ideal_c = v.c(cmp_, L["ideal"])
+        ideal, k = ideal_c[met], kc[met]
+        held = v.held(cmp_, L["k"]) if maze else 0
+        ref = _shift(ideal, -held)          # the hold prefill: k steps of every maze episode are lost
         base = {lb: v.c(cmp_, lb)[met] for lb in [L["sarsa"], *L["dsarsa"]]}
         a_ok = as_good(k, ref)
         b_ok = all(not as_good(b, ref) for b in base.values())
         order = all(k["mean"] > b["mean"] for b in base.values())
         verdict = "reproduced" if a_ok and b_ok else "partly" if (b_ok and order) or a_ok else "not"
         ours = (f"{what}: Sarsa(λ) no delay {_m(ideal)}"
-                + (f" (minus the 5 held steps: {ref['mean']:.1f})" if maze else "")
+                + (f" (minus the {held} held steps: {ref['mean']:.1f})" if held else "")
                 + f"; dSARSA(λ)k {_m(k)}; Sarsa(λ) {_m(base['Sarsa(λ)'])}; "
                 + "; ".join(f"{lb} {_m(base[lb])}" for lb in L["dsarsa"]))
-        tol = max(2 * math.hypot(_se(k), _se(ref)), 0.10 * abs(ref["mean"]))
-        early = "dSARSA(λ)k, early predict" if cmp_ == "fig2" else "noisy W-maze, dSARSA(λ)k, early predict"
-        e = v.c("early", early) if v.has("early") and early in v.f["early"]["curves"] else None
-        helps = e is not None and not as_good(k, e["return_all"])
-        if maze and not a_ok and helps:
-            reason = (f"The ordering holds (dSARSA(λ)k far above Sarsa(λ) and dSARSA(λ)), but dSARSA(λ)k "
-                      f"stays {ref['mean'] - k['mean']:.1f} below the reference (rule's tolerance {tol:.1f}). "
-                      f"Algorithm 1 line 25 acts on Q(s_n) for n < k+2: with the hold prefill the agent sits "
-                      f"at s_0 and sends k+2 greedy commands chosen for s_0 each episode, which overshoot. "
-                      f"With --early-predict (ablation) dSARSA(λ)k gets {_m(e['return_all'])} over all "
-                      f"episodes and {_m(e['return_last10'])} over the last 10"
-                      + (f", against the hold optimum of -{hold_opt + 5:.2f} (5 held steps + mean "
-                         f"shortest path {hold_opt:.2f})." if hold_opt is not None and cmp_ == "fig2"
-                         else "."))
-        elif verdict == "reproduced":
-            reason = "dSARSA(λ)k recovers the reward the delay costs Sarsa(λ); the baselines do not."
-        elif order and maze and e is not None:
-            reason = (f"The ordering holds, but dSARSA(λ)k is {ref['mean'] - k['mean']:.1f} below the "
-                      f"reference (rule's tolerance {tol:.1f}). The warm-up is not what costs here: with "
-                      f"--early-predict it gets {_m(e['return_all'])}. With noise each of the k pending "
-                      f"actions may slip, so the predicted state ŝ_(n+k) is often wrong.")
-        elif order:
-            reason = (f"The ordering holds, but dSARSA(λ)k is {ref['mean'] - k['mean']:.2f} below the "
-                      f"reference, more than the rule's tolerance {tol:.2f}: with noise, each of the k "
-                      f"pending actions may slip, so the predicted state ŝ_(n+k) is often wrong.")
-        else:
-            reason = "The ordering does not hold: see the numbers."
         out.append(dict(id=f"{cmp_}-ideal", figure=cmp_, world=name,
                         paper="dSARSA(λ)k with the true k is as good as Sarsa(λ) with no delay, "
                               "while dSARSA(λ) and Sarsa(λ) are not (5.1.1; 5.2: same tendency).",
-                        ours=ours, verdict=verdict, reason=reason))
+                        ours=ours, verdict=verdict,
+                        reason=_ideal_reason(v, cmp_, name, k, kc, ref, ideal_c, held, order, verdict,
+                                             hold_opt)))
 
         if v.has(wrong):
             W = {kk: v.c(wrong, f"dSARSA(λ)k (k={kk})") for kk in (4, 5, 6)}
@@ -138,10 +233,11 @@ def claims(summary: dict) -> list[dict]:
             if maze:
                 ours += "; episodes cut at the cap: " + ", ".join(
                     f"k={kk} {W[kk]['truncated_episodes']}" for kk in (4, 5, 6))
-            reason = ("Both wrong delays lose clearly." if verdict == "reproduced" else
-                      "One wrong delay is close to the true one in our world (not investigated "
-                      "further; our W-maze is small, so a prediction one step too far often still "
-                      "ends against the same wall).")
+            close = [kk for kk in (4, 6) if not worse[kk]]
+            reason = ("Both wrong delays are worse than k = 5 beyond the rule's tolerance."
+                      if not close else
+                      f"Measured: k = {' and '.join(map(str, close))} is within the rule of k = 5 here. "
+                      "Not investigated further.")
             out.append(dict(id=f"{wrong}-wrongk", figure=wrong, world=name,
                             paper="dSARSA(λ)k with a wrong k (4, 6) converges very slowly compared "
                                   "to the true k = 5 (5.1.1).",
@@ -150,151 +246,235 @@ def claims(summary: dict) -> list[dict]:
         x = v.c(cmp_, L["x"])
         ok = as_good(x[met], k)
         extra = ""
+        ok10 = None
         if maze:
             ok10 = as_good(x["return_last10"], kc["return_last10"])
             extra = f"; last 10 episodes: dSARSA(λ)X {_m(x['return_last10'])}, dSARSA(λ)k {_m(kc['return_last10'])}"
             verdict = "reproduced" if ok and ok10 else "partly" if ok or ok10 else "not"
         else:
             verdict = "reproduced" if ok else "not"
+        share = x["true_k_share"]["mean"]
+        ties = v.d.get({"fig2": "ties_fig4", "fig5": "ties_fig7"}.get(cmp_, ""), {}).get(L["x"])
+        tie_txt = (f" Of its other choices after warm-up, {_pct(ties['all_tie_share'])} "
+                   f"({ties['all_ties']} of {ties['all_wrong_choices']}, all runs) were exact confidence ties "
+                   "with slave 5 broken at random; the rest were slaves with a higher confidence."
+                   if ties else "")
+        if verdict == "reproduced":
+            reason = (f"Measured: the master chooses slave 5 on {share:.0%} of the steps after warm-up, and "
+                      "the return is within the rule of dSARSA(λ)k." + tie_txt)
+        else:
+            facts = [f"over all {'episodes' if maze else 'steps'}: {'within' if ok else 'outside'} the rule"]
+            if ok10 is not None:
+                facts.append(f"last 10 episodes: {'within' if ok10 else 'outside'} the rule")
+            reason = (f"Measured: dSARSA(λ)X against dSARSA(λ)k, {'; '.join(facts)}. The master chooses "
+                      f"slave 5 on {share:.0%} of the steps after warm-up." + tie_txt
+                      + (" Under the episode scope the confidences restart every episode (see the scope "
+                         "ablation)." if maze else ""))
         out.append(dict(id=f"{cmp_}-x", figure=cmp_, world=name,
                         paper=f"dSARSA(λ)X (kmax={kmax}) learns as quickly as dSARSA(λ)k with the true k.",
                         ours=f"{what}: dSARSA(λ)X {_m(x[met])}, dSARSA(λ)k {_m(k)}{extra}; "
                              f"true k chosen on {_m(x['true_k_share'], 2)} of the steps (warm-up left out)",
-                        verdict=verdict,
-                        reason=f"The master chooses slave 5 on {x['true_k_share']['mean']:.0%} of the steps "
-                               "after warm-up, and its other choices cost little here."
-                        if verdict == "reproduced" else
-                        "Early in each episode the master often picks other slaves (the confidence is reset "
-                        "per episode, and slaves that tie with slave 5 are picked at random), which costs "
-                        "steps; see the scope ablation."))
+                        verdict=verdict, reason=reason))
 
         mbs = v.c(cmp_, L["mbs"])
         ge, le = as_good(mbs[met], k), as_good(k, mbs[met])
         verdict = "reproduced" if ge and le else "partly" if ge else "not"
+        if verdict == "reproduced":
+            reason = "Equal within the rule."
+        elif not ge:
+            reason = "Measured: MBS+R-max is worse than dSARSA(λ)k beyond the rule's tolerance."
+        else:
+            ideal_ok = as_good(ideal, mbs[met])
+            parts = [f"Measured: MBS+R-max is better beyond the rule's tolerance; Sarsa(λ) with no delay "
+                     f"({_m(ideal)}) is {'as good as' if ideal_ok else 'also below'} MBS+R-max."]
+            e = _early(v, cmp_) if maze else None
+            if e is not None:
+                closes = as_good(e["return_all"], mbs[met])
+                same = as_good(e["return_all"], k) and as_good(k, e["return_all"])
+                parts.append(f"With --early-predict dSARSA(λ)k gets {_m(e['return_all'])}, "
+                             + ("as good as MBS+R-max: the warm-up explains the gap." if closes else
+                                "the same as without within the rule: the warm-up does not explain the gap."
+                                if same else "better than without but still below MBS+R-max: the warm-up "
+                                "explains part of the gap."))
+            parts.append("Hypothesis (not measured): MBS+R-max plans with the model it has after K1 visits per "
+                         "pair (T = 10 value-iteration steps), while dSARSA(λ)k learns values by "
+                         + ("greedy Sarsa(λ) step by step." if maze else
+                            "Sarsa(λ) under its softmax policy, which keeps exploring."))
+            reason = " ".join(parts)
         out.append(dict(id=f"{cmp_}-mbs", figure=cmp_, world=name,
                         paper="MBS+R-max is as good as dSARSA(λ)k (5.1.1, 6: \"dSARSA(λ)k performs as "
                               "accurate as MBS+R-max\"); not run on the cliff by the paper.",
                         ours=f"{what}: MBS+R-max {_m(mbs[met])}, dSARSA(λ)k {_m(k)}",
-                        verdict=verdict,
-                        reason="Equal within the rule." if verdict == "reproduced" else
-                        ("MBS+R-max is clearly better. " + (
-                            "It has the exact model after K1 = 1 visit per pair (deterministic world) and "
-                            "plans greedily" if "noisy" not in name else
-                            "Its K1 = 10-sample model is good enough to plan greedily through the noise")
-                         + (", while dSARSA(λ)k loses the k+2 warm-up steps of each episode (see the "
-                            "early-predict ablation)." if maze else
-                            ", while dSARSA(λ)k keeps exploring with softmax (Sarsa(λ) with no delay "
-                            "does no better)."))
-                        if ge else "MBS+R-max is worse here."))
+                        verdict=verdict, reason=reason))
 
         if v.has(delay):
-            D = v.f[delay]
-            curves = {m_: D["curves"][f"dSARSA(λ)X (kmax={m_})"] for m_ in (5, 10, 15)}
-            settle = D.get("mean_curve_settle", {})
-            if maze and cmp_ == "fig2":
-                rows = []
-                for m_ in (15, 10, 5):
-                    st = curves[m_]["first_episode_steps"]
-                    rows.append((m_, st, matches(PAPER_FIRST_EPISODE[m_], st)))
-                verdicts = [r[2] for r in rows]
-                verdict = ("reproduced" if all(x_ == "reproduced" for x_ in verdicts) else
-                           "not" if all(x_ == "not" for x_ in verdicts) else "partly")
-                out.append(dict(id="fig4-first", figure=delay, world=name,
-                                paper="dSARSA(λ)X's first episode takes 51.3 / 43.7 / 52.0 steps for "
-                                      "kmax 15 / 10 / 5 (5.1.1).",
-                                ours="; ".join(f"kmax {m_}: {_m(st)} ({vv})" for m_, st, vv in rows),
-                                verdict=verdict,
-                                reason="The first episode is an untrained greedy walk from a random start: "
-                                       "its spread over runs is as large as its mean, so only the order "
-                                       "of magnitude can be compared; our W-maze is a reconstruction."))
-                ok60 = [settle.get(f"dSARSA(λ)X (kmax={m_})") for m_ in (5, 10, 15)]
-                good = [s_ is not None and s_ <= PAPER_SETTLE_STEPS for s_ in ok60]
-                ep1 = [curves[m_]["settled_within_episode1_runs"] for m_ in (5, 10, 15)]
-                verdict = "reproduced" if all(good) else "partly" if any(good) or min(ep1) > 0 else "not"
-                out.append(dict(id="fig4-settle", figure=delay, world=name,
-                                paper="The predicted delay converges to 5 before 60 steps for kmax 5, 10, 15, "
-                                      "so the estimate is done before the first episode ends (5.1.1).",
-                                ours="mean curve within 0.5 of 5 from step (kmax 5 / 10 / 15): "
-                                     + " / ".join("never" if s_ is None else str(s_) for s_ in ok60)
-                                     + f" (plot horizon {D['horizon']}); runs whose choice is 5 on every "
-                                       "step after warm-up to the end of episode 1: "
-                                     + " / ".join(f"{n_} of {curves[m_]['runs']}"
-                                                  for n_, m_ in zip(ep1, (5, 10, 15)))
-                                     + "; true k share after warm-up: "
-                                     + " / ".join(_m(curves[m_]["true_k_share"], 2) for m_ in (5, 10, 15)),
-                                verdict=verdict,
-                                reason="Under the paper's episode scope every episode restarts the estimate. "
-                                       "The wrong choices after warm-up are mostly ties: another slave has the "
-                                       "same confidence as slave 5 (in a deterministic maze several slaves "
-                                       "predict perfectly for a while, and slaves k > 5 start each episode "
-                                       "with only a few predictions), and the master's random tie-break picks "
-                                       "it; more slaves, more ties. The run scope (ablation) removes most "
-                                       "of this."))
-            elif maze:
-                three = [curves[m_]["settled_in_first_three_episodes"] for m_ in (5, 10, 15)]
-                runs = curves[5]["runs"]
-                verdict = ("reproduced" if min(three) >= 0.8 * runs else
-                           "partly" if max(three) > 0 else "not")
-                scope = ""
-                if v.has("scope"):
-                    sc = v.c("scope", "noisy W-maze, scope run")
-                    scope = (f"; with the run scope (kmax 5): {sc['settled_in_first_three_episodes']} of "
-                             f"{sc['runs']} runs, true k share {_m(sc['true_k_share'], 2)}")
-                out.append(dict(id="fig7-settle", figure=delay, world=name,
-                                paper="In the noisy W-maze the estimate is finished before the first three "
-                                      "episodes end (5.1.2).",
-                                ours="runs whose choice is 5 on every step after warm-up from before the end "
-                                     "of episode 3 through episode 10 (kmax 5 / 10 / 15): "
-                                     + " / ".join(f"{n_} of {runs}" for n_ in three)
-                                     + "; true k share after warm-up: "
-                                     + " / ".join(_m(curves[m_]["true_k_share"], 2) for m_ in (5, 10, 15))
-                                     + scope,
-                                verdict=verdict,
-                                reason="The estimate is restarted every episode (episode scope), and noise "
-                                       "makes slave 5 miss too, so another slave sometimes wins a step; "
-                                       "most steps still use k = 5."))
-            else:
-                steps = v.f[cmp_]["curves"][L["k"]]["total_steps"] / max(v.f[cmp_]["curves"][L["k"]]["runs"], 1)
-                sts = {m_: curves[m_]["settle_step"] for m_ in (5, 10, 15)}
-                quick = all(st["mean"] is not None and st["mean"] <= QUICK_SHARE * steps
-                            and curves[m_]["settle_unsettled_runs"] == 0 for m_, st in sts.items())
-                out.append(dict(id=f"{delay}-settle", figure=delay, world=name,
-                                paper="For unknown k, dSARSA(λ)X converges to the real value quickly (5.2.1, "
-                                      "5.2.2).",
-                                ours="step after which the choice is 5 for the rest of the run (kmax 5 / 10 / "
-                                     "15): " + " / ".join(_m(sts[m_]) for m_ in (5, 10, 15))
-                                     + f" of {steps:.0f}; true k share: "
-                                     + " / ".join(_m(curves[m_]["true_k_share"], 2) for m_ in (5, 10, 15)),
-                                verdict="reproduced" if quick else "partly",
-                                reason=f"One endless episode, so the confidence is never reset; rule: settled "
-                                       f"for good within {QUICK_SHARE:.0%} of the run in every run."))
+            out += _delay_claims(v, cmp_, delay, name, maze, L)
     if v.has("fig5"):
         L, met = _labels("fig5", v), "return_all"
         k = v.c("fig5", L["k"])[met]
+        ideal = v.c("fig5", L["ideal"])[met]
         others = {lb: v.c("fig5", lb)[met] for lb in [L["sarsa"], *L["dsarsa"], L["mbs"]]}
-        beats = {lb: k["mean"] > st["mean"] for lb, st in others.items()}
-        verdict = "reproduced" if all(beats.values()) else "partly" if any(beats.values()) else "not"
+        beats = {lb: not as_good(st, k) for lb, st in others.items()}
+        above = [lb for lb, st in {**others, "dSARSA(λ)k": k}.items() if as_good(st, ideal)]
+        verdict = ("reproduced" if all(beats.values()) and not above else
+                   "partly" if any(beats.values()) else "not")
         n_ep = next(st for st in v.s["settings"] if st["figure"] == "fig5")["episodes"]
+        won = [lb for lb, b in beats.items() if b]
+        lost = [lb for lb, b in beats.items() if not b]
+        reason = (f"Measured: dSARSA(λ)k is better, beyond the rule's tolerance, than {', '.join(won) or 'none'}"
+                  + (f"; not than {', '.join(lost)}" if lost else "")
+                  + (f". As good as or above Sarsa(λ) with no delay, within the rule: {', '.join(above)}."
+                     if above else ". All stay below Sarsa(λ) with no delay."))
         out.append(dict(id="fig5-known", figure="fig5", world="noisy W-maze",
                         paper="With known delay, dSARSA(λ)k is more efficient than the other algorithms; "
                               "all stay below Sarsa(λ) with no delay (5.1.2).",
                         ours=f"mean return over the {n_ep} episodes: dSARSA(λ)k {_m(k)}; "
                              + "; ".join(f"{lb} {_m(st)}" for lb, st in others.items())
-                             + f"; no delay {_m(v.c('fig5', L['ideal'])[met])}",
-                        verdict=verdict,
-                        reason="dSARSA(λ)k beats Sarsa(λ) and dSARSA(λ) but not MBS+R-max."
-                        if verdict == "partly" else "As the paper says."))
+                             + f"; no delay {_m(ideal)}",
+                        verdict=verdict, reason=reason))
     t = summary.get("timing", {}).get("cliff_one_run_seconds")
     if t:
+        mbs_s, k_s = t.get("MBS+R-max"), t.get("dSARSA(λ)k (k=5)")
+        ratio = mbs_s / k_s if mbs_s and k_s else None
+        verdict = ("n/a" if ratio is None else "reproduced" if ratio >= SLOW_RATIO else
+                   "partly" if ratio > 1 else "not")
+        h = v.f.get("fig8", {}).get("world", {}).get("h", "h")
         out.append(dict(id="fig9-mbs-time", figure="fig9", world="cliff edge",
                         paper="MBS+R-max \"was very slow so that it could not be executed for cliff edge "
                               "problem\" (5).",
                         ours="one run of " + f"{summary['timing']['cliff_steps_per_run']} steps, alone in one "
                              "process: " + "; ".join(f"{lb} {s_:.2f} s" for lb, s_ in t.items()),
-                        verdict="not",
-                        reason=f"Our MBS+R-max plans over the {v.f.get('fig8', {}).get('world', {}).get('h', 'h')} undelayed states only (the delayed actions are "
-                               "simulated, not added to the state) and replans only when a pair becomes known, "
-                               "so it is cheap; the paper's implementation is not described."))
+                        verdict=verdict,
+                        reason=(f"Measured: one MBS+R-max run takes {ratio:.2f}× the time of a dSARSA(λ)k run "
+                                f"(rule: very slow at ≥ {SLOW_RATIO:g}×). " if ratio is not None else "")
+                        + f"Our MBS+R-max plans over the {h} undelayed states only (the delayed actions are "
+                          "simulated, not added to the state) and replans only when a pair becomes known; the "
+                          "paper does not describe its implementation, so why it was slow there is not known."))
+    return out
+
+
+def _delay_claims(v: _View, cmp_: str, delay: str, name: str, maze: bool, L: dict) -> list[dict]:
+    D = v.f[delay]
+    curves = {m_: D["curves"][f"dSARSA(λ)X (kmax={m_})"] for m_ in (5, 10, 15)}
+    settle = D.get("mean_curve_settle", {})
+    ties = v.d.get(f"ties_{delay}", {})
+    tie_line = ""
+    if ties:
+        tt = [ties.get(f"dSARSA(λ)X (kmax={m_})") for m_ in (5, 10, 15)]
+        if all(tt):
+            tie_line = ("share of the wrong choices after warm-up that were exact confidence ties with slave 5 "
+                        "(kmax 5 / 10 / 15; re-run with the core objects): all episodes "
+                        + " / ".join(_pct(t_["all_tie_share"]) for t_ in tt)
+                        + f", first {tt[0]['early_episodes']} episodes "
+                        + " / ".join(_pct(t_["early_tie_share"]) for t_ in tt))
+    scope_txt = ""
+    if v.has("scope"):
+        w = "W-maze" if delay == "fig4" else "noisy W-maze"
+        run_c, ep_c = v.c("scope", f"{w}, scope run"), v.c("scope", f"{w}, scope episode")
+        scope_txt = (f" With the run scope (ablation, kmax {v.setting('scope', f'{w}, scope run')['kmax']}) the "
+                     f"true k share after warm-up is {_m(run_c['true_k_share'], 2)}, against "
+                     f"{_m(ep_c['true_k_share'], 2)} with the episode scope.")
+
+    def tie_reason(tt: list) -> str:
+        if not tt or not all(tt):
+            return " The wrong choices were not broken down into ties (diagnostic not run)."
+
+        def most(key: str) -> str:
+            shares = [t_[key] or 0.0 for t_ in tt]
+            return ("most are exact confidence ties with slave 5 that the master's random tie-break gave "
+                    "to another slave" if min(shares) > 0.5 else
+                    "most are not ties: another slave had a strictly higher confidence than slave 5"
+                    if max(shares) < 0.5 else "ties are about half")
+        return (f" Measured, of the wrong choices after warm-up: over all episodes {most('all_tie_share')}; "
+                f"in the first {tt[0]['early_episodes']} episodes {most('early_tie_share')}.")
+
+    tt = [ties.get(f"dSARSA(λ)X (kmax={m_})") for m_ in (5, 10, 15)] if ties else []
+    out = []
+    if maze and cmp_ == "fig2":
+        rows = [(m_, curves[m_]["first_episode_steps"]) for m_ in (15, 10, 5)]
+        rows = [(m_, st, matches(PAPER_FIRST_EPISODE[m_], st)) for m_, st in rows]
+        verdict = combine([r[2] for r in rows])
+        inc = [str(m_) for m_, _, vv in rows if vv == "inconclusive"]
+        far = [str(m_) for m_, _, vv in rows if vv == "not"]
+        near = [str(m_) for m_, _, vv in rows if vv == "reproduced"]
+        bits = []
+        if inc:
+            bits.append(f"kmax {', '.join(inc)}: the spread over runs is at least the mean, so the comparison "
+                        "is inconclusive")
+        if far:
+            bits.append(f"kmax {', '.join(far)}: our mean is outside the paper's ±{PAPER_BAND:.0%}")
+        if near:
+            bits.append(f"kmax {', '.join(near)}: within ±{PAPER_BAND:.0%}")
+        out.append(dict(id="fig4-first", figure=delay, world=name,
+                        paper="dSARSA(λ)X's first episode takes 51.3 / 43.7 / 52.0 steps for "
+                              "kmax 15 / 10 / 5 (5.1.1).",
+                        ours="; ".join(f"kmax {m_}: {_m(st)} ({'inconclusive (spread ≥ mean)' if vv == 'inconclusive' else vv})"
+                                       for m_, st, vv in rows),
+                        verdict=verdict,
+                        reason="Measured: " + "; ".join(bits) + ". The first episode is an untrained greedy "
+                               "walk from a random start, and our W-maze is a reconstruction (Readings), so "
+                               "absolute lengths need not agree."))
+        ok60 = [settle.get(f"dSARSA(λ)X (kmax={m_})") for m_ in (5, 10, 15)]
+        good = [s_ is not None and s_ <= PAPER_SETTLE_STEPS for s_ in ok60]
+        ep1 = [curves[m_]["settled_within_episode1_runs"] for m_ in (5, 10, 15)]
+        verdict = "reproduced" if all(good) else "partly" if any(good) or min(ep1) > 0 else "not"
+        late = [str(m_) for m_, g_ in zip((5, 10, 15), good) if not g_]
+        out.append(dict(id="fig4-settle", figure=delay, world=name,
+                        paper="The predicted delay converges to 5 before 60 steps for kmax 5, 10, 15, "
+                              "so the estimate is done before the first episode ends (5.1.1).",
+                        ours="mean curve within 0.5 of 5 from step (kmax 5 / 10 / 15): "
+                             + " / ".join("never" if s_ is None else str(s_) for s_ in ok60)
+                             + f" (plot horizon {D['horizon']}); runs whose choice is 5 on every "
+                               "step after warm-up to the end of episode 1: "
+                             + " / ".join(f"{n_} of {curves[m_]['runs']}" for n_, m_ in zip(ep1, (5, 10, 15)))
+                             + "; true k share after warm-up: "
+                             + " / ".join(_m(curves[m_]["true_k_share"], 2) for m_ in (5, 10, 15))
+                             + (f"; {tie_line}" if tie_line else ""),
+                        verdict=verdict,
+                        reason=(f"Measured: the mean curve settles after step {PAPER_SETTLE_STEPS} for kmax "
+                                f"{', '.join(late)}. " if late else "")
+                        + "Under the paper's episode scope every episode restarts the estimate."
+                        + tie_reason(tt) + scope_txt))
+    elif maze:
+        three = [curves[m_]["settled_in_first_three_episodes"] for m_ in (5, 10, 15)]
+        runs = curves[5]["runs"]
+        verdict = "reproduced" if min(three) >= 0.8 * runs else "partly" if max(three) > 0 else "not"
+        scope = ""
+        if v.has("scope"):
+            sc = v.c("scope", "noisy W-maze, scope run")
+            scope = (f"; with the run scope (kmax 5): {sc['settled_in_first_three_episodes']} of "
+                     f"{sc['runs']} runs, true k share {_m(sc['true_k_share'], 2)}")
+        out.append(dict(id="fig7-settle", figure=delay, world=name,
+                        paper="In the noisy W-maze the estimate is finished before the first three "
+                              "episodes end (5.1.2).",
+                        ours="runs whose choice is 5 on every step after warm-up from before the end "
+                             "of episode 3 through episode 10 (kmax 5 / 10 / 15): "
+                             + " / ".join(f"{n_} of {runs}" for n_ in three)
+                             + "; true k share after warm-up: "
+                             + " / ".join(_m(curves[m_]["true_k_share"], 2) for m_ in (5, 10, 15))
+                             + scope + (f"; {tie_line}" if tie_line else ""),
+                        verdict=verdict,
+                        reason="Rule: reproduced if at least 80% of the runs settle for good before episode 3 "
+                               "ends. The estimate is restarted every episode (episode scope)."
+                               + tie_reason(tt) + scope_txt
+                               + " Hypothesis (not measured): with slip 0.3 slave 5's own predictions miss, so "
+                                 "another slave can lead it for a while."))
+    else:
+        kc = v.f[cmp_]["curves"][L["k"]]
+        steps = kc["total_steps"] / max(kc["runs"], 1)
+        sts = {m_: curves[m_]["settle_step"] for m_ in (5, 10, 15)}
+        quick = all(st["mean"] is not None and st["mean"] <= QUICK_SHARE * steps
+                    and curves[m_]["settle_unsettled_runs"] == 0 for m_, st in sts.items())
+        out.append(dict(id=f"{delay}-settle", figure=delay, world=name,
+                        paper="For unknown k, dSARSA(λ)X converges to the real value quickly (5.2.1, "
+                              "5.2.2).",
+                        ours="step after which the choice is 5 for the rest of the run (kmax 5 / 10 / "
+                             "15): " + " / ".join(_m(sts[m_]) for m_ in (5, 10, 15))
+                             + f" of {steps:.0f}; true k share: "
+                             + " / ".join(_m(curves[m_]["true_k_share"], 2) for m_ in (5, 10, 15)),
+                        verdict="reproduced" if quick else "partly",
+                        reason=f"Rule: settled for good within {QUICK_SHARE:.0%} of the run in every run. "
+                               "The cliff is one endless episode, so the confidence is never reset."))
     return out
 
 
@@ -309,8 +489,8 @@ choices in the code, none is hidden):
 * **h = 10** cliff states; the reward is +i for the state *after* the step.
 * **Prefill `hold`.** Until the first command arrives (the first k steps of each episode) the
   world holds: the agent stays put and the step costs (maze) or pays (cliff) as usual. On the
-  maze this makes k = 5 steps of every delayed episode unavoidable, so we compare with the
-  no-delay reference minus 5.
+  maze this makes k = {held} steps of every delayed episode unavoidable, so we compare with the
+  no-delay reference minus {held}.
 * **Confidence scope `episode`**: t and T are reset every episode ("insert before line 9" sits
   inside the episode loop). The ablation below runs the `run` scope.
 * **Unseen pair → stay**: Predict returns s itself for a pair never memorized; **ties in P̂ →
@@ -331,7 +511,7 @@ choices in the code, none is hidden):
   no per-figure cap was needed (the whole set fits the time target). The cliff is one endless
   episode of {cliff_steps} steps.
 * **Figures 4, 7, 11, 14**: x is the step counted over episodes; we plot the first {horizons}
-  steps; "warm-up" means the first k+2 = 7 steps of each episode, where slave 5 has
+  steps; "warm-up" means the first k+2 = {warm} steps of each episode, where slave {held} has
   made no prediction yet and cannot be chosen on merit.
 """
 
@@ -433,16 +613,39 @@ def _ablations(v: _View, rel: str) -> str:
         parts.append(
             f"### Delay change 5 → 2 at step {at}, confidence window W\n\n"
             f"![switch]({rel}/switch.png)\n\n"
+            "This ablation runs only on the cliff edge, which is one endless episode: there the episode "
+            "and run confidence scopes are the same thing (t and T are never reset), so it covers the "
+            "issue's \"either confidence scope\" in that one case only; on the maze the episode scope would "
+            "reset the counts every episode and the question would differ.\n\n"
             f"dSARSA(λ)X (kmax 15) on the cliff edge with `--delay 5@0,2@{at}`, and the same learner with a "
             "constant delay 5 for the cost of forgetting. 'Steps to switch' counts the steps after the change "
             "until the choice is 2 on every later step (runs that never get there are counted apart).\n\n"
             + _table(("curve", "steps to switch", "runs never switched", "share of k=2 after the change",
                       "reward/step after the change", "constant delay: reward/step",
                       "constant delay: true k share"), rows)
-            + "\n\nWith every prediction counted (W = 0, the paper) the old slave's long record keeps it "
-              "ahead after the change; a window of W predictions forgets it. The cost with a constant "
-              "delay is the difference between the last two columns across W.\n")
+            + "\n\n" + _switch_text(c) + "\n")
     return "\n".join(parts)
+
+
+def _switch_text(c: dict) -> str:
+    """What the switch table shows, per world, from its numbers."""
+    out = []
+    for world in dict.fromkeys(lb.split(",")[0] for lb in c):
+        rows = {int(lb.split("W=")[1].split()[0]): m for lb, m in c.items() if lb.split(",")[0] == world}
+        if 0 not in rows:
+            continue
+        base = rows[0]
+        n = base["steps_to_switch"]["n"] + base["never_switched_runs"]
+        wins = [w for w in sorted(rows) if w and rows[w]["never_switched_runs"] < base["never_switched_runs"]]
+        cost = {w: rows[w]["constant_reward"]["mean"] - base["constant_reward"]["mean"] for w in sorted(rows) if w}
+        out.append(
+            f"{world}: with every prediction counted (W = 0, the paper) {base['never_switched_runs']} of {n} runs "
+            f"never switch to k = 2 for good; "
+            + (f"a window switches in more runs for W = {', '.join(map(str, wins))}"
+               if wins else "no window switches in more runs")
+            + "; with a constant delay the window changes the reward per step by "
+            + ", ".join(f"{d:+.2f} (W = {w})" for w, d in cost.items()) + ".")
+    return " ".join(out)
 
 
 def render(summary: dict, rel: str) -> str:
@@ -457,6 +660,8 @@ def render(summary: dict, rel: str) -> str:
     horizons = " / ".join(f"{v.f[k]['horizon']} (Figure {k[3:]})" for k in ("fig4", "fig7", "fig11", "fig14")
                           if k in v.f) or "n/a"
     t = summary.get("timing", {})
+    held = next((v.held(s["figure"], s["curve"]) for s in summary["settings"]
+                 if s["algo"] == "dsarsa-k" and s["world"].startswith("wmaze")), 5)
     out = ["# Reproducing Saito, Narisawa & Shinohara (ICAART 2012), section 5", "",
            "Generated by `dsarsa figures` from its `summary.json`; every number below comes from it. "
            f"{summary['runs']} runs per curve, seeds {summary['seed']}..{summary['seed'] + summary['runs'] - 1} "
@@ -471,11 +676,12 @@ def render(summary: dict, rel: str) -> str:
         out += ["## Readings", "", _READINGS.format(cells=w["cells"], rows=w["rows"], cols=w["cols"],
                                                     mean_dist=w["mean_steps_to_goal"],
                                                     max_dist=w["max_steps_to_goal"], max_steps=max_steps,
-                                                    cliff_steps=cliff_steps, horizons=horizons)]
+                                                    cliff_steps=cliff_steps, horizons=horizons,
+                                                    held=held, warm=held + 2)]
     if rows:
-        counts = {x: sum(r["verdict"] == x for r in rows) for x in ("reproduced", "partly", "not")}
-        out += ["## Claims of section 5, side by side", "",
-                f"{counts['reproduced']} reproduced, {counts['partly']} partly, {counts['not']} not.", "",
+        counts = {x: sum(r["verdict"] == x for r in rows) for x in VERDICTS}
+        out += ["## Claims of section 5, side by side", "", RULES, "",
+                ", ".join(f"{n} {x}" for x, n in counts.items()) + ".", "",
                 "| # | figure | world | paper | ours | verdict | reason |", "|---|---|---|---|---|---|---|"]
         for i, r in enumerate(rows, 1):
             out.append(f"| {i} | {r['figure']} | {r['world']} | {r['paper']} | {r['ours']} | "

@@ -38,7 +38,8 @@ def test_summary_and_report(smoke):
     summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
     assert set(summary["figures"]) == {f.key for f in FIGURES}
     assert summary["elapsed_seconds"] > 0 and summary["runs"] == 1
-    assert summary["claims"] and all(c["verdict"] in ("reproduced", "partly", "not")
+    assert summary["incomplete"] is False
+    assert summary["claims"] and all(c["verdict"] in ("reproduced", "partly", "not", "inconclusive")
                                      for c in summary["claims"])
     text = report.read_text(encoding="utf-8")
     assert "## Claims of section 5" in text and "fig2.png" in text
@@ -70,3 +71,36 @@ def test_a_growing_delay_takes_the_prefill_for_the_gap():
     assert (lags[30:32] == 2).all()          # sent at 28, 29 under k = 2
     assert (lags[32:34] == -1).all()         # nothing was sent for steps 32, 33: prefill
     assert (lags[34:] == 4).all()
+
+
+def test_interrupt_writes_the_finished_figures_and_an_incomplete_summary(tmp_path, monkeypatch, capsys):
+    import deploy.figures as figures
+
+    real = figures.execute
+    seen = []
+
+    def interrupted_execute(tasks, jobs, on_progress=None, on_result=None):
+        def stop_late(i, res):
+            seen.append(i)
+            if len(seen) == len(tasks):          # Ctrl-C as the last run comes in
+                raise KeyboardInterrupt
+            on_result(i, res)
+        return real(tasks, 1, on_progress, stop_late)
+
+    monkeypatch.setattr(figures, "execute", interrupted_execute)
+    report = tmp_path / "REPORT.md"
+    rc = cli_main(["figures", "--out", str(tmp_path), "--report", str(report), "--runs", "1",
+                   "--only", "1,3,8,10", "--episodes", "2", "--steps", "60", "--max-steps", "150"])
+    assert rc == 130
+    summary = json.loads((tmp_path / "summary.json").read_text(encoding="utf-8"))
+    assert summary["incomplete"] is True
+    assert summary["timing"]["finished_tasks"] == summary["timing"]["tasks"] - 1
+    done, skipped = set(summary["figures"]), set(summary["skipped_figures"])
+    assert {"fig1", "fig8"} <= done and len(skipped) == 1 and skipped <= {"fig3", "fig10"}
+    for key in done:
+        assert (tmp_path / f"{key}.png").stat().st_size > 0 and (tmp_path / f"{key}.csv").stat().st_size > 0
+    for key in skipped:
+        assert not (tmp_path / f"{key}.png").exists()
+    assert not report.exists()
+    err = capsys.readouterr().err
+    assert "interrupted after" in err and "summary.json" in err
