@@ -11,6 +11,11 @@ from deploy.runargs import ArgumentParser
 #: subcommand -> (module, one-line help). Only the invoked command's module is imported.
 COMMANDS = {
     "run": ("deploy.runcmd", "run a batch of experiments in one process tree, write FILE.json"),
+    "up": ("deploy.up", "run a batch as router, env, master and slave processes on Zenoh"),
+    "envsvc": ("envsvc.service", "the env service role (Zenoh)"),
+    "master": ("master.service", "the master role (Zenoh); writes FILE.json"),
+    "slave": ("slave.service", "one slave role (Zenoh), --k K"),
+    "router": ("deploy.router", "a Zenoh router session (no zenohd needed)"),
     "figures": ("deploy.figures", "regenerate the paper's Figures 1-14 and the ablations, "
                 "with CSVs, summary.json and the reproduction report"),
 }

@@ -1,0 +1,386 @@
+"""The service's wire protocol: every key expression and every message, with no I/O.
+
+Keys live under one run namespace `dsarsa/<run-id>/`, grouped by who receives them, so
+each role subscribes to its own folder plus `all/`:
+
+    env/cmd, env/episode          master -> env     Command, EpisodeStart
+    slaves/feedback               master -> slaves  Feedback          (Alg. 2 line 9)
+    master/obs                    env -> master     Observation
+    master/proposal/<k>           slave -> master   Proposal          (Alg. 2 line 7)
+    master/ready/<role>           any -> master     Ready (the hello answering Start)
+    master/report/<role>          any -> master     EnvReport, DropReport
+    all/start, all/end, all/stop  master -> all     Start, End, Stop
+    alive/env, alive/master, alive/slave/<k>        liveliness tokens
+
+A message is a msgpack array [SCHEMA, run id, kind, run index, *fields]. `decode` never
+raises: it returns the message or a `Drop` naming the reason.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import msgpack
+
+from common.errors import ConfigError
+from common.messages import NO_ACTION, Command, Feedback, Observation, Proposal
+
+SCHEMA = 1
+MAX_MESSAGE = 1 << 20          # bytes; reports are split into parts far below this
+REPORT_PART = 2000             # list entries per EnvReport part
+_RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+
+class Keys:
+    """Every key expression of one run."""
+
+    def __init__(self, run_id: str):
+        if not _RUN_ID.match(run_id):
+            raise ConfigError(f"--run-id must match {_RUN_ID.pattern}, got {run_id!r}")
+        self.run_id = run_id
+        root = self.root = f"dsarsa/{run_id}"
+        self.cmd = f"{root}/env/cmd"
+        self.episode = f"{root}/env/episode"
+        self.to_env = f"{root}/env/**"
+        self.feedback = f"{root}/slaves/feedback"
+        self.to_slaves = f"{root}/slaves/**"
+        self.obs = f"{root}/master/obs"
+        self.to_master = f"{root}/master/**"
+        self.start = f"{root}/all/start"
+        self.end = f"{root}/all/end"
+        self.stop = f"{root}/all/stop"
+        self.to_all = f"{root}/all/**"
+        self.alive_env = f"{root}/alive/env"
+        self.alive_master = f"{root}/alive/master"
+        self.alive_any = f"{root}/alive/**"
+
+    def proposal(self, k: int) -> str:
+        return f"{self.root}/master/proposal/{k}"
+
+    def ready(self, role: str) -> str:
+        return f"{self.root}/master/ready/{role}"
+
+    def report(self, role: str) -> str:
+        return f"{self.root}/master/report/{role}"
+
+    def alive_slave(self, k: int) -> str:
+        return f"{self.root}/alive/slave/{k}"
+
+    def who(self, alive_key: str) -> tuple[str, int] | None:
+        """('env', 0), ('master', 0) or ('slave', k) for a liveliness key; None otherwise."""
+        rest = str(alive_key).removeprefix(f"{self.root}/alive/")
+        if rest in ("env", "master"):
+            return rest, 0
+        if rest.startswith("slave/") and rest[6:].isdigit():
+            return "slave", int(rest[6:])
+        return None
+
+    def data_keys(self, kmax: int) -> list[str]:
+        """Every concrete data key of the run (for tests and tools)."""
+        return ([self.cmd, self.episode, self.feedback, self.obs, self.start, self.end, self.stop,
+                 self.report("env"), self.ready("env")]
+                + [self.proposal(k) for k in range(kmax + 1)])
+
+
+# -- control messages -----------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class Start:
+    """Hello from the master: run `run` of the batch starts with this seed and config."""
+
+    seed: int
+    config: dict
+
+
+@dataclass(frozen=True, slots=True)
+class Ready:
+    """Hello back: `role` (env or slave k) has built its core for the run."""
+
+    role: str
+    k: int
+
+
+@dataclass(frozen=True, slots=True)
+class EpisodeStart:
+    """Episode boundary: the env resets and reports step 0 (Alg. 2 line 5)."""
+
+    episode: int
+
+
+@dataclass(frozen=True, slots=True)
+class End:
+    """The run is over: the env sends its EnvReport."""
+
+    steps: int
+
+
+@dataclass(frozen=True, slots=True)
+class Stop:
+    """The batch is over (or aborted): every role sends a DropReport and exits."""
+
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
+class EnvReport:
+    """Part `part` of `parts` of the env's measurements: per global step, the delay of the
+    line (-1: prefill), the step whose command was applied and the step it was applied at."""
+
+    part: int
+    parts: int
+    lags: list = field(default_factory=list)
+    command_steps: list = field(default_factory=list)
+    applied_steps: list = field(default_factory=list)
+    drops: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class DropReport:
+    """A role's drop counts per reason, sent on Stop."""
+
+    role: str
+    k: int
+    drops: dict = field(default_factory=dict)
+
+
+KINDS = (Observation, Feedback, Proposal, Command, Start, Ready, EpisodeStart, End, Stop,
+         EnvReport, DropReport)
+_CODE = {cls: i for i, cls in enumerate(KINDS)}
+
+
+@dataclass(frozen=True, slots=True)
+class Message:
+    """A decoded message of run `run` of the batch."""
+
+    run: int
+    body: object
+
+
+@dataclass(frozen=True, slots=True)
+class Limits:
+    """What a valid step message may hold, known once the run's config is."""
+
+    n_states: int
+    n_actions: int
+    kmax: int
+
+
+DROP_REASONS = ("malformed", "schema", "run-id", "kind", "type", "range", "config", "stale",
+                "refused", "late")
+
+
+@dataclass(frozen=True, slots=True)
+class Drop:
+    """Why a message was dropped: one of DROP_REASONS, and a detail for the log."""
+
+    reason: str
+    detail: str = ""
+
+
+class _Invalid(Exception):
+    def __init__(self, reason: str, detail: str):
+        super().__init__(detail)
+        self.reason = reason
+
+
+# -- encode -------------------------------------------------------------------------
+def encode(run_id: str, run: int, body) -> bytes:
+    code = _CODE[type(body)]
+    if isinstance(body, (Observation, Feedback, Proposal, Command)):
+        fields_ = [getattr(body, f) for f in body.__slots__]
+        fields_ = [float(v) if f in ("reward", "confidence") else v
+                   for f, v in zip(body.__slots__, fields_)]
+    elif isinstance(body, Start):
+        fields_ = [body.seed, body.config]
+    elif isinstance(body, Ready):
+        fields_ = [body.role, body.k]
+    elif isinstance(body, EpisodeStart):
+        fields_ = [body.episode]
+    elif isinstance(body, End):
+        fields_ = [body.steps]
+    elif isinstance(body, Stop):
+        fields_ = [body.reason]
+    elif isinstance(body, EnvReport):
+        fields_ = [body.part, body.parts, list(body.lags), list(body.command_steps),
+                   list(body.applied_steps), dict(body.drops)]
+    else:
+        fields_ = [body.role, body.k, dict(body.drops)]
+    return msgpack.packb([SCHEMA, run_id, code, run, *fields_], use_bin_type=True)
+
+
+def report_parts(lags: list, command_steps: list, applied_steps: list,
+                 drops: dict) -> list[EnvReport]:
+    """The env's measurements split into messages of REPORT_PART entries."""
+    n = len(lags)
+    parts = max(1, -(-n // REPORT_PART))
+    return [EnvReport(i, parts, lags[i * REPORT_PART:(i + 1) * REPORT_PART],
+                      command_steps[i * REPORT_PART:(i + 1) * REPORT_PART],
+                      applied_steps[i * REPORT_PART:(i + 1) * REPORT_PART],
+                      drops if i == 0 else {}) for i in range(parts)]
+
+
+# -- decode -------------------------------------------------------------------------
+def _int(v, name: str, lo: int | None = None, hi: int | None = None) -> int:
+    if not isinstance(v, int) or isinstance(v, bool):
+        raise _Invalid("type", f"{name} must be an int, got {type(v).__name__}")
+    if (lo is not None and v < lo) or (hi is not None and v >= hi):
+        raise _Invalid("range", f"{name} must be in [{lo}, {hi}), got {v}")
+    return v
+
+
+def _float(v, name: str, lo: float | None = None, hi: float | None = None) -> float:
+    if not isinstance(v, (int, float)) or isinstance(v, bool):
+        raise _Invalid("type", f"{name} must be a number, got {type(v).__name__}")
+    v = float(v)
+    if not math.isfinite(v) or (lo is not None and v < lo) or (hi is not None and v > hi):
+        raise _Invalid("range", f"{name} must be finite and in [{lo}, {hi}], got {v}")
+    return v
+
+
+def _bool(v, name: str) -> bool:
+    if not isinstance(v, bool):
+        raise _Invalid("type", f"{name} must be a bool, got {type(v).__name__}")
+    return v
+
+
+def _str(v, name: str, limit: int = 200) -> str:
+    if not isinstance(v, str) or len(v) > limit:
+        raise _Invalid("type", f"{name} must be a str of at most {limit} characters")
+    return v
+
+
+def _ints(v, name: str, lo: int) -> list:
+    if not isinstance(v, list):
+        raise _Invalid("type", f"{name} must be a list")
+    return [_int(x, name, lo) for x in v]
+
+
+def _drops(v) -> dict:
+    if not isinstance(v, dict):
+        raise _Invalid("type", "drops must be a map")
+    return {_str(r, "drop reason", 40): _int(n, "drop count", 0) for r, n in v.items()}
+
+
+_SCALARS = (type(None), bool, int, float, str)
+
+
+def _body(code: int, f: list, lim: Limits | None):
+    def arity(n: int) -> None:
+        if len(f) != n:
+            raise _Invalid("malformed", f"{KINDS[code].__name__} takes {n} fields, got {len(f)}")
+
+    ns = lim.n_states if lim else None
+    na = lim.n_actions if lim else None
+    cls = KINDS[code]
+    if cls is Observation:
+        arity(6)
+        return Observation(_int(f[0], "episode", 0), _int(f[1], "step", 0),
+                           _int(f[2], "state", 0, ns), _float(f[3], "reward"),
+                           _bool(f[4], "done"), _bool(f[5], "truncated"))
+    if cls is Feedback:
+        arity(7)
+        step = _int(f[1], "step", 0)
+        action = _int(f[2], "action", NO_ACTION, na)
+        if (action == NO_ACTION) != (step == 0):
+            raise _Invalid("range", f"action {action} at step {step}: NO_ACTION only at step 0")
+        return Feedback(_int(f[0], "episode", 0), step, action, _float(f[3], "reward"),
+                        _int(f[4], "state", 0, ns), _bool(f[5], "done"), _bool(f[6], "truncated"))
+    if cls is Proposal:
+        arity(5)
+        return Proposal(_int(f[0], "episode", 0), _int(f[1], "step", 0),
+                        _int(f[2], "k", 0, lim.kmax + 1 if lim else None),
+                        _int(f[3], "action", 0, na), _float(f[4], "confidence", 0.0, 1.0))
+    if cls is Command:
+        arity(3)
+        return Command(_int(f[0], "episode", 0), _int(f[1], "step", 0), _int(f[2], "action", 0, na))
+    if cls is Start:
+        arity(2)
+        cfg = f[1]
+        if not isinstance(cfg, dict) or not all(
+                isinstance(k, str) and isinstance(v, _SCALARS) for k, v in cfg.items()):
+            raise _Invalid("type", "config must be a map of names to scalars")
+        return Start(_int(f[0], "seed", 0), cfg)
+    if cls is Ready:
+        arity(2)
+        role = _str(f[0], "role", 20)
+        if role not in ("env", "slave"):
+            raise _Invalid("range", f"role must be env or slave, got {role!r}")
+        return Ready(role, _int(f[1], "k", 0))
+    if cls is EpisodeStart:
+        arity(1)
+        return EpisodeStart(_int(f[0], "episode", 0))
+    if cls is End:
+        arity(1)
+        return End(_int(f[0], "steps", 0))
+    if cls is Stop:
+        arity(1)
+        return Stop(_str(f[0], "reason"))
+    if cls is EnvReport:
+        arity(6)
+        parts = _int(f[1], "parts", 1)
+        return EnvReport(_int(f[0], "part", 0, parts), parts, _ints(f[2], "lags", -1),
+                         _ints(f[3], "command_steps", -1), _ints(f[4], "applied_steps", 0),
+                         _drops(f[5]))
+    arity(3)
+    return DropReport(_str(f[0], "role", 20), _int(f[1], "k", 0), _drops(f[2]))
+
+
+def decode(data: bytes, run_id: str, limits: Limits | None = None) -> Message | Drop:
+    """The message in `data`, or the reason it must be dropped.
+
+    Without `limits` (before a run's config is known) states, actions and k are checked
+    only for type and sign.
+    """
+    if len(data) > MAX_MESSAGE:
+        return Drop("malformed", f"{len(data)} bytes > {MAX_MESSAGE}")
+    try:
+        unpacker = msgpack.Unpacker(raw=False, use_list=True, strict_map_key=True,
+                                    max_buffer_size=MAX_MESSAGE)
+        unpacker.feed(data)
+        obj = unpacker.unpack()
+        trailing = unpacker.tell() != len(data)
+    except (ValueError, TypeError, msgpack.UnpackException) as exc:
+        return Drop("malformed", f"not msgpack: {type(exc).__name__}")
+    if trailing:
+        return Drop("malformed", "trailing bytes after the message")
+    if not isinstance(obj, list) or len(obj) < 4:
+        return Drop("malformed", "not an envelope [schema, run id, kind, run, ...]")
+    schema, rid, code, run, *f = obj
+    if schema != SCHEMA or isinstance(schema, bool):
+        return Drop("schema", f"schema {schema!r}, expected {SCHEMA}")
+    if rid != run_id:
+        return Drop("run-id", f"run id {str(rid)[:70]!r}, expected {run_id!r}")
+    if not isinstance(code, int) or isinstance(code, bool) or not 0 <= code < len(KINDS):
+        return Drop("kind", f"unknown kind {code!r}")
+    try:
+        run = _int(run, "run", 0)
+        return Message(run, _body(code, f, limits))
+    except _Invalid as exc:
+        return Drop(exc.reason, str(exc))
+
+
+class DropCounter:
+    """Counts drops per reason and says when one deserves a log line (rate-limited)."""
+
+    def __init__(self, interval: float = 5.0, clock: Callable[[], float] = time.monotonic):
+        self.counts: dict[str, int] = {}
+        self.interval = interval
+        self.clock = clock
+        self._logged: dict[str, float] = {}
+
+    def add(self, reason: str) -> bool:
+        """Count one drop; True when the caller should log it (first, then once an interval)."""
+        self.counts[reason] = self.counts.get(reason, 0) + 1
+        now = self.clock()
+        last = self._logged.get(reason)
+        if last is None or now - last >= self.interval:
+            self._logged[reason] = now
+            return True
+        return False
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())

@@ -1,0 +1,238 @@
+"""`dsarsa up`: the distributed run on one machine: a router, the env service, the master
+and kmax+1 slaves, each its own process (subprocess, never a fork of a Zenoh process).
+
+Every process gets its own session and process group and one log file in the run folder;
+the slaves are spread over --cpus by affinity. Progress streams from the master. Ctrl-C or
+SIGTERM stops everything, and no process is left behind.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import selectors
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import fields
+from pathlib import Path
+
+from common.config import RunConfig
+from common.errors import ConfigError, require
+from deploy.report import summary
+from deploy.runargs import add_run_arguments, check_out_path, config_from_args
+
+_LATENCY = re.compile(r"^\d+(\.\d+)?(:\d+(\.\d+)?)?$")
+STOP_GRACE = 5.0
+#: one BLAS thread per role: kmax+1 processes already share the CPUs.
+CHILD_ENV = {**os.environ, **{v: os.environ.get(v, "1") for v in
+                              ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_run_arguments(p)
+    g = p.add_argument_group("distributed")
+    g.add_argument("--listen", help="router endpoint (default: a free tcp/127.0.0.1 port, printed)")
+    g.add_argument("--cpus", help="CPUs for the slaves, e.g. 0,1 or 0-3 (default: all)")
+    g.add_argument("--run-id", help="key namespace dsarsa/RUN_ID (default: random)")
+    g.add_argument("--run-dir", help="folder for the logs (default: OUT without .json, plus .run)")
+    g.add_argument("--link-latency-ms", metavar="D[:J]", help="hold master<->env messages D ± J ms")
+    g.add_argument("--tick-ms", type=float, default=0.0, help="real-time env: advance every T ms")
+    g.add_argument("--step-timeout", type=float, default=2.0, help="seconds for a step's proposals")
+    g.add_argument("--env-timeout", type=float, default=10.0, help="seconds of env silence to abort")
+    g.add_argument("--ready-timeout", type=float, default=60.0, help="seconds for all roles to be present")
+    g.add_argument("--progress-every", type=int, default=500, help="progress line every N steps")
+
+
+def parse_cpus(text: str | None) -> list[int]:
+    allowed = sorted(os.sched_getaffinity(0))
+    if not text:
+        return allowed
+    cpus: list[int] = []
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        require(lo.isdigit() and (not hi or hi.isdigit()), f"--cpus must be like 0,1 or 0-3, got {text!r}")
+        cpus.extend(range(int(lo), int(hi or lo) + 1))
+    bad = sorted(set(cpus) - set(allowed))
+    require(not bad, f"--cpus {bad} not available here (allowed {allowed})")
+    return sorted(set(cpus))
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def run_flags(args: argparse.Namespace) -> list[str]:
+    """The `dsarsa run` flags of args, for the master."""
+    out: list[str] = []
+    for f in fields(RunConfig):
+        v = getattr(args, f.name, None)
+        if f.name == "terminal_update":
+            out += [] if v else ["--no-terminal-update"]
+        elif f.name == "early_predict":
+            out += ["--early-predict"] if v else []
+        elif v is not None:
+            out += [f"--{f.name.replace('_', '-')}", str(v)]
+    return out
+
+
+class Fleet:
+    """The processes of one run, each in its own session (process group)."""
+
+    def __init__(self, run_dir: Path):
+        self.run_dir = run_dir
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.logs = []
+
+    def start(self, name: str, argv: list[str], cpus: list[int] | None = None,
+              stdout=subprocess.DEVNULL) -> subprocess.Popen:
+        log = open(self.run_dir / f"{name}.log", "wb")
+        self.logs.append(log)
+        cmd = [sys.executable, "-m", "deploy.cli", *argv]
+        preexec = (lambda: os.sched_setaffinity(0, cpus)) if cpus else None
+        proc = subprocess.Popen(cmd, stdout=stdout, stderr=log, stdin=subprocess.DEVNULL, bufsize=0,
+                                start_new_session=True, preexec_fn=preexec, env=CHILD_ENV)
+        self.procs[name] = proc
+        (self.run_dir / "pids.json").write_text(json.dumps({n: p.pid for n, p in self.procs.items()}))
+        return proc
+
+    def signal(self, names, sig) -> None:
+        for n in names:
+            p = self.procs[n]
+            if p.poll() is None:
+                try:
+                    os.killpg(p.pid, sig)
+                except ProcessLookupError:
+                    pass
+
+    def wait(self, names, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        for n in names:
+            try:
+                self.procs[n].wait(max(deadline - time.monotonic(), 0.01))
+            except subprocess.TimeoutExpired:
+                return False
+        return True
+
+    def stop(self, names, grace: float = STOP_GRACE) -> None:
+        """SIGTERM the groups, then SIGKILL whatever is left after `grace` seconds."""
+        names = [n for n in names if n in self.procs]
+        self.signal(names, signal.SIGTERM)
+        if not self.wait(names, grace):
+            self.signal(names, signal.SIGKILL)
+            self.wait(names, grace)
+        for n in names:   # children a role may have left in its group
+            try:
+                os.killpg(self.procs[n].pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+
+    def close(self) -> None:
+        self.stop(list(self.procs))
+        for log in self.logs:
+            log.close()
+
+
+def _read_line(proc: subprocess.Popen, timeout: float) -> str | None:
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stdout, selectors.EVENT_READ)
+    try:
+        if not sel.select(timeout):
+            return None
+        return proc.stdout.readline().decode(errors="replace")
+    finally:
+        sel.close()
+
+
+def _terminate(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
+def main(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    out = check_out_path(args.out)
+    require(not args.link_latency_ms or _LATENCY.match(args.link_latency_ms),
+            f"--link-latency-ms must be D or D:J in ms, got {args.link_latency_ms!r}")
+    require(args.tick_ms >= 0, f"--tick-ms must be >= 0, got {args.tick_ms}")
+    cpus = parse_cpus(args.cpus)
+    run_id = args.run_id or os.urandom(4).hex()
+    require(re.match(r"^[A-Za-z0-9_-]{1,64}$", run_id) is not None,
+            f"--run-id must be letters, digits, _ or -, got {run_id!r}")
+    run_dir = Path(args.run_dir) if args.run_dir else out.with_suffix(".run")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    endpoint = args.listen or free_endpoint()
+    print(f"dsarsa up: run {run_id}, router {endpoint}, logs in {run_dir}/", flush=True)
+    signal.signal(signal.SIGTERM, _terminate)
+    fleet = Fleet(run_dir)
+    t0 = time.perf_counter()
+    role = ["--run-id", run_id, "--connect", endpoint]
+    failed: dict[str, int] = {}
+    try:
+        router = fleet.start("router", ["router", "--listen", endpoint], stdout=subprocess.PIPE)
+        line = _read_line(router, 20.0)
+        if not line or not line.startswith("ready"):
+            raise ConfigError(f"the router did not start on {endpoint} (see {run_dir}/router.log)")
+        env_flags = ["--tick-ms", str(args.tick_ms)]
+        if args.link_latency_ms:
+            env_flags += ["--link-latency-ms", args.link_latency_ms]
+        fleet.start("env", ["envsvc", *role, *env_flags], cpus)
+        for i, k in enumerate(cfg.slave_ks):
+            fleet.start(f"slave{k}", ["slave", "--k", str(k), *role], [cpus[i % len(cpus)]])
+        master_flags = ["--step-timeout", str(args.step_timeout), "--env-timeout", str(args.env_timeout),
+                        "--ready-timeout", str(args.ready_timeout),
+                        "--progress-every", str(args.progress_every), "--out", str(out)]
+        if args.link_latency_ms:
+            master_flags += ["--link-latency-ms", args.link_latency_ms]
+        master = fleet.start("master", ["master", *run_flags(args), *role, *master_flags], cpus,
+                             stdout=subprocess.PIPE)
+        others = [n for n in fleet.procs if n not in ("master", "router")]
+        while True:
+            line = _read_line(master, 0.5)
+            if line:
+                print(f"  {line.rstrip()}", flush=True)
+            for n in others:
+                rc = fleet.procs[n].poll()
+                if rc not in (None, 0) and n not in failed:
+                    failed[n] = rc
+                    print(f"  {n} exited with status {rc} (log: {run_dir}/{n}.log)", flush=True)
+            if line == "" or (line is None and master.poll() is not None):
+                break
+        master.wait()
+        if master.returncode != 0:
+            failed["master"] = master.returncode
+        if not fleet.wait(others, STOP_GRACE):
+            print("  some roles did not stop on Stop; stopping them", flush=True)
+        for n in others:
+            rc = fleet.procs[n].poll()
+            if rc not in (None, 0) and n not in failed:
+                failed[n] = rc
+    except KeyboardInterrupt:
+        print("dsarsa up: interrupted, stopping every process", file=sys.stderr, flush=True)
+        if "master" in fleet.procs:
+            fleet.stop(["master"])
+        fleet.close()
+        return 130
+    finally:
+        fleet.close()
+    if out.exists():
+        data = json.loads(out.read_text())
+        print(summary(data, time.perf_counter() - t0))
+        dist = data.get("distributed", {})
+        drops = {r: d for r, d in dist.get("drops", {}).items() if d}
+        print(f"  drops: {drops or 'none'}")
+        for ev in dist.get("events", [])[:20]:
+            print(f"  event: {ev}")
+        if dist.get("error"):
+            print(f"  error: {dist['error']}")
+        print(f"  results: {out}")
+    if failed:
+        print("dsarsa up: failed roles: " + ", ".join(f"{n} (status {rc})" for n, rc in failed.items()),
+              file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,194 @@
+"""`dsarsa envsvc`: the environment as a Zenoh service around EnvCore.
+
+Lock-step (default): each Command for the expected step is applied at once and answered
+with the next Observation. Real-time (--tick-ms T): once an episode's first command is in,
+the world advances every T ms with the newest command received, holding it otherwise; the
+service records which command step each applied step used.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from common.config import RunConfig
+from common.errors import ConfigError, require
+from common.messages import Command, Observation
+from common.seeding import generator
+from common.transport import (DelayedIntake, DropLog, Inbox, Latency, Outbox, Receiver,
+                              add_role_arguments, declare_token, open_session, role_logger)
+from common.wire import (Drop, DropReport, End, EpisodeStart, Keys, Limits, Ready, Start, Stop,
+                         decode, encode, report_parts)
+from master.engine import make_env
+
+log = role_logger("env")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_role_arguments(p)
+    p.add_argument("--tick-ms", type=float, default=0.0,
+                   help="real-time mode: advance every T ms (default 0: lock-step)")
+    p.add_argument("--link-latency-ms", default=None, metavar="D[:J]",
+                   help="hold each message from the master D ms (± J, seeded)")
+    p.add_argument("--master-timeout", type=float, default=30.0,
+                   help="exit if the master is absent this many seconds (default %(default)s)")
+
+
+class EnvService:
+    def __init__(self, keys: Keys, out: Outbox, rx: Receiver, tick_ms: float, latency: Latency):
+        self.keys, self.out, self.rx = keys, out, rx
+        self.tick = tick_ms / 1000.0
+        self.latency = latency
+        self.drop = DropLog(log)
+        self.run = -1
+        self.env = None
+        self.limits: Limits | None = None
+        self.command_steps: list[int] = []
+        self.applied_steps: list[int] = []
+        self.newest: Command | None = None     # real-time: newest command of the episode
+        self.next_tick: float | None = None
+        self._last_obs: Observation | None = None
+
+    def send(self, key: str, body) -> None:
+        self.out.put(key, encode(self.keys.run_id, self.run, body))
+
+    def on_start(self, run: int, start: Start) -> None:
+        if run == self.run and self.env is not None:
+            self.send(self.keys.ready("env"), Ready("env", 0))      # a resent hello
+            return
+        try:
+            cfg = RunConfig.from_dict(start.config).resolve()
+        except (ConfigError, TypeError) as exc:
+            self.drop(Drop("config", str(exc)), self.keys.start)
+            return
+        self.run = run
+        self.env = make_env(cfg, start.seed)
+        world = self.env.world
+        self.limits = Limits(world.n_states, world.n_actions, max(cfg.slave_ks))
+        self.command_steps, self.applied_steps = [], []
+        self.newest, self.next_tick = None, None
+        intake = (DelayedIntake(self.latency, generator(start.seed, "link", 0))
+                  if self.latency.active else None)
+        self.rx.set_link(intake, (self.keys.cmd, self.keys.episode))
+        log.info("run %d: seed %d, %s, delay %s%s", run, start.seed, cfg.world, cfg.delay,
+                 f", tick {self.tick * 1000:g} ms" if self.tick else "")
+        self.send(self.keys.ready("env"), Ready("env", 0))
+
+    def on_episode(self, ep: EpisodeStart) -> None:
+        env = self.env
+        if ep.episode != env.episode + 1:
+            self.drop(Drop("stale", f"episode {ep.episode} after {env.episode}"), self.keys.episode)
+            return
+        self.newest, self.next_tick, self._last_obs = None, None, None
+        self.send(self.keys.obs, env.reset(ep.episode))              # Alg. 2 line 5
+
+    def on_command(self, cmd: Command) -> None:
+        env = self.env
+        if not env.valid_action(cmd.action):                        # refused, never applied
+            self.drop(Drop("refused", f"action {cmd.action!r}"), self.keys.cmd)
+            return
+        if cmd.episode != env.episode or self._episode_over():
+            self.drop(Drop("stale", f"command for episode {cmd.episode} step {cmd.step}"), self.keys.cmd)
+            return
+        if self.tick:
+            if cmd.step > env.step_index or (self.newest is not None and cmd.step <= self.newest.step):
+                self.drop(Drop("stale", f"command for step {cmd.step}"), self.keys.cmd)
+                return
+            self.newest = cmd
+            if self.next_tick is None:                              # the episode's clock starts
+                self.next_tick = time.monotonic()
+            return
+        if cmd.step != env.step_index:
+            self.drop(Drop("stale", f"command for step {cmd.step}, expected {env.step_index}"), self.keys.cmd)
+            return
+        self._apply(cmd)                                            # Alg. 2 line 8
+
+    def _episode_over(self) -> bool:
+        return self._last_obs is not None and (self._last_obs.done or self._last_obs.truncated)
+
+    def _apply(self, cmd: Command) -> None:
+        env = self.env
+        self.command_steps.append(cmd.step)
+        self.applied_steps.append(env.step_index)
+        obs = env.step(Command(cmd.episode, env.step_index, cmd.action))
+        self._last_obs = obs
+        self.send(self.keys.obs, obs)
+        if obs.done or obs.truncated:
+            self.next_tick = None
+
+    def on_tick(self, now: float) -> None:
+        self._apply(self.newest)
+        if self.next_tick is not None:
+            self.next_tick = max(self.next_tick + self.tick, now)
+
+    def report(self) -> None:
+        for part in report_parts(self.env.lags, self.command_steps, self.applied_steps, self.drop.counts):
+            self.send(self.keys.report("env"), part)
+
+    def handle(self, key: str, payload: bytes) -> str | None:
+        """One data message; 'stop' when the service should exit."""
+        got = decode(payload, self.keys.run_id, self.limits)
+        if isinstance(got, Drop):
+            self.drop(got, key)
+            return None
+        body = got.body
+        if key == self.keys.start and isinstance(body, Start):
+            self.on_start(got.run, body)
+        elif key == self.keys.stop and isinstance(body, Stop):
+            log.info("stop: %s", body.reason)
+            self.send(self.keys.report("env"), DropReport("env", 0, self.drop.counts))
+            return "stop"
+        elif self.env is None or got.run != self.run:
+            self.drop(Drop("stale", f"{type(body).__name__} for run {got.run}, at run {self.run}"), key)
+        elif key == self.keys.episode and isinstance(body, EpisodeStart):
+            self.on_episode(body)
+        elif key == self.keys.cmd and isinstance(body, Command):
+            self.on_command(body)
+        elif key == self.keys.end and isinstance(body, End):
+            self.report()
+        else:
+            self.drop(Drop("kind", f"{type(body).__name__} on {key}"), key)
+        return None
+
+
+def serve(args: argparse.Namespace) -> int:
+    keys = Keys(args.run_id)
+    require(args.tick_ms >= 0, f"--tick-ms must be >= 0, got {args.tick_ms}")
+    require(args.master_timeout > 0, f"--master-timeout must be > 0, got {args.master_timeout}")
+    latency = Latency.parse(args.link_latency_ms)
+    with open_session(args.mode, args.connect, args.listen) as session:
+        inbox, out = Inbox(session), Outbox(session)
+        inbox.subscribe(keys.to_env)
+        inbox.subscribe(keys.to_all)
+        inbox.watch(keys.alive_master)
+        svc = EnvService(keys, out, Receiver(inbox), args.tick_ms, latency)
+        token = declare_token(session, keys.alive_env)             # once subscribed
+        log.info("ready on %s", keys.root)
+        master_gone = time.monotonic()
+        try:
+            while True:
+                times = [t for t in (svc.next_tick, None if master_gone is None
+                                     else master_gone + args.master_timeout) if t is not None]
+                item = svc.rx.get(min(times) if times else None)
+                now = time.monotonic()
+                if item is None:
+                    if svc.next_tick is not None and now >= svc.next_tick:
+                        svc.on_tick(now)
+                        continue
+                    if master_gone is not None and now >= master_gone + args.master_timeout:
+                        log.error("the master was absent for %.0f s: exiting", args.master_timeout)
+                        return 1
+                    continue
+                if item.alive is not None:
+                    master_gone = None if item.alive else now
+                    log.info("master %s", "present" if item.alive else "gone")
+                elif svc.handle(item.key, item.payload) == "stop":
+                    return 0
+        finally:
+            token.undeclare()
+            inbox.close()
+            out.close()
+
+
+def main(args: argparse.Namespace) -> int:
+    return serve(args)

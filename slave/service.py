@@ -1,0 +1,122 @@
+"""`dsarsa slave --k K`: one dSARSA(λ)k slave (or single learner) as a Zenoh service.
+
+It holds make_learner(cfg, world, seed, [k]), the same slave as inside the in-process
+bank, and answers each Feedback with its Proposal (Alg. 2 lines 7 and 9).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from common.config import RunConfig
+from common.errors import ConfigError, require
+from common.messages import Feedback
+from common.transport import (DropLog, Inbox, Outbox, Receiver, add_role_arguments,
+                              declare_token, open_session, role_logger)
+from common.wire import Drop, DropReport, Keys, Limits, Ready, Start, Stop, decode, encode
+from envsvc.worlds import make_world
+from slave.factory import make_learner
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--k", type=int, required=True, help="the delay this slave assumes")
+    add_role_arguments(p)
+    p.add_argument("--master-timeout", type=float, default=30.0,
+                   help="exit if the master is absent this many seconds (default %(default)s)")
+
+
+class SlaveService:
+    def __init__(self, k: int, keys: Keys, out: Outbox, log):
+        self.k, self.keys, self.out, self.log = k, keys, out, log
+        self.drop = DropLog(log)
+        self.run = -1
+        self.learner = None
+        self.limits: Limits | None = None
+        self.expect: tuple[int, int] | None = None   # (episode, step) of the next Feedback
+
+    def send(self, key: str, body) -> None:
+        self.out.put(key, encode(self.keys.run_id, self.run, body))
+
+    def on_start(self, run: int, start: Start) -> None:
+        if run == self.run and self.learner is not None:
+            self.send(self.keys.ready(f"slave/{self.k}"), Ready("slave", self.k))
+            return
+        try:
+            cfg = RunConfig.from_dict(start.config).resolve()
+        except (ConfigError, TypeError) as exc:
+            self.drop(Drop("config", str(exc)), self.keys.start)
+            return
+        if self.k not in cfg.slave_ks:
+            self.log.error("run %d has slaves %s, not k=%d: sitting it out", run, cfg.slave_ks, self.k)
+            return
+        world = make_world(cfg.world, cfg.slip, cfg.h)
+        self.run = run
+        self.learner = make_learner(cfg, world, start.seed, [self.k])   # Alg. 2 line 3
+        self.limits = Limits(world.n_states, world.n_actions, max(cfg.slave_ks))
+        self.expect = None
+        self.log.info("run %d: seed %d, %s k=%d", run, start.seed, cfg.algo, self.k)
+        self.send(self.keys.ready(f"slave/{self.k}"), Ready("slave", self.k))
+
+    def on_feedback(self, fb: Feedback) -> None:
+        ep, n = fb.episode, fb.step
+        expected = (n == 0 and (self.expect is None or ep > self.expect[0])) or (ep, n) == self.expect
+        if not expected:
+            self.drop(Drop("stale", f"feedback episode {ep} step {n}, expected {self.expect}"),
+                      self.keys.feedback)
+            return
+        self.expect = (ep, n + 1)
+        for proposal in self.learner.observe(fb):                  # line 9 in, line 7 out
+            self.send(self.keys.proposal(self.k), proposal)
+
+    def handle(self, key: str, payload: bytes) -> str | None:
+        got = decode(payload, self.keys.run_id, self.limits)
+        if isinstance(got, Drop):
+            self.drop(got, key)
+            return None
+        body = got.body
+        if key == self.keys.start and isinstance(body, Start):
+            self.on_start(got.run, body)
+        elif key == self.keys.stop and isinstance(body, Stop):
+            self.log.info("stop: %s", body.reason)
+            self.send(self.keys.report(f"slave/{self.k}"), DropReport("slave", self.k, self.drop.counts))
+            return "stop"
+        elif key == self.keys.end:
+            pass
+        elif self.learner is None or got.run != self.run:
+            self.drop(Drop("stale", f"{type(body).__name__} for run {got.run}, at run {self.run}"), key)
+        elif key == self.keys.feedback and isinstance(body, Feedback):
+            self.on_feedback(body)
+        else:
+            self.drop(Drop("kind", f"{type(body).__name__} on {key}"), key)
+        return None
+
+
+def main(args: argparse.Namespace) -> int:
+    require(args.k >= 0, f"--k must be >= 0, got {args.k}")
+    log = role_logger(f"slave{args.k}")
+    keys = Keys(args.run_id)
+    with open_session(args.mode, args.connect, args.listen) as session:
+        inbox, out = Inbox(session), Outbox(session)
+        inbox.subscribe(keys.to_slaves)
+        inbox.subscribe(keys.to_all)
+        inbox.watch(keys.alive_master)
+        rx = Receiver(inbox)
+        svc = SlaveService(args.k, keys, out, log)
+        token = declare_token(session, keys.alive_slave(args.k))   # once subscribed
+        log.info("ready on %s", keys.root)
+        master_gone: float | None = time.monotonic()
+        try:
+            while True:
+                item = rx.get(None if master_gone is None else master_gone + args.master_timeout)
+                if item is None:
+                    log.error("the master was absent for %.0f s: exiting", args.master_timeout)
+                    return 1
+                if item.alive is not None:
+                    master_gone = None if item.alive else time.monotonic()
+                elif svc.handle(item.key, item.payload) == "stop":
+                    return 0
+        finally:
+            token.undeclare()
+            inbox.close()
+            out.close()

@@ -1,0 +1,167 @@
+"""Distributed steps/s and decision latency against the bare Zenoh floor of the same shape.
+
+    .venv/bin/python tests/bench/bench_distributed.py [--steps 2000] [--kmax 0,5,15,31]
+
+For each kmax: (1) the floor: a driver and one env echo plus kmax+1 slave echo processes,
+each step a 50-byte put to the env echo and its answer, then one put fanned out to the
+slave echoes and their kmax+1 answers (the master's step, with no learning or codec);
+(2) `dsarsa up` on the cliff with dsarsa-x and that kmax, lock-step. Decision latency is
+the master's time from an observation received to its command published.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+from common.transport import open_session, zenoh  # noqa: E402  (zenoh via the one module that imports it)
+
+PAYLOAD = b"x" * 50
+
+
+def echo(k: int, endpoint: str, callback: bool = False) -> None:
+    """A slave (k >= 0) or env (k = -1) echo: answer each put on bench/<role> at once."""
+    role = "env" if k < 0 else "fan"
+    with open_session("client", [endpoint], []) as s:
+        if callback:
+            inbox: queue.SimpleQueue = queue.SimpleQueue()
+            sub = s.declare_subscriber(f"bench/{role}", (lambda x: inbox.put(x), inbox))
+            recv = inbox.get
+        else:
+            sub = s.declare_subscriber(f"bench/{role}", zenoh.handlers.FifoChannel(64))
+            recv = sub.recv
+        pub = s.declare_publisher(f"bench/back/{role}/{k}")
+        token = s.liveliness().declare_token(f"bench/alive/{role}/{k}")
+        while True:
+            sample = recv()
+            if sample.payload.to_bytes() == b"stop":
+                break
+            pub.put(PAYLOAD)
+        token.undeclare()
+
+
+def drive(n: int, endpoint: str, steps: int) -> None:
+    """The floor's master: print steps/s and fan-out/fan-in p50/p99 (ms) as JSON."""
+    with open_session("client", [endpoint], []) as s:
+        back = s.declare_subscriber("bench/back/**", zenoh.handlers.FifoChannel(256))
+        tokens: queue.SimpleQueue = queue.SimpleQueue()
+        alive = s.liveliness().declare_subscriber("bench/alive/**", (lambda x: tokens.put(x), tokens),
+                                                  history=True)
+        seen = 0
+        while seen < n + 1:                                   # readiness: every token, 30 s at most
+            if tokens.get(timeout=30).kind == zenoh.SampleKind.PUT:
+                seen += 1
+        env, fan = s.declare_publisher("bench/env"), s.declare_publisher("bench/fan")
+        lat = []
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            env.put(PAYLOAD)
+            back.recv()
+            t = time.perf_counter()
+            fan.put(PAYLOAD)
+            for _ in range(n):
+                back.recv()
+            lat.append(time.perf_counter() - t)
+        elapsed = time.perf_counter() - t0
+        env.put(b"stop")
+        fan.put(b"stop")
+        lat.sort()
+        print(json.dumps([steps / elapsed, lat[len(lat) // 2] * 1e3, lat[int(len(lat) * 0.99)] * 1e3]),
+              flush=True)
+        alive.undeclare()
+
+
+def floor(n: int, endpoint: str, steps: int, callback: bool = False) -> tuple[float, float, float]:
+    """Every floor process is a child with its own group, killed at the end whatever happens."""
+    extra = ["--callback"] if callback else []
+    procs = [subprocess.Popen([sys.executable, __file__, "--echo", str(k), "--connect", endpoint, *extra],
+                              start_new_session=True) for k in range(-1, n)]
+    driver = subprocess.Popen([sys.executable, __file__, "--drive", str(n), "--connect", endpoint,
+                               "--steps", str(steps)], stdout=subprocess.PIPE, text=True,
+                              start_new_session=True)
+    try:
+        out, _ = driver.communicate(timeout=60 + steps / 50)
+        return tuple(json.loads(out.strip().splitlines()[-1]))
+    finally:
+        for p in [driver, *procs]:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+
+def distributed(kmax: int, steps: int, folder: Path) -> tuple[float, float, float]:
+    out = folder / f"up-k{kmax}.json"
+    subprocess.run([sys.executable, "-m", "deploy.cli", "up", "--world", "cliff", "--algo", "dsarsa-x",
+                    "--kmax", str(kmax), "--steps", str(steps), "--runs", "1",
+                    "--progress-every", str(10**9), "--out", str(out)],
+                   cwd=ROOT, check=False, stdout=subprocess.DEVNULL, timeout=120 + steps / 20)
+    data = json.loads(out.read_text()) if out.exists() else {}
+    if not data.get("runs"):
+        log = out.with_suffix(".run") / "master.log"
+        tail = log.read_text()[-2000:] if log.exists() else "(no master log)"
+        raise RuntimeError(f"dsarsa up failed at kmax {kmax}: {data.get('distributed', {}).get('error')}\n{tail}")
+    run = data["runs"][0]
+    return run["steps_per_s"], run["decision_ms"]["p50"], run["decision_ms"]["p99"]
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--kmax", default="0,5,15,31")
+    p.add_argument("--floor-only", action="store_true", help="measure the floor only")
+    p.add_argument("--echo", type=int, help=argparse.SUPPRESS)
+    p.add_argument("--drive", type=int, help=argparse.SUPPRESS)
+    p.add_argument("--callback", action="store_true", help="floor echoes receive through a queue callback")
+    p.add_argument("--connect", help=argparse.SUPPRESS)
+    args = p.parse_args()
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(143))
+    if args.drive is not None:
+        drive(args.drive, args.connect, args.steps)
+        return 0
+    if args.echo is not None:
+        echo(args.echo, args.connect, args.callback)
+        return 0
+    print(f"{'kmax':>4} {'floor steps/s':>13} {'p50 ms':>7} {'p99 ms':>7} | {'dsarsa steps/s':>14} "
+          f"{'p50 ms':>7} {'p99 ms':>7} | ratio", flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        for kmax in [int(k) for k in args.kmax.split(",")]:
+            from deploy.up import free_endpoint
+            endpoint = free_endpoint()
+            router = subprocess.Popen([sys.executable, "-m", "deploy.cli", "router", "--listen", endpoint],
+                                      cwd=ROOT, stdout=subprocess.PIPE, start_new_session=True)
+            try:
+                router.stdout.readline()                          # "ready ..."
+                f = floor(kmax + 1, endpoint, args.steps, args.callback)
+            finally:
+                os.killpg(router.pid, signal.SIGTERM)
+                try:
+                    router.wait(10)
+                except subprocess.TimeoutExpired:
+                    os.killpg(router.pid, signal.SIGKILL)
+                    router.wait()
+            if args.floor_only:
+                print(f"{kmax:>4} {f[0]:>13,.0f} {f[1]:>7.2f} {f[2]:>7.2f}", flush=True)
+                continue
+            try:
+                d = distributed(kmax, args.steps, Path(tmp))
+            except RuntimeError as exc:
+                print(f"{kmax:>4} {f[0]:>13,.0f} {f[1]:>7.2f} {f[2]:>7.2f} | failed: {exc}", flush=True)
+                continue
+            print(f"{kmax:>4} {f[0]:>13,.0f} {f[1]:>7.2f} {f[2]:>7.2f} | {d[0]:>14,.0f} "
+                  f"{d[1]:>7.2f} {d[2]:>7.2f} | {d[0] / f[0]:.2f}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,244 @@
+"""The distributed service with real processes on Zenoh over loopback (`dsarsa up`).
+
+Each test starts one `dsarsa up` (its own router on a free port), compares with the
+in-process engine where it should be equal, and checks that no process of the run is left.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from deploy.runargs import ArgumentParser, add_run_arguments, config_from_args
+from deploy.runcmd import payload
+from deploy.up import free_endpoint
+from master.engine import run_once
+
+pytestmark = [pytest.mark.distributed, pytest.mark.timeout(120)]
+ROOT = Path(__file__).resolve().parents[1]
+STANDARD = ("seed", "episode_returns", "episode_lengths", "step_rewards", "predicted_delay")
+
+
+def config(*flags: str):
+    p = ArgumentParser()
+    add_run_arguments(p)
+    return config_from_args(p.parse_args([*flags, "--out", "unused.json"]))
+
+
+def reference(*flags: str) -> dict:
+    """What `dsarsa run` writes for these flags, computed in this process."""
+    cfg = config(*flags)
+    return payload(cfg, [run_once(cfg, r) for r in range(cfg.runs)])
+
+
+def standard(data: dict) -> list[dict]:
+    return [{k: r[k] for k in STANDARD if k in r} for r in data["runs"]]
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+class Up:
+    """One `dsarsa up` in its own process group; logs dumped on failure."""
+
+    def __init__(self, tmp: Path, *flags: str):
+        self.out = tmp / "out.json"
+        self.run_dir = tmp / "out.run"
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "deploy.cli", "up", *flags, "--out", str(self.out)],
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            start_new_session=True)
+        self.lines: list[str] = []
+
+    def readline(self) -> str:
+        line = self.proc.stdout.readline()
+        self.lines.append(line)
+        return line
+
+    def wait_for(self, text: str) -> str:
+        while line := self.readline():
+            if text in line:
+                return line
+        raise AssertionError(f"`dsarsa up` ended before printing {text!r}:\n{self.dump()}")
+
+    def finish(self, timeout: float = 90) -> tuple[int, dict | None]:
+        try:
+            rest, _ = self.proc.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.proc.pid, signal.SIGTERM)
+            rest, _ = self.proc.communicate(timeout=20)
+        self.lines.append(rest)
+        data = json.loads(self.out.read_text()) if self.out.exists() else None
+        return self.proc.returncode, data
+
+    def pids(self) -> dict[str, int]:
+        path = self.run_dir / "pids.json"
+        return json.loads(path.read_text()) if path.exists() else {}
+
+    def dump(self) -> str:
+        """up's output, then the logs: master, env and router in full, slaves' tails."""
+        logs = sorted(self.run_dir.glob("*.log"), key=lambda p: (p.name.startswith("slave"), p.name))
+        return "".join(self.lines) + "".join(
+            f"\n--- {p.name}\n{p.read_text()[-(800 if p.name.startswith('slave') else 6000):]}"
+            for p in logs)
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGTERM)
+            self.proc.wait(20)
+        left = {n: p for n, p in self.pids().items() if alive(p)}
+        for p in left.values():
+            os.killpg(p, signal.SIGKILL)
+        assert not left, f"processes left behind: {left}\n{self.dump()}"
+
+
+@pytest.fixture
+def up(tmp_path):
+    started: list[Up] = []
+
+    def start(*flags: str) -> Up:
+        u = Up(tmp_path, *flags)
+        started.append(u)
+        return u
+
+    yield start
+    for u in started:
+        u.close()
+
+
+def run_equal(up, *flags: str) -> dict:
+    u = up(*flags)
+    rc, data = u.finish()
+    assert rc == 0, u.dump()
+    cfg = config(*flags)
+    outputs = [run_once(cfg, r) for r in range(cfg.runs)]
+    assert data["config"] == payload(cfg, outputs)["config"]
+    assert standard(data) == standard(payload(cfg, outputs)), u.dump()
+    assert [r["env_lags"] for r in data["runs"]] == [o.lags for o in outputs]
+    return data
+
+
+WMAZE = ("--world", "wmaze", "--kmax", "15", "--episodes", "10", "--runs", "1")
+CLIFF_NOISY = ("--world", "cliff-noisy", "--steps", "300", "--runs", "1")
+
+
+def test_dsarsa_x_kmax15_wmaze_equals_run(up):
+    data = run_equal(up, *WMAZE)
+    run = data["runs"][0]
+    assert run["participants"] == [[0, len(run["predicted_delay"]), list(range(16))]]
+
+
+def test_dsarsa_x_kmax15_cliff_noisy_equals_run_and_identifies_delay_5(up):
+    data = run_equal(up, *CLIFF_NOISY)
+    pd = data["runs"][0]["predicted_delay"]
+    assert collections.Counter(pd[150:]).most_common(1)[0][0] == 5
+    assert collections.Counter(data["runs"][0]["env_lags"][150:]).most_common(1)[0][0] == 5
+
+
+def test_single_learner_two_runs_equals_run(up):
+    run_equal(up, "--world", "wmaze", "--algo", "sarsa", "--episodes", "5", "--runs", "2")
+
+
+def test_realtime_dsarsa_x_settles_on_the_measured_delay(up):
+    u = up("--world", "cliff", "--delay", "0", "--kmax", "15", "--steps", "500", "--runs", "1",
+           "--tick-ms", "10", "--link-latency-ms", "30")
+    rc, data = u.finish()
+    assert rc == 0, u.dump()
+    run = data["runs"][0]
+    measured = collections.Counter(run["experienced_delay"][200:]).most_common(1)[0][0]
+    chosen = collections.Counter(run["predicted_delay"][300:]).most_common(1)[0][0]
+    assert measured >= 6                     # 2 x 30 ms on the link, 10 ms ticks
+    assert chosen == measured, (measured, collections.Counter(run["predicted_delay"][300:]))
+
+
+def test_sigkill_of_one_slave_mid_run_completes_and_says_so(up):
+    u = up("--world", "cliff", "--kmax", "5", "--steps", "1200", "--runs", "1", "--progress-every", "200")
+    u.wait_for("step 200 ")
+    os.kill(u.pids()["slave3"], signal.SIGKILL)
+    rc, data = u.finish()
+    assert rc == 1, u.dump()                  # a role failed, and up says so
+    assert "slave3" in "".join(u.lines)
+    run = data["runs"][0]
+    assert len(run["predicted_delay"]) == 1200 and data["distributed"]["error"] is None
+    parts = run["participants"]
+    assert parts[0][2] == [0, 1, 2, 3, 4, 5] and parts[-1][2] == [0, 1, 2, 4, 5]
+    assert sum(n for _, n, _ in parts) == 1200
+    assert any("slave 3" in e for e in data["distributed"]["events"])
+
+
+HOSTILE = r"""
+import os, sys, time, msgpack, numpy as np
+from common.transport import open_session
+from common.wire import Keys, SCHEMA
+keys = Keys(sys.argv[2])
+rng = np.random.default_rng(7)
+rid = keys.run_id
+bad = [lambda: os.urandom(int(rng.integers(0, 60))),
+       lambda: msgpack.packb([SCHEMA + 1, rid, 3, 0, 0, 1, 2]),               # wrong schema
+       lambda: msgpack.packb([SCHEMA, "other-run", 3, 0, 0, 1, 2]),           # another run
+       lambda: msgpack.packb([SCHEMA, rid, 3, 0, 0, 1, 99]),                  # action out of range
+       lambda: msgpack.packb([SCHEMA, rid, 2, 0, 0, 1, 99, 0, 0.5]),          # k out of range
+       lambda: msgpack.packb([SCHEMA, rid, 0, 0, 0, 10**6, 0, 0.0, False, False]),  # state
+       lambda: msgpack.packb([SCHEMA, rid, 1, 0, "x", 1, 0, 0.0, 0, False, False]),  # types
+       lambda: msgpack.packb({"not": "an envelope"})]
+with open_session("client", [sys.argv[1]], []) as s:
+    pubs = [s.declare_publisher(k) for k in keys.data_keys(15)]
+    print("hostile ready", flush=True)
+    i = 0
+    while True:
+        for p in pubs:
+            p.put(bad[i % len(bad)]())
+            i += 1
+        time.sleep(0.002)   # pacing, so the run still gets the CPUs
+"""
+
+
+def test_hostile_publisher_leaves_results_identical_and_counts_drops(up, tmp_path):
+    endpoint = free_endpoint()
+    flags = (*CLIFF_NOISY, "--run-id", "hostile-test", "--listen", endpoint)
+    u = up(*flags)
+    u.wait_for("dsarsa up: run")
+    hostile = subprocess.Popen([sys.executable, "-c", HOSTILE, endpoint, "hostile-test"], cwd=ROOT,
+                               stdout=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        assert "hostile ready" in hostile.stdout.readline()
+        rc, data = u.finish()
+    finally:
+        os.killpg(hostile.pid, signal.SIGKILL)
+        hostile.wait()
+    assert rc == 0, u.dump()
+    assert standard(data) == standard(reference(*CLIFF_NOISY))
+    drops = data["distributed"]["drops"]
+    assert sum(drops["master"].values()) > 0 and sum(drops["env"].values()) > 0
+    assert sum(sum(d.values()) for r, d in drops.items() if r.startswith("slave")) > 0
+
+
+def test_env_lost_writes_results_and_fails_clearly(up):
+    u = up("--world", "cliff", "--kmax", "3", "--steps", "5000", "--runs", "1",
+           "--progress-every", "200", "--env-timeout", "2")
+    u.wait_for("step 200 ")
+    os.killpg(u.pids()["env"], signal.SIGKILL)
+    rc, data = u.finish()
+    assert rc == 1
+    assert "env service silent for 2 s" in data["distributed"]["error"]
+    assert data["incomplete"] is True and len(data["partial_run"]["predicted_delay"]) >= 200
+    assert "env service silent" in "".join(u.lines)
+
+
+@pytest.mark.skip(reason="multi-host via `ip netns` + veth needs non-loopback addresses and changes the "
+                         "host's network setup; this shared machine's rules allow 127.0.0.1 traffic only. "
+                         "Slaves on other hosts join with `dsarsa slave --k K --run-id ID --connect tcp/HOST:PORT`.")
+def test_slaves_in_network_namespaces_join_through_connect():
+    """To be run where namespaces are allowed (the later multi-host issue)."""

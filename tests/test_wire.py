@@ -1,0 +1,172 @@
+"""The wire protocol: round trips of every kind, and hostile bytes never raise."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common.errors import ConfigError
+from common.messages import NO_ACTION, Command, Feedback, Observation, Proposal
+from common.wire import (KINDS, MAX_MESSAGE, REPORT_PART, SCHEMA, Drop, DropCounter, DropReport,
+                         End, EnvReport, EpisodeStart, Keys, Limits, Message, Ready, Start, Stop,
+                         decode, encode, report_parts)
+
+RID = "t-1"
+LIM = Limits(n_states=40, n_actions=4, kmax=15)
+nat = st.integers(0, 2**31)
+reward = st.floats(allow_nan=False, allow_infinity=False, width=64)
+state = st.integers(0, LIM.n_states - 1)
+action = st.integers(0, LIM.n_actions - 1)
+scalar = st.one_of(st.none(), st.booleans(), st.integers(-2**40, 2**40), reward, st.text(max_size=20))
+ints = st.lists(st.integers(-1, 10**6), max_size=30)
+drops = st.dictionaries(st.sampled_from(["malformed", "stale", "range"]), nat, max_size=3)
+
+
+@st.composite
+def feedback(draw):
+    step = draw(nat)
+    a = NO_ACTION if step == 0 else draw(action)
+    return Feedback(draw(nat), step, a, draw(reward), draw(state), draw(st.booleans()), draw(st.booleans()))
+
+
+bodies = st.one_of(
+    st.builds(Observation, nat, nat, state, reward, st.booleans(), st.booleans()),
+    feedback(),
+    st.builds(Proposal, nat, nat, st.integers(0, LIM.kmax), action, st.floats(0.0, 1.0)),
+    st.builds(Command, nat, nat, action),
+    st.builds(Start, nat, st.dictionaries(st.text(max_size=10), scalar, max_size=8)),
+    st.builds(Ready, st.sampled_from(["env", "slave"]), st.integers(0, 64)),
+    st.builds(EpisodeStart, nat),
+    st.builds(End, nat),
+    st.builds(Stop, st.text(max_size=100)),
+    st.builds(lambda parts, lags, d: EnvReport(parts - 1, parts, lags, [max(x, -1) for x in lags],
+                                               [max(x, 0) for x in lags], d),
+              st.integers(1, 5), ints, drops),
+    st.builds(DropReport, st.sampled_from(["env", "slave"]), st.integers(0, 64), drops),
+)
+
+
+@given(st.integers(0, 1000), bodies)
+def test_round_trip_every_kind(run, body):
+    assert decode(encode(RID, run, body), RID, LIM) == Message(run, body)
+
+
+ONE_OF_EACH = [Observation(0, 1, 2, -1.0), Feedback(0, 1, 2, -1.0, 3), Proposal(0, 1, 2, 3, 0.5),
+               Command(0, 1, 2), Start(1, {"world": "wmaze"}), Ready("slave", 3), EpisodeStart(2),
+               End(10), Stop("done"), EnvReport(0, 1, [-1, 5], [0, 1], [0, 1], {"stale": 1}),
+               DropReport("env", 0, {})]
+
+
+def test_one_of_each_kind_round_trips():
+    assert {type(b) for b in ONE_OF_EACH} == set(KINDS)
+    for body in ONE_OF_EACH:
+        assert decode(encode(RID, 3, body), RID, LIM) == Message(3, body)
+
+
+@settings(max_examples=300)
+@given(st.binary(max_size=200))
+def test_random_bytes_never_raise(data):
+    got = decode(data, RID, LIM)
+    assert isinstance(got, (Drop, Message))
+
+
+@settings(max_examples=300)
+@given(st.lists(st.one_of(scalar, st.binary(max_size=5), st.lists(scalar, max_size=3)), max_size=10))
+def test_hostile_msgpack_arrays_never_raise(items):
+    for head in ([], [SCHEMA, RID], [SCHEMA, RID, 0, 0], [SCHEMA, RID, 4, 0]):
+        got = decode(msgpack.packb(head + items, use_bin_type=True), RID, LIM)
+        assert isinstance(got, (Drop, Message))
+
+
+def _raw(code, *fields, schema=SCHEMA, rid=RID, run=0):
+    return msgpack.packb([schema, rid, code, run, *fields], use_bin_type=True)
+
+
+OBS, FB, PROP, CMD = (KINDS.index(c) for c in (Observation, Feedback, Proposal, Command))
+
+
+@pytest.mark.parametrize("data, reason", [
+    (b"", "malformed"),
+    (b"\xc1", "malformed"),
+    (msgpack.packb({"a": 1}), "malformed"),
+    (_raw(CMD, 0, 1, 2) + b"\x00", "malformed"),
+    (_raw(CMD, 0, 1, 2, schema=SCHEMA + 1), "schema"),
+    (_raw(CMD, 0, 1, 2, rid="other"), "run-id"),
+    (_raw(99, 0, 1, 2), "kind"),
+    (_raw(CMD, 0, 1), "malformed"),
+    (_raw(CMD, 0, 1, 4), "range"),                       # action >= n_actions
+    (_raw(CMD, 0, 1, -1), "range"),
+    (_raw(CMD, 0, 1, True), "type"),
+    (_raw(CMD, 0, 1, 2, run=-1), "range"),
+    (_raw(OBS, 0, 1, 40, 0.0, False, False), "range"),    # state >= n_states
+    (_raw(OBS, 0, 1, 3, math.inf, False, False), "range"),
+    (_raw(OBS, 0, 1, 3, 0.0, 1, False), "type"),
+    (_raw(FB, 0, 3, NO_ACTION, 0.0, 1, False, False), "range"),   # NO_ACTION after step 0
+    (_raw(FB, 0, 0, 2, 0.0, 1, False, False), "range"),           # an action at step 0
+    (_raw(PROP, 0, 1, 16, 2, 0.5), "range"),             # k > kmax
+    (_raw(PROP, 0, 1, 3, 2, 1.5), "range"),              # confidence > 1
+    (_raw(PROP, 0, 1, 3, 2, math.nan), "range"),
+    (_raw(PROP, 0, 1, 3, 2, "high"), "type"),
+    (b"\x00" * (MAX_MESSAGE + 1), "malformed"),
+])
+def test_bad_messages_are_dropped_with_their_reason(data, reason):
+    got = decode(data, RID, LIM)
+    assert isinstance(got, Drop) and got.reason == reason, got
+
+
+def test_without_limits_only_types_and_signs_are_checked():
+    assert decode(encode(RID, 0, Command(0, 1, 99)), RID) == Message(0, Command(0, 1, 99))
+
+
+def test_report_parts_rejoin():
+    lags = list(range(-1, 2 * REPORT_PART + 7))
+    parts = report_parts(lags, lags, [x + 1 for x in lags], {"stale": 2})
+    assert [p.part for p in parts] == [0, 1, 2] and all(p.parts == 3 for p in parts)
+    assert [x for p in parts for x in p.lags] == lags
+    assert parts[0].drops == {"stale": 2} and parts[1].drops == {}
+    assert all(len(encode(RID, 0, p)) < 40_000 for p in parts)
+
+
+def test_drop_counter_counts_every_drop_and_rate_limits_logs():
+    now = [0.0]
+    c = DropCounter(interval=5.0, clock=lambda: now[0])
+    assert c.add("stale") is True
+    assert c.add("stale") is False
+    assert c.add("range") is True
+    now[0] = 6.0
+    assert c.add("stale") is True
+    assert c.counts == {"stale": 3, "range": 1} and c.total == 4
+
+
+def test_keys_are_under_the_run_namespace():
+    k = Keys("abc")
+    assert all(key.startswith("dsarsa/abc/") for key in k.data_keys(3))
+    assert k.who("dsarsa/abc/alive/slave/7") == ("slave", 7)
+    assert k.who("dsarsa/abc/alive/env") == ("env", 0)
+    assert k.who("dsarsa/abc/alive/slave/x") is None
+    with pytest.raises(ValueError):
+        Keys("a/b")
+
+
+def test_link_latency_parse_and_ordered_intake():
+    from common.transport import DelayedIntake, Latency
+    assert Latency.parse("30:5") == Latency(30.0, 5.0) and not Latency.parse(None).active
+    for bad in ("x", "5:9", "-1"):
+        with pytest.raises(ConfigError):
+            Latency.parse(bad)
+    intake = DelayedIntake(Latency(30.0, 20.0), np.random.default_rng(0))
+    for i in range(50):
+        intake.push(i, now=i * 0.001)
+    assert 0.010 <= intake.next_release() <= 0.050
+    out, t = [], 0.0
+    while len(out) < 50:
+        t += 0.001
+        while (x := intake.pop(t)) is not None:
+            out.append(x)
+    assert out == list(range(50))                      # jitter never reorders
+    assert intake.next_release() is None
