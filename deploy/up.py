@@ -38,6 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("distributed")
     g.add_argument("--listen", help="router endpoint (default: a free tcp/127.0.0.1 port, printed)")
     g.add_argument("--cpus", help="CPUs for the slaves, e.g. 0,1 or 0-3 (default: all)")
+    g.add_argument("--external-slaves", metavar="K,K", default="",
+                   help="slaves not started here: they join from other hosts through the router")
     g.add_argument("--run-id", help="key namespace dsarsa/RUN_ID (default: random)")
     g.add_argument("--run-dir", help="folder for the logs (default: OUT without .json, plus .run)")
     g.add_argument("--link-latency-ms", metavar="D[:J]", help="hold master<->env messages D ± J ms")
@@ -60,6 +62,18 @@ def parse_cpus(text: str | None) -> list[int]:
     bad = sorted(set(cpus) - set(allowed))
     require(not bad, f"--cpus {bad} not available here (allowed {allowed})")
     return sorted(set(cpus))
+
+
+def parse_external(text: str, slave_ks: list[int]) -> list[int]:
+    """The --external-slaves ks: a subset of the run's slaves, which up does not start."""
+    if not text:
+        return []
+    parts = text.split(",")
+    require(all(p.isdigit() for p in parts), f"--external-slaves must be like 2,3, got {text!r}")
+    ks = sorted({int(p) for p in parts})
+    bad = [k for k in ks if k not in slave_ks]
+    require(not bad, f"--external-slaves {bad} are not slaves of this run (its slaves are {slave_ks})")
+    return ks
 
 
 def free_endpoint() -> str:
@@ -161,6 +175,7 @@ def main(args: argparse.Namespace) -> int:
             f"--link-latency-ms must be D or D:J in ms, got {args.link_latency_ms!r}")
     require(args.tick_ms >= 0, f"--tick-ms must be >= 0, got {args.tick_ms}")
     cpus = parse_cpus(args.cpus)
+    external = parse_external(args.external_slaves, cfg.slave_ks)
     run_id = args.run_id or os.urandom(4).hex()
     require(re.match(r"^[A-Za-z0-9_-]{1,64}$", run_id) is not None,
             f"--run-id must be letters, digits, _ or -, got {run_id!r}")
@@ -182,7 +197,10 @@ def main(args: argparse.Namespace) -> int:
         if args.link_latency_ms:
             env_flags += ["--link-latency-ms", args.link_latency_ms]
         fleet.start("env", ["envsvc", *role, *env_flags], cpus)
-        for i, k in enumerate(cfg.slave_ks):
+        if external:
+            print(f"dsarsa up: waiting for external slave(s) k={','.join(map(str, external))}: "
+                  f"dsarsa slave --k K --run-id {run_id} --connect {endpoint}", flush=True)
+        for i, k in enumerate(k for k in cfg.slave_ks if k not in external):
             fleet.start(f"slave{k}", ["slave", "--k", str(k), *role], [cpus[i % len(cpus)]])
         master_flags = ["--step-timeout", str(args.step_timeout), "--env-timeout", str(args.env_timeout),
                         "--ready-timeout", str(args.ready_timeout),

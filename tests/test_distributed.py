@@ -9,16 +9,19 @@ from __future__ import annotations
 import collections
 import json
 import os
+import shutil
 import signal
+import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from common.errors import ConfigError
 from deploy.runargs import ArgumentParser, add_run_arguments, config_from_args
 from deploy.runcmd import payload
-from deploy.up import free_endpoint
+from deploy.up import free_endpoint, parse_external
 from master.engine import run_once
 
 pytestmark = [pytest.mark.distributed, pytest.mark.timeout(120)]
@@ -237,8 +240,147 @@ def test_env_lost_writes_results_and_fails_clearly(up):
     assert "env service silent" in "".join(u.lines)
 
 
-@pytest.mark.skip(reason="multi-host via `ip netns` + veth needs non-loopback addresses and changes the "
-                         "host's network setup; this shared machine's rules allow 127.0.0.1 traffic only. "
-                         "Slaves on other hosts join with `dsarsa slave --k K --run-id ID --connect tcp/HOST:PORT`.")
-def test_slaves_in_network_namespaces_join_through_connect():
-    """To be run where namespaces are allowed (the later multi-host issue)."""
+class Hosts:
+    """Separate hosts for slaves: one network namespace per host, joined to this machine by a
+    veth pair (10.213.X.1/24 here, 10.213.X.2/24 inside). Traffic stays on those addresses.
+
+    Each namespace has a route only to the first host-side address, where the router listens.
+    Teardown kills whatever runs in the namespaces, then deletes them (and so their veths).
+    """
+
+    def __init__(self, count: int):
+        self.names: list[str] = []
+        self.links: list[str] = []
+        self.procs: list[subprocess.Popen] = []
+        self.subnets: list[str] = []
+        self.router_ip = ""
+        if shutil.which("ip") is None:
+            pytest.skip("multi-host test needs iproute2's `ip` (not found on PATH)")
+        used = {line.split()[3].split("/")[0].rsplit(".", 1)[0]     # 10.213.X of each address
+                for line in self.ip("-4", "-o", "addr").splitlines()}
+        subnets = (f"10.213.{x}" for x in (
+            (os.getpid() * 7 + i) % 250 + 1 for i in range(250)) if f"10.213.{x}" not in used)
+        try:
+            for h in range(1, count + 1):
+                ns, link, net = f"dsarsa-h{h}-{os.getpid()}", f"dsv{os.getpid()}h{h}", next(subnets)
+                self._setup("ip", "netns", "add", ns)
+                self.names.append(ns)
+                self.subnets.append(net)
+                self._setup("ip", "link", "add", link, "type", "veth", "peer", "name", "eth0", "netns", ns)
+                self.links.append(link)
+                self._setup("ip", "addr", "add", f"{net}.1/24", "dev", link)
+                self._setup("ip", "link", "set", link, "up")
+                self._setup("ip", "-n", ns, "addr", "add", f"{net}.2/24", "dev", "eth0")
+                self._setup("ip", "-n", ns, "link", "set", "eth0", "up")
+                self._setup("ip", "-n", ns, "link", "set", "lo", "up")
+                if not self.router_ip:
+                    self.router_ip = f"{net}.1"
+                else:
+                    self._setup("ip", "-n", ns, "route", "add", f"{self.router_ip}/32", "via", f"{net}.1")
+        except BaseException:
+            self.close()
+            raise
+
+    @staticmethod
+    def ip(*argv: str) -> str:
+        return subprocess.run(["ip", *argv], capture_output=True, text=True, check=True).stdout
+
+    def _setup(self, *argv: str) -> None:
+        """One setup command; a refusal by the machine skips the test with its message."""
+        r = subprocess.run(argv, capture_output=True, text=True)
+        if r.returncode != 0:
+            pytest.skip(f"this machine refuses network namespaces: `{' '.join(argv)}` failed: "
+                        f"{(r.stderr or r.stdout).strip()}")
+
+    def free_endpoint(self) -> str:
+        with socket.socket() as s:
+            s.bind((self.router_ip, 0))
+            return f"tcp/{self.router_ip}:{s.getsockname()[1]}"
+
+    def start(self, host: int, argv: list[str], log: Path) -> subprocess.Popen:
+        """argv (a `dsarsa` role) inside namespace `host` (0-based), its stderr into log."""
+        with open(log, "wb") as f:
+            proc = subprocess.Popen(["ip", "netns", "exec", self.names[host], sys.executable, "-m",
+                                     "deploy.cli", *argv], cwd=ROOT, stdin=subprocess.DEVNULL,
+                                    stdout=subprocess.DEVNULL, stderr=f, start_new_session=True)
+        self.procs.append(proc)
+        return proc
+
+    def pids(self, host: int) -> set[int]:
+        return {int(p) for p in self.ip("netns", "pids", self.names[host]).split()}
+
+    def close(self) -> None:
+        for proc in self.procs:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGTERM)
+        for proc in self.procs:
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(5)
+        left = {ns: self.pids(h) for h, ns in enumerate(self.names)}
+        for pids in left.values():
+            for pid in pids:
+                os.kill(pid, signal.SIGKILL)
+        for ns in self.names:
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+        for link in self.links:   # gone with its namespace's end; deleted here if not
+            subprocess.run(["ip", "link", "del", link], capture_output=True)
+        remaining = [ns for ns in self.names if ns in self.ip("netns", "list")]
+        links = self.ip("-o", "link")
+        remaining += [link for link in self.links if f" {link}@" in links or f" {link}:" in links]
+        self.names, self.links, self.procs = [], [], []
+        assert not any(left.values()), f"processes left in the namespaces: {left}"
+        assert not remaining, f"namespaces or links left: {remaining}"
+
+
+@pytest.fixture
+def hosts():
+    started: list[Hosts] = []
+
+    def make(count: int) -> Hosts:
+        started.append(Hosts(count))
+        return started[-1]
+
+    yield make
+    for h in started:
+        h.close()
+
+
+MULTIHOST = ("--world", "wmaze", "--kmax", "3", "--episodes", "10", "--runs", "1", "--seed", "11")
+
+
+def test_slaves_in_network_namespaces_join_through_connect(up, hosts, tmp_path):
+    """Slaves k=1 and k=3 run on two other hosts (network namespaces) and join through
+    --connect to the router on this host's veth address; k=0 and 2 run here."""
+    net = hosts(2)
+    for h in range(2):   # a host of its own: only loopback and its veth end
+        addrs = [line.split()[3] for line in net.ip("-n", net.names[h], "-4", "-o", "addr").splitlines()]
+        assert addrs == ["127.0.0.1/8", f"{net.subnets[h]}.2/24"], addrs
+    endpoint = net.free_endpoint()
+    u = up(*MULTIHOST, "--run-id", "multihost", "--listen", endpoint, "--external-slaves", "1,3")
+    u.wait_for("waiting for external slave(s) k=1,3")
+    logs = {k: tmp_path / f"h{h + 1}-slave{k}.log" for h, k in ((0, 1), (1, 3))}
+    remote = {k: net.start(h, ["slave", "--k", str(k), "--run-id", "multihost", "--connect", endpoint],
+                           logs[k]) for h, k in ((0, 1), (1, 3))}
+    rc, data = u.finish(timeout=60)
+    slave_logs = "".join(f"\n--- {p.name}\n{p.read_text()}" for p in logs.values())
+    assert rc == 0, u.dump() + slave_logs
+    assert {k: p.wait(10) for k, p in remote.items()} == {1: 0, 3: 0}, slave_logs
+    assert standard(data) == standard(reference(*MULTIHOST))
+    run = data["runs"][0]
+    assert run["participants"] == [[0, len(run["predicted_delay"]), [0, 1, 2, 3]]]
+    assert "env and 4 slave(s) present" in (u.run_dir / "master.log").read_text()
+    for k, p in logs.items():   # each remote slave learned run 0 and saw the stop
+        text = p.read_text()
+        assert f"run 0: seed 11, dsarsa-x k={k}" in text and "stop:" in text, slave_logs
+    assert not (u.run_dir / "slave1.log").exists() and not (u.run_dir / "slave3.log").exists()
+
+
+def test_external_slaves_must_be_slaves_of_the_run():
+    assert parse_external("", [0, 1, 2, 3]) == [] and parse_external("3,1,3", [0, 1, 2, 3]) == [1, 3]
+    with pytest.raises(ConfigError, match=r"--external-slaves \[5\] are not slaves of this run"):
+        parse_external("1,5", [0, 1, 2, 3])
+    with pytest.raises(ConfigError, match="--external-slaves must be like 2,3, got '1;3'"):
+        parse_external("1;3", [0, 1, 2, 3])
