@@ -4,9 +4,10 @@ the link-latency intake.
 Settings follow the issue's measurements on 2 cores: multicast scouting and gossip off,
 `transport/unicast/lowlatency` on with QoS off, and a single-threaded runtime with
 handover (ZENOH_RUNTIME, set here before zenoh is imported; the router overrides it).
-Publishers block on congestion, since lock-step cannot lose a message. Subscribers deliver
-into FifoChannels; pump threads move samples to one queue per role, and the role's single
-loop takes them out with a timeout. No callback runs Python code.
+Publishers block on congestion, since lock-step cannot lose a message. Each role's step
+messages arrive on one subscription whose FifoChannel the role's loop reads itself; control
+and liveliness come through pump threads that wake that loop (see Inbox). No callback runs
+Python code.
 """
 
 from __future__ import annotations
@@ -86,28 +87,85 @@ class Received:
     alive: bool | None = None
 
 
-class Inbox:
-    """All of a role's subscriptions, feeding one queue read by one loop.
+class _Alarm(threading.Thread):
+    """Wakes an Inbox's blocked `recv()` by a session-local put on its wake key: at the
+    time last asked for, and at least every WAKE s (so signal handlers get to run).
 
-    Zenoh delivers into a FifoChannel (a Rust channel: zenoh's own threads never wait for
-    Python's GIL), and one pump thread per subscription moves samples from its channel's
-    blocking `recv()` to the queue. With Python callbacks instead, a main thread blocked in
-    `put` while holding the GIL stalled the session's receive path until the lease expired.
+    Asking for a time later than the next wake costs one comparison, so a lock-step loop
+    with second-long deadlines never touches the lock on its way to `recv()`."""
+
+    def __init__(self, ring):
+        super().__init__(daemon=True, name="inbox-alarm")
+        self.ring = ring
+        self.at = time.monotonic() + WAKE
+        self.closed = False
+        self.cond = threading.Condition()
+
+    def request(self, t: float) -> None:
+        if t < self.at:
+            with self.cond:
+                if t < self.at:
+                    self.at = t
+                    self.cond.notify()
+
+    def run(self) -> None:
+        with self.cond:
+            while not self.closed:
+                now = time.monotonic()
+                if now < self.at:
+                    self.cond.wait(self.at - now)
+                    continue
+                self.at = now + WAKE
+                self.ring()
+
+    def close(self) -> None:
+        with self.cond:
+            self.closed = True
+            self.cond.notify()
+        self.join(timeout=2.0)
+
+
+class Inbox:
+    """A role's receive path: one data subscription read directly by the role's loop.
+
+    The data subscription delivers into a FifoChannel (a Rust channel: zenoh's own threads
+    never wait for Python's GIL) whose blocking `recv()` the loop calls itself, so a step's
+    message costs one thread wake-up, as in the bare fan-out. Rare traffic (control keys
+    in `side`, liveliness in `watch`) is moved by one pump thread per subscription into a
+    side queue; the pump then rings the wake key, a session-local put that the data
+    subscription receives, so the loop leaves `recv()` and takes the side items. Deadlines
+    ring the same key from an alarm thread. Samples on the wake key carry no message: the
+    loop only re-checks its side queue and deadline (anyone publishing there wakes it,
+    nothing more).
     """
 
     CAPACITY = 1 << 16
 
-    def __init__(self, session):
+    def __init__(self, session, key: str, wake_key: str):
         self.session = session
-        self.queue: queue.SimpleQueue = queue.SimpleQueue()
+        self.wake_key = wake_key
+        self._data = session.declare_subscriber(key, zenoh.handlers.FifoChannel(self.CAPACITY))
+        self._wake = session.declare_publisher(wake_key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        self._side: queue.SimpleQueue = queue.SimpleQueue()
+        self._pending: collections.deque[Received] = collections.deque()
         self._handles = []
         self._threads: list[threading.Thread] = []
+        self._alarm = _Alarm(self.ring)
+        self._alarm.start()
+
+    def ring(self) -> None:
+        """Wake the loop out of `recv()` (any thread)."""
+        try:
+            self._wake.put(b"")
+        except zenoh.ZError:
+            return                          # closing: the loop is not waiting any more
 
     def _pump(self, handle, liveliness: bool) -> None:
-        put = self.queue.put
+        put = self._side.put
         try:
             for sample in handle:          # ends when the subscriber is undeclared
                 put((liveliness, sample))
+                self.ring()
         except zenoh.ZError:
             return
 
@@ -118,7 +176,8 @@ class Inbox:
         t.start()
         self._threads.append(t)
 
-    def subscribe(self, key: str) -> None:
+    def side(self, key: str) -> None:
+        """Rare data on `key` (control messages), through a pump thread."""
         self._add(self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(self.CAPACITY)), False)
 
     def watch(self, key: str) -> None:
@@ -126,29 +185,58 @@ class Inbox:
         self._add(self.session.liveliness().declare_subscriber(
             key, zenoh.handlers.FifoChannel(self.CAPACITY), history=True), True)
 
-    def get(self, timeout: float | None) -> Received | None:
-        """The next item, or None once `timeout` seconds pass (None: wait for ever)."""
-        try:
-            liveliness, sample = (self.queue.get(timeout=timeout) if timeout is None or timeout > 0
-                                  else self.queue.get_nowait())
-        except queue.Empty:
-            return None
-        key = str(sample.key_expr)
+    @staticmethod
+    def _received(sample, key: str, liveliness: bool = False) -> Received:
         if liveliness:
             return Received(key, alive=sample.kind == zenoh.SampleKind.PUT)
         if sample.kind == zenoh.SampleKind.DELETE:
             return Received(key, payload=b"")
         return Received(key, payload=sample.payload.to_bytes())
 
+    def _take_side(self) -> None:
+        """Side items after every data sample already in the channel: a control message
+        published after a step message (same publisher, same link) is handled after it."""
+        while (sample := self._data.try_recv()) is not None:
+            key = str(sample.key_expr)
+            if key != self.wake_key:
+                self._pending.append(self._received(sample, key))
+        while True:
+            try:
+                liveliness, sample = self._side.get_nowait()
+            except queue.Empty:
+                return
+            self._pending.append(self._received(sample, str(sample.key_expr), liveliness))
+
+    def get(self, deadline: float | None) -> Received | None:
+        """The next item, or None at the monotonic `deadline` (None: wait for ever)."""
+        pending, wake_key = self._pending, self.wake_key
+        while True:
+            if pending:
+                return pending.popleft()
+            if not self._side.empty():
+                self._take_side()
+                continue
+            if deadline is not None:
+                if time.monotonic() >= deadline:
+                    return None
+                self._alarm.request(deadline)
+            sample = self._data.recv()
+            key = str(sample.key_expr)
+            if key != wake_key:
+                return self._received(sample, key)
+
     def close(self) -> None:
-        """Undeclare every subscription and join its pump: a thread still inside zenoh when
-        the interpreter exits aborts the process."""
+        """Undeclare every subscription and join its thread: a thread still inside zenoh
+        when the interpreter exits aborts the process."""
+        self._alarm.close()
         for h in reversed(self._handles):
             h.undeclare()
         for t in self._threads:
             t.join(timeout=2.0)
         self._handles.clear()
         self._threads.clear()
+        self._wake.undeclare()
+        self._data.undeclare()
 
 
 class Outbox:
@@ -246,27 +334,21 @@ class Receiver:
 
     def get(self, deadline: float | None) -> Received | None:
         """The next item, or None at the monotonic `deadline` (None: no deadline)."""
+        if self.intake is None:
+            return self.inbox.get(deadline)
         while True:
             now = time.monotonic()
-            if self.intake is not None:
-                item = self.intake.pop(now)
-                if item is not None:
-                    return item
-                release = self.intake.next_release()
-            else:
-                release = None
-            until = min(t for t in (deadline, release) if t is not None) \
-                if (deadline is not None or release is not None) else None
-            if until is not None and until <= now:
-                if deadline is not None and deadline <= now:
-                    return None
-                continue
-            # Waits are capped so a signal handler runs within WAKE s (signals may land on
-            # a zenoh thread and leave this one blocked).
-            item = self.inbox.get(WAKE if until is None else min(until - now, WAKE))
+            item = self.intake.pop(now)
+            if item is not None:
+                return item
+            if deadline is not None and deadline <= now:
+                return None
+            release = self.intake.next_release()
+            until = deadline if release is None else release if deadline is None else min(deadline, release)
+            item = self.inbox.get(until)
             if item is None:
                 continue
-            if self.intake is not None and item.key in self.slow_keys:
+            if item.key in self.slow_keys:
                 self.intake.push(item, time.monotonic())
                 continue
             return item

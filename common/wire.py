@@ -11,6 +11,7 @@ each role subscribes to its own folder plus `all/`:
     master/report/<role>          any -> master     EnvReport, DropReport
     all/start, all/end, all/stop  master -> all     Start, End, Stop
     alive/env, alive/master, alive/slave/<k>        liveliness tokens
+    env/wake, slaves/wake, master/wake              session-local: wakes a role's own loop
 
 A message is a msgpack array [SCHEMA, run id, kind, run index, *fields]. `decode` never
 raises: it returns the message or a `Drop` naming the reason.
@@ -57,6 +58,10 @@ class Keys:
         self.alive_env = f"{root}/alive/env"
         self.alive_master = f"{root}/alive/master"
         self.alive_any = f"{root}/alive/**"
+
+    def wake(self, folder: str) -> str:
+        """The session-local key that wakes the loop reading `folder`/** (no message)."""
+        return f"{self.root}/{folder}/wake"
 
     def proposal(self, k: int) -> str:
         return f"{self.root}/master/proposal/{k}"

@@ -157,9 +157,8 @@ def serve(args: argparse.Namespace) -> int:
     require(args.master_timeout > 0, f"--master-timeout must be > 0, got {args.master_timeout}")
     latency = Latency.parse(args.link_latency_ms)
     with open_session(args.mode, args.connect, args.listen) as session:
-        inbox, out = Inbox(session), Outbox(session)
-        inbox.subscribe(keys.to_env)
-        inbox.subscribe(keys.to_all)
+        inbox, out = Inbox(session, keys.to_env, keys.wake("env")), Outbox(session)
+        inbox.side(keys.to_all)
         inbox.watch(keys.alive_master)
         svc = EnvService(keys, out, Receiver(inbox), args.tick_ms, latency)
         token = declare_token(session, keys.alive_env)             # once subscribed

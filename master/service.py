@@ -332,8 +332,7 @@ def main(args: argparse.Namespace) -> int:
     keys = Keys(args.run_id)
     signal.signal(signal.SIGTERM, _interrupt)
     with open_session(args.mode, args.connect, args.listen) as session:
-        inbox, out = Inbox(session), Outbox(session)
-        inbox.subscribe(keys.to_master)
+        inbox, out = Inbox(session, keys.to_master, keys.wake("master")), Outbox(session)
         inbox.watch(keys.alive_any)
         svc = MasterService(cfg, keys, out, Receiver(inbox), args)
         token = declare_token(session, keys.alive_master)

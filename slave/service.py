@@ -97,9 +97,8 @@ def main(args: argparse.Namespace) -> int:
     log = role_logger(f"slave{args.k}")
     keys = Keys(args.run_id)
     with open_session(args.mode, args.connect, args.listen) as session:
-        inbox, out = Inbox(session), Outbox(session)
-        inbox.subscribe(keys.to_slaves)
-        inbox.subscribe(keys.to_all)
+        inbox, out = Inbox(session, keys.to_slaves, keys.wake("slaves")), Outbox(session)
+        inbox.side(keys.to_all)
         inbox.watch(keys.alive_master)
         rx = Receiver(inbox)
         svc = SlaveService(args.k, keys, out, log)
