@@ -12,6 +12,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
 from common.config import RunConfig
+from common.errors import ConfigError
 from deploy.report import Progress, summary, write_json
 from deploy.runargs import add_run_arguments, check_out_path, config_from_args
 from master.engine import RunOutput, run_once
@@ -96,7 +97,6 @@ def main(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     out = check_out_path(args.out)
     if args.jobs < 1:
-        from common.errors import ConfigError
         raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
     bar = Progress(expected_steps(cfg) * cfg.runs, f"{cfg.algo} {cfg.world}")
     t0 = time.perf_counter()

@@ -241,7 +241,10 @@ class DSarsaBank:
         return np.array(out)
 
     def _choose(self, n: int) -> np.ndarray:
-        """Lines 22-25, slave form: each slave's proposal â from Q(ŝ_{n+k}, ·) or Q(s_n, ·)."""
+        """Lines 22-25, slave form: each slave's proposal â from Q(ŝ_{n+k}, ·) or Q(s_n, ·).
+
+        Line 8 and line 25 at n = 0 both select a_0; we read them as one selection, one draw.
+        """
         s_hat = self.predicted_states(n)
         q = self.Q[self._rows, s_hat]
         return self.opt.policy.select(q, self._uniforms.next())
