@@ -389,3 +389,37 @@ class DropCounter:
     @property
     def total(self) -> int:
         return sum(self.counts.values())
+
+
+class ControlRole:
+    """What the env service and the slaves share: sending, and the control half of their
+    message handling (decode, Start, Stop). A subclass sets keys, out, run, limits, drop,
+    log, role ('env' or 'slave'), k, and defines on_start(run, start)."""
+
+    role: str
+    k: int = 0
+
+    def send(self, key: str, body) -> None:
+        self.out.put(key, encode(self.keys.run_id, self.run, body))
+
+    @property
+    def member(self) -> str:
+        """Its name under the master's ready/ and report/ keys: env or slave/K."""
+        return self.role if self.role == "env" else f"{self.role}/{self.k}"
+
+    def admit(self, key: str, payload: bytes):
+        """Decode one message and answer Start and Stop. Returns ("stop", None) when the
+        role should exit, (None, None) when nothing is left to do, else (None, message)."""
+        got = decode(payload, self.keys.run_id, self.limits)
+        if isinstance(got, Drop):
+            self.drop(got, key)
+            return None, None
+        body = got.body
+        if key == self.keys.start and isinstance(body, Start):
+            self.on_start(got.run, body)
+            return None, None
+        if key == self.keys.stop and isinstance(body, Stop):
+            self.log.info("stop: %s", body.reason)
+            self.send(self.keys.report(self.member), DropReport(self.role, self.k, self.drop.counts))
+            return "stop", None
+        return None, got

@@ -17,8 +17,8 @@ from common.messages import Command, Observation
 from common.seeding import generator
 from common.transport import (DelayedIntake, DropLog, Inbox, Latency, Outbox, Receiver,
                               add_role_arguments, declare_token, open_session, role_logger)
-from common.wire import (Drop, DropReport, End, EpisodeStart, Keys, Limits, Ready, Start, Stop,
-                         decode, encode, report_parts)
+from common.wire import (ControlRole, Drop, End, EpisodeStart, Keys, Limits, Ready, Start,
+                         report_parts)
 from master.engine import make_env
 
 log = role_logger("env")
@@ -34,9 +34,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="exit if the master is absent this many seconds (default %(default)s)")
 
 
-class EnvService:
+class EnvService(ControlRole):
+    role = "env"
+
     def __init__(self, keys: Keys, out: Outbox, rx: Receiver, tick_ms: float, latency: Latency):
-        self.keys, self.out, self.rx = keys, out, rx
+        self.keys, self.out, self.rx, self.log = keys, out, rx, log
         self.tick = tick_ms / 1000.0
         self.latency = latency
         self.drop = DropLog(log)
@@ -48,9 +50,6 @@ class EnvService:
         self.newest: Command | None = None     # real-time: newest command of the episode
         self.next_tick: float | None = None
         self._last_obs: Observation | None = None
-
-    def send(self, key: str, body) -> None:
-        self.out.put(key, encode(self.keys.run_id, self.run, body))
 
     def on_start(self, run: int, start: Start) -> None:
         if run == self.run and self.env is not None:
@@ -127,18 +126,11 @@ class EnvService:
 
     def handle(self, key: str, payload: bytes) -> str | None:
         """One data message; 'stop' when the service should exit."""
-        got = decode(payload, self.keys.run_id, self.limits)
-        if isinstance(got, Drop):
-            self.drop(got, key)
-            return None
+        verdict, got = self.admit(key, payload)
+        if got is None:
+            return verdict
         body = got.body
-        if key == self.keys.start and isinstance(body, Start):
-            self.on_start(got.run, body)
-        elif key == self.keys.stop and isinstance(body, Stop):
-            log.info("stop: %s", body.reason)
-            self.send(self.keys.report("env"), DropReport("env", 0, self.drop.counts))
-            return "stop"
-        elif self.env is None or got.run != self.run:
+        if self.env is None or got.run != self.run:
             self.drop(Drop("stale", f"{type(body).__name__} for run {got.run}, at run {self.run}"), key)
         elif key == self.keys.episode and isinstance(body, EpisodeStart):
             self.on_episode(body)

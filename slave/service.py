@@ -14,7 +14,7 @@ from common.errors import ConfigError, require
 from common.messages import Feedback
 from common.transport import (DropLog, Inbox, Outbox, Receiver, add_role_arguments,
                               declare_token, open_session, role_logger)
-from common.wire import Drop, DropReport, Keys, Limits, Ready, Start, Stop, decode, encode
+from common.wire import ControlRole, Drop, Keys, Limits, Ready, Start
 from envsvc.worlds import make_world
 from slave.factory import make_learner
 
@@ -26,7 +26,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="exit if the master is absent this many seconds (default %(default)s)")
 
 
-class SlaveService:
+class SlaveService(ControlRole):
+    role = "slave"
+
     def __init__(self, k: int, keys: Keys, out: Outbox, log):
         self.k, self.keys, self.out, self.log = k, keys, out, log
         self.drop = DropLog(log)
@@ -35,12 +37,9 @@ class SlaveService:
         self.limits: Limits | None = None
         self.expect: tuple[int, int] | None = None   # (episode, step) of the next Feedback
 
-    def send(self, key: str, body) -> None:
-        self.out.put(key, encode(self.keys.run_id, self.run, body))
-
     def on_start(self, run: int, start: Start) -> None:
         if run == self.run and self.learner is not None:
-            self.send(self.keys.ready(f"slave/{self.k}"), Ready("slave", self.k))
+            self.send(self.keys.ready(self.member), Ready("slave", self.k))
             return
         try:
             cfg = RunConfig.from_dict(start.config).resolve()
@@ -56,7 +55,7 @@ class SlaveService:
         self.limits = Limits(world.n_states, world.n_actions, max(cfg.slave_ks))
         self.expect = None
         self.log.info("run %d: seed %d, %s k=%d", run, start.seed, cfg.algo, self.k)
-        self.send(self.keys.ready(f"slave/{self.k}"), Ready("slave", self.k))
+        self.send(self.keys.ready(self.member), Ready("slave", self.k))
 
     def on_feedback(self, fb: Feedback) -> None:
         ep, n = fb.episode, fb.step
@@ -70,18 +69,11 @@ class SlaveService:
             self.send(self.keys.proposal(self.k), proposal)
 
     def handle(self, key: str, payload: bytes) -> str | None:
-        got = decode(payload, self.keys.run_id, self.limits)
-        if isinstance(got, Drop):
-            self.drop(got, key)
-            return None
+        verdict, got = self.admit(key, payload)
+        if got is None:
+            return verdict
         body = got.body
-        if key == self.keys.start and isinstance(body, Start):
-            self.on_start(got.run, body)
-        elif key == self.keys.stop and isinstance(body, Stop):
-            self.log.info("stop: %s", body.reason)
-            self.send(self.keys.report(f"slave/{self.k}"), DropReport("slave", self.k, self.drop.counts))
-            return "stop"
-        elif key == self.keys.end:
+        if key == self.keys.end:
             pass
         elif self.learner is None or got.run != self.run:
             self.drop(Drop("stale", f"{type(body).__name__} for run {got.run}, at run {self.run}"), key)
