@@ -304,6 +304,48 @@ def test_stacked_bank_equals_separate_banks(K, policy, seed, scope, early, termi
                 assert stacked.confidence[i] == b.confidence[0]
 
 
+@FAST
+@given(k=st.integers(0, 5), policy=policies, seed=st.integers(0, 2**16),
+       predict=st.booleans(), scope=st.sampled_from(["episode", "run"]), early=st.booleans(),
+       terminal=st.booleans(), clear=st.booleans(), data=st.data())
+def test_scalar_path_equals_the_vectorised_path(k, policy, seed, predict, scope, early,
+                                                terminal, clear, data):
+    """A bank of one runs on Python scalars; forced onto the stacked code it gives the
+    same proposals and the same arrays, bit for bit (float rewards, long episodes)."""
+    S, A = 5, 3
+    opt = LearnerOptions(alpha=0.35, gamma=0.9, lam=0.7, policy=Policy.parse(policy),
+                         predict=predict, confidence_scope=scope, early_predict=early,
+                         terminal_update=terminal, clear_traces=clear)
+    fast = DSarsaBank(S, A, [k], opt, [generator(seed, "slave", k)])
+    slow = DSarsaBank(S, A, [k], opt, [generator(seed, "slave", k)], scalar=False)
+    assert fast._scalar and not slow._scalar
+    rng = np.random.default_rng(seed)
+    for ep, length in enumerate(data.draw(st.lists(st.integers(0, 60), min_size=1, max_size=3))):
+        fbs = [Feedback(ep, 0, NO_ACTION, 0.0, int(rng.integers(S)))]
+        fbs += [Feedback(ep, n, int(rng.integers(A)), float(rng.normal(0, 2)), int(rng.integers(S)),
+                         n == length and ep % 2 == 0, n == length and ep % 2 == 1)
+                for n in range(1, length + 1)]
+        if length == 0:
+            fbs[0] = Feedback(ep, 0, NO_ACTION, 0.0, fbs[0].state, True)
+        for fb in fbs:
+            assert fast.observe(fb) == slow.observe(fb)
+            for name in ("Q", "e", "counts", "ml", "hits", "tries"):
+                np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name), err_msg=name)
+            assert fast.confidence[0] == slow.confidence[0]
+
+
+def test_scalar_policy_equals_the_vectorised_policy():
+    """Policy.select_one on a row is Policy.select on that row, with ties and extremes."""
+    rng = np.random.default_rng(3)
+    for text in ("greedy", "softmax:0.2", "softmax:7", "softmax:0", "egreedy:0.3"):
+        policy = Policy.parse(text)
+        for _ in range(3000):
+            q = rng.choice([-1.5, 0.0, 0.25, 3.0], size=4) if rng.random() < 0.5 else rng.normal(0, 30, 4)
+            u = rng.random((1, 2))
+            want = int(policy.select(q[None, :], u)[0])
+            assert policy.select_one(q.tolist(), float(u[0, 0]), float(u[0, 1])) == want, (text, q, u)
+
+
 # ---------------------------------------------------------------------------------------
 # (f) the master
 # ---------------------------------------------------------------------------------------
