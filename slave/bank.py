@@ -61,10 +61,7 @@ class DSarsaBank:
     """A stack of dSARSA(λ)k slaves with delays `ks` (strictly increasing)."""
 
     def __init__(self, n_states: int, n_actions: int, ks: list[int], options: LearnerOptions,
-                 rngs: list[np.random.Generator], scalar: bool | None = None):
-        """`scalar`: run a bank of one slave on Python scalars and a few in-place numpy calls
-        (default: whenever there is one slave and no confidence window). It is the same
-        arithmetic in the same order, so both paths give bitwise-equal results."""
+                 rngs: list[np.random.Generator]):
         ks = [int(k) for k in ks]
         require(len(ks) >= 1 and all(k >= 0 for k in ks), f"slave delays must be >= 0, got {ks}")
         require(ks == sorted(set(ks)), f"slave delays must be strictly increasing, got {ks}")
@@ -99,10 +96,6 @@ class DSarsaBank:
         self._base = self._rows * (S * A)
         self._minus_k = -self._k
         self._conf = np.zeros(K)
-        self._scalar = (K == 1 and not options.confidence_window) if scalar is None else scalar
-        require(not self._scalar or (K == 1 and not options.confidence_window),
-                "the scalar path runs one slave without a confidence window")
-        self._tmp = np.empty(S * A)
 
     # -- public ----------------------------------------------------------------------
     @property
@@ -120,16 +113,13 @@ class DSarsaBank:
     def observe(self, fb: Feedback) -> list[Proposal]:
         """Take step n's feedback; return each slave's proposal (none on an episode's end)."""
         n = self._record(fb)
-        learn = self._learn_one if self._scalar else self._learn
         if fb.last:
             if self.opt.terminal_update:
-                learn(n)
+                self._learn(n)
                 if fb.done:
                     self._terminal(n)
             return []
-        learn(n)
-        if self._scalar:
-            return [Proposal(fb.episode, n, self.ks[0], self._choose_one(n), self._conf.item(0))]
+        self._learn(n)
         actions = self._choose(n)
         conf = self._conf.tolist()
         ep = fb.episode
@@ -198,51 +188,6 @@ class DSarsaBank:
             self._window[:m, -1] = hit
         self._update_confidence(m)                        # conf_n <- t / T
         self._memorize(at1, at1 * S, guess, s0)           # line 21
-
-    def _learn_one(self, n: int) -> None:
-        """_learn for a bank of one slave: the same operations on scalars and flat views."""
-        k = self.ks[0]
-        if n < k + 2:                                     # line 10
-            return
-        o, A = self.opt, self.n_actions
-        s2, s1, s0 = self._states[n - 2], self._states[n - 1], self._states[n]
-        at2 = s2 * A + self._actions[n - k - 2]           # (s_{n-2}, a_{n-k-2})
-        at1 = s1 * A + self._actions[n - k - 1]           # (s_{n-1}, a_{n-k-1})
-        e, Qf = self._ef, self._Qf
-        e *= self._gl                                     # line 17 (s != s_{n-2})
-        if o.clear_traces:
-            e[s2 * A:s2 * A + A] = 0.0                    # lines 14-15
-        e[at2] = 1.0                                      # lines 12-13
-        delta = self._rewards[n - 1] + o.gamma * Qf.item(at1) - Qf.item(at2)   # line 18
-        np.multiply(e, o.alpha * delta, out=self._tmp)    # lines 19-20
-        Qf += self._tmp
-        if not o.predict:
-            return
-        guess = self._ml_list[0][s1][at1 - s1 * A]        # ŝ_n = Predict(s_{n-1}, {a_{n-k-1}})
-        hit = guess == s0
-        t = self.hits.item(0) + hit                       # if ŝ_n = s_n then t <- t + 1
-        T = self.tries.item(0) + 1                        # T <- T + 1
-        self.hits[0], self.tries[0] = t, T
-        self._conf[0] = t / T                             # conf_n <- t / T
-        cf, row = self._cf, at1 * self.n_states           # line 21: Memorize
-        c_new = cf.item(row + s0) + 1
-        cf[row + s0] = c_new
-        c_old = cf.item(row + guess)
-        if c_new > c_old or (c_new == c_old and s0 < guess):
-            self._mlf[at1] = s0
-            self._ml_list[0][s1][at1 - s1 * A] = s0
-
-    def _choose_one(self, n: int) -> int:
-        """_choose for a bank of one slave."""
-        s = s_now = self._states[n]
-        k = self.ks[0]
-        if self.opt.predict and k and (n >= k + 2 or self.opt.early_predict):
-            table = self._ml_list[0]
-            for a in self._actions[max(0, n - k):n]:      # line 22: the pending actions
-                s = table[s][a]
-        A = self.n_actions
-        u0, u1 = self._uniforms.next_one()
-        return self.opt.policy.select_one(self._Qf[s * A:s * A + A].tolist(), u0, u1)
 
     def _memorize(self, at: np.ndarray, row: np.ndarray, old: np.ndarray, s_next: int) -> None:
         """Memorize(s, a, s') for each slave's (s, a) at flat index `at` (count row `row`),

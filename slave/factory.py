@@ -7,6 +7,7 @@ from common.seeding import generator
 from slave.bank import DSarsaBank, LearnerOptions
 from slave.mbs import MbsRmax
 from slave.policies import Policy
+from slave.single import Slave
 
 
 def learner_options(cfg: RunConfig) -> LearnerOptions:
@@ -29,5 +30,8 @@ def make_learner(cfg: RunConfig, world, seed: int, ks: list[int] | None = None):
         (k,) = ks
         return MbsRmax(world.n_states, world.n_actions, k, cfg.gamma, cfg.rmax_t,
                        cfg.rmax_k1, world.r_max, generator(seed, "slave", k))
+    if len(ks) == 1:                       # one slave: the scalar form, bitwise the same
+        return Slave(world.n_states, world.n_actions, ks[0], learner_options(cfg),
+                     generator(seed, "slave", ks[0]))
     return DSarsaBank(world.n_states, world.n_actions, ks, learner_options(cfg),
                       [generator(seed, "slave", k) for k in ks])

@@ -24,6 +24,18 @@ import pytest
 from common.messages import NO_ACTION, Feedback
 from slave.bank import DSarsaBank, LearnerOptions
 from slave.policies import Policy
+from slave.single import Slave
+
+SINGLE = False
+
+
+@pytest.fixture(autouse=True, params=["bank", "single"])
+def implementation(request):
+    """Every test runs twice: one-slave learners as DSarsaBank, then as slave.single.Slave."""
+    global SINGLE
+    SINGLE = request.param == "single"
+    yield request.param
+    SINGLE = False
 
 
 def make_bank(ks, n_states=3, n_actions=2, alpha=0.5, gamma=0.5, lam=0.5, policy="greedy",
@@ -31,6 +43,8 @@ def make_bank(ks, n_states=3, n_actions=2, alpha=0.5, gamma=0.5, lam=0.5, policy
     opt = LearnerOptions(alpha=alpha, gamma=gamma, lam=lam, policy=Policy.parse(policy),
                          **options)
     rngs = [np.random.Generator(np.random.PCG64(seed + i)) for i in range(len(ks))]
+    if SINGLE and len(ks) == 1:
+        return Slave(n_states, n_actions, ks[0], opt, rngs[0])
     return DSarsaBank(n_states, n_actions, list(ks), opt, rngs)
 
 

@@ -5,7 +5,8 @@
 (b) the delay line applies the action sent k steps earlier, with each prefill.
 (c) a delay schedule applies the k it names from the (global) step it names.
 (d) a whole run is a function of its seed.
-(e) a bank of slaves k = 0..K is K+1 banks of one.
+(e) a bank of slaves k = 0..K is K+1 single slaves (slave.single), and a single slave is
+    a bank of one.
 (f) the master takes a most confident proposal; ties are uniform and use its own Generator.
 """
 
@@ -30,6 +31,7 @@ from master.choice import Master
 from master.engine import run_once
 from slave.bank import DSarsaBank, LearnerOptions
 from slave.policies import Policy, UniformStream
+from slave.single import Slave
 
 FAST = settings(max_examples=200, deadline=None,
                 suppress_health_check=[HealthCheck.too_slow])
@@ -101,9 +103,10 @@ def textbook_sarsa_lambda(world, alpha, gamma, lam, policy, seed, episodes, max_
     return actions, Q
 
 
-def bank_k0(world, options, seed, episodes, max_steps):
-    bank = DSarsaBank(world.n_states, world.n_actions, [0], options,
-                      [generator(seed, "slave", 0)])
+def bank_k0(world, options, seed, episodes, max_steps, single=False):
+    bank = (Slave(world.n_states, world.n_actions, 0, options, generator(seed, "slave", 0))
+            if single else DSarsaBank(world.n_states, world.n_actions, [0], options,
+                                      [generator(seed, "slave", 0)]))
     world_rng = generator(seed, "world")
     actions = []
     for ep in range(episodes):
@@ -129,11 +132,12 @@ def bank_k0(world, options, seed, episodes, max_steps):
 def test_k0_is_sarsa_lambda(world, alpha, gamma, lam, policy, seed, episodes, max_steps):
     pol = Policy.parse(policy)
     opt = LearnerOptions(alpha=alpha, gamma=gamma, lam=lam, policy=pol)
-    got_actions, got_q = bank_k0(world, opt, seed, episodes, max_steps)
     ref_actions, ref_q = textbook_sarsa_lambda(world, alpha, gamma, lam, pol, seed,
                                                episodes, max_steps)
-    assert got_actions == ref_actions
-    np.testing.assert_allclose(got_q, ref_q, rtol=1e-12, atol=1e-12)
+    for single in (False, True):
+        got_actions, got_q = bank_k0(world, opt, seed, episodes, max_steps, single)
+        assert got_actions == ref_actions
+        np.testing.assert_allclose(got_q, ref_q, rtol=1e-12, atol=1e-12)
 
 
 def test_k0_is_sarsa_lambda_on_a_long_noisy_cliff_run():
@@ -142,10 +146,11 @@ def test_k0_is_sarsa_lambda_on_a_long_noisy_cliff_run():
     world = make_world("cliff-noisy")
     pol = Policy.parse("softmax:0.5")
     opt = LearnerOptions(alpha=0.05, gamma=0.2, lam=0.4, policy=pol)
-    got_actions, got_q = bank_k0(world, opt, 3, 1, 2500)
     ref_actions, ref_q = textbook_sarsa_lambda(world, 0.05, 0.2, 0.4, pol, 3, 1, 2500)
-    assert len(got_actions) == 2500 and got_actions == ref_actions
-    np.testing.assert_allclose(got_q, ref_q, rtol=1e-12, atol=1e-12)
+    for single in (False, True):
+        got_actions, got_q = bank_k0(world, opt, 3, 1, 2500, single)
+        assert len(got_actions) == 2500 and got_actions == ref_actions
+        np.testing.assert_allclose(got_q, ref_q, rtol=1e-12, atol=1e-12)
 
 
 # ---------------------------------------------------------------------------------------
@@ -264,7 +269,7 @@ def test_run_once_is_deterministic_given_the_seed(algo, extra):
 
 
 # ---------------------------------------------------------------------------------------
-# (e) a bank of K+1 slaves is K+1 banks of one
+# (e) a bank of K+1 slaves is K+1 single slaves
 # ---------------------------------------------------------------------------------------
 @FAST
 @given(K=st.integers(0, 4), policy=policies, seed=st.integers(0, 2**16),
@@ -279,7 +284,7 @@ def test_stacked_bank_equals_separate_banks(K, policy, seed, scope, early, termi
                          early_predict=early, terminal_update=terminal, clear_traces=clear)
     ks = list(range(K + 1))
     stacked = DSarsaBank(S, A, ks, opt, [generator(seed, "slave", k) for k in ks])
-    alone = [DSarsaBank(S, A, [k], opt, [generator(seed, "slave", k)]) for k in ks]
+    alone = [Slave(S, A, k, opt, generator(seed, "slave", k)) for k in ks]
     episodes = data.draw(st.lists(st.integers(0, 14), min_size=1, max_size=3))
     for ep, length in enumerate(episodes):
         end = data.draw(st.sampled_from(["done", "truncated"]))
@@ -307,31 +312,28 @@ def test_stacked_bank_equals_separate_banks(K, policy, seed, scope, early, termi
 @FAST
 @given(k=st.integers(0, 5), policy=policies, seed=st.integers(0, 2**16),
        predict=st.booleans(), scope=st.sampled_from(["episode", "run"]), early=st.booleans(),
-       terminal=st.booleans(), clear=st.booleans(), data=st.data())
-def test_scalar_path_equals_the_vectorised_path(k, policy, seed, predict, scope, early,
-                                                terminal, clear, data):
-    """A bank of one runs on Python scalars; forced onto the stacked code it gives the
-    same proposals and the same arrays, bit for bit (float rewards, long episodes)."""
+       terminal=st.booleans(), clear=st.booleans(), window=st.sampled_from([0, 0, 1, 4]),
+       data=st.data())
+def test_scalar_slave_equals_a_bank_of_one(k, policy, seed, predict, scope, early, terminal,
+                                           clear, window, data):
+    """slave.single.Slave (Python scalars) and DSarsaBank([k]) (numpy) give the same
+    proposals and the same tables, bit for bit (float rewards, long episodes)."""
     S, A = 5, 3
     opt = LearnerOptions(alpha=0.35, gamma=0.9, lam=0.7, policy=Policy.parse(policy),
                          predict=predict, confidence_scope=scope, early_predict=early,
-                         terminal_update=terminal, clear_traces=clear)
-    fast = DSarsaBank(S, A, [k], opt, [generator(seed, "slave", k)])
-    slow = DSarsaBank(S, A, [k], opt, [generator(seed, "slave", k)], scalar=False)
-    assert fast._scalar and not slow._scalar
+                         terminal_update=terminal, clear_traces=clear, confidence_window=window)
+    fast = Slave(S, A, k, opt, generator(seed, "slave", k))
+    bank = DSarsaBank(S, A, [k], opt, [generator(seed, "slave", k)])
     rng = np.random.default_rng(seed)
     for ep, length in enumerate(data.draw(st.lists(st.integers(0, 60), min_size=1, max_size=3))):
-        fbs = [Feedback(ep, 0, NO_ACTION, 0.0, int(rng.integers(S)))]
+        fbs = [Feedback(ep, 0, NO_ACTION, 0.0, int(rng.integers(S)), length == 0)]
         fbs += [Feedback(ep, n, int(rng.integers(A)), float(rng.normal(0, 2)), int(rng.integers(S)),
                          n == length and ep % 2 == 0, n == length and ep % 2 == 1)
                 for n in range(1, length + 1)]
-        if length == 0:
-            fbs[0] = Feedback(ep, 0, NO_ACTION, 0.0, fbs[0].state, True)
         for fb in fbs:
-            assert fast.observe(fb) == slow.observe(fb)
-            for name in ("Q", "e", "counts", "ml", "hits", "tries"):
-                np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name), err_msg=name)
-            assert fast.confidence[0] == slow.confidence[0]
+            assert fast.observe(fb) == bank.observe(fb)
+            for name in ("Q", "e", "counts", "ml", "hits", "tries", "confidence"):
+                np.testing.assert_array_equal(getattr(fast, name), getattr(bank, name), err_msg=name)
 
 
 def test_scalar_policy_equals_the_vectorised_policy():

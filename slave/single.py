@@ -1,0 +1,184 @@
+"""One dSARSA(λ)k slave on Python scalars: what each slave process of the service runs.
+
+It is DSarsaBank's arithmetic for a bank of one, operation for operation and in the same
+order, so the two give bitwise-equal proposals and tables (tests/test_properties.py holds
+them so, and tests/test_algorithm1.py checks both by hand). A bank of one pays about 25
+numpy calls on arrays of a few dozen numbers a step; here the tables are Python lists and
+the eligibility traces a dict of their non-zero entries, which is several times cheaper,
+above all with 16 processes taking turns on 2 cores and each starting from a cold cache.
+
+Skipping the zero traces is exact: Q + αδ·0 is Q (Q is never -0.0 and αδ is finite).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+from common.errors import require
+from common.messages import NO_ACTION, Feedback, Proposal
+from slave.bank import LearnerOptions
+from slave.policies import UniformStream
+
+
+class Slave:
+    """A dSARSA(λ)k slave with delay `k` (Algorithm 1 with section 4's slave changes)."""
+
+    def __init__(self, n_states: int, n_actions: int, k: int, options: LearnerOptions,
+                 rng: np.random.Generator):
+        require(k >= 0, f"slave delays must be >= 0, got {k}")
+        S, A = n_states, n_actions
+        self.n_states, self.n_actions, self.k, self.ks, self.opt = S, A, k, [k], options
+        self._Q = [0.0] * (S * A)                          # lines 1-3, flat (s, a)
+        self._e: dict[int, float] = {}                     # the non-zero traces
+        self._counts = [0] * (S * A * S)                   # Memorize's tallies, flat (s, a, s')
+        # Unseen pairs predict s itself; ties in P̂ go to the lowest index (as in DSarsaBank).
+        self._ml = [s for s in range(S) for _ in range(A)]
+        self._t = self._T = 0
+        self._window = deque(maxlen=options.confidence_window) if options.confidence_window else None
+        self._conf = 0.0
+        self._uniforms = UniformStream([rng])
+        self._gl = options.gamma * options.lam
+        self._states: list[int] = []
+        self._actions: list[int] = []
+        self._rewards: list[float] = []
+        self.episode = -1
+
+    # -- the tables, as DSarsaBank holds them (one row per slave) ----------------------
+    @property
+    def Q(self) -> np.ndarray:
+        return np.array(self._Q).reshape(1, self.n_states, self.n_actions)
+
+    @property
+    def e(self) -> np.ndarray:
+        flat = np.zeros(self.n_states * self.n_actions)
+        for i, x in self._e.items():
+            flat[i] = x
+        return flat.reshape(1, self.n_states, self.n_actions)
+
+    @property
+    def counts(self) -> np.ndarray:
+        S, A = self.n_states, self.n_actions
+        return np.array(self._counts, dtype=np.int64).reshape(1, S, A, S)
+
+    @property
+    def ml(self) -> np.ndarray:
+        return np.array(self._ml, dtype=np.int64).reshape(1, self.n_states, self.n_actions)
+
+    @property
+    def hits(self) -> np.ndarray:
+        return np.array([self._t], dtype=np.int64)
+
+    @property
+    def tries(self) -> np.ndarray:
+        return np.array([self._T], dtype=np.int64)
+
+    @property
+    def confidence(self) -> np.ndarray:
+        return np.array([self._conf])
+
+    # -- Algorithm 1 ------------------------------------------------------------------
+    def observe(self, fb: Feedback) -> list[Proposal]:
+        """Take step n's feedback; return the proposal (none on an episode's end)."""
+        n = self._record(fb)
+        if fb.last:
+            if self.opt.terminal_update:
+                self._learn(n)
+                if fb.done:
+                    self._terminal(n)
+            return []
+        self._learn(n)
+        return [Proposal(fb.episode, n, self.k, self._choose(n), self._conf)]
+
+    def _record(self, fb: Feedback) -> int:
+        n = fb.step
+        if n == 0:                                          # lines 4-7 (and the slave's t, T)
+            self.episode = fb.episode
+            self._e.clear()
+            self._states, self._actions, self._rewards = [fb.state], [], [0.0]
+            if self.opt.confidence_scope == "episode":
+                self._t = self._T = 0
+                self._conf = 0.0
+                if self._window is not None:
+                    self._window.clear()
+            return 0
+        if fb.episode != self.episode or n != len(self._states) or fb.action == NO_ACTION:
+            raise ValueError(f"feedback out of order: episode {fb.episode} step {n}, "
+                             f"expected episode {self.episode} step {len(self._states)}")
+        self._actions.append(fb.action)                     # a_{n-1}, executed by the master
+        self._rewards.append(fb.reward)                     # r_n
+        self._states.append(fb.state)                       # s_n
+        return n
+
+    def _trace_update(self, s: int, at: int, delta: float) -> None:
+        """Lines 12-20: decay, clear the other actions of s, set (s, a) to 1, Q += αδe."""
+        e, gl, A = self._e, self._gl, self.n_actions
+        for i in e:
+            e[i] *= gl                                      # line 17 (s' != s)
+        if self.opt.clear_traces:
+            for i in range(s * A, s * A + A):               # lines 14-15
+                e.pop(i, None)
+        e[at] = 1.0                                         # lines 12-13
+        ad, Q = self.opt.alpha * delta, self._Q
+        for i, x in e.items():                              # lines 19-20
+            Q[i] += ad * x
+
+    def _learn(self, n: int) -> None:
+        """Lines 11-21 and the confidence update, once n >= k + 2 (line 10)."""
+        k = self.k
+        if n < k + 2:
+            return
+        o, A, Q = self.opt, self.n_actions, self._Q
+        s2, s1, s0 = self._states[n - 2], self._states[n - 1], self._states[n]
+        at2 = s2 * A + self._actions[n - k - 2]             # (s_{n-2}, a_{n-k-2})
+        at1 = s1 * A + self._actions[n - k - 1]             # (s_{n-1}, a_{n-k-1})
+        # Line 18, read before the trace update changes nothing in Q (as in DSarsaBank).
+        delta = self._rewards[n - 1] + o.gamma * Q[at1] - Q[at2]
+        self._trace_update(s2, at2, delta)
+        if not o.predict:
+            return
+        guess = self._ml[at1]                               # ŝ_n = Predict(s_{n-1}, {a_{n-k-1}})
+        hit = guess == s0
+        self._t += hit                                      # if ŝ_n = s_n then t <- t + 1
+        self._T += 1                                        # T <- T + 1
+        if self._window is not None:
+            self._window.append(hit)
+            self._conf = sum(self._window) / min(self._T, self._window.maxlen)
+        else:
+            self._conf = self._t / self._T                  # conf_n <- t / T
+        counts, row = self._counts, at1 * self.n_states     # line 21: Memorize
+        counts[row + s0] += 1
+        c_new, c_old = counts[row + s0], counts[row + guess]
+        if c_new > c_old or (c_new == c_old and s0 < guess):
+            self._ml[at1] = s0
+
+    def _terminal(self, n: int) -> None:
+        """The final transition into a terminal s_n: δ = r_n - Q(s_{n-1}, a_{n-k-1})."""
+        k = self.k
+        if n < k + 1:
+            return
+        s1 = self._states[n - 1]
+        at = s1 * self.n_actions + self._actions[n - k - 1]
+        self._trace_update(s1, at, self._rewards[n] - self._Q[at])
+
+    def predicted_state(self, n: int) -> int:
+        """ŝ_{n+k} = Predict(s_n, {a_{n-k}, ..., a_{n-1}}) (line 22), or s_n where the slave
+        does not predict yet (line 25)."""
+        s = self._states[n]
+        k, A, o = self.k, self.n_actions, self.opt
+        if o.predict and k and (n >= k + 2 or o.early_predict):
+            ml = self._ml
+            for a in self._actions[max(0, n - k):n]:        # the pending actions
+                s = ml[s * A + a]
+        return s
+
+    def predicted_states(self, n: int) -> np.ndarray:
+        return np.array([self.predicted_state(n)])
+
+    def _choose(self, n: int) -> int:
+        """Lines 22-25, slave form: the proposal â from Q(ŝ_{n+k}, ·) or Q(s_n, ·) (one
+        selection for lines 8 and 25 at n = 0, as in DSarsaBank)."""
+        s, A = self.predicted_state(n), self.n_actions
+        u0, u1 = self._uniforms.next_one()
+        return self.opt.policy.select_one(self._Q[s * A:s * A + A], u0, u1)
