@@ -156,7 +156,7 @@ KINDS = (Observation, Feedback, Proposal, Command, Start, Ready, EpisodeStart, E
 _CODE = {cls: i for i, cls in enumerate(KINDS)}
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Message:
     """A decoded message of run `run` of the batch."""
 
@@ -192,12 +192,19 @@ class _Invalid(Exception):
 
 
 # -- encode -------------------------------------------------------------------------
+_STEP_FIELDS = {
+    Observation: lambda b: [b.episode, b.step, b.state, float(b.reward), b.done, b.truncated],
+    Feedback: lambda b: [b.episode, b.step, b.action, float(b.reward), b.state, b.done, b.truncated],
+    Proposal: lambda b: [b.episode, b.step, b.k, b.action, float(b.confidence)],
+    Command: lambda b: [b.episode, b.step, b.action],
+}
+
+
 def encode(run_id: str, run: int, body) -> bytes:
     code = _CODE[type(body)]
-    if isinstance(body, (Observation, Feedback, Proposal, Command)):
-        fields_ = [getattr(body, f) for f in body.__slots__]
-        fields_ = [float(v) if f in ("reward", "confidence") else v
-                   for f, v in zip(body.__slots__, fields_)]
+    step_fields = _STEP_FIELDS.get(type(body))
+    if step_fields is not None:
+        fields_ = step_fields(body)
     elif isinstance(body, Start):
         fields_ = [body.seed, body.config]
     elif isinstance(body, Ready):
@@ -229,7 +236,7 @@ def report_parts(lags: list, command_steps: list, applied_steps: list,
 
 # -- decode -------------------------------------------------------------------------
 def _int(v, name: str, lo: int | None = None, hi: int | None = None) -> int:
-    if not isinstance(v, int) or isinstance(v, bool):
+    if type(v) is not int:                  # msgpack gives exact ints; bool is not one
         raise _Invalid("type", f"{name} must be an int, got {type(v).__name__}")
     if (lo is not None and v < lo) or (hi is not None and v >= hi):
         raise _Invalid("range", f"{name} must be in [{lo}, {hi}), got {v}")
@@ -237,7 +244,7 @@ def _int(v, name: str, lo: int | None = None, hi: int | None = None) -> int:
 
 
 def _float(v, name: str, lo: float | None = None, hi: float | None = None) -> float:
-    if not isinstance(v, (int, float)) or isinstance(v, bool):
+    if type(v) is not float and type(v) is not int:
         raise _Invalid("type", f"{name} must be a number, got {type(v).__name__}")
     v = float(v)
     if not math.isfinite(v) or (lo is not None and v < lo) or (hi is not None and v > hi):
@@ -246,7 +253,7 @@ def _float(v, name: str, lo: float | None = None, hi: float | None = None) -> fl
 
 
 def _bool(v, name: str) -> bool:
-    if not isinstance(v, bool):
+    if type(v) is not bool:
         raise _Invalid("type", f"{name} must be a bool, got {type(v).__name__}")
     return v
 
@@ -270,6 +277,41 @@ def _drops(v) -> dict:
 
 
 _SCALARS = (type(None), bool, int, float, str)
+
+
+_INF = math.inf
+_OBS, _FB, _PROP, _CMD = (KINDS.index(c) for c in (Observation, Feedback, Proposal, Command))
+
+
+def _step_body(code: int, f: list, lim: Limits):
+    """The step messages' common case, accepted in one test of exact types and ranges;
+    None sends anything else to _body, which names the reason (fast accept, slow explain)."""
+    n = len(f)
+    if code == _FB and n == 7:
+        ep, step, a, r, s, done, trunc = f
+        if (type(ep) is int and type(step) is int and type(a) is int and type(r) is float
+                and type(s) is int and type(done) is bool and type(trunc) is bool
+                and ep >= 0 and step >= 0 and NO_ACTION <= a < lim.n_actions
+                and (a == NO_ACTION) == (step == 0) and 0 <= s < lim.n_states and -_INF < r < _INF):
+            return Feedback(ep, step, a, r, s, done, trunc)
+    elif code == _PROP and n == 5:
+        ep, step, k, a, c = f
+        if (type(ep) is int and type(step) is int and type(k) is int and type(a) is int
+                and type(c) is float and ep >= 0 and step >= 0 and 0 <= k <= lim.kmax
+                and 0 <= a < lim.n_actions and 0.0 <= c <= 1.0):
+            return Proposal(ep, step, k, a, c)
+    elif code == _OBS and n == 6:
+        ep, step, s, r, done, trunc = f
+        if (type(ep) is int and type(step) is int and type(s) is int and type(r) is float
+                and type(done) is bool and type(trunc) is bool and ep >= 0 and step >= 0
+                and 0 <= s < lim.n_states and -_INF < r < _INF):
+            return Observation(ep, step, s, r, done, trunc)
+    elif code == _CMD and n == 3:
+        ep, step, a = f
+        if (type(ep) is int and type(step) is int and type(a) is int and ep >= 0 and step >= 0
+                and 0 <= a < lim.n_actions):
+            return Command(ep, step, a)
+    return None
 
 
 def _body(code: int, f: list, lim: Limits | None):
@@ -342,15 +384,11 @@ def decode(data: bytes, run_id: str, limits: Limits | None = None) -> Message | 
     if len(data) > MAX_MESSAGE:
         return Drop("malformed", f"{len(data)} bytes > {MAX_MESSAGE}")
     try:
-        unpacker = msgpack.Unpacker(raw=False, use_list=True, strict_map_key=True,
-                                    max_buffer_size=MAX_MESSAGE)
-        unpacker.feed(data)
-        obj = unpacker.unpack()
-        trailing = unpacker.tell() != len(data)
+        obj = msgpack.unpackb(data, raw=False, use_list=True, strict_map_key=True)
+    except msgpack.ExtraData:
+        return Drop("malformed", "trailing bytes after the message")
     except (ValueError, TypeError, msgpack.UnpackException) as exc:
         return Drop("malformed", f"not msgpack: {type(exc).__name__}")
-    if trailing:
-        return Drop("malformed", "trailing bytes after the message")
     if not isinstance(obj, list) or len(obj) < 4:
         return Drop("malformed", "not an envelope [schema, run id, kind, run, ...]")
     schema, rid, code, run, *f = obj
@@ -360,6 +398,10 @@ def decode(data: bytes, run_id: str, limits: Limits | None = None) -> Message | 
         return Drop("run-id", f"run id {str(rid)[:70]!r}, expected {run_id!r}")
     if not isinstance(code, int) or isinstance(code, bool) or not 0 <= code < len(KINDS):
         return Drop("kind", f"unknown kind {code!r}")
+    if limits is not None and type(run) is int and run >= 0:
+        body = _step_body(code, f, limits)
+        if body is not None:
+            return Message(run, body)
     try:
         run = _int(run, "run", 0)
         return Message(run, _body(code, f, limits))

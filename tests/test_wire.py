@@ -170,3 +170,45 @@ def test_link_latency_parse_and_ordered_intake():
             out.append(x)
     assert out == list(range(50))                      # jitter never reorders
     assert intake.next_release() is None
+
+
+# -- the step messages' fast path ------------------------------------------------------
+edge = st.one_of(st.integers(-3, 45), st.sampled_from([True, False, None, 2**70, -1]),
+                 st.floats(allow_nan=True, allow_infinity=True, width=64), st.text(max_size=2),
+                 st.sampled_from([0.0, 1.0, -0.0, 1.0000001, -1e-300, math.inf, -math.inf, math.nan]))
+
+
+step_bodies = bodies.filter(lambda b: isinstance(b, (Observation, Feedback, Proposal, Command)))
+
+
+@st.composite
+def near_step_messages(draw):
+    """A well-formed step message's fields with up to two replaced by edge values."""
+    body = draw(step_bodies)
+    fields = msgpack.unpackb(encode(RID, 0, body))[4:]
+    for _ in range(draw(st.integers(0, 2))):
+        fields[draw(st.integers(0, len(fields) - 1))] = draw(edge)
+    return KINDS.index(type(body)), fields
+
+
+@settings(max_examples=1500, deadline=None)
+@given(near_step_messages())
+def test_fast_step_path_accepts_only_what_the_full_check_accepts(message):
+    """_step_body (one exact-type test) never accepts what _body refuses, and gives the
+    same message when both accept; everything it declines goes to _body for a reason."""
+    from common.wire import _body, _Invalid, _step_body
+    code, fields = message
+    fast = _step_body(code, list(fields), LIM)
+    try:
+        slow = _body(code, list(fields), LIM)
+    except _Invalid:
+        slow = None
+    if fast is not None:
+        assert slow == fast and type(slow) is type(fast)
+
+
+@given(step_bodies)
+def test_fast_step_path_takes_every_well_formed_step_message(body):
+    from common.wire import _step_body
+    f = msgpack.unpackb(encode(RID, 0, body))[4:]
+    assert _step_body(KINDS.index(type(body)), f, LIM) == body
