@@ -78,9 +78,10 @@ def open_session(mode: str, connect: list[str], listen: list[str]):
         yield session
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Received:
-    """One item of the inbox: data on `key`, or a liveliness change (alive True/False)."""
+    """One item of the inbox: data on `key`, or a liveliness change (alive True/False).
+    Not frozen: a frozen dataclass costs several times as much to build, once a message."""
 
     key: str
     payload: bytes | None = None
@@ -189,9 +190,7 @@ class Inbox:
     def _received(sample, key: str, liveliness: bool = False) -> Received:
         if liveliness:
             return Received(key, alive=sample.kind == zenoh.SampleKind.PUT)
-        if sample.kind == zenoh.SampleKind.DELETE:
-            return Received(key, payload=b"")
-        return Received(key, payload=sample.payload.to_bytes())
+        return Received(key, sample.payload.to_bytes())    # a DELETE's payload is b""
 
     def _take_side(self) -> None:
         """Side items after every data sample already in the channel: a control message

@@ -68,6 +68,7 @@ class MasterService:
         self.drop = DropLog(log)
         world = make_world(cfg.world, cfg.slip, cfg.h)
         self.ks = cfg.slave_ks
+        self.prop_keys = {k: keys.proposal(k) for k in self.ks}
         self.limits = Limits(world.n_states, world.n_actions, max(self.ks))
         self.present: set[tuple[str, int]] = set()
         self.members: set[int] = set()      # slaves taking part in the current run
@@ -190,7 +191,9 @@ class MasterService:
         """Line 7: the proposals of the members for this step, until the deadline."""
         got: dict[int, Proposal] = {}
         deadline = time.monotonic() + self.step_timeout
-        while not self.members <= got.keys():
+        members, prop_keys = self.members, self.prop_keys
+        # got holds members only, so a full count is the whole set (members may shrink).
+        while len(got) < len(members) or not members <= got.keys():
             item = self.next_message(deadline)
             if item is None:
                 late = sorted(self.members - got.keys())
@@ -207,7 +210,7 @@ class MasterService:
                 if key == self.keys.obs and isinstance(body, Observation):
                     self.early.append(body)          # real-time mode: the env runs ahead
                 continue
-            if key != self.keys.proposal(body.k):
+            if key != (prop_keys.get(body.k) or self.keys.proposal(body.k)):
                 self.drop(Drop("range", f"proposal of slave {body.k} on {key}"), key)
             elif (body.episode, body.step) != (episode, step):
                 self.drop(Drop("late", f"proposal of slave {body.k} for {body.episode}/{body.step}"), key)
