@@ -31,6 +31,7 @@ class SlaveService(ControlRole):
 
     def __init__(self, k: int, keys: Keys, out: Outbox, log):
         self.k, self.keys, self.out, self.log = k, keys, out, log
+        self.proposal_key = keys.proposal(k)
         self.drop = DropLog(log)
         self.run = -1
         self.learner = None
@@ -66,19 +67,20 @@ class SlaveService(ControlRole):
             return
         self.expect = (ep, n + 1)
         for proposal in self.learner.observe(fb):                  # line 9 in, line 7 out
-            self.send(self.keys.proposal(self.k), proposal)
+            self.send(self.proposal_key, proposal)
 
     def handle(self, key: str, payload: bytes) -> str | None:
         verdict, got = self.admit(key, payload)
         if got is None:
             return verdict
         body = got.body
-        if key == self.keys.end:
+        if key == self.keys.feedback and type(body) is Feedback and got.run == self.run \
+                and self.learner is not None:
+            self.on_feedback(body)                                   # the step's message
+        elif key == self.keys.end:
             pass
         elif self.learner is None or got.run != self.run:
             self.drop(Drop("stale", f"{type(body).__name__} for run {got.run}, at run {self.run}"), key)
-        elif key == self.keys.feedback and isinstance(body, Feedback):
-            self.on_feedback(body)
         else:
             self.drop(Drop("kind", f"{type(body).__name__} on {key}"), key)
         return None

@@ -16,6 +16,7 @@ import json
 import os
 import queue
 import signal
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -102,10 +103,16 @@ def floor(n: int, endpoint: str, steps: int, callback: bool = False) -> tuple[fl
 
 def distributed(kmax: int, steps: int, folder: Path) -> tuple[float, float, float]:
     out = folder / f"up-k{kmax}.json"
-    subprocess.run([sys.executable, "-m", "deploy.cli", "up", "--world", "cliff", "--algo", "dsarsa-x",
-                    "--kmax", str(kmax), "--steps", str(steps), "--runs", "1",
-                    "--progress-every", str(10**9), "--out", str(out)],
-                   cwd=ROOT, check=False, stdout=subprocess.DEVNULL, timeout=120 + steps / 20)
+    up = subprocess.Popen([sys.executable, "-m", "deploy.cli", "up", "--world", "cliff", "--algo", "dsarsa-x",
+                           "--kmax", str(kmax), "--steps", str(steps), "--runs", "1",
+                           "--progress-every", str(10**9), "--out", str(out)],
+                          cwd=ROOT, stdout=subprocess.DEVNULL)
+    try:
+        up.wait(timeout=120 + steps / 20)
+    except subprocess.TimeoutExpired:
+        up.terminate()                  # SIGTERM: dsarsa up stops every role it started
+        up.wait(30)
+        raise RuntimeError(f"dsarsa up at kmax {kmax} took longer than {120 + steps / 20:.0f} s") from None
     data = json.loads(out.read_text()) if out.exists() else {}
     if not data.get("runs"):
         log = out.with_suffix(".run") / "master.log"
@@ -115,52 +122,73 @@ def distributed(kmax: int, steps: int, folder: Path) -> tuple[float, float, floa
     return run["steps_per_s"], run["decision_ms"]["p50"], run["decision_ms"]["p99"]
 
 
+def floor_once(kmax: int, steps: int, callback: bool) -> tuple[float, float, float]:
+    """The floor at one kmax, behind a router of its own (as `dsarsa up` has)."""
+    from deploy.up import free_endpoint
+    endpoint = free_endpoint()
+    router = subprocess.Popen([sys.executable, "-m", "deploy.cli", "router", "--listen", endpoint],
+                              cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                              start_new_session=True)
+    try:
+        router.stdout.readline()                          # "ready ..."
+        return floor(kmax + 1, endpoint, steps, callback)
+    finally:
+        os.killpg(router.pid, signal.SIGTERM)
+        try:
+            router.wait(10)
+        except subprocess.TimeoutExpired:
+            os.killpg(router.pid, signal.SIGKILL)
+            router.wait()
+
+
+def median(xs: list[float]) -> float:
+    return float(statistics.median(xs)) if xs else float("nan")
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--kmax", default="0,5,15,31")
+    p.add_argument("--repeat", type=int, default=3,
+                   help="floor/service pairs per kmax, alternated; medians are printed (default 3)")
     p.add_argument("--floor-only", action="store_true", help="measure the floor only")
     p.add_argument("--echo", type=int, help=argparse.SUPPRESS)
     p.add_argument("--drive", type=int, help=argparse.SUPPRESS)
     p.add_argument("--callback", action="store_true", help="floor echoes receive through a queue callback")
     p.add_argument("--connect", help=argparse.SUPPRESS)
     args = p.parse_args()
-    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(143))
     if args.drive is not None:
         drive(args.drive, args.connect, args.steps)
         return 0
     if args.echo is not None:
-        echo(args.echo, args.connect, args.callback)
+        echo(args.echo, args.connect, args.callback)     # SIGTERM keeps its default: it kills
         return 0
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(143))
+    print(f"median of {args.repeat} alternated floor/service pairs of {args.steps} steps each", flush=True)
     print(f"{'kmax':>4} {'floor steps/s':>13} {'p50 ms':>7} {'p99 ms':>7} | {'dsarsa steps/s':>14} "
-          f"{'p50 ms':>7} {'p99 ms':>7} | ratio", flush=True)
+          f"{'p50 ms':>7} {'p99 ms':>7} | ratio (pairs)", flush=True)
+    failed = False
     with tempfile.TemporaryDirectory() as tmp:
         for kmax in [int(k) for k in args.kmax.split(",")]:
-            from deploy.up import free_endpoint
-            endpoint = free_endpoint()
-            router = subprocess.Popen([sys.executable, "-m", "deploy.cli", "router", "--listen", endpoint],
-                                      cwd=ROOT, stdout=subprocess.PIPE, start_new_session=True)
+            fl, sv = [], []
             try:
-                router.stdout.readline()                          # "ready ..."
-                f = floor(kmax + 1, endpoint, args.steps, args.callback)
-            finally:
-                os.killpg(router.pid, signal.SIGTERM)
-                try:
-                    router.wait(10)
-                except subprocess.TimeoutExpired:
-                    os.killpg(router.pid, signal.SIGKILL)
-                    router.wait()
-            if args.floor_only:
-                print(f"{kmax:>4} {f[0]:>13,.0f} {f[1]:>7.2f} {f[2]:>7.2f}", flush=True)
+                for _ in range(args.repeat):
+                    fl.append(floor_once(kmax, args.steps, args.callback))
+                    if not args.floor_only:
+                        sv.append(distributed(kmax, args.steps, Path(tmp)))
+            except Exception as exc:      # report it and go on with the next kmax
+                print(f"{kmax:>4} failed: {type(exc).__name__}: {exc}", flush=True)
+                failed = True
                 continue
-            try:
-                d = distributed(kmax, args.steps, Path(tmp))
-            except RuntimeError as exc:
-                print(f"{kmax:>4} {f[0]:>13,.0f} {f[1]:>7.2f} {f[2]:>7.2f} | failed: {exc}", flush=True)
-                continue
-            print(f"{kmax:>4} {f[0]:>13,.0f} {f[1]:>7.2f} {f[2]:>7.2f} | {d[0]:>14,.0f} "
-                  f"{d[1]:>7.2f} {d[2]:>7.2f} | {d[0] / f[0]:.2f}", flush=True)
-    return 0
+            f = [median([x[i] for x in fl]) for i in range(3)]
+            line = f"{kmax:>4} {f[0]:>13,.0f} {f[1]:>7.2f} {f[2]:>7.2f}"
+            if sv:
+                d = [median([x[i] for x in sv]) for i in range(3)]
+                pairs = sorted(b[0] / a[0] for a, b in zip(fl, sv))
+                line += (f" | {d[0]:>14,.0f} {d[1]:>7.2f} {d[2]:>7.2f} | {d[0] / f[0]:.2f} "
+                         f"({pairs[0]:.2f}-{pairs[-1]:.2f})")
+            print(line, flush=True)
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":
