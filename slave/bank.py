@@ -57,7 +57,25 @@ class LearnerOptions:
                 f"--confidence-window must be >= 0, got {self.confidence_window}")
 
 
-class DSarsaBank:
+class Algorithm1Step:
+    """One step of a slave's Algorithm 1, in the order both learner forms share: record
+    the feedback, learn (lines 10-21), and propose (lines 22-25), or at an episode's end
+    make the terminal update instead of proposing."""
+
+    def observe(self, fb: Feedback) -> list[Proposal]:
+        """Take step n's feedback; return each slave's proposal (none on an episode's end)."""
+        n = self._record(fb)
+        if fb.last:
+            if self.opt.terminal_update:
+                self._learn(n)
+                if fb.done:
+                    self._terminal(n)
+            return []
+        self._learn(n)
+        return self._propose(fb.episode, n)
+
+
+class DSarsaBank(Algorithm1Step):
     """A stack of dSARSA(λ)k slaves with delays `ks` (strictly increasing)."""
 
     def __init__(self, n_states: int, n_actions: int, ks: list[int], options: LearnerOptions,
@@ -110,20 +128,10 @@ class DSarsaBank:
         else:
             self._conf[:m] = self.hits[:m] / self.tries[:m]    # conf_n <- t / T
 
-    def observe(self, fb: Feedback) -> list[Proposal]:
-        """Take step n's feedback; return each slave's proposal (none on an episode's end)."""
-        n = self._record(fb)
-        if fb.last:
-            if self.opt.terminal_update:
-                self._learn(n)
-                if fb.done:
-                    self._terminal(n)
-            return []
-        self._learn(n)
+    def _propose(self, episode: int, n: int) -> list[Proposal]:
         actions = self._choose(n)
         conf = self._conf.tolist()
-        ep = fb.episode
-        return [Proposal(ep, n, k, a, c) for k, a, c in zip(self.ks, actions.tolist(), conf)]
+        return [Proposal(episode, n, k, a, c) for k, a, c in zip(self.ks, actions.tolist(), conf)]
 
     # -- steps of Algorithm 1 ---------------------------------------------------------
     def _record(self, fb: Feedback) -> int:

@@ -18,11 +18,11 @@ import numpy as np
 
 from common.errors import require
 from common.messages import NO_ACTION, Feedback, Proposal
-from slave.bank import LearnerOptions
+from slave.bank import Algorithm1Step, LearnerOptions
 from slave.policies import UniformStream
 
 
-class Slave:
+class Slave(Algorithm1Step):
     """A dSARSA(λ)k slave with delay `k` (Algorithm 1 with section 4's slave changes)."""
 
     def __init__(self, n_states: int, n_actions: int, k: int, options: LearnerOptions,
@@ -78,18 +78,9 @@ class Slave:
     def confidence(self) -> np.ndarray:
         return np.array([self._conf])
 
-    # -- Algorithm 1 ------------------------------------------------------------------
-    def observe(self, fb: Feedback) -> list[Proposal]:
-        """Take step n's feedback; return the proposal (none on an episode's end)."""
-        n = self._record(fb)
-        if fb.last:
-            if self.opt.terminal_update:
-                self._learn(n)
-                if fb.done:
-                    self._terminal(n)
-            return []
-        self._learn(n)
-        return [Proposal(fb.episode, n, self.k, self._choose(n), self._conf)]
+    # -- Algorithm 1 (observe comes from Algorithm1Step) ----------------------------------
+    def _propose(self, episode: int, n: int) -> list[Proposal]:
+        return [Proposal(episode, n, self.k, self._choose(n), self._conf)]
 
     def _record(self, fb: Feedback) -> int:
         n = fb.step
