@@ -15,6 +15,7 @@ import argparse
 import json
 import os
 import queue
+import shutil
 import signal
 import statistics
 import subprocess
@@ -115,9 +116,11 @@ def distributed(kmax: int, steps: int, folder: Path) -> tuple[float, float, floa
         raise RuntimeError(f"dsarsa up at kmax {kmax} took longer than {120 + steps / 20:.0f} s") from None
     data = json.loads(out.read_text()) if out.exists() else {}
     if not data.get("runs"):
-        log = out.with_suffix(".run") / "master.log"
-        tail = log.read_text()[-2000:] if log.exists() else "(no master log)"
-        raise RuntimeError(f"dsarsa up failed at kmax {kmax}: {data.get('distributed', {}).get('error')}\n{tail}")
+        kept = Path(tempfile.mkdtemp(prefix=f"dsarsa-bench-k{kmax}-"))
+        if out.with_suffix(".run").exists():
+            shutil.copytree(out.with_suffix(".run"), kept / "logs")
+        raise RuntimeError(f"dsarsa up failed at kmax {kmax}: "
+                           f"{data.get('distributed', {}).get('error')} (every role's log kept in {kept}/logs)")
     run = data["runs"][0]
     return run["steps_per_s"], run["decision_ms"]["p50"], run["decision_ms"]["p99"]
 
