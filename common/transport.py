@@ -74,9 +74,6 @@ def session_config(mode: str, connect: list[str], listen: list[str]) -> "zenoh.C
 
 @contextmanager
 def open_session(mode: str, connect: list[str], listen: list[str]):
-    # zenoh's own warnings and errors (a transport closed, a push that blocked too long)
-    # go to the role's log; RUST_LOG overrides the level.
-    zenoh.init_log_from_env_or("warn")
     with zenoh.open(session_config(mode, connect, listen)) as session:
         yield session
 
