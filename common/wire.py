@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import msgpack
 
+from common.config import RunConfig
 from common.errors import ConfigError
 from common.messages import NO_ACTION, Command, Feedback, Observation, Proposal
 
@@ -449,6 +450,20 @@ class ControlRole:
         """Its name under the master's ready/ and report/ keys: env or slave/K."""
         return self.role if self.role == "env" else f"{self.role}/{self.k}"
 
+    def hello(self) -> None:
+        """Ready: the answer to Start, sent again to a resent Start."""
+        self.send(self.keys.ready(self.member), Ready(self.role, self.k))
+
+    def start_config(self, run: int, start: Start, built: bool):
+        """The resolved config of a Start, or None when a resent Start of the run already
+        built (`built`) was answered again. A bad config raises ConfigError or TypeError,
+        which admit() counts as a "config" drop: on_start must change nothing before
+        its core is built."""
+        if built and run == self.run:
+            self.hello()
+            return None
+        return RunConfig.from_dict(start.config).resolve()
+
     def admit(self, key: str, payload: bytes):
         """Decode one message and answer Start and Stop. Returns ("stop", None) when the
         role should exit, (None, None) when nothing is left to do, else (None, message)."""
@@ -458,7 +473,10 @@ class ControlRole:
             return None, None
         body = got.body
         if key == self.keys.start and isinstance(body, Start):
-            self.on_start(got.run, body)
+            try:
+                self.on_start(got.run, body)
+            except (ConfigError, TypeError) as exc:     # a config this role cannot build
+                self.drop(Drop("config", str(exc)), key)
             return None, None
         if key == self.keys.stop and isinstance(body, Stop):
             self.log.info("stop: %s", body.reason)

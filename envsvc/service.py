@@ -11,13 +11,12 @@ from __future__ import annotations
 import argparse
 import time
 
-from common.config import RunConfig
-from common.errors import ConfigError, require
+from common.errors import require
 from common.messages import Command, Observation
 from common.seeding import generator
 from common.transport import (DelayedIntake, DropLog, Inbox, Latency, Outbox, Receiver,
                               add_role_arguments, declare_token, open_session, role_logger)
-from common.wire import (ControlRole, Drop, End, EpisodeStart, Keys, Limits, Ready, Start,
+from common.wire import (ControlRole, Drop, End, EpisodeStart, Keys, Limits, Start,
                          report_parts)
 from master.engine import make_env
 
@@ -52,17 +51,12 @@ class EnvService(ControlRole):
         self._last_obs: Observation | None = None
 
     def on_start(self, run: int, start: Start) -> None:
-        if run == self.run and self.env is not None:
-            self.send(self.keys.ready("env"), Ready("env", 0))      # a resent hello
+        cfg = self.start_config(run, start, self.env is not None)
+        if cfg is None:
             return
-        try:
-            cfg = RunConfig.from_dict(start.config).resolve()
-        except (ConfigError, TypeError) as exc:
-            self.drop(Drop("config", str(exc)), self.keys.start)
-            return
-        self.run = run
-        self.env = make_env(cfg, start.seed)
-        world = self.env.world
+        env = make_env(cfg, start.seed)          # may refuse the config: nothing changed yet
+        self.run, self.env = run, env
+        world = env.world
         self.limits = Limits(world.n_states, world.n_actions, max(cfg.slave_ks))
         self.command_steps, self.applied_steps = [], []
         self.newest, self.next_tick = None, None
@@ -71,7 +65,7 @@ class EnvService(ControlRole):
         self.rx.set_link(intake, (self.keys.cmd, self.keys.episode))
         log.info("run %d: seed %d, %s, delay %s%s", run, start.seed, cfg.world, cfg.delay,
                  f", tick {self.tick * 1000:g} ms" if self.tick else "")
-        self.send(self.keys.ready("env"), Ready("env", 0))
+        self.hello()
 
     def on_episode(self, ep: EpisodeStart) -> None:
         env = self.env

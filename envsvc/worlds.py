@@ -8,6 +8,7 @@ world stays put, and time and reward still run.
 
 from __future__ import annotations
 
+import stat
 from collections import deque
 from dataclasses import dataclass, field
 from importlib import resources
@@ -130,10 +131,21 @@ def parse_maze(text: str, source: str = "<string>", name: str = "maze") -> Maze:
     return maze
 
 
+MAX_MAZE_BYTES = 1 << 20
+"""A maze file's size limit: the path may come from a Start message, so /dev/zero or a
+FIFO must be refused rather than read."""
+
+
 def load_maze(path: str | Path) -> Maze:
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        if not stat.S_ISREG(p.stat().st_mode):
+            raise ConfigError(f"maze file {path}: not a regular file")
+        with p.open("rb") as f:
+            data = f.read(MAX_MAZE_BYTES + 1)
+        if len(data) > MAX_MAZE_BYTES:
+            raise ConfigError(f"maze file {path}: larger than {MAX_MAZE_BYTES} bytes")
+        text = data.decode("utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"maze file {path}: cannot read ({exc.__class__.__name__}: {exc})") from None
     return parse_maze(text, source=str(path), name=f"maze:{path}")

@@ -9,12 +9,11 @@ from __future__ import annotations
 import argparse
 import time
 
-from common.config import RunConfig
-from common.errors import ConfigError, require
+from common.errors import require
 from common.messages import Feedback
 from common.transport import (DropLog, Inbox, Outbox, Receiver, add_role_arguments,
                               declare_token, open_session, role_logger)
-from common.wire import ControlRole, Drop, Keys, Limits, Ready, Start
+from common.wire import ControlRole, Drop, Keys, Limits, Start
 from envsvc.worlds import make_world
 from slave.factory import make_learner
 
@@ -39,24 +38,19 @@ class SlaveService(ControlRole):
         self.expect: tuple[int, int] | None = None   # (episode, step) of the next Feedback
 
     def on_start(self, run: int, start: Start) -> None:
-        if run == self.run and self.learner is not None:
-            self.send(self.keys.ready(self.member), Ready("slave", self.k))
-            return
-        try:
-            cfg = RunConfig.from_dict(start.config).resolve()
-        except (ConfigError, TypeError) as exc:
-            self.drop(Drop("config", str(exc)), self.keys.start)
+        cfg = self.start_config(run, start, self.learner is not None)
+        if cfg is None:
             return
         if self.k not in cfg.slave_ks:
             self.log.error("run %d has slaves %s, not k=%d: sitting it out", run, cfg.slave_ks, self.k)
             return
-        world = make_world(cfg.world, cfg.slip, cfg.h)
-        self.run = run
-        self.learner = make_learner(cfg, world, start.seed, [self.k])   # Alg. 2 line 3
+        world = make_world(cfg.world, cfg.slip, cfg.h)      # either may refuse the config:
+        learner = make_learner(cfg, world, start.seed, [self.k])   # Alg. 2 line 3
+        self.run, self.learner = run, learner
         self.limits = Limits(world.n_states, world.n_actions, max(cfg.slave_ks))
         self.expect = None
         self.log.info("run %d: seed %d, %s k=%d", run, start.seed, cfg.algo, self.k)
-        self.send(self.keys.ready(self.member), Ready("slave", self.k))
+        self.hello()
 
     def on_feedback(self, fb: Feedback) -> None:
         ep, n = fb.episode, fb.step

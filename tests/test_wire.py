@@ -212,3 +212,61 @@ def test_fast_step_path_takes_every_well_formed_step_message(body):
     from common.wire import _step_body
     f = msgpack.unpackb(encode(RID, 0, body))[4:]
     assert _step_body(KINDS.index(type(body)), f, LIM) == body
+
+
+# -- the control half the env and slaves share (ControlRole) -----------------------------
+class _Out:
+    def __init__(self):
+        self.sent = []
+
+    def put(self, key, payload):
+        self.sent.append((key, decode(payload, RID)))
+
+
+class _Rx:
+    def set_link(self, *args):
+        pass
+
+
+def _roles():
+    import logging
+
+    from envsvc.service import EnvService
+    from slave.service import SlaveService
+    keys, log = Keys(RID), logging.getLogger("test-control")
+    slave_out, env_out = _Out(), _Out()
+    return keys, [(SlaveService(3, keys, slave_out, log), slave_out, "slave/3", ("slave", 3)),
+                  (EnvService(keys, env_out, _Rx(), 0.0, __import__("common.transport").transport.Latency()),
+                   env_out, "env", ("env", 0))]
+
+
+def test_start_builds_once_and_a_resent_start_is_answered_again():
+    from common.config import RunConfig
+    keys, roles = _roles()
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=5, steps=10).to_dict()
+    for role, out, member, (name, k) in roles:
+        start = encode(RID, 0, Start(7, cfg))
+        role.handle(keys.start, start)
+        built = role.learner if name == "slave" else role.env
+        role.handle(keys.start, start)                              # the master resent it
+        assert (role.learner if name == "slave" else role.env) is built   # not rebuilt
+        assert [key for key, _ in out.sent] == [keys.ready(member)] * 2
+        assert all(m.body == Ready(name, k) for _, m in out.sent)
+
+
+def test_a_start_with_a_bad_config_is_dropped_as_config_and_nothing_is_built():
+    keys, roles = _roles()
+    for role, out, _, _ in roles:
+        role.handle(keys.start, encode(RID, 0, Start(7, {"world": "nowhere", "algo": "dsarsa-x"})))
+        assert role.drop.counts == {"config": 1} and out.sent == []
+        assert role.run == -1
+
+
+@pytest.mark.parametrize("world", ["maze:/dev/zero", "maze:/nonexistent/maze.txt", "maze:/"])
+def test_a_start_naming_an_unreadable_maze_is_dropped_without_reading_it(world):
+    """A Start's world path comes off the network: a device, a folder or a missing file is
+    a "config" drop, never a read of /dev/zero."""
+    keys, roles = _roles()
+    for role, out, _, _ in roles:
+        role.handle(keys.start, encode(RID, 0, Start(7, {"world": world, "algo": "dsarsa-x"})))
+        assert role.drop.counts == {"config": 1} and out.sent == [] and role.run == -1

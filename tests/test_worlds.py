@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import replace
 
 import numpy as np
@@ -176,3 +177,15 @@ def test_noiseless_worlds_are_not_slippery():
     assert not isinstance(make_world("cliff"), Slippery)
     with pytest.raises(ConfigError):
         make_world("nowhere")
+
+
+def test_a_maze_file_over_the_size_limit_or_not_a_regular_file_is_refused(tmp_path):
+    from envsvc.worlds import MAX_MAZE_BYTES, load_maze
+    big = tmp_path / "big.txt"
+    big.write_bytes(b"#" * (MAX_MAZE_BYTES + 1))
+    with pytest.raises(ConfigError, match="larger than"):
+        load_maze(big)
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)                      # opening it would block until a writer came
+    with pytest.raises(ConfigError, match="not a regular file"):
+        load_maze(fifo)
