@@ -149,6 +149,10 @@ class RunConfig:
         return out
 
     @property
+    def n_slaves(self) -> int:
+        return self.kmax + 1 if self.algo == "dsarsa-x" else 1
+
+    @property
     def slave_ks(self) -> list[int]:
         """The delays the slaves assume: 0..kmax for dsarsa-x, else the one k."""
         return list(range(self.kmax + 1)) if self.algo == "dsarsa-x" else [self.k]
@@ -162,3 +166,25 @@ class RunConfig:
         unknown = sorted(set(d) - names)
         require(not unknown, f"unknown config keys {unknown}")
         return cls(**d)
+
+
+#: The largest model (Memorize's counts, one S x A x S table per slave) we agree to build.
+MODEL_LIMIT = 2 << 30
+
+
+def checked_world(cfg: RunConfig):
+    """The world of a resolved config, after the checks resolve() cannot make alone: the
+    world exists (a maze file reads and parses), the prefill is one of its actions, and
+    the slaves' count model fits. The CLI and every role given a Start run these."""
+    from envsvc.delayline import parse_prefill
+    from envsvc.worlds import make_world
+
+    world = make_world(cfg.world, cfg.slip, cfg.h)
+    parse_prefill(cfg.prefill, world.n_actions)
+    S, A = world.n_states, world.n_actions
+    need = cfg.n_slaves * S * A * S * 8
+    require(need <= MODEL_LIMIT,
+            f"model too large: {cfg.n_slaves} slave(s) x {S} states x {A} actions x {S} states "
+            f"needs {need / 2**30:.1f} GiB, limit {MODEL_LIMIT / 2**30:.0f} GiB "
+            "(lower --h, --kmax or the maze size)")
+    return world

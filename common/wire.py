@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import msgpack
 
-from common.config import RunConfig
+from common.config import RunConfig, checked_world
 from common.errors import ConfigError
 from common.messages import NO_ACTION, Command, Feedback, Observation, Proposal
 
@@ -462,7 +462,9 @@ class ControlRole:
         if built and run == self.run:
             self.hello()
             return None
-        return RunConfig.from_dict(start.config).resolve()
+        cfg = RunConfig.from_dict(start.config).resolve()
+        checked_world(cfg)                  # the CLI's checks: world, prefill, model size
+        return cfg
 
     def admit(self, key: str, payload: bytes):
         """Decode one message and answer Start and Stop. Returns ("stop", None) when the

@@ -6,7 +6,7 @@ import argparse
 import os
 from pathlib import Path
 
-from common.config import ALGOS, RunConfig
+from common.config import ALGOS, RunConfig, checked_world
 from common.errors import ConfigError
 
 
@@ -52,29 +52,10 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> RunConfig:
     """The resolved RunConfig; ConfigError names the first broken rule."""
-    from envsvc.delayline import parse_prefill
-    from envsvc.worlds import make_world
-
     names = RunConfig.__dataclass_fields__
     cfg = RunConfig(**{k: v for k, v in vars(args).items() if k in names}).resolve()
-    world = make_world(cfg.world, cfg.slip, cfg.h)        # a bad maze file fails here, once
-    parse_prefill(cfg.prefill, world.n_actions)
-    check_model_size(cfg, world)
+    checked_world(cfg)                                   # a bad maze file fails here, once
     return cfg
-
-
-#: The largest model (Memorize's counts, one S x A x S table per slave) we agree to build.
-MODEL_LIMIT = 2 << 30
-
-
-def check_model_size(cfg: RunConfig, world) -> None:
-    """Refuse a world whose count model would not fit, before any allocation fails."""
-    S, A = world.n_states, world.n_actions
-    need = len(cfg.slave_ks) * S * A * S * 8
-    if need > MODEL_LIMIT:
-        raise ConfigError(f"model too large: {len(cfg.slave_ks)} slave(s) x {S} states x {A} actions "
-                          f"x {S} states needs {need / 2**30:.1f} GiB, limit {MODEL_LIMIT / 2**30:.0f} GiB "
-                          "(lower --h, --kmax or the maze size)")
 
 
 def check_out_path(path: str, suffix: str = ".json") -> Path:

@@ -235,9 +235,12 @@ def _roles():
     from slave.service import SlaveService
     keys, log = Keys(RID), logging.getLogger("test-control")
     slave_out, env_out = _Out(), _Out()
-    return keys, [(SlaveService(3, keys, slave_out, log), slave_out, "slave/3", ("slave", 3)),
-                  (EnvService(keys, env_out, _Rx(), 0.0, __import__("common.transport").transport.Latency()),
-                   env_out, "env", ("env", 0))]
+    roles = [(SlaveService(3, keys, slave_out, log), slave_out, "slave/3", ("slave", 3)),
+             (EnvService(keys, env_out, _Rx(), 0.0, __import__("common.transport").transport.Latency()),
+              env_out, "env", ("env", 0))]
+    for role, *_ in roles:
+        role.drop.log = log                   # drop warnings where caplog sees them
+    return keys, roles
 
 
 def test_start_builds_once_and_a_resent_start_is_answered_again():
@@ -270,3 +273,19 @@ def test_a_start_naming_an_unreadable_maze_is_dropped_without_reading_it(world):
     for role, out, _, _ in roles:
         role.handle(keys.start, encode(RID, 0, Start(7, {"world": world, "algo": "dsarsa-x"})))
         assert role.drop.counts == {"config": 1} and out.sent == [] and role.run == -1
+
+
+@pytest.mark.parametrize("config, rule", [
+    ({"world": "cliff", "algo": "dsarsa-x", "kmax": 10**12}, "model too large"),
+    ({"world": "cliff", "algo": "dsarsa-k", "k": 2, "prefill": "7"}, "prefill"),
+    ({"world": "nowhere", "algo": "dsarsa-x"}, "--world"),
+])
+def test_a_start_fails_the_same_checks_as_the_cli(config, rule, caplog):
+    """Env and slaves run the CLI's checks on a Start's config, before building anything
+    (kmax 10**12 must be refused without making a list of 10**12 slaves)."""
+    keys, roles = _roles()
+    for role, out, _, _ in roles:
+        caplog.clear()
+        role.handle(keys.start, encode(RID, 0, Start(7, config)))
+        assert role.drop.counts == {"config": 1} and out.sent == [] and role.run == -1
+        assert rule in caplog.text
