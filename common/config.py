@@ -97,6 +97,7 @@ class RunConfig:
         require(self.seed >= 0, f"--seed must be >= 0, got {self.seed}")
         require(self.h >= 2, f"--h must be >= 2, got {self.h}")
         require(self.rmax_t >= 1, f"--rmax-t must be >= 1, got {self.rmax_t}")
+        require(self.rmax_t <= MAX_RMAX_T, f"--rmax-t must be <= {MAX_RMAX_T}, got {self.rmax_t}")
         require(not (self.episodes is not None and self.steps is not None),
                 "--episodes and --steps are exclusive, got both")
         episodic = self.family == "maze"
@@ -123,6 +124,7 @@ class RunConfig:
         if self.algo == "dsarsa-x":
             kmax = paper["kmax"] if self.kmax is None else self.kmax
             require(kmax >= 0, f"--kmax must be >= 0, got {kmax}")
+            require(kmax <= MAX_KMAX, f"--kmax must be <= {MAX_KMAX}, got {kmax}")
         else:
             require(self.kmax is None, f"--kmax applies only to --algo dsarsa-x, got {self.kmax}")
             kmax = None
@@ -137,6 +139,8 @@ class RunConfig:
                 f"--confidence-scope must be episode or run, got {self.confidence_scope!r}")
         require(self.confidence_window >= 0,
                 f"--confidence-window must be >= 0, got {self.confidence_window}")
+        require(self.confidence_window <= MAX_WINDOW,
+                f"--confidence-window must be <= {MAX_WINDOW}, got {self.confidence_window}")
         out = replace(
             self, slip=slip, delay=str(schedule), k=k, kmax=kmax, policy=policy,
             alpha=paper["alpha"] if self.alpha is None else self.alpha,
@@ -162,11 +166,26 @@ class RunConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "RunConfig":
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - names)
+        """A config from a results file or a Start message: names and value types are
+        checked here, every other rule by resolve()."""
+        names = {f.name: f.type for f in fields(cls)}
+        unknown = sorted(set(d) - set(names))
         require(not unknown, f"unknown config keys {unknown}")
+        for name, value in d.items():
+            allowed = _ALLOWED[names[name]]
+            require(type(value) in allowed or (float in allowed and type(value) is int),
+                    f"config {name} must be {names[name]}, got {type(value).__name__}")
         return cls(**d)
 
+
+#: Value types a config field of each annotation takes (an int is also a float).
+_ALLOWED = {"str": {str}, "str | int": {str, int}, "int": {int}, "int | None": {int, type(None)},
+            "float | None": {float, type(None)}, "bool": {bool}, "str | None": {str, type(None)}}
+
+#: Bounds that keep a config from the wire from asking for unbounded work.
+MAX_KMAX = 1024
+MAX_RMAX_T = 10_000
+MAX_WINDOW = 1_000_000
 
 #: The largest model (Memorize's counts, one S x A x S table per slave) we agree to build.
 MODEL_LIMIT = 2 << 30
@@ -182,7 +201,8 @@ def checked_world(cfg: RunConfig):
     world = make_world(cfg.world, cfg.slip, cfg.h)
     parse_prefill(cfg.prefill, world.n_actions)
     S, A = world.n_states, world.n_actions
-    need = cfg.n_slaves * S * A * S * 8
+    # MBS+R-max plans on float S x A x S arrays besides its counts: about three tables.
+    need = cfg.n_slaves * S * A * S * 8 * (3 if cfg.algo == "mbs-rmax" else 1)
     require(need <= MODEL_LIMIT,
             f"model too large: {cfg.n_slaves} slave(s) x {S} states x {A} actions x {S} states "
             f"needs {need / 2**30:.1f} GiB, limit {MODEL_LIMIT / 2**30:.0f} GiB "

@@ -271,16 +271,21 @@ def _ints(v, name: str, lo: int) -> list:
     return [_int(x, name, lo) for x in v]
 
 
+def _reward(v) -> float:
+    return _float(v, "reward", -MAX_REWARD, MAX_REWARD)
+
+
 def _drops(v) -> dict:
-    if not isinstance(v, dict):
-        raise _Invalid("type", "drops must be a map")
+    if not isinstance(v, dict) or len(v) > 64:
+        raise _Invalid("type", "drops must be a map of at most 64 reasons")
     return {_str(r, "drop reason", 40): _int(n, "drop count", 0) for r, n in v.items()}
 
 
 _SCALARS = (type(None), bool, int, float, str)
 
 
-_INF = math.inf
+MAX_REWARD = 1e9
+"""|reward| above this is refused: a forged stream of 1e308 would make Q inf, then nan."""
 _OBS, _FB, _PROP, _CMD = (KINDS.index(c) for c in (Observation, Feedback, Proposal, Command))
 
 
@@ -293,7 +298,8 @@ def _step_body(code: int, f: list, lim: Limits):
         if (type(ep) is int and type(step) is int and type(a) is int and type(r) is float
                 and type(s) is int and type(done) is bool and type(trunc) is bool
                 and ep >= 0 and step >= 0 and NO_ACTION <= a < lim.n_actions
-                and (a == NO_ACTION) == (step == 0) and 0 <= s < lim.n_states and -_INF < r < _INF):
+                and (a == NO_ACTION) == (step == 0) and 0 <= s < lim.n_states
+                and -MAX_REWARD <= r <= MAX_REWARD):
             return Feedback(ep, step, a, r, s, done, trunc)
     elif code == _PROP and n == 5:
         ep, step, k, a, c = f
@@ -305,7 +311,7 @@ def _step_body(code: int, f: list, lim: Limits):
         ep, step, s, r, done, trunc = f
         if (type(ep) is int and type(step) is int and type(s) is int and type(r) is float
                 and type(done) is bool and type(trunc) is bool and ep >= 0 and step >= 0
-                and 0 <= s < lim.n_states and -_INF < r < _INF):
+                and 0 <= s < lim.n_states and -MAX_REWARD <= r <= MAX_REWARD):
             return Observation(ep, step, s, r, done, trunc)
     elif code == _CMD and n == 3:
         ep, step, a = f
@@ -326,7 +332,7 @@ def _body(code: int, f: list, lim: Limits | None):
     if cls is Observation:
         arity(6)
         return Observation(_int(f[0], "episode", 0), _int(f[1], "step", 0),
-                           _int(f[2], "state", 0, ns), _float(f[3], "reward"),
+                           _int(f[2], "state", 0, ns), _reward(f[3]),
                            _bool(f[4], "done"), _bool(f[5], "truncated"))
     if cls is Feedback:
         arity(7)
@@ -334,7 +340,7 @@ def _body(code: int, f: list, lim: Limits | None):
         action = _int(f[2], "action", NO_ACTION, na)
         if (action == NO_ACTION) != (step == 0):
             raise _Invalid("range", f"action {action} at step {step}: NO_ACTION only at step 0")
-        return Feedback(_int(f[0], "episode", 0), step, action, _float(f[3], "reward"),
+        return Feedback(_int(f[0], "episode", 0), step, action, _reward(f[3]),
                         _int(f[4], "state", 0, ns), _bool(f[5], "done"), _bool(f[6], "truncated"))
     if cls is Proposal:
         arity(5)
@@ -456,9 +462,9 @@ class ControlRole:
 
     def start_config(self, run: int, start: Start, built: bool):
         """The resolved config of a Start, or None when a resent Start of the run already
-        built (`built`) was answered again. A bad config raises ConfigError or TypeError,
-        which admit() counts as a "config" drop: on_start must change nothing before
-        its core is built."""
+        built (`built`) was answered again. A bad config raises, and admit() counts any
+        exception of on_start as a "config" drop: on_start must change nothing before its
+        core is built."""
         if built and run == self.run:
             self.hello()
             return None
@@ -477,8 +483,8 @@ class ControlRole:
         if key == self.keys.start and isinstance(body, Start):
             try:
                 self.on_start(got.run, body)
-            except (ConfigError, TypeError) as exc:     # a config this role cannot build
-                self.drop(Drop("config", str(exc)), key)
+            except Exception as exc:    # a config from the wire this role cannot build
+                self.drop(Drop("config", f"{type(exc).__name__}: {exc}"), key)
             return None, None
         if key == self.keys.stop and isinstance(body, Stop):
             self.log.info("stop: %s", body.reason)

@@ -7,11 +7,16 @@ stays put while time and reward run), `random` (seeded) or a fixed action index.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 import numpy as np
 
 from common.errors import ConfigError, require
+
+
+MAX_ENTRIES = 1000
+_NUMBER = re.compile(r"-?[0-9]{1,12}")   # ASCII digits only: str.isdigit() also takes '²'
 
 
 @dataclass(frozen=True)
@@ -26,20 +31,23 @@ class DelaySchedule:
         if isinstance(text, int):
             require(text >= 0, f"--delay must be >= 0, got {text}")
             return cls(((0, text),))
+        text = str(text)
+        shown = text if len(text) <= 80 else text[:77] + "..."
+        parts = text.split(",")
+        require(len(parts) <= MAX_ENTRIES, f"--delay takes at most {MAX_ENTRIES} entries, got {len(parts)}")
         entries = []
-        for part in str(text).split(","):
+        for part in parts:
             k_text, _, at_text = part.strip().partition("@")
-            try:
-                k, at = int(k_text), int(at_text or 0)
-            except ValueError:
-                raise ConfigError(f"--delay must be K or K@STEP,K@STEP,..., got {text!r}") from None
+            if not (_NUMBER.fullmatch(k_text) and (not at_text or _NUMBER.fullmatch(at_text))):
+                raise ConfigError(f"--delay must be K or K@STEP,K@STEP,..., got {shown!r}")
+            k, at = int(k_text), int(at_text or 0)
             require(k >= 0, f"--delay must be >= 0, got {k}")
-            require(at >= 0, f"--delay step must be >= 0, got {at} in {text!r}")
+            require(at >= 0, f"--delay step must be >= 0, got {at} in {shown!r}")
             entries.append((at, k))
         steps = [at for at, _ in entries]
         require(steps == sorted(set(steps)),
-                f"--delay steps must be strictly increasing, got {text!r}")
-        require(steps[0] == 0, f"--delay must start at step 0, got {text!r}")
+                f"--delay steps must be strictly increasing, got {shown!r}")
+        require(steps[0] == 0, f"--delay must start at step 0, got {shown!r}")
         return cls(tuple(entries))
 
     def at(self, global_step: int) -> int:
@@ -67,13 +75,14 @@ class DelaySchedule:
 
 def parse_prefill(text: str | int, n_actions: int | None = None) -> str | int:
     """`hold`, `random`, or an action index."""
-    if isinstance(text, int) or str(text).lstrip("-").isdigit():
+    if isinstance(text, int) or _NUMBER.fullmatch(str(text)):
         index = int(text)
         limit = f" < {n_actions}" if n_actions is not None else ""
         require(index >= 0 and (n_actions is None or index < n_actions),
                 f"--prefill action index must be >= 0{limit}, got {index}")
         return index
-    require(text in ("hold", "random"), f"--prefill must be hold, random or an action index, got {text!r}")
+    require(text in ("hold", "random"),
+            f"--prefill must be hold, random or an action index, got {str(text)[:40]!r}")
     return str(text)
 
 

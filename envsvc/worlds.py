@@ -146,8 +146,8 @@ def load_maze(path: str | Path) -> Maze:
         if len(data) > MAX_MAZE_BYTES:
             raise ConfigError(f"maze file {path}: larger than {MAX_MAZE_BYTES} bytes")
         text = data.decode("utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"maze file {path}: cannot read ({exc.__class__.__name__}: {exc})") from None
+    except (OSError, ValueError) as exc:        # ValueError: a NUL in the path, or not UTF-8
+        raise ConfigError(f"maze file {path!r}: cannot read ({exc.__class__.__name__}: {exc})") from None
     return parse_maze(text, source=str(path), name=f"maze:{path}")
 
 

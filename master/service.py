@@ -97,7 +97,12 @@ class MasterService:
             self.drop(got, item.key)
             return "drop", None
         if isinstance(got.body, DropReport):
-            self.reports[f"{got.body.role}{'' if got.body.role == 'env' else got.body.k}"] = got.body.drops
+            b = got.body
+            member = "env" if b.role == "env" else f"slave/{b.k}"
+            if item.key != self.keys.report(member) or (b.role == "slave" and b.k not in self.ks):
+                self.drop(Drop("range", f"drop report of {b.role} {b.k} on {item.key}"), item.key)
+                return "drop", None
+            self.reports[member.replace("/", "")] = b.drops
             return "report", None
         if got.run != self.run:
             self.drop(Drop("stale", f"{type(got.body).__name__} of run {got.run}"), item.key)
@@ -258,7 +263,8 @@ class MasterService:
 
     def env_report(self, steps: int) -> EnvReport:
         self.send(self.keys.end, End(steps))
-        parts: dict[int, EnvReport] = {}
+        # Parts are grouped by the count they claim, so a stray part cannot spoil the real set.
+        groups: dict[int, dict[int, EnvReport]] = {}
         deadline = time.monotonic() + self.env_timeout
         while True:
             got = self.next_message(deadline)
@@ -266,7 +272,11 @@ class MasterService:
                 raise Abort(f"no env report within {self.env_timeout:g} s")
             key, body = got
             if key == self.keys.report("env") and isinstance(body, EnvReport):
-                parts[body.part] = body
+                if not len(body.lags) == len(body.command_steps) == len(body.applied_steps):
+                    self.drop(Drop("range", f"env report part {body.part}: lists of unequal length"), key)
+                    continue
+                parts = groups.setdefault(body.parts, {})
+                parts[body.part] = body            # part < parts: decode checked it
                 if len(parts) == body.parts:
                     ordered = [parts[i] for i in range(body.parts)]
                     return EnvReport(0, 1, [x for p in ordered for x in p.lags],

@@ -73,7 +73,7 @@ class Policy:
             return int(u0 * len(q))
         top = max(q)
         ties = [i for i, x in enumerate(q) if x == top]
-        return ties[int(u0 * len(ties))]
+        return ties[int(u0 * len(ties))] if ties else 0     # no ties only if q holds nan: select's 0
 
 
 class UniformStream:

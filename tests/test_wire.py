@@ -12,14 +12,14 @@ from hypothesis import strategies as st
 
 from common.errors import ConfigError
 from common.messages import NO_ACTION, Command, Feedback, Observation, Proposal
-from common.wire import (KINDS, MAX_MESSAGE, REPORT_PART, SCHEMA, Drop, DropCounter, DropReport,
-                         End, EnvReport, EpisodeStart, Keys, Limits, Message, Ready, Start, Stop,
+from common.wire import (KINDS, MAX_MESSAGE, MAX_REWARD, REPORT_PART, SCHEMA, Drop, DropCounter,
+                         DropReport, End, EnvReport, EpisodeStart, Keys, Limits, Message, Ready, Start, Stop,
                          decode, encode, report_parts)
 
 RID = "t-1"
 LIM = Limits(n_states=40, n_actions=4, kmax=15)
 nat = st.integers(0, 2**31)
-reward = st.floats(allow_nan=False, allow_infinity=False, width=64)
+reward = st.floats(-MAX_REWARD, MAX_REWARD, allow_nan=False, width=64)
 state = st.integers(0, LIM.n_states - 1)
 action = st.integers(0, LIM.n_actions - 1)
 scalar = st.one_of(st.none(), st.booleans(), st.integers(-2**40, 2**40), reward, st.text(max_size=20))
@@ -276,9 +276,19 @@ def test_a_start_naming_an_unreadable_maze_is_dropped_without_reading_it(world):
 
 
 @pytest.mark.parametrize("config, rule", [
-    ({"world": "cliff", "algo": "dsarsa-x", "kmax": 10**12}, "model too large"),
+    ({"world": "cliff", "algo": "dsarsa-x", "kmax": 10**12}, "--kmax must be <="),
+    ({"world": "cliff", "algo": "dsarsa-x", "h": 100_000}, "model too large"),
     ({"world": "cliff", "algo": "dsarsa-k", "k": 2, "prefill": "7"}, "prefill"),
     ({"world": "nowhere", "algo": "dsarsa-x"}, "--world"),
+    ({"world": None, "algo": "dsarsa-x"}, "config world must be str"),
+    ({"world": "cliff", "algo": "dsarsa-x", "h": 10.5}, "config h must be int"),
+    ({"world": "cliff", "algo": "dsarsa-k", "k": True}, "config k must be int"),
+    ({"world": "cliff", "algo": "dsarsa-x", "prefill": "\u00b2"}, "--prefill must be"),
+    ({"world": "maze:a\x00b", "algo": "dsarsa-x"}, "cannot read"),
+    ({"world": "cliff", "algo": "dsarsa-x", "confidence_window": 2**63}, "--confidence-window must be <="),
+    ({"world": "cliff", "algo": "mbs-rmax", "k": 5, "rmax_t": 10**12}, "--rmax-t must be <="),
+    ({"world": "cliff", "algo": "dsarsa-x", "delay": "0," * 500_000 + "0"}, "at most 1000 entries"),
+    ({"world": "cliff", "algo": "dsarsa-x", "delay": "5@0,\u00b2@9"}, "--delay must be K"),
 ])
 def test_a_start_fails_the_same_checks_as_the_cli(config, rule, caplog):
     """Env and slaves run the CLI's checks on a Start's config, before building anything
@@ -289,3 +299,75 @@ def test_a_start_fails_the_same_checks_as_the_cli(config, rule, caplog):
         role.handle(keys.start, encode(RID, 0, Start(7, config)))
         assert role.drop.counts == {"config": 1} and out.sent == [] and role.run == -1
         assert rule in caplog.text
+
+
+def test_a_reward_beyond_the_bound_is_a_range_drop():
+    """A forged stream of 1e308 rewards would overflow Q to inf and then nan."""
+    for r in (MAX_REWARD * 1.5, -1e308):
+        for body in (Feedback(0, 1, 0, r, 2), Observation(0, 1, 2, r)):
+            got = decode(encode(RID, 0, body), RID, LIM)
+            assert isinstance(got, Drop) and got.reason == "range", (body, got)
+
+
+def test_select_one_on_a_nan_row_picks_what_select_picks():
+    from slave.policies import Policy
+    q = np.array([[np.nan, 1.0, 2.0]])
+    for text in ("greedy", "egreedy:0.1", "softmax:0.5"):
+        p = Policy.parse(text)
+        assert p.select_one(q[0].tolist(), 0.7, 0.9) == int(p.select(q, np.array([[0.7, 0.9]]))[0])
+
+
+def _master(items):
+    """A MasterService whose receive path returns `items` (then nothing) and whose sends
+    are recorded."""
+    import types
+
+    from common.config import RunConfig
+    from master.service import MasterService
+
+    class Rx:
+        def __init__(self):
+            self.items = list(items)
+
+        def get(self, deadline):
+            return self.items.pop(0) if self.items else None
+
+        def set_link(self, *args):
+            pass
+
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=3, steps=10, runs=1).resolve()
+    args = types.SimpleNamespace(step_timeout=0.01, env_timeout=0.01, ready_timeout=0.01,
+                                 link_latency_ms=None, progress_every=10**9)
+    svc = MasterService(cfg, Keys(RID), _Out(), Rx(), args)
+    svc.run = 0
+    return svc
+
+
+def test_the_master_assembles_an_env_report_only_from_consistent_parts():
+    from common.transport import Received
+    from master.service import Abort
+    keys = Keys(RID)
+    key = keys.report("env")
+    junk = [EnvReport(0, 2, [1], [1], [1]), EnvReport(5, 6, [1], [1], [1]),
+            EnvReport(1, 3, [1], [1], [1]), EnvReport(0, 1, [1, 2], [1], [1])]
+    real = EnvReport(0, 1, [5, 5], [0, 1], [0, 1])
+    svc = _master([Received(key, encode(RID, 0, b)) for b in junk[1:]]
+                  + [Received(key, encode(RID, 0, real))])
+    rep = svc.env_report(2)
+    assert rep.lags == [5, 5] and svc.drop.counts == {"range": 1}     # the unequal lists
+    svc = _master([Received(key, encode(RID, 0, b)) for b in junk])
+    with pytest.raises(Abort):                  # never complete: an Abort, not a KeyError
+        svc.env_report(2)
+
+
+def test_the_master_keeps_drop_reports_only_from_its_roles_on_their_keys():
+    from common.transport import Received
+    keys = Keys(RID)
+    svc = _master([])
+    for key, body in [(keys.report("x"), DropReport("slave", 2, {"stale": 1})),
+                      (keys.report("slave/99"), DropReport("slave", 99, {"stale": 1})),
+                      (keys.report("slave/2"), DropReport("slave", 2, {"stale": 4}))]:
+        svc.rx.items.append(Received(key, encode(RID, 5, body)))
+        good = svc.next_message(0.0)
+    assert good == ("report", None) and svc.reports == {"slave2": {"stale": 4}}
+    assert svc.drop.counts == {"range": 2}
