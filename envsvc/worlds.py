@@ -68,14 +68,18 @@ class Maze:
 
     def distances(self) -> np.ndarray:
         """Shortest number of moves from each state to the nearest goal (BFS)."""
+        before: list[list[int]] = [[] for _ in range(self.n_states)]   # s -> states one move before
+        for p, row in enumerate(self.table):
+            for s in set(row):
+                before[s].append(p)
         dist = np.full(self.n_states, -1, dtype=np.int64)
         queue = deque(self.goals)
         for g in self.goals:
             dist[g] = 0
-        while queue:
+        while queue:                                  # O(S * A), not O(S^2)
             s = queue.popleft()
-            for p in range(self.n_states):
-                if dist[p] < 0 and s in self.table[p]:
+            for p in before[s]:
+                if dist[p] < 0:
                     dist[p] = dist[s] + 1
                     queue.append(p)
         return dist
