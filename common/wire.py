@@ -461,16 +461,15 @@ class ControlRole:
         self.send(self.keys.ready(self.member), Ready(self.role, self.k))
 
     def start_config(self, run: int, start: Start, built: bool):
-        """The resolved config of a Start, or None when a resent Start of the run already
-        built (`built`) was answered again. A bad config raises, and admit() counts any
+        """(resolved config, checked world) of a Start, or None when a resent Start of the
+        run already built (`built`) was answered again. A bad config raises, and admit() counts any
         exception of on_start as a "config" drop: on_start must change nothing before its
         core is built."""
         if built and run == self.run:
             self.hello()
             return None
         cfg = RunConfig.from_dict(start.config).resolve()
-        checked_world(cfg)                  # the CLI's checks: world, prefill, model size
-        return cfg
+        return cfg, checked_world(cfg)      # the CLI's checks: world, prefill, model size
 
     def admit(self, key: str, payload: bytes):
         """Decode one message and answer Start and Stop. Returns ("stop", None) when the

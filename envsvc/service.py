@@ -51,10 +51,11 @@ class EnvService(ControlRole):
         self._last_obs: Observation | None = None
 
     def on_start(self, run: int, start: Start) -> None:
-        cfg = self.start_config(run, start, self.env is not None)
-        if cfg is None:
+        got = self.start_config(run, start, self.env is not None)
+        if got is None:
             return
-        env = make_env(cfg, start.seed)          # may refuse the config: nothing changed yet
+        cfg, world = got
+        env = make_env(cfg, start.seed, world)   # may refuse the config: nothing changed yet
         self.run, self.env = run, env
         world = env.world
         self.limits = Limits(world.n_states, world.n_actions, max(cfg.slave_ks))

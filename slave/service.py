@@ -14,7 +14,6 @@ from common.messages import Feedback
 from common.transport import (DropLog, Inbox, Outbox, Receiver, add_role_arguments,
                               declare_token, open_session, role_logger)
 from common.wire import ControlRole, Drop, Keys, Limits, Start
-from envsvc.worlds import make_world
 from slave.factory import make_learner
 
 
@@ -38,14 +37,14 @@ class SlaveService(ControlRole):
         self.expect: tuple[int, int] | None = None   # (episode, step) of the next Feedback
 
     def on_start(self, run: int, start: Start) -> None:
-        cfg = self.start_config(run, start, self.learner is not None)
-        if cfg is None:
+        got = self.start_config(run, start, self.learner is not None)
+        if got is None:
             return
+        cfg, world = got
         if self.k not in cfg.slave_ks:
             self.log.error("run %d has slaves %s, not k=%d: sitting it out", run, cfg.slave_ks, self.k)
             return
-        world = make_world(cfg.world, cfg.slip, cfg.h)      # either may refuse the config:
-        learner = make_learner(cfg, world, start.seed, [self.k])   # Alg. 2 line 3
+        learner = make_learner(cfg, world, start.seed, [self.k])   # Alg. 2 line 3 (may refuse)
         self.run, self.learner = run, learner
         self.limits = Limits(world.n_states, world.n_actions, max(cfg.slave_ks))
         self.expect = None
