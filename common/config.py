@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields, replace
 
-from common.errors import require
+from dsarsa.common.errors import require
 
 ALGOS = ("sarsa", "dsarsa", "dsarsa-k", "dsarsa-x", "mbs-rmax")
 
@@ -83,9 +83,9 @@ class RunConfig:
 
     def resolve(self) -> "RunConfig":
         """Fill every unset field from the paper and check every rule."""
-        from envsvc.delayline import DelaySchedule, parse_prefill
-        from envsvc.worlds import DEFAULT_SLIP
-        from slave.policies import Policy
+        from dsarsa.envsvc.delayline import DelaySchedule, parse_prefill
+        from dsarsa.envsvc.worlds import DEFAULT_SLIP
+        from dsarsa.slave.policies import Policy
 
         require(self.algo in ALGOS, f"--algo must be one of {', '.join(ALGOS)}, got {self.algo!r}")
         slip = self.slip if self.slip is not None else DEFAULT_SLIP.get(self.world, 0.0)
@@ -195,8 +195,8 @@ def checked_world(cfg: RunConfig):
     """The world of a resolved config, after the checks resolve() cannot make alone: the
     world exists (a maze file reads and parses), the prefill is one of its actions, and
     the slaves' count model fits. The CLI and every role given a Start run these."""
-    from envsvc.delayline import parse_prefill
-    from envsvc.worlds import make_world
+    from dsarsa.envsvc.delayline import parse_prefill
+    from dsarsa.envsvc.worlds import make_world
 
     world = make_world(cfg.world, cfg.slip, cfg.h)
     parse_prefill(cfg.prefill, world.n_actions)

@@ -26,8 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.errors import require
-from common.wire import Drop, DropCounter
+from dsarsa.common.errors import require
+from dsarsa.common.wire import Drop, DropCounter
 
 RUNTIME = ("(acc: (handover: app), net: (handover: app), rx: (handover: app), tx: (handover: app), "
            "app: (worker_threads: 1, max_blocking_threads: 2))")

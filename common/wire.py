@@ -27,9 +27,9 @@ from dataclasses import dataclass, field
 
 import msgpack
 
-from common.config import RunConfig, checked_world
-from common.errors import ConfigError
-from common.messages import NO_ACTION, Command, Feedback, Observation, Proposal
+from dsarsa.common.config import RunConfig, checked_world
+from dsarsa.common.errors import ConfigError
+from dsarsa.common.messages import NO_ACTION, Command, Feedback, Observation, Proposal
 
 SCHEMA = 1
 MAX_MESSAGE = 1 << 20          # bytes; reports are split into parts far below this

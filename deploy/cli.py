@@ -5,18 +5,18 @@ from __future__ import annotations
 import importlib
 import sys
 
-from common.errors import ConfigError
-from deploy.runargs import ArgumentParser
+from dsarsa.common.errors import ConfigError
+from dsarsa.deploy.runargs import ArgumentParser
 
 #: subcommand -> (module, one-line help). Only the invoked command's module is imported.
 COMMANDS = {
-    "run": ("deploy.runcmd", "run a batch of experiments in one process tree, write FILE.json"),
-    "up": ("deploy.up", "run a batch as router, env, master and slave processes on Zenoh"),
-    "envsvc": ("envsvc.service", "the env service role (Zenoh)"),
-    "master": ("master.service", "the master role (Zenoh); writes FILE.json"),
-    "slave": ("slave.service", "one slave role (Zenoh), --k K"),
-    "router": ("deploy.router", "a Zenoh router session (no zenohd needed)"),
-    "figures": ("deploy.figures", "regenerate the paper's Figures 1-14 and the ablations, "
+    "run": ("dsarsa.deploy.runcmd", "run a batch of experiments in one process tree, write FILE.json"),
+    "up": ("dsarsa.deploy.up", "run a batch as router, env, master and slave processes on Zenoh"),
+    "envsvc": ("dsarsa.envsvc.service", "the env service role (Zenoh)"),
+    "master": ("dsarsa.master.service", "the master role (Zenoh); writes FILE.json"),
+    "slave": ("dsarsa.slave.service", "one slave role (Zenoh), --k K"),
+    "router": ("dsarsa.deploy.router", "a Zenoh router session (no zenohd needed)"),
+    "figures": ("dsarsa.deploy.figures", "regenerate the paper's Figures 1-14 and the ablations, "
                 "with CSVs, summary.json and the reproduction report"),
 }
 

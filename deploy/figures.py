@@ -31,11 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
-from common.config import RunConfig
-from common.errors import ConfigError, require
-from deploy.report import Progress, write_json
-from deploy.runcmd import execute, expected_steps
-from master.engine import RunOutput, run_once
+from dsarsa.common.config import RunConfig
+from dsarsa.common.errors import ConfigError, require
+from dsarsa.deploy.report import Progress, write_json
+from dsarsa.deploy.runcmd import execute, expected_steps
+from dsarsa.master.engine import RunOutput, run_once
 
 TRUE_DELAY = 5  # section 5: "the delay k was 5" in every experiment
 
@@ -362,10 +362,10 @@ def switch_metrics(outs_switch: Sequence[RunOutput], outs_const: Sequence[RunOut
 def _diagnostic_loop(cfg: RunConfig, run: int, learner=None, on_step=None):
     """One run of cfg like `run_once`, calling on_step(fb, proposals, chosen_k, learner)
     after each decision; returns (record, start state of each episode, world)."""
-    from common.seeding import generator, run_seed
-    from master.core import MasterCore
-    from master.engine import make_env
-    from slave.factory import make_learner
+    from dsarsa.common.seeding import generator, run_seed
+    from dsarsa.master.core import MasterCore
+    from dsarsa.master.engine import make_env
+    from dsarsa.slave.factory import make_learner
     seed = run_seed(cfg.seed, run)
     env = make_env(cfg, seed)
     learner = learner(cfg, env.world, seed) if learner else make_learner(cfg, env.world, seed)
@@ -414,7 +414,7 @@ def _greedy_bootstrap_bank():
     Sarsa updates whose bootstrapped action a_{n-k-1} was chosen in the warm-up (its step
     n-k-1 < k+2, so chosen on Q(s_n), Algorithm 1 line 25, not for the state it met), the
     target uses max_a Q(s_{n-1}, a) instead. Memorize still sees the executed action."""
-    from slave.bank import DSarsaBank
+    from dsarsa.slave.bank import DSarsaBank
 
     class GreedyBootstrapBank(DSarsaBank):
         def _learn(self, n: int) -> None:
@@ -433,8 +433,8 @@ def warmup_diagnostic(cfg: RunConfig, runs: int) -> dict:
     """dsarsa-k on a maze: where do the steps go? For the paper's rule, the greedy-bootstrap
     counterfactual and --early-predict: returns, the last 10 episodes' excess steps over the hold
     optimum (k held steps + shortest path from s_0), and their long tail."""
-    from common.seeding import generator
-    from slave.factory import learner_options
+    from dsarsa.common.seeding import generator
+    from dsarsa.slave.factory import learner_options
     k = cfg.k
     out: dict = {"k": k, "runs": runs}
     variants = (("paper", cfg, None), ("greedy_bootstrap", cfg, _greedy_bootstrap_bank()),
@@ -651,7 +651,7 @@ def draw_switch(fig_spec: Figure, data: dict[str, list[RunOutput]], at: int, out
 
 def draw_world(fig_spec: Figure, out: Path, h: int) -> dict:
     """Figures 1 and 8 from our own world objects, with the layout as CSV."""
-    from envsvc.worlds import Cliff, wmaze
+    from dsarsa.envsvc.worlds import Cliff, wmaze
     plt = _plt()
     if fig_spec.world == "wmaze":
         maze = wmaze()
@@ -873,7 +873,7 @@ def _main(args: argparse.Namespace) -> int:
               + (f", skipped {', '.join(skipped)}" if skipped else "") + "; no report", file=sys.stderr)
         return 130
 
-    from deploy.reproduction import render
+    from dsarsa.deploy.reproduction import render
     report = Path(args.report) if args.report else out / "REPRODUCTION.md"
     require(report.parent.is_dir(), f"--report folder {str(report.parent)!r} does not exist")
     text = render(summary, os.path.relpath(out, report.parent))

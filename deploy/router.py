@@ -10,8 +10,8 @@ import os
 import signal
 import threading
 
-from common.errors import require
-from common.transport import USER_RUNTIME, WAKE, add_session_arguments, open_session, role_logger
+from dsarsa.common.errors import require
+from dsarsa.common.transport import USER_RUNTIME, WAKE, add_session_arguments, open_session, role_logger
 
 #: The router serves every link: with the roles' single-worker runtime, one slow client's
 #: socket stalled the whole router until the leases expired.

@@ -6,8 +6,8 @@ import argparse
 import os
 from pathlib import Path
 
-from common.config import ALGOS, RunConfig, checked_world
-from common.errors import ConfigError
+from dsarsa.common.config import ALGOS, RunConfig, checked_world
+from dsarsa.common.errors import ConfigError
 
 
 class ArgumentParser(argparse.ArgumentParser):

@@ -11,11 +11,11 @@ import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-from common.config import RunConfig
-from common.errors import ConfigError
-from deploy.report import Progress, summary, write_json
-from deploy.runargs import add_run_arguments, check_out_path, config_from_args
-from master.engine import RunOutput, run_once
+from dsarsa.common.config import RunConfig
+from dsarsa.common.errors import ConfigError
+from dsarsa.deploy.report import Progress, summary, write_json
+from dsarsa.deploy.runargs import add_run_arguments, check_out_path, config_from_args
+from dsarsa.master.engine import RunOutput, run_once
 
 _progress_queue = None
 

@@ -21,10 +21,10 @@ import time
 from dataclasses import fields
 from pathlib import Path
 
-from common.config import RunConfig
-from common.errors import ConfigError, require
-from deploy.report import summary
-from deploy.runargs import add_run_arguments, check_out_path, config_from_args
+from dsarsa.common.config import RunConfig
+from dsarsa.common.errors import ConfigError, require
+from dsarsa.deploy.report import summary
+from dsarsa.deploy.runargs import add_run_arguments, check_out_path, config_from_args
 
 _LATENCY = re.compile(r"^\d+(\.\d+)?(:\d+(\.\d+)?)?$")
 STOP_GRACE = 5.0
@@ -108,7 +108,7 @@ class Fleet:
               stdout=subprocess.DEVNULL) -> subprocess.Popen:
         log = open(self.run_dir / f"{name}.log", "wb")
         self.logs.append(log)
-        cmd = [sys.executable, "-m", "deploy.cli", *argv]
+        cmd = [sys.executable, "-m", "dsarsa.deploy.cli", *argv]
         preexec = (lambda: os.sched_setaffinity(0, cpus)) if cpus else None
         proc = subprocess.Popen(cmd, stdout=stdout, stderr=log, stdin=subprocess.DEVNULL, bufsize=0,
                                 start_new_session=True, preexec_fn=preexec, env=CHILD_ENV)

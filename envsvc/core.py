@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.errors import require
-from common.messages import Command, Observation
-from envsvc.delayline import DelayLine, DelaySchedule
+from dsarsa.common.errors import require
+from dsarsa.common.messages import Command, Observation
+from dsarsa.envsvc.delayline import DelayLine, DelaySchedule
 
 
 class EnvCore:

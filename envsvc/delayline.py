@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.errors import ConfigError, require
+from dsarsa.common.errors import ConfigError, require
 
 
 MAX_ENTRIES = 1000

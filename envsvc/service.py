@@ -11,14 +11,14 @@ from __future__ import annotations
 import argparse
 import time
 
-from common.errors import require
-from common.messages import Command, Observation
-from common.seeding import generator
-from common.transport import (DelayedIntake, DropLog, Inbox, Latency, Outbox, Receiver,
+from dsarsa.common.errors import require
+from dsarsa.common.messages import Command, Observation
+from dsarsa.common.seeding import generator
+from dsarsa.common.transport import (DelayedIntake, DropLog, Inbox, Latency, Outbox, Receiver,
                               add_role_arguments, declare_token, open_session, role_logger)
-from common.wire import (ControlRole, Drop, End, EpisodeStart, Keys, Limits, Start,
+from dsarsa.common.wire import (ControlRole, Drop, End, EpisodeStart, Keys, Limits, Start,
                          report_parts)
-from master.engine import make_env
+from dsarsa.master.engine import make_env
 
 log = role_logger("env")
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.errors import ConfigError, require
+from dsarsa.common.errors import ConfigError, require
 
 HOLD = None
 
@@ -157,7 +157,7 @@ def load_maze(path: str | Path) -> Maze:
 
 def wmaze() -> Maze:
     """The W-maze: our reconstruction (the paper's Figure 1 cannot be recovered)."""
-    text = resources.files("envsvc").joinpath("data/wmaze.txt").read_text(encoding="utf-8")
+    text = resources.files("dsarsa.envsvc").joinpath("data/wmaze.txt").read_text(encoding="utf-8")
     return parse_maze(text, source="wmaze.txt", name="wmaze")
 
 

@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from common.messages import Proposal
+from dsarsa.common.messages import Proposal
 
 
 class Master:

@@ -8,8 +8,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.messages import NO_ACTION, Command, Feedback, Observation, Proposal
-from master.choice import Master
+from dsarsa.common.messages import NO_ACTION, Command, Feedback, Observation, Proposal
+from dsarsa.master.choice import Master
 
 
 @dataclass

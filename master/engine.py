@@ -7,13 +7,13 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from common.config import RunConfig
-from common.seeding import generator, run_seed
-from envsvc.core import EnvCore
-from envsvc.delayline import DelaySchedule
-from envsvc.worlds import make_world
-from master.core import MasterCore, RunRecord
-from slave.factory import make_learner
+from dsarsa.common.config import RunConfig
+from dsarsa.common.seeding import generator, run_seed
+from dsarsa.envsvc.core import EnvCore
+from dsarsa.envsvc.delayline import DelaySchedule
+from dsarsa.envsvc.worlds import make_world
+from dsarsa.master.core import MasterCore, RunRecord
+from dsarsa.slave.factory import make_learner
 
 
 def make_env(cfg: RunConfig, seed: int, world=None) -> EnvCore:

@@ -16,20 +16,20 @@ from collections import Counter, deque
 
 import numpy as np
 
-from common.config import RunConfig
-from common.errors import require
-from common.messages import Observation, Proposal
-from common.seeding import generator, run_seed
-from common.transport import (DelayedIntake, DropLog, Inbox, Latency, Outbox, Receiver,
+from dsarsa.common.config import RunConfig
+from dsarsa.common.errors import require
+from dsarsa.common.messages import Observation, Proposal
+from dsarsa.common.seeding import generator, run_seed
+from dsarsa.common.transport import (DelayedIntake, DropLog, Inbox, Latency, Outbox, Receiver,
                               add_role_arguments, declare_token, open_session, role_logger)
-from common.wire import (Drop, DropReport, End, EnvReport, EpisodeStart, Keys, Limits, Ready,
+from dsarsa.common.wire import (Drop, DropReport, End, EnvReport, EpisodeStart, Keys, Limits, Ready,
                          Start, Stop, decode, encode)
-from deploy.report import write_json
-from deploy.runargs import add_run_arguments, check_out_path, config_from_args
-from deploy.runcmd import payload
-from envsvc.worlds import make_world
-from master.core import MasterCore
-from master.engine import RunOutput
+from dsarsa.deploy.report import write_json
+from dsarsa.deploy.runargs import add_run_arguments, check_out_path, config_from_args
+from dsarsa.deploy.runcmd import payload
+from dsarsa.envsvc.worlds import make_world
+from dsarsa.master.core import MasterCore
+from dsarsa.master.engine import RunOutput
 
 log = role_logger("master")
 

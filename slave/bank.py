@@ -21,9 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.errors import require
-from common.messages import NO_ACTION, Feedback, Proposal
-from slave.policies import Policy, UniformStream
+from dsarsa.common.errors import require
+from dsarsa.common.messages import NO_ACTION, Feedback, Proposal
+from dsarsa.slave.policies import Policy, UniformStream
 
 
 @dataclass(frozen=True)

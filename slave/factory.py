@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from common.config import RunConfig
-from common.seeding import generator
-from slave.bank import DSarsaBank, LearnerOptions
-from slave.mbs import MbsRmax
-from slave.policies import Policy
-from slave.single import Slave
+from dsarsa.common.config import RunConfig
+from dsarsa.common.seeding import generator
+from dsarsa.slave.bank import DSarsaBank, LearnerOptions
+from dsarsa.slave.mbs import MbsRmax
+from dsarsa.slave.policies import Policy
+from dsarsa.slave.single import Slave
 
 
 def learner_options(cfg: RunConfig) -> LearnerOptions:

@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.errors import require
-from common.messages import NO_ACTION, Feedback, Proposal
-from slave.policies import Policy, UniformStream
+from dsarsa.common.errors import require
+from dsarsa.common.messages import NO_ACTION, Feedback, Proposal
+from dsarsa.slave.policies import Policy, UniformStream
 
 
 class MbsRmax:

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.errors import ConfigError, require
+from dsarsa.common.errors import ConfigError, require
 
 
 @dataclass(frozen=True)

@@ -9,12 +9,12 @@ from __future__ import annotations
 import argparse
 import time
 
-from common.errors import require
-from common.messages import Feedback
-from common.transport import (DropLog, Inbox, Outbox, Receiver, add_role_arguments,
+from dsarsa.common.errors import require
+from dsarsa.common.messages import Feedback
+from dsarsa.common.transport import (DropLog, Inbox, Outbox, Receiver, add_role_arguments,
                               declare_token, open_session, role_logger)
-from common.wire import ControlRole, Drop, Keys, Limits, Start
-from slave.factory import make_learner
+from dsarsa.common.wire import ControlRole, Drop, Keys, Limits, Start
+from dsarsa.slave.factory import make_learner
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -16,10 +16,10 @@ from collections import deque
 
 import numpy as np
 
-from common.errors import require
-from common.messages import NO_ACTION, Feedback, Proposal
-from slave.bank import Algorithm1Step, LearnerOptions
-from slave.policies import UniformStream
+from dsarsa.common.errors import require
+from dsarsa.common.messages import NO_ACTION, Feedback, Proposal
+from dsarsa.slave.bank import Algorithm1Step, LearnerOptions
+from dsarsa.slave.policies import UniformStream
 
 
 class Slave(Algorithm1Step):

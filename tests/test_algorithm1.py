@@ -21,10 +21,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.messages import NO_ACTION, Feedback
-from slave.bank import DSarsaBank, LearnerOptions
-from slave.policies import Policy
-from slave.single import Slave
+from dsarsa.common.messages import NO_ACTION, Feedback
+from dsarsa.slave.bank import DSarsaBank, LearnerOptions
+from dsarsa.slave.policies import Policy
+from dsarsa.slave.single import Slave
 
 SINGLE = False
 

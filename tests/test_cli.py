@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from deploy.cli import main
+from dsarsa.deploy.cli import main
 
 
 def run_cli(args, capsys):
@@ -84,7 +84,7 @@ def test_same_seed_same_results_whatever_the_number_of_worker_processes(tmp_path
 
 
 def test_console_script_exit_status(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "--h", "1", "--world", "cliff",
+    proc = subprocess.run([sys.executable, "-m", "dsarsa.deploy.cli", "run", "--h", "1", "--world", "cliff",
                            "--out", str(tmp_path / "r.json")], capture_output=True, text=True)
     assert proc.returncode == 2 and proc.stderr.strip() == "dsarsa: error: --h must be >= 2, got 1"
 
@@ -105,7 +105,7 @@ def test_a_model_too_large_to_allocate_is_refused_before_running(tmp_path, capsy
 
 
 def test_interrupt_keeps_the_finished_runs(tmp_path, capsys, monkeypatch):
-    import deploy.runcmd as runcmd
+    import dsarsa.deploy.runcmd as runcmd
 
     real, calls = runcmd.run_once, []
 

@@ -18,11 +18,11 @@ from pathlib import Path
 
 import pytest
 
-from common.errors import ConfigError
-from deploy.runargs import ArgumentParser, add_run_arguments, config_from_args
-from deploy.runcmd import payload
-from deploy.up import free_endpoint, parse_external
-from master.engine import run_once
+from dsarsa.common.errors import ConfigError
+from dsarsa.deploy.runargs import ArgumentParser, add_run_arguments, config_from_args
+from dsarsa.deploy.runcmd import payload
+from dsarsa.deploy.up import free_endpoint, parse_external
+from dsarsa.master.engine import run_once
 
 pytestmark = [pytest.mark.distributed, pytest.mark.timeout(120)]
 ROOT = Path(__file__).resolve().parents[1]
@@ -60,7 +60,7 @@ class Up:
         self.out = tmp / "out.json"
         self.run_dir = tmp / "out.run"
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "deploy.cli", "up", *flags, "--out", str(self.out)],
+            [sys.executable, "-m", "dsarsa.deploy.cli", "up", *flags, "--out", str(self.out)],
             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
             start_new_session=True)
         self.lines: list[str] = []
@@ -183,8 +183,8 @@ def test_sigkill_of_one_slave_mid_run_completes_and_says_so(up):
 
 HOSTILE = r"""
 import os, sys, time, msgpack, numpy as np
-from common.transport import open_session
-from common.wire import Keys, SCHEMA
+from dsarsa.common.transport import open_session
+from dsarsa.common.wire import Keys, SCHEMA
 keys = Keys(sys.argv[2])
 rng = np.random.default_rng(7)
 rid = keys.run_id
@@ -301,7 +301,7 @@ class Hosts:
         """argv (a `dsarsa` role) inside namespace `host` (0-based), its stderr into log."""
         with open(log, "wb") as f:
             proc = subprocess.Popen(["ip", "netns", "exec", self.names[host], sys.executable, "-m",
-                                     "deploy.cli", *argv], cwd=ROOT, stdin=subprocess.DEVNULL,
+                                     "dsarsa.deploy.cli", *argv], cwd=ROOT, stdin=subprocess.DEVNULL,
                                     stdout=subprocess.DEVNULL, stderr=f, start_new_session=True)
         self.procs.append(proc)
         return proc

@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from common.config import RunConfig
-from deploy.cli import main as cli_main
-from deploy.figures import FIGURES
-from master.engine import run_once
+from dsarsa.common.config import RunConfig
+from dsarsa.deploy.cli import main as cli_main
+from dsarsa.deploy.figures import FIGURES
+from dsarsa.master.engine import run_once
 
 
 @pytest.fixture(scope="module")
@@ -74,7 +74,7 @@ def test_a_growing_delay_takes_the_prefill_for_the_gap():
 
 
 def test_interrupt_writes_the_finished_figures_and_an_incomplete_summary(tmp_path, monkeypatch, capsys):
-    import deploy.figures as figures
+    import dsarsa.deploy.figures as figures
 
     real = figures.execute
     seen = []

@@ -13,8 +13,8 @@ import functools
 import numpy as np
 import pytest
 
-from common.config import RunConfig
-from deploy.runcmd import execute
+from dsarsa.common.config import RunConfig
+from dsarsa.deploy.runcmd import execute
 
 pytestmark = pytest.mark.learning
 K = 5

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.messages import NO_ACTION, Feedback
-from common.seeding import generator
-from slave.mbs import MbsRmax
+from dsarsa.common.messages import NO_ACTION, Feedback
+from dsarsa.common.seeding import generator
+from dsarsa.slave.mbs import MbsRmax
 
 
 def make(k=0, k1=1, r_max=1.0, n_states=3, n_actions=2, horizon=3, gamma=0.5, seed=0):

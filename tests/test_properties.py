@@ -20,18 +20,18 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from common.config import RunConfig
-from common.errors import ConfigError
-from common.messages import NO_ACTION, Command, Feedback, Proposal
-from common.seeding import generator
-from envsvc.core import EnvCore
-from envsvc.delayline import DelayLine, DelaySchedule
-from envsvc.worlds import Slippery, parse_maze
-from master.choice import Master
-from master.engine import run_once
-from slave.bank import DSarsaBank, LearnerOptions
-from slave.policies import Policy, UniformStream
-from slave.single import Slave
+from dsarsa.common.config import RunConfig
+from dsarsa.common.errors import ConfigError
+from dsarsa.common.messages import NO_ACTION, Command, Feedback, Proposal
+from dsarsa.common.seeding import generator
+from dsarsa.envsvc.core import EnvCore
+from dsarsa.envsvc.delayline import DelayLine, DelaySchedule
+from dsarsa.envsvc.worlds import Slippery, parse_maze
+from dsarsa.master.choice import Master
+from dsarsa.master.engine import run_once
+from dsarsa.slave.bank import DSarsaBank, LearnerOptions
+from dsarsa.slave.policies import Policy, UniformStream
+from dsarsa.slave.single import Slave
 
 FAST = settings(max_examples=200, deadline=None,
                 suppress_health_check=[HealthCheck.too_slow])
@@ -142,7 +142,7 @@ def test_k0_is_sarsa_lambda(world, alpha, gamma, lam, policy, seed, episodes, ma
 
 def test_k0_is_sarsa_lambda_on_a_long_noisy_cliff_run():
     """One endless episode past the bank's initial history buffers (paper 5.2.2 settings)."""
-    from envsvc.worlds import make_world
+    from dsarsa.envsvc.worlds import make_world
     world = make_world("cliff-noisy")
     pol = Policy.parse("softmax:0.5")
     opt = LearnerOptions(alpha=0.05, gamma=0.2, lam=0.4, policy=pol)
@@ -234,7 +234,7 @@ def test_delay_schedule_applies_its_k_from_its_step(text, prefill, lengths, data
 
 
 def test_env_core_measures_each_scheduled_delay():
-    from envsvc.worlds import Cliff
+    from dsarsa.envsvc.worlds import Cliff
     env = EnvCore(Cliff(h=4), DelaySchedule.parse("3@0,1@6"), "hold",
                   generator(0, "world"), generator(0, "delay"))
     env.reset(0)

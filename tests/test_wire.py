@@ -10,9 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.errors import ConfigError
-from common.messages import NO_ACTION, Command, Feedback, Observation, Proposal
-from common.wire import (KINDS, MAX_MESSAGE, MAX_REWARD, REPORT_PART, SCHEMA, Drop, DropCounter,
+from dsarsa.common.errors import ConfigError
+from dsarsa.common.messages import NO_ACTION, Command, Feedback, Observation, Proposal
+from dsarsa.common.wire import (KINDS, MAX_MESSAGE, MAX_REWARD, REPORT_PART, SCHEMA, Drop, DropCounter,
                          DropReport, End, EnvReport, EpisodeStart, Keys, Limits, Message, Ready, Start, Stop,
                          decode, encode, report_parts)
 
@@ -154,7 +154,7 @@ def test_keys_are_under_the_run_namespace():
 
 
 def test_link_latency_parse_and_ordered_intake():
-    from common.transport import DelayedIntake, Latency
+    from dsarsa.common.transport import DelayedIntake, Latency
     assert Latency.parse("30:5") == Latency(30.0, 5.0) and not Latency.parse(None).active
     for bad in ("x", "5:9", "-1"):
         with pytest.raises(ConfigError):
@@ -196,7 +196,7 @@ def near_step_messages(draw):
 def test_fast_step_path_accepts_only_what_the_full_check_accepts(message):
     """_step_body (one exact-type test) never accepts what _body refuses, and gives the
     same message when both accept; everything it declines goes to _body for a reason."""
-    from common.wire import _body, _Invalid, _step_body
+    from dsarsa.common.wire import _body, _Invalid, _step_body
     code, fields = message
     fast = _step_body(code, list(fields), LIM)
     try:
@@ -209,7 +209,7 @@ def test_fast_step_path_accepts_only_what_the_full_check_accepts(message):
 
 @given(step_bodies)
 def test_fast_step_path_takes_every_well_formed_step_message(body):
-    from common.wire import _step_body
+    from dsarsa.common.wire import _step_body
     f = msgpack.unpackb(encode(RID, 0, body))[4:]
     assert _step_body(KINDS.index(type(body)), f, LIM) == body
 
@@ -231,12 +231,12 @@ class _Rx:
 def _roles():
     import logging
 
-    from envsvc.service import EnvService
-    from slave.service import SlaveService
+    from dsarsa.envsvc.service import EnvService
+    from dsarsa.slave.service import SlaveService
     keys, log = Keys(RID), logging.getLogger("test-control")
     slave_out, env_out = _Out(), _Out()
     roles = [(SlaveService(3, keys, slave_out, log), slave_out, "slave/3", ("slave", 3)),
-             (EnvService(keys, env_out, _Rx(), 0.0, __import__("common.transport").transport.Latency()),
+             (EnvService(keys, env_out, _Rx(), 0.0, __import__("dsarsa.common.transport").common.transport.Latency()),
               env_out, "env", ("env", 0))]
     for role, *_ in roles:
         role.drop.log = log                   # drop warnings where caplog sees them
@@ -244,7 +244,7 @@ def _roles():
 
 
 def test_start_builds_once_and_a_resent_start_is_answered_again():
-    from common.config import RunConfig
+    from dsarsa.common.config import RunConfig
     keys, roles = _roles()
     cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=5, steps=10).to_dict()
     for role, out, member, (name, k) in roles:
@@ -310,7 +310,7 @@ def test_a_reward_beyond_the_bound_is_a_range_drop():
 
 
 def test_select_one_on_a_nan_row_picks_what_select_picks():
-    from slave.policies import Policy
+    from dsarsa.slave.policies import Policy
     q = np.array([[np.nan, 1.0, 2.0]])
     for text in ("greedy", "egreedy:0.1", "softmax:0.5"):
         p = Policy.parse(text)
@@ -322,8 +322,8 @@ def _master(items):
     are recorded."""
     import types
 
-    from common.config import RunConfig
-    from master.service import MasterService
+    from dsarsa.common.config import RunConfig
+    from dsarsa.master.service import MasterService
 
     class Rx:
         def __init__(self):
@@ -344,8 +344,8 @@ def _master(items):
 
 
 def test_the_master_assembles_an_env_report_only_from_consistent_parts():
-    from common.transport import Received
-    from master.service import Abort
+    from dsarsa.common.transport import Received
+    from dsarsa.master.service import Abort
     keys = Keys(RID)
     key = keys.report("env")
     junk = [EnvReport(0, 2, [1], [1], [1]), EnvReport(5, 6, [1], [1], [1]),
@@ -361,7 +361,7 @@ def test_the_master_assembles_an_env_report_only_from_consistent_parts():
 
 
 def test_the_master_keeps_drop_reports_only_from_its_roles_on_their_keys():
-    from common.transport import Received
+    from dsarsa.common.transport import Received
     keys = Keys(RID)
     svc = _master([])
     for key, body in [(keys.report("x"), DropReport("slave", 2, {"stale": 1})),

@@ -27,7 +27,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from common.transport import open_session, zenoh  # noqa: E402  (zenoh via the one module that imports it)
+from dsarsa.common.transport import open_session, zenoh  # noqa: E402  (zenoh via the one module that imports it)
 
 PAYLOAD = b"x" * 50
 
@@ -104,7 +104,7 @@ def floor(n: int, endpoint: str, steps: int, callback: bool = False) -> tuple[fl
 
 def distributed(kmax: int, steps: int, folder: Path) -> tuple[float, float, float]:
     out = folder / f"up-k{kmax}.json"
-    up = subprocess.Popen([sys.executable, "-m", "deploy.cli", "up", "--world", "cliff", "--algo", "dsarsa-x",
+    up = subprocess.Popen([sys.executable, "-m", "dsarsa.deploy.cli", "up", "--world", "cliff", "--algo", "dsarsa-x",
                            "--kmax", str(kmax), "--steps", str(steps), "--runs", "1",
                            "--progress-every", str(10**9), "--out", str(out)],
                           cwd=ROOT, stdout=subprocess.DEVNULL)
@@ -127,9 +127,9 @@ def distributed(kmax: int, steps: int, folder: Path) -> tuple[float, float, floa
 
 def floor_once(kmax: int, steps: int, callback: bool) -> tuple[float, float, float]:
     """The floor at one kmax, behind a router of its own (as `dsarsa up` has)."""
-    from deploy.up import free_endpoint
+    from dsarsa.deploy.up import free_endpoint
     endpoint = free_endpoint()
-    router = subprocess.Popen([sys.executable, "-m", "deploy.cli", "router", "--listen", endpoint],
+    router = subprocess.Popen([sys.executable, "-m", "dsarsa.deploy.cli", "router", "--listen", endpoint],
                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                               start_new_session=True)
     try:

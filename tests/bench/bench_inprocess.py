@@ -11,8 +11,8 @@ import argparse
 import statistics
 import time
 
-from common.config import RunConfig
-from master.engine import run_once
+from dsarsa.common.config import RunConfig
+from dsarsa.master.engine import run_once
 
 
 def measure(cfg: RunConfig) -> float:
