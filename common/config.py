@@ -3,9 +3,11 @@ section-5 meta-parameters wherever the user left a field unset."""
 
 from __future__ import annotations
 
+import math
+import re
 from dataclasses import asdict, dataclass, fields, replace
 
-from dsarsa.common.errors import require
+from dsarsa.common.errors import ConfigError, require
 
 ALGOS = ("sarsa", "dsarsa", "dsarsa-k", "dsarsa-x", "mbs-rmax")
 
@@ -24,6 +26,107 @@ _PAPER = {
     ("cliff", True): dict(alpha=0.05, gamma=0.2, lam=0.4, policy="softmax:0.5",
                           dsarsa_policy="softmax:0.5", rmax_k1=10, kmax=15),
 }
+
+
+WORLD_NAMES = ("wmaze", "wmaze-noisy", "cliff", "cliff-noisy")
+#: The paper's noise levels (section 5.1.2 and 5.2.2).
+DEFAULT_SLIP = {"wmaze": 0.0, "wmaze-noisy": 0.3, "cliff": 0.0, "cliff-noisy": 0.1}
+
+
+# -- the settings' value types ---------------------------------------------------------
+MAX_ENTRIES = 1000
+_NUMBER = re.compile(r"-?[0-9]{1,12}")   # ASCII digits only: str.isdigit() also takes '²'
+
+
+@dataclass(frozen=True)
+class DelaySchedule:
+    """Delay k as a function of the run's global step: `5`, or `5@0,2@1500` (k=5 from step
+    0, k=2 from global step 1500 on)."""
+
+    entries: tuple[tuple[int, int], ...]  # (first global step, k), sorted, first at 0
+
+    @classmethod
+    def parse(cls, text: str | int) -> "DelaySchedule":
+        if isinstance(text, int):
+            require(text >= 0, f"--delay must be >= 0, got {text}")
+            return cls(((0, text),))
+        text = str(text)
+        shown = text if len(text) <= 80 else text[:77] + "..."
+        parts = text.split(",")
+        require(len(parts) <= MAX_ENTRIES, f"--delay takes at most {MAX_ENTRIES} entries, got {len(parts)}")
+        entries = []
+        for part in parts:
+            k_text, _, at_text = part.strip().partition("@")
+            if not (_NUMBER.fullmatch(k_text) and (not at_text or _NUMBER.fullmatch(at_text))):
+                raise ConfigError(f"--delay must be K or K@STEP,K@STEP,..., got {shown!r}")
+            k, at = int(k_text), int(at_text or 0)
+            require(k >= 0, f"--delay must be >= 0, got {k}")
+            require(at >= 0, f"--delay step must be >= 0, got {at} in {shown!r}")
+            entries.append((at, k))
+        steps = [at for at, _ in entries]
+        require(steps == sorted(set(steps)),
+                f"--delay steps must be strictly increasing, got {shown!r}")
+        require(steps[0] == 0, f"--delay must start at step 0, got {shown!r}")
+        return cls(tuple(entries))
+
+    def at(self, global_step: int) -> int:
+        if len(self.entries) == 1:
+            return self.entries[0][1]
+        k = self.entries[0][1]
+        for first, kk in self.entries:
+            if global_step >= first:
+                k = kk
+        return k
+
+    @property
+    def initial(self) -> int:
+        return self.entries[0][1]
+
+    @property
+    def max_delay(self) -> int:
+        return max(k for _, k in self.entries)
+
+    def __str__(self) -> str:
+        if len(self.entries) == 1:
+            return str(self.entries[0][1])
+        return ",".join(f"{k}@{at}" for at, k in self.entries)
+
+
+def parse_prefill(text: str | int, n_actions: int | None = None) -> str | int:
+    """`hold`, `random`, or an action index."""
+    if isinstance(text, int) or _NUMBER.fullmatch(str(text)):
+        index = int(text)
+        limit = f" < {n_actions}" if n_actions is not None else ""
+        require(index >= 0 and (n_actions is None or index < n_actions),
+                f"--prefill action index must be >= 0{limit}, got {index}")
+        return index
+    require(text in ("hold", "random"),
+            f"--prefill must be hold, random or an action index, got {str(text)[:40]!r}")
+    return str(text)
+
+
+
+
+def parse_policy(text: str) -> tuple[str, float]:
+    """(kind, parameter) of `greedy`, `softmax:BETA` or `egreedy:EPS`."""
+    kind, _, value = str(text).partition(":")
+    if kind == "greedy" and not value:
+        return "greedy", 0.0
+    if kind in ("softmax", "egreedy") and value:
+        try:
+            param = float(value)
+        except ValueError:
+            raise ConfigError(f"--policy {kind}: parameter must be a number, got {value!r}") from None
+        if kind == "softmax":
+            require(param >= 0 and math.isfinite(param), f"--policy softmax:BETA needs BETA >= 0, got {param}")
+        else:
+            require(0 <= param <= 1, f"--policy egreedy:EPS needs 0 <= EPS <= 1, got {param}")
+        return kind, param
+    raise ConfigError(f"--policy must be greedy, softmax:BETA or egreedy:EPS, got {text!r}")
+
+
+def policy_name(kind: str, param: float) -> str:
+    return kind if kind == "greedy" else f"{kind}:{param:g}"
 
 
 @dataclass(frozen=True)
@@ -83,10 +186,6 @@ class RunConfig:
 
     def resolve(self) -> "RunConfig":
         """Fill every unset field from the paper and check every rule."""
-        from dsarsa.envsvc.delayline import DelaySchedule, parse_prefill
-        from dsarsa.envsvc.worlds import DEFAULT_SLIP
-        from dsarsa.slave.policies import Policy
-
         require(self.algo in ALGOS, f"--algo must be one of {', '.join(ALGOS)}, got {self.algo!r}")
         slip = self.slip if self.slip is not None else DEFAULT_SLIP.get(self.world, 0.0)
         require(0.0 <= slip <= 1.0, f"--slip must be in [0, 1], got {slip}")
@@ -128,8 +227,18 @@ class RunConfig:
         else:
             require(self.kmax is None, f"--kmax applies only to --algo dsarsa-x, got {self.kmax}")
             kmax = None
+        mbs = self.algo == "mbs-rmax"
+        if mbs:
+            # R-max explores by optimism and plans its values: it acts greedily, with no step
+            # size and no trace, so these settings would be recorded but never used.
+            for name in ("alpha", "lam"):
+                value = getattr(self, name)
+                require(value is None, f"--{name} does not apply to --algo mbs-rmax "
+                                       f"(it plans by value iteration), got {value}")
+            require(self.policy in (None, "greedy"), "--policy does not apply to --algo mbs-rmax "
+                    f"(R-max acts greedily on its planned values), got {self.policy!r}")
         policy = self.policy or (paper["dsarsa_policy"] if self.algo == "dsarsa" else paper["policy"])
-        policy = str(Policy.parse(policy))
+        policy = "greedy" if mbs else policy_name(*parse_policy(policy))
         rmax_k1 = paper["rmax_k1"] if self.rmax_k1 is None else self.rmax_k1
         require(rmax_k1 >= 1, f"--rmax-k1 must be >= 1, got {rmax_k1}")
         # The early rollout treats the steps before the first command as holds.
@@ -143,13 +252,13 @@ class RunConfig:
                 f"--confidence-window must be <= {MAX_WINDOW}, got {self.confidence_window}")
         out = replace(
             self, slip=slip, delay=str(schedule), k=k, kmax=kmax, policy=policy,
-            alpha=paper["alpha"] if self.alpha is None else self.alpha,
+            alpha=None if mbs else paper["alpha"] if self.alpha is None else self.alpha,
             gamma=paper["gamma"] if self.gamma is None else self.gamma,
-            lam=paper["lam"] if self.lam is None else self.lam,
+            lam=None if mbs else paper["lam"] if self.lam is None else self.lam,
             rmax_k1=rmax_k1, episodes=episodes, steps=steps, max_steps=max_steps)
-        require(0 < out.alpha <= 1, f"--alpha must be in (0, 1], got {out.alpha}")
+        require(mbs or 0 < out.alpha <= 1, f"--alpha must be in (0, 1], got {out.alpha}")
         require(0 <= out.gamma <= 1, f"--gamma must be in [0, 1], got {out.gamma}")
-        require(0 <= out.lam <= 1, f"--lam must be in [0, 1], got {out.lam}")
+        require(mbs or 0 <= out.lam <= 1, f"--lam must be in [0, 1], got {out.lam}")
         return out
 
     @property
@@ -189,22 +298,3 @@ MAX_WINDOW = 1_000_000
 
 #: The largest model (Memorize's counts, one S x A x S table per slave) we agree to build.
 MODEL_LIMIT = 2 << 30
-
-
-def checked_world(cfg: RunConfig):
-    """The world of a resolved config, after the checks resolve() cannot make alone: the
-    world exists (a maze file reads and parses), the prefill is one of its actions, and
-    the slaves' count model fits. The CLI and every role given a Start run these."""
-    from dsarsa.envsvc.delayline import parse_prefill
-    from dsarsa.envsvc.worlds import make_world
-
-    world = make_world(cfg.world, cfg.slip, cfg.h)
-    parse_prefill(cfg.prefill, world.n_actions)
-    S, A = world.n_states, world.n_actions
-    # MBS+R-max plans on float S x A x S arrays besides its counts: about three tables.
-    need = cfg.n_slaves * S * A * S * 8 * (3 if cfg.algo == "mbs-rmax" else 1)
-    require(need <= MODEL_LIMIT,
-            f"model too large: {cfg.n_slaves} slave(s) x {S} states x {A} actions x {S} states "
-            f"needs {need / 2**30:.1f} GiB, limit {MODEL_LIMIT / 2**30:.0f} GiB "
-            "(lower --h, --kmax or the maze size)")
-    return world

@@ -21,13 +21,14 @@ import queue
 import sys
 import threading
 import time
+from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass
 
-import numpy as np
 
 from dsarsa.common.errors import require
-from dsarsa.common.wire import Drop, DropCounter
+from dsarsa.common.link import DelayedIntake
+from dsarsa.common.wire import Drop
 
 RUNTIME = ("(acc: (handover: app), net: (handover: app), rx: (handover: app), tx: (handover: app), "
            "app: (worker_threads: 1, max_blocking_threads: 2))")
@@ -263,62 +264,6 @@ def declare_token(session, key: str):
     return session.liveliness().declare_token(key)
 
 
-# -- link latency -----------------------------------------------------------------------
-@dataclass(frozen=True)
-class Latency:
-    """--link-latency-ms D[:J]: hold each message D ms, ± J ms uniform jitter."""
-
-    delay_ms: float = 0.0
-    jitter_ms: float = 0.0
-
-    @classmethod
-    def parse(cls, text: str | None) -> "Latency":
-        if not text:
-            return cls()
-        d, _, j = str(text).partition(":")
-        try:
-            out = cls(float(d), float(j) if j else 0.0)
-        except ValueError:
-            out = None
-        require(out is not None, f"--link-latency-ms must be D or D:J in ms, got {text!r}")
-        require(out.delay_ms >= 0 and 0 <= out.jitter_ms <= out.delay_ms,
-                f"--link-latency-ms needs D >= 0 and 0 <= J <= D, got {text!r}")
-        return out
-
-    def __str__(self) -> str:
-        return f"{self.delay_ms:g}:{self.jitter_ms:g}"
-
-    @property
-    def active(self) -> bool:
-        return self.delay_ms > 0
-
-
-class DelayedIntake:
-    """The receiving end of a slow link: items come out D ± J ms after they went in, in
-    order (a later item never overtakes an earlier one). Jitter is drawn from `rng`."""
-
-    def __init__(self, latency: Latency, rng: np.random.Generator):
-        self.latency = latency
-        self.rng = rng
-        self._held: collections.deque = collections.deque()
-        self._last = 0.0
-
-    def push(self, item, now: float) -> None:
-        lat = self.latency
-        d = lat.delay_ms + (self.rng.uniform(-lat.jitter_ms, lat.jitter_ms) if lat.jitter_ms else 0.0)
-        self._last = max(self._last, now + d / 1000.0)
-        self._held.append((self._last, item))
-
-    def next_release(self) -> float | None:
-        return self._held[0][0] if self._held else None
-
-    def pop(self, now: float):
-        """The oldest item whose time has come, or None."""
-        if self._held and self._held[0][0] <= now:
-            return self._held.popleft()[1]
-        return None
-
-
 class Receiver:
     """The role's receive loop: the inbox, with keys in `slow_keys` passed through a
     DelayedIntake when one is set."""
@@ -368,6 +313,30 @@ def role_logger(name: str) -> logging.Logger:
         log.setLevel(logging.INFO)
         log.propagate = False
     return log
+
+
+class DropCounter:
+    """Counts drops per reason and says when one deserves a log line (rate-limited)."""
+
+    def __init__(self, interval: float = 5.0, clock: Callable[[], float] = time.monotonic):
+        self.counts: dict[str, int] = {}
+        self.interval = interval
+        self.clock = clock
+        self._logged: dict[str, float] = {}
+
+    def add(self, reason: str) -> bool:
+        """Count one drop; True when the caller should log it (first, then once an interval)."""
+        self.counts[reason] = self.counts.get(reason, 0) + 1
+        now = self.clock()
+        last = self._logged.get(reason)
+        if last is None or now - last >= self.interval:
+            self._logged[reason] = now
+            return True
+        return False
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
 
 
 class DropLog:

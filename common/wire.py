@@ -21,13 +21,10 @@ from __future__ import annotations
 
 import math
 import re
-import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import msgpack
 
-from dsarsa.common.config import RunConfig, checked_world
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.messages import NO_ACTION, Command, Feedback, Observation, Proposal
 
@@ -414,79 +411,3 @@ def decode(data: bytes, run_id: str, limits: Limits | None = None) -> Message | 
         return Message(run, _body(code, f, limits))
     except _Invalid as exc:
         return Drop(exc.reason, str(exc))
-
-
-class DropCounter:
-    """Counts drops per reason and says when one deserves a log line (rate-limited)."""
-
-    def __init__(self, interval: float = 5.0, clock: Callable[[], float] = time.monotonic):
-        self.counts: dict[str, int] = {}
-        self.interval = interval
-        self.clock = clock
-        self._logged: dict[str, float] = {}
-
-    def add(self, reason: str) -> bool:
-        """Count one drop; True when the caller should log it (first, then once an interval)."""
-        self.counts[reason] = self.counts.get(reason, 0) + 1
-        now = self.clock()
-        last = self._logged.get(reason)
-        if last is None or now - last >= self.interval:
-            self._logged[reason] = now
-            return True
-        return False
-
-    @property
-    def total(self) -> int:
-        return sum(self.counts.values())
-
-
-class ControlRole:
-    """What the env service and the slaves share: sending, and the control half of their
-    message handling (decode, Start, Stop). A subclass sets keys, out, run, limits, drop,
-    log, role ('env' or 'slave'), k, and defines on_start(run, start)."""
-
-    role: str
-    k: int = 0
-
-    def send(self, key: str, body) -> None:
-        self.out.put(key, encode(self.keys.run_id, self.run, body))
-
-    @property
-    def member(self) -> str:
-        """Its name under the master's ready/ and report/ keys: env or slave/K."""
-        return self.role if self.role == "env" else f"{self.role}/{self.k}"
-
-    def hello(self) -> None:
-        """Ready: the answer to Start, sent again to a resent Start."""
-        self.send(self.keys.ready(self.member), Ready(self.role, self.k))
-
-    def start_config(self, run: int, start: Start, built: bool):
-        """(resolved config, checked world) of a Start, or None when a resent Start of the
-        run already built (`built`) was answered again. A bad config raises, and admit() counts any
-        exception of on_start as a "config" drop: on_start must change nothing before its
-        core is built."""
-        if built and run == self.run:
-            self.hello()
-            return None
-        cfg = RunConfig.from_dict(start.config).resolve()
-        return cfg, checked_world(cfg)      # the CLI's checks: world, prefill, model size
-
-    def admit(self, key: str, payload: bytes):
-        """Decode one message and answer Start and Stop. Returns ("stop", None) when the
-        role should exit, (None, None) when nothing is left to do, else (None, message)."""
-        got = decode(payload, self.keys.run_id, self.limits)
-        if isinstance(got, Drop):
-            self.drop(got, key)
-            return None, None
-        body = got.body
-        if key == self.keys.start and isinstance(body, Start):
-            try:
-                self.on_start(got.run, body)
-            except Exception as exc:    # a config from the wire this role cannot build
-                self.drop(Drop("config", f"{type(exc).__name__}: {exc}"), key)
-            return None, None
-        if key == self.keys.stop and isinstance(body, Stop):
-            self.log.info("stop: %s", body.reason)
-            self.send(self.keys.report(self.member), DropReport(self.role, self.k, self.drop.counts))
-            return "stop", None
-        return None, got

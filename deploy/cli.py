@@ -13,7 +13,7 @@ COMMANDS = {
     "run": ("dsarsa.deploy.runcmd", "run a batch of experiments in one process tree, write FILE.json"),
     "up": ("dsarsa.deploy.up", "run a batch as router, env, master and slave processes on Zenoh"),
     "envsvc": ("dsarsa.envsvc.service", "the env service role (Zenoh)"),
-    "master": ("dsarsa.master.service", "the master role (Zenoh); writes FILE.json"),
+    "master": ("dsarsa.deploy.mastercmd", "the master role (Zenoh); writes FILE.json"),
     "slave": ("dsarsa.slave.service", "one slave role (Zenoh), --k K"),
     "router": ("dsarsa.deploy.router", "a Zenoh router session (no zenohd needed)"),
     "figures": ("dsarsa.deploy.figures", "regenerate the paper's Figures 1-14 and the ablations, "

@@ -35,7 +35,7 @@ from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import ConfigError, require
 from dsarsa.deploy.report import Progress, write_json
 from dsarsa.deploy.runcmd import execute, expected_steps
-from dsarsa.master.engine import RunOutput, run_once
+from dsarsa.common.compose import RunOutput, run_once
 
 TRUE_DELAY = 5  # section 5: "the delay k was 5" in every experiment
 
@@ -364,8 +364,8 @@ def _diagnostic_loop(cfg: RunConfig, run: int, learner=None, on_step=None):
     after each decision; returns (record, start state of each episode, world)."""
     from dsarsa.common.seeding import generator, run_seed
     from dsarsa.master.core import MasterCore
-    from dsarsa.master.engine import make_env
-    from dsarsa.slave.factory import make_learner
+    from dsarsa.common.compose import build_env as make_env
+    from dsarsa.common.compose import build_learner as make_learner
     seed = run_seed(cfg.seed, run)
     env = make_env(cfg, seed)
     learner = learner(cfg, env.world, seed) if learner else make_learner(cfg, env.world, seed)
@@ -434,7 +434,7 @@ def warmup_diagnostic(cfg: RunConfig, runs: int) -> dict:
     counterfactual and --early-predict: returns, the last 10 episodes' excess steps over the hold
     optimum (k held steps + shortest path from s_0), and their long tail."""
     from dsarsa.common.seeding import generator
-    from dsarsa.slave.factory import learner_options
+    from dsarsa.common.compose import learner_options
     k = cfg.k
     out: dict = {"k": k, "runs": runs}
     variants = (("paper", cfg, None), ("greedy_bootstrap", cfg, _greedy_bootstrap_bank()),
@@ -651,7 +651,8 @@ def draw_switch(fig_spec: Figure, data: dict[str, list[RunOutput]], at: int, out
 
 def draw_world(fig_spec: Figure, out: Path, h: int) -> dict:
     """Figures 1 and 8 from our own world objects, with the layout as CSV."""
-    from dsarsa.envsvc.worlds import Cliff, wmaze
+    from dsarsa.common.compose import wmaze
+    from dsarsa.envsvc.worlds import Cliff
     plt = _plt()
     if fig_spec.world == "wmaze":
         maze = wmaze()

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import json
-import os
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
+
+from dsarsa.common.compose import write_json  # noqa: F401  (re-exported for the commands)
 
 
 class Progress:
@@ -38,15 +37,6 @@ class Progress:
         if self.enabled:
             self.stream.write("\n")
             self.stream.flush()
-
-
-def write_json(path: Path, payload: dict) -> None:
-    """Write atomically: a reader never sees half a file, a crash never truncates one."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(payload, f, separators=(",", ":"))
-        f.write("\n")
-    os.replace(tmp, path)
 
 
 def _ms(values) -> str:

@@ -6,8 +6,11 @@ import argparse
 import os
 from pathlib import Path
 
-from dsarsa.common.config import ALGOS, RunConfig, checked_world
+from dsarsa.common.compose import build_world
+from dsarsa.common.config import ALGOS, RunConfig
 from dsarsa.common.errors import ConfigError
+from dsarsa.common.link import Latency
+from dsarsa.master.service import MasterOptions
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -54,7 +57,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
     """The resolved RunConfig; ConfigError names the first broken rule."""
     names = RunConfig.__dataclass_fields__
     cfg = RunConfig(**{k: v for k, v in vars(args).items() if k in names}).resolve()
-    checked_world(cfg)                                   # a bad maze file fails here, once
+    build_world(cfg)                                     # a bad maze file fails here, once
     return cfg
 
 
@@ -69,3 +72,38 @@ def check_out_path(path: str, suffix: str = ".json") -> Path:
     if not os.access(parent, os.W_OK):
         raise ConfigError(f"--out folder {str(parent)!r} is not writable")
     return p
+
+
+def add_master_arguments(p: argparse.ArgumentParser) -> None:
+    """The master's own flags, shared by `dsarsa master` and `dsarsa up`."""
+    d = MasterOptions(out=Path("unused.json"))
+    g = p.add_argument_group("faults and link")
+    g.add_argument("--step-timeout", type=float, default=d.step_timeout,
+                   help="seconds to wait for the slaves' proposals of a step (default %(default)s)")
+    g.add_argument("--demote-after", type=int, default=d.demote_after,
+                   help="missed deadlines in a row after which a slave is not waited for "
+                        "until it answers in time again (default %(default)s)")
+    g.add_argument("--env-timeout", type=float, default=d.env_timeout,
+                   help="seconds of env silence after which the run stops (default %(default)s)")
+    g.add_argument("--ready-timeout", type=float, default=d.ready_timeout,
+                   help="seconds to wait for env and slaves to be present (default %(default)s)")
+    g.add_argument("--link-latency-ms", default=None, metavar="D[:J]",
+                   help="hold each message on the master<->env link D ms (± J, seeded)")
+    g.add_argument("--progress-every", type=int, default=d.progress_every,
+                   help="print progress every N steps (default %(default)s)")
+
+
+def master_options(args: argparse.Namespace, out: Path) -> MasterOptions:
+    """The master's options from its flags; ConfigError names the first broken rule."""
+    return MasterOptions(out=out, step_timeout=args.step_timeout, env_timeout=args.env_timeout,
+                         ready_timeout=args.ready_timeout,
+                         link_latency=Latency.parse(args.link_latency_ms),
+                         progress_every=args.progress_every, demote_after=args.demote_after)
+
+
+def master_flags(args: argparse.Namespace) -> list[str]:
+    """The master's flags of args, to pass on to a `dsarsa master` process."""
+    out = ["--step-timeout", repr(args.step_timeout), "--demote-after", str(args.demote_after),
+           "--env-timeout", repr(args.env_timeout), "--ready-timeout", repr(args.ready_timeout),
+           "--progress-every", str(args.progress_every)]
+    return out + (["--link-latency-ms", args.link_latency_ms] if args.link_latency_ms else [])

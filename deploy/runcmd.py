@@ -13,9 +13,10 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
 from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import ConfigError
-from dsarsa.deploy.report import Progress, summary, write_json
+from dsarsa.common.compose import write_json
+from dsarsa.deploy.report import Progress, summary
 from dsarsa.deploy.runargs import add_run_arguments, check_out_path, config_from_args
-from dsarsa.master.engine import RunOutput, run_once
+from dsarsa.common.compose import RunOutput, results as results_payload, run_once
 
 _progress_queue = None
 
@@ -85,14 +86,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="worker processes for the runs (default: all CPUs)")
 
 
-def payload(cfg: RunConfig, results: Sequence[RunOutput | None]) -> dict:
-    runs = [r.as_json(cfg) for r in results if r is not None]
-    out = {"config": cfg.to_dict(), "runs": runs}
-    if len(runs) < len(results):
-        out["incomplete"] = True
-    return out
-
-
 def main(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     out = check_out_path(args.out)
@@ -100,21 +93,21 @@ def main(args: argparse.Namespace) -> int:
         raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
     bar = Progress(expected_steps(cfg) * cfg.runs, f"{cfg.algo} {cfg.world}")
     t0 = time.perf_counter()
-    results: list[RunOutput | None] = [None] * cfg.runs
+    outputs: list[RunOutput | None] = [None] * cfg.runs
 
     def keep(i: int, r: RunOutput) -> None:
-        results[i] = r
+        outputs[i] = r
 
     try:
         execute([(cfg, r) for r in range(cfg.runs)], min(args.jobs, cfg.runs), bar.advance, keep)
     except KeyboardInterrupt:
         bar.close()
-        data = payload(cfg, results)
+        data = results_payload(cfg, outputs)
         write_json(out, data)
         print(f"interrupted: wrote {len(data['runs'])} finished run(s) of {cfg.runs} to {out}", file=sys.stderr)
         return 130
     bar.close()
-    data = payload(cfg, results)
+    data = results_payload(cfg, outputs)
     write_json(out, data)
     print(summary(data, time.perf_counter() - t0))
     print(f"  results: {out}")

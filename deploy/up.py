@@ -24,9 +24,9 @@ from pathlib import Path
 from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import ConfigError, require
 from dsarsa.deploy.report import summary
-from dsarsa.deploy.runargs import add_run_arguments, check_out_path, config_from_args
+from dsarsa.deploy.runargs import (add_master_arguments, add_run_arguments, check_out_path,
+                                   config_from_args, master_flags, master_options)
 
-_LATENCY = re.compile(r"^\d+(\.\d+)?(:\d+(\.\d+)?)?$")
 STOP_GRACE = 5.0
 #: one BLAS thread per role: kmax+1 processes already share the CPUs.
 CHILD_ENV = {**os.environ, **{v: os.environ.get(v, "1") for v in
@@ -42,12 +42,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="slaves not started here: they join from other hosts through the router")
     g.add_argument("--run-id", help="key namespace dsarsa/RUN_ID (default: random)")
     g.add_argument("--run-dir", help="folder for the logs (default: OUT without .json, plus .run)")
-    g.add_argument("--link-latency-ms", metavar="D[:J]", help="hold master<->env messages D ± J ms")
     g.add_argument("--tick-ms", type=float, default=0.0, help="real-time env: advance every T ms")
-    g.add_argument("--step-timeout", type=float, default=2.0, help="seconds for a step's proposals")
-    g.add_argument("--env-timeout", type=float, default=10.0, help="seconds of env silence to abort")
-    g.add_argument("--ready-timeout", type=float, default=60.0, help="seconds for all roles to be present")
-    g.add_argument("--progress-every", type=int, default=500, help="progress line every N steps")
+    add_master_arguments(p)
 
 
 def parse_cpus(text: str | None) -> list[int]:
@@ -171,8 +167,7 @@ def _terminate(signum, frame) -> None:
 def main(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     out = check_out_path(args.out)
-    require(not args.link_latency_ms or _LATENCY.match(args.link_latency_ms),
-            f"--link-latency-ms must be D or D:J in ms, got {args.link_latency_ms!r}")
+    master_options(args, out)                 # the master's flags, checked before any process starts
     require(args.tick_ms >= 0, f"--tick-ms must be >= 0, got {args.tick_ms}")
     cpus = parse_cpus(args.cpus)
     external = parse_external(args.external_slaves, cfg.slave_ks)
@@ -202,12 +197,8 @@ def main(args: argparse.Namespace) -> int:
                   f"dsarsa slave --k K --run-id {run_id} --connect {endpoint}", flush=True)
         for i, k in enumerate(k for k in cfg.slave_ks if k not in external):
             fleet.start(f"slave{k}", ["slave", "--k", str(k), *role], [cpus[i % len(cpus)]])
-        master_flags = ["--step-timeout", str(args.step_timeout), "--env-timeout", str(args.env_timeout),
-                        "--ready-timeout", str(args.ready_timeout),
-                        "--progress-every", str(args.progress_every), "--out", str(out)]
-        if args.link_latency_ms:
-            master_flags += ["--link-latency-ms", args.link_latency_ms]
-        master = fleet.start("master", ["master", *run_flags(args), *role, *master_flags], cpus,
+        master = fleet.start("master", ["master", *run_flags(args), *role, *master_flags(args),
+                                        "--out", str(out)], cpus,
                              stdout=subprocess.PIPE)
         others = [n for n in fleet.procs if n not in ("master", "router")]
         while True:

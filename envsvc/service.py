@@ -13,12 +13,13 @@ import time
 
 from dsarsa.common.errors import require
 from dsarsa.common.messages import Command, Observation
+from dsarsa.common.compose import build_env
+from dsarsa.common.control import ControlRole
+from dsarsa.common.link import DelayedIntake, Latency
 from dsarsa.common.seeding import generator
-from dsarsa.common.transport import (DelayedIntake, DropLog, Inbox, Latency, Outbox, Receiver,
-                              add_role_arguments, declare_token, open_session, role_logger)
-from dsarsa.common.wire import (ControlRole, Drop, End, EpisodeStart, Keys, Limits, Start,
-                         report_parts)
-from dsarsa.master.engine import make_env
+from dsarsa.common.transport import (DropLog, Inbox, Outbox, Receiver, add_role_arguments,
+                                     declare_token, open_session, role_logger)
+from dsarsa.common.wire import Drop, End, EpisodeStart, Keys, Limits, Start, report_parts
 
 log = role_logger("env")
 
@@ -55,7 +56,7 @@ class EnvService(ControlRole):
         if got is None:
             return
         cfg, world = got
-        env = make_env(cfg, start.seed, world)   # may refuse the config: nothing changed yet
+        env = build_env(cfg, start.seed, world)   # may refuse the config: nothing changed yet
         self.run, self.env = run, env
         world = env.world
         self.limits = Limits(world.n_states, world.n_actions, max(cfg.slave_ks))

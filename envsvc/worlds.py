@@ -8,11 +8,8 @@ world stays put, and time and reward still run.
 
 from __future__ import annotations
 
-import stat
 from collections import deque
 from dataclasses import dataclass, field
-from importlib import resources
-from pathlib import Path
 
 import numpy as np
 
@@ -135,32 +132,6 @@ def parse_maze(text: str, source: str = "<string>", name: str = "maze") -> Maze:
     return maze
 
 
-MAX_MAZE_BYTES = 1 << 20
-"""A maze file's size limit: the path may come from a Start message, so /dev/zero or a
-FIFO must be refused rather than read."""
-
-
-def load_maze(path: str | Path) -> Maze:
-    p = Path(path)
-    try:
-        if not stat.S_ISREG(p.stat().st_mode):
-            raise ConfigError(f"maze file {path}: not a regular file")
-        with p.open("rb") as f:
-            data = f.read(MAX_MAZE_BYTES + 1)
-        if len(data) > MAX_MAZE_BYTES:
-            raise ConfigError(f"maze file {path}: larger than {MAX_MAZE_BYTES} bytes")
-        text = data.decode("utf-8")
-    except (OSError, ValueError) as exc:        # ValueError: a NUL in the path, or not UTF-8
-        raise ConfigError(f"maze file {path!r}: cannot read ({exc.__class__.__name__}: {exc})") from None
-    return parse_maze(text, source=str(path), name=f"maze:{path}")
-
-
-def wmaze() -> Maze:
-    """The W-maze: our reconstruction (the paper's Figure 1 cannot be recovered)."""
-    text = resources.files("dsarsa.envsvc").joinpath("data/wmaze.txt").read_text(encoding="utf-8")
-    return parse_maze(text, source="wmaze.txt", name="wmaze")
-
-
 @dataclass(frozen=True)
 class Cliff:
     """The cliff edge: states s_1..s_h, actions LEFT, STAY, RIGHT, start s_1.
@@ -239,22 +210,3 @@ class Slippery:
 
     def terminal(self, state: int) -> bool:
         return self.base.terminal(state)
-
-
-WORLD_NAMES = ("wmaze", "wmaze-noisy", "cliff", "cliff-noisy")
-#: The paper's noise levels (section 5.1.2 and 5.2.2).
-DEFAULT_SLIP = {"wmaze": 0.0, "wmaze-noisy": 0.3, "cliff": 0.0, "cliff-noisy": 0.1}
-
-
-def make_world(spec: str, slip: float | None = None, h: int = 10):
-    """Build a world from its CLI name: wmaze, wmaze-noisy, cliff, cliff-noisy or maze:PATH."""
-    if spec.startswith("maze:"):
-        base, default_slip = load_maze(spec[len("maze:"):]), 0.0
-    elif spec in ("wmaze", "wmaze-noisy"):
-        base, default_slip = wmaze(), DEFAULT_SLIP[spec]
-    elif spec in ("cliff", "cliff-noisy"):
-        base, default_slip = Cliff(h=h), DEFAULT_SLIP[spec]
-    else:
-        raise ConfigError(f"--world must be one of {', '.join(WORLD_NAMES)} or maze:PATH, got {spec!r}")
-    p = default_slip if slip is None else slip
-    return Slippery(base, p, name=spec) if p > 0 else base

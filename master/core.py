@@ -32,6 +32,8 @@ class MasterCore:
         self._last_action = NO_ACTION
         self._return = 0.0
         self.steps = 0
+        self.chosen: Proposal | None = None   # the last decision's proposal
+        self.last_command: Command | None = None
 
     def feedback(self, obs: Observation) -> Feedback:
         """Line 9: give all slaves a_n, r_{n+1} and s_{n+1}."""
@@ -48,8 +50,9 @@ class MasterCore:
 
     def decide(self, episode: int, step: int, proposals: Sequence[Proposal]) -> Command:
         """Lines 7-8: take the action of the most confident slave; its k is the predicted delay."""
-        best = self.choice.choose(proposals)
+        self.chosen = best = self.choice.choose(proposals)
         self.record.predicted_delay.append(best.k)
         self._last_action = best.action
         self.steps += 1
-        return Command(episode, step, best.action)
+        self.last_command = command = Command(episode, step, best.action)
+        return command

@@ -1,57 +1,99 @@
-"""`dsarsa master`: Algorithm 2's master as a Zenoh service around MasterCore.
+"""`dsarsa master`: Algorithm 2's master as a Zenoh service.
 
-The loop is master.engine.run_episodes with its three calls turned into messages, so the
-same seed gives the same `runs` as `dsarsa run`. The master never waits for ever: a slave
-that misses --step-timeout or whose token vanishes is left out of that step (and recorded),
-and an env silent for --env-timeout ends the run with every result gathered so far.
+It drives dsarsa.master.loop.MasterLoop, the loop `dsarsa run` drives with direct calls,
+answering its requests with messages, so the same seed gives the same `runs`. The master
+never waits for ever: a slave that misses --step-timeout or whose token vanishes is left
+out of that step (and recorded); after --demote-after missed deadlines in a row it is not
+waited for at all until it answers in time again; an env silent for --env-timeout ends the
+run with every result gathered so far.
 """
 
 from __future__ import annotations
 
-import argparse
 import signal
 import sys
 import time
 from collections import Counter, deque
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
+from dsarsa.common.compose import (RunOutput, build_loop, build_master, build_world, results,
+                                   write_json)
 from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import require
-from dsarsa.common.messages import Observation, Proposal
+from dsarsa.common.link import DelayedIntake, Latency
+from dsarsa.common.messages import Command, Observation, Proposal
 from dsarsa.common.seeding import generator, run_seed
-from dsarsa.common.transport import (DelayedIntake, DropLog, Inbox, Latency, Outbox, Receiver,
-                              add_role_arguments, declare_token, open_session, role_logger)
-from dsarsa.common.wire import (Drop, DropReport, End, EnvReport, EpisodeStart, Keys, Limits, Ready,
-                         Start, Stop, decode, encode)
-from dsarsa.deploy.report import write_json
-from dsarsa.deploy.runargs import add_run_arguments, check_out_path, config_from_args
-from dsarsa.deploy.runcmd import payload
-from dsarsa.envsvc.worlds import make_world
+from dsarsa.common.transport import (DropLog, Inbox, Outbox, Receiver, declare_token,
+                                     open_session, role_logger)
+from dsarsa.common.wire import (Drop, DropReport, End, EnvReport, EpisodeStart, Keys, Limits,
+                                Ready, Start, Stop, decode, encode)
 from dsarsa.master.core import MasterCore
-from dsarsa.master.engine import RunOutput
+from dsarsa.master.loop import Finished
 
 log = role_logger("master")
 
+MAX_EVENTS = 200
+"""Events kept in the results (the first ones; later ones are only counted)."""
+MAX_SPANS = 32
+"""Demotion spans kept per slave (the most recent; older ones are only counted)."""
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    add_run_arguments(p)
-    add_role_arguments(p)
-    add_fault_arguments(p)
+
+@dataclass(frozen=True)
+class MasterOptions:
+    """The master's own settings (its run settings are the RunConfig)."""
+
+    out: Path
+    """Results file."""
+    step_timeout: float = 2.0
+    """Seconds to wait for the slaves' proposals of a step."""
+    env_timeout: float = 10.0
+    """Seconds of env silence after which the run stops."""
+    ready_timeout: float = 60.0
+    """Seconds to wait for the env and the slaves to be present."""
+    link_latency: Latency = field(default_factory=Latency)
+    """Hold each message on the master<->env link D ± J ms (seeded)."""
+    progress_every: int = 500
+    """Print a progress line every N steps."""
+    demote_after: int = 3
+    """Missed deadlines in a row after which a slave is no longer waited for."""
+
+    def __post_init__(self) -> None:
+        for name in ("step_timeout", "env_timeout", "ready_timeout"):
+            v = getattr(self, name)
+            require(v > 0 and v < float("inf"), f"--{name.replace('_', '-')} must be > 0 and finite, got {v}")
+        require(self.progress_every >= 1, f"--progress-every must be >= 1, got {self.progress_every}")
+        require(self.demote_after >= 1, f"--demote-after must be >= 1, got {self.demote_after}")
 
 
-def add_fault_arguments(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("faults and link")
-    g.add_argument("--step-timeout", type=float, default=2.0,
-                   help="seconds to wait for the slaves' proposals of a step (default %(default)s)")
-    g.add_argument("--env-timeout", type=float, default=10.0,
-                   help="seconds of env silence after which the run stops (default %(default)s)")
-    g.add_argument("--ready-timeout", type=float, default=60.0,
-                   help="seconds to wait for env and slaves to be present (default %(default)s)")
-    g.add_argument("--link-latency-ms", default=None, metavar="D[:J]",
-                   help="hold each message on the master<->env link D ms (± J, seeded)")
-    g.add_argument("--progress-every", type=int, default=500,
-                   help="print progress every N steps (default %(default)s)")
+class SlaveFaults:
+    """One slave's fault record, bounded: counts, and the spans of steps it was demoted."""
+
+    __slots__ = ("missed", "in_a_row", "spans", "older_spans")
+
+    def __init__(self):
+        self.missed = 0              # deadlines missed in all
+        self.in_a_row = 0            # deadlines missed since its last answer in time
+        self.spans: deque[list[int]] = deque(maxlen=MAX_SPANS)   # [first, last] demoted steps
+        self.older_spans = 0
+
+    @property
+    def demoted(self) -> bool:
+        return bool(self.spans) and self.spans[-1][1] < 0
+
+    def demote(self, step: int) -> None:
+        if len(self.spans) == MAX_SPANS:
+            self.older_spans += 1
+        self.spans.append([step, -1])
+
+    def restore(self, step: int) -> None:
+        self.spans[-1][1] = step - 1
+
+    def as_json(self) -> dict:
+        return {"missed": self.missed, "demoted_spans": [list(s) for s in self.spans],
+                "older_spans": self.older_spans}
 
 
 class Abort(Exception):
@@ -59,14 +101,15 @@ class Abort(Exception):
 
 
 class MasterService:
-    def __init__(self, cfg: RunConfig, keys: Keys, out: Outbox, rx: Receiver, args):
+    def __init__(self, cfg: RunConfig, keys: Keys, out: Outbox, rx: Receiver, opts: MasterOptions):
         self.cfg, self.keys, self.out, self.rx = cfg, keys, out, rx
-        self.step_timeout, self.env_timeout = args.step_timeout, args.env_timeout
-        self.ready_timeout = args.ready_timeout
-        self.latency = Latency.parse(args.link_latency_ms)
-        self.progress_every = args.progress_every
+        self.step_timeout, self.env_timeout = opts.step_timeout, opts.env_timeout
+        self.ready_timeout = opts.ready_timeout
+        self.latency = opts.link_latency
+        self.progress_every = opts.progress_every
+        self.demote_after = opts.demote_after
         self.drop = DropLog(log)
-        world = make_world(cfg.world, cfg.slip, cfg.h)
+        world = build_world(cfg)
         self.ks = cfg.slave_ks
         self.prop_keys = {k: keys.proposal(k) for k in self.ks}
         self.limits = Limits(world.n_states, world.n_actions, max(self.ks))
@@ -77,6 +120,8 @@ class MasterService:
         self.early: deque[Observation] = deque()
         self.reports: dict[str, dict] = {}
         self.events: list[str] = []
+        self.events_dropped = 0
+        self.faults: dict[int, SlaveFaults] = {}
         self.t0 = time.perf_counter()
 
     # -- messages ------------------------------------------------------------------
@@ -120,13 +165,20 @@ class MasterService:
         name = who[0] if who[0] != "slave" else f"slave {who[1]}"
         if who[0] == "slave" and not alive and who[1] in self.members:
             self.members.discard(who[1])
+            faults = self.faults.get(who[1])
+            if faults is not None and faults.demoted:
+                faults.restore(self.core.steps)
+                faults.in_a_row = 0
             self.event(f"{name} lost (token gone); going on with {len(self.members)} slave(s)")
         elif self.run >= 0 and who[0] != "master" and not self.stopping:
             self.event(f"{name} {'present' if alive else 'gone'}")
 
     def event(self, text: str) -> None:
         log.warning("%s", text)
-        self.events.append(f"run {self.run} step {self.core.steps if self.run >= 0 else 0}: {text}")
+        if len(self.events) < MAX_EVENTS:
+            self.events.append(f"run {self.run} step {self.core.steps if self.run >= 0 else 0}: {text}")
+        else:
+            self.events_dropped += 1
 
     # -- readiness (liveliness, then the Start/Ready hello) ------------------------------
     def wait_present(self) -> None:
@@ -193,20 +245,24 @@ class MasterService:
                 self.drop(Drop("late", f"proposal of slave {body.k} for step {body.step}"), key)
 
     def collect(self, episode: int, step: int) -> list[Proposal]:
-        """Line 7: the proposals of the members for this step, until the deadline."""
+        """Line 7: the proposals of the members for this step, until the deadline. Demoted
+        slaves are not waited for; one that answers this step (or, caught up, the step just
+        decided) is waited for again from the next step on."""
         got: dict[int, Proposal] = {}
         deadline = time.monotonic() + self.step_timeout
-        members, prop_keys = self.members, self.prop_keys
-        # got holds members only, so a full count is the whole set (members may shrink).
-        while len(got) < len(members) or not members <= got.keys():
+        members, prop_keys, faults = self.members, self.prop_keys, self.faults
+        back: set[int] = set()
+        while True:
+            wait_for = {k for k in members if not faults[k].demoted} or members
+            if wait_for <= got.keys():
+                break
             item = self.next_message(deadline)
             if item is None:
-                late = sorted(self.members - got.keys())
                 if got:
-                    self.event(f"slaves {late} missed the {self.step_timeout:g} s deadline of step {step}")
                     break
                 if not self.members:
                     raise Abort("every slave is gone")
+                # Nothing at all: the run cannot choose without a proposal, so it waits on.
                 deadline = time.monotonic() + self.step_timeout
                 self.event(f"no proposal for step {step} within {self.step_timeout:g} s; waiting on")
                 continue
@@ -218,41 +274,69 @@ class MasterService:
             if key != (prop_keys.get(body.k) or self.keys.proposal(body.k)):
                 self.drop(Drop("range", f"proposal of slave {body.k} on {key}"), key)
             elif (body.episode, body.step) != (episode, step):
+                if body.k in members and faults[body.k].demoted and self._just_decided(body):
+                    back.add(body.k)
                 self.drop(Drop("late", f"proposal of slave {body.k} for {body.episode}/{body.step}"), key)
-            elif body.k in got or body.k not in self.members:
+            elif body.k in got or body.k not in members:
                 self.drop(Drop("stale", f"duplicate or non-member proposal of slave {body.k}"), key)
             else:
                 got[body.k] = body
         if not got:
             raise Abort("every slave is gone")
+        self._account(step, got.keys(), back)
         return [got[k] for k in sorted(got)]
 
+    def _just_decided(self, p: Proposal) -> bool:
+        """A proposal for the step the master decided last: its slave has caught up."""
+        last = self.core.last_command
+        return last is not None and (p.episode, p.step) == (last.episode, last.step)
+
+    def _account(self, step: int, answered, back: set[int]) -> None:
+        """Each member's fault record after a step's collection (counts, not entries)."""
+        n = self.core.steps
+        for k in sorted(self.members):
+            f = self.faults[k]
+            if k in answered or k in back:
+                if f.demoted:
+                    f.restore(n)
+                    self.event(f"slave {k} answers in time again: waited for from step {n + 1}")
+                f.in_a_row = 0
+                continue
+            f.missed += 1
+            f.in_a_row += 1
+            if not f.demoted and f.in_a_row >= self.demote_after:
+                f.demote(n)
+                self.event(f"slave {k} missed {f.in_a_row} deadlines in a row: no longer waited for")
+            elif not f.demoted and f.in_a_row == 1:
+                self.event(f"slave {k} missed the {self.step_timeout:g} s deadline of step {step}")
+
     def run_episodes(self, core: MasterCore, participants: list, decision: list) -> None:
-        cfg = self.cfg
-        episode = 0
-        exhausted = lambda: cfg.steps is not None and core.steps >= cfg.steps  # noqa: E731
-        while (cfg.episodes is None or episode < cfg.episodes) and not exhausted():
-            self.send(self.keys.episode, EpisodeStart(episode))
-            obs = self.wait_obs(episode, 0)
-            while True:
-                t_obs = time.perf_counter()
-                fb = core.feedback(obs)                                   # Alg. 2 line 9
-                self.send(self.keys.feedback, fb)
-                if fb.last:
-                    break
-                proposals = self.collect(fb.episode, fb.step)             # line 7
-                ks = [p.k for p in proposals]
-                if participants and participants[-1][2] == ks:
-                    participants[-1][1] += 1
-                else:
-                    participants.append([core.steps, 1, ks])
-                command = core.decide(fb.episode, fb.step, proposals)     # line 8
-                self.send(self.keys.cmd, command)
+        """Algorithm 2's loop (MasterLoop), its requests answered with messages."""
+        def track(fb, proposals, chosen) -> None:
+            if chosen is None:
+                return
+            ks = [p.k for p in proposals]
+            if participants and participants[-1][2] == ks:
+                participants[-1][1] += 1
+            else:
+                participants.append([core.steps - 1, 1, ks])
+            if core.steps % self.progress_every == 0:
+                self.progress(core)
+
+        loop = build_loop(self.cfg, core, [track])
+        request = loop.start()
+        while not isinstance(request, Finished):
+            if isinstance(request, EpisodeStart):
+                self.send(self.keys.episode, request)                     # line 5
+                obs = self.wait_obs(request.episode, 0)
+            else:
+                self.send(self.keys.cmd, request)                         # line 8
                 decision.append(time.perf_counter() - t_obs)
-                if core.steps % self.progress_every == 0:
-                    self.progress(core)
-                obs = self.wait_obs(episode, fb.step + 1)
-            episode += 1
+                obs = self.wait_obs(request.episode, request.step + 1)
+            t_obs = time.perf_counter()
+            fb = loop.on_observation(obs)
+            self.send(self.keys.feedback, fb)                             # line 9
+            request = loop.on_proposals([] if fb.last else self.collect(fb.episode, fb.step))
 
     def progress(self, core: MasterCore) -> None:
         recent = core.record.predicted_delay[-200:]
@@ -286,8 +370,9 @@ class MasterService:
     def run_one(self, run: int) -> tuple[RunOutput, dict]:
         seed = run_seed(self.cfg.seed, run)
         self.partial = None
-        self.core = core = MasterCore(seed, generator(seed, "master"))
+        self.core = core = build_master(self.cfg, seed)
         self.start_run(run, seed)
+        self.faults = {k: SlaveFaults() for k in self.ks}
         self.rx.set_link(DelayedIntake(self.latency, generator(seed, "link", 1))
                          if self.latency.active else None, (self.keys.obs,))
         self.run_t0 = time.perf_counter()
@@ -305,7 +390,8 @@ class MasterService:
                  "applied_steps": rep.applied_steps, "env_drops": rep.drops,
                  "steps_per_s": core.steps / max(elapsed, 1e-9),
                  "decision_ms": {q: float(np.percentile(decision, int(q[1:]))) * 1000 if decision else None
-                                 for q in ("p50", "p99")}}
+                                 for q in ("p50", "p99")},
+                 "slave_faults": {str(k): f.as_json() for k, f in sorted(self.faults.items()) if f.missed}}
         return RunOutput(core.record, rep.lags), extra
 
     def stop(self, reason: str) -> None:
@@ -319,12 +405,13 @@ class MasterService:
 
 def write_results(cfg: RunConfig, path, outputs, extras, svc: MasterService, error: str | None,
                   partial: dict | None) -> dict:
-    data = payload(cfg, outputs + [None] * (cfg.runs - len(outputs)))
+    data = results(cfg, outputs + [None] * (cfg.runs - len(outputs)))
     for run, extra in zip(data["runs"], extras):
         run.update(extra)
     data["distributed"] = {
         "run_id": svc.keys.run_id, "slaves": svc.ks, "step_timeout": svc.step_timeout,
-        "link_latency_ms": str(svc.latency), "events": svc.events,
+        "demote_after": svc.demote_after, "link_latency_ms": str(svc.latency),
+        "events": svc.events, "events_not_kept": svc.events_dropped,
         "drops": {"master": svc.drop.counts, **svc.reports}, "error": error}
     if partial is not None:
         data["partial_run"] = partial
@@ -336,18 +423,16 @@ def _interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
-def main(args: argparse.Namespace) -> int:
-    cfg = config_from_args(args)
-    path = check_out_path(args.out)
-    require(args.step_timeout > 0, f"--step-timeout must be > 0, got {args.step_timeout}")
-    require(args.env_timeout > 0, f"--env-timeout must be > 0, got {args.env_timeout}")
-    require(args.progress_every >= 1, f"--progress-every must be >= 1, got {args.progress_every}")
-    keys = Keys(args.run_id)
+def serve(cfg: RunConfig, opts: MasterOptions, run_id: str, mode: str, connect: list[str],
+          listen: list[str]) -> int:
+    """Run the batch of `cfg` as the master of run `run_id`; write opts.out; exit status."""
+    path = opts.out
+    keys = Keys(run_id)
     signal.signal(signal.SIGTERM, _interrupt)
-    with open_session(args.mode, args.connect, args.listen) as session:
+    with open_session(mode, connect, listen) as session:
         inbox, out = Inbox(session, keys.to_master, keys.wake("master")), Outbox(session)
         inbox.watch(keys.alive_any)
-        svc = MasterService(cfg, keys, out, Receiver(inbox), args)
+        svc = MasterService(cfg, keys, out, Receiver(inbox), opts)
         token = declare_token(session, keys.alive_master)
         outputs, extras, error, partial = [], [], None, None
         try:

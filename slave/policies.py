@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dsarsa.common.errors import ConfigError, require
+from dsarsa.common.config import parse_policy, policy_name
 
 
 @dataclass(frozen=True)
@@ -23,23 +23,10 @@ class Policy:
 
     @classmethod
     def parse(cls, text: str) -> "Policy":
-        kind, _, value = str(text).partition(":")
-        if kind == "greedy" and not value:
-            return cls("greedy")
-        if kind in ("softmax", "egreedy") and value:
-            try:
-                param = float(value)
-            except ValueError:
-                raise ConfigError(f"--policy {kind}: parameter must be a number, got {value!r}") from None
-            if kind == "softmax":
-                require(param >= 0 and np.isfinite(param), f"--policy softmax:BETA needs BETA >= 0, got {param}")
-            else:
-                require(0 <= param <= 1, f"--policy egreedy:EPS needs 0 <= EPS <= 1, got {param}")
-            return cls(kind, param)
-        raise ConfigError(f"--policy must be greedy, softmax:BETA or egreedy:EPS, got {text!r}")
+        return cls(*parse_policy(text))
 
     def __str__(self) -> str:
-        return self.kind if self.kind == "greedy" else f"{self.kind}:{self.param:g}"
+        return policy_name(self.kind, self.param)
 
     def select(self, q: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Choose one action per row of q (shape (K, A)) from uniforms u (shape (K, 2))."""

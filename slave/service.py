@@ -1,6 +1,6 @@
 """`dsarsa slave --k K`: one dSARSA(λ)k slave (or single learner) as a Zenoh service.
 
-It holds make_learner(cfg, world, seed, [k]), the same slave as inside the in-process
+It holds build_learner(cfg, world, seed, [k]), the same slave as inside the in-process
 bank, and answers each Feedback with its Proposal (Alg. 2 lines 7 and 9).
 """
 
@@ -13,8 +13,9 @@ from dsarsa.common.errors import require
 from dsarsa.common.messages import Feedback
 from dsarsa.common.transport import (DropLog, Inbox, Outbox, Receiver, add_role_arguments,
                               declare_token, open_session, role_logger)
-from dsarsa.common.wire import ControlRole, Drop, Keys, Limits, Start
-from dsarsa.slave.factory import make_learner
+from dsarsa.common.compose import build_learner
+from dsarsa.common.control import ControlRole
+from dsarsa.common.wire import Drop, Keys, Limits, Start
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -44,7 +45,7 @@ class SlaveService(ControlRole):
         if self.k not in cfg.slave_ks:
             self.log.error("run %d has slaves %s, not k=%d: sitting it out", run, cfg.slave_ks, self.k)
             return
-        learner = make_learner(cfg, world, start.seed, [self.k])   # Alg. 2 line 3 (may refuse)
+        learner = build_learner(cfg, world, start.seed, [self.k])   # Alg. 2 line 3 (may refuse)
         self.run, self.learner = run, learner
         self.limits = Limits(world.n_states, world.n_actions, max(cfg.slave_ks))
         self.expect = None

@@ -20,9 +20,8 @@ import pytest
 
 from dsarsa.common.errors import ConfigError
 from dsarsa.deploy.runargs import ArgumentParser, add_run_arguments, config_from_args
-from dsarsa.deploy.runcmd import payload
+from dsarsa.common.compose import results as payload, run_once
 from dsarsa.deploy.up import free_endpoint, parse_external
-from dsarsa.master.engine import run_once
 
 pytestmark = [pytest.mark.distributed, pytest.mark.timeout(120)]
 ROOT = Path(__file__).resolve().parents[1]

@@ -10,7 +10,7 @@ import pytest
 from dsarsa.common.config import RunConfig
 from dsarsa.deploy.cli import main as cli_main
 from dsarsa.deploy.figures import FIGURES
-from dsarsa.master.engine import run_once
+from dsarsa.common.compose import run_once
 
 
 @pytest.fixture(scope="module")

@@ -28,7 +28,7 @@ from dsarsa.envsvc.core import EnvCore
 from dsarsa.envsvc.delayline import DelayLine, DelaySchedule
 from dsarsa.envsvc.worlds import Slippery, parse_maze
 from dsarsa.master.choice import Master
-from dsarsa.master.engine import run_once
+from dsarsa.common.compose import run_once
 from dsarsa.slave.bank import DSarsaBank, LearnerOptions
 from dsarsa.slave.policies import Policy, UniformStream
 from dsarsa.slave.single import Slave
@@ -142,7 +142,7 @@ def test_k0_is_sarsa_lambda(world, alpha, gamma, lam, policy, seed, episodes, ma
 
 def test_k0_is_sarsa_lambda_on_a_long_noisy_cliff_run():
     """One endless episode past the bank's initial history buffers (paper 5.2.2 settings)."""
-    from dsarsa.envsvc.worlds import make_world
+    from dsarsa.common.compose import make_world
     world = make_world("cliff-noisy")
     pol = Policy.parse("softmax:0.5")
     opt = LearnerOptions(alpha=0.05, gamma=0.2, lam=0.4, policy=pol)

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.messages import NO_ACTION, Command, Feedback, Observation, Proposal
-from dsarsa.common.wire import (KINDS, MAX_MESSAGE, MAX_REWARD, REPORT_PART, SCHEMA, Drop, DropCounter,
+from dsarsa.common.wire import (KINDS, MAX_MESSAGE, MAX_REWARD, REPORT_PART, SCHEMA, Drop,
                          DropReport, End, EnvReport, EpisodeStart, Keys, Limits, Message, Ready, Start, Stop,
                          decode, encode, report_parts)
 
@@ -134,6 +134,7 @@ def test_report_parts_rejoin():
 
 def test_drop_counter_counts_every_drop_and_rate_limits_logs():
     now = [0.0]
+    from dsarsa.common.transport import DropCounter
     c = DropCounter(interval=5.0, clock=lambda: now[0])
     assert c.add("stale") is True
     assert c.add("stale") is False
@@ -154,7 +155,7 @@ def test_keys_are_under_the_run_namespace():
 
 
 def test_link_latency_parse_and_ordered_intake():
-    from dsarsa.common.transport import DelayedIntake, Latency
+    from dsarsa.common.link import DelayedIntake, Latency
     assert Latency.parse("30:5") == Latency(30.0, 5.0) and not Latency.parse(None).active
     for bad in ("x", "5:9", "-1"):
         with pytest.raises(ConfigError):
@@ -236,7 +237,7 @@ def _roles():
     keys, log = Keys(RID), logging.getLogger("test-control")
     slave_out, env_out = _Out(), _Out()
     roles = [(SlaveService(3, keys, slave_out, log), slave_out, "slave/3", ("slave", 3)),
-             (EnvService(keys, env_out, _Rx(), 0.0, __import__("dsarsa.common.transport").common.transport.Latency()),
+             (EnvService(keys, env_out, _Rx(), 0.0, __import__("dsarsa.common.link").common.link.Latency()),
               env_out, "env", ("env", 0))]
     for role, *_ in roles:
         role.drop.log = log                   # drop warnings where caplog sees them
@@ -320,10 +321,10 @@ def test_select_one_on_a_nan_row_picks_what_select_picks():
 def _master(items):
     """A MasterService whose receive path returns `items` (then nothing) and whose sends
     are recorded."""
-    import types
+    from pathlib import Path
 
     from dsarsa.common.config import RunConfig
-    from dsarsa.master.service import MasterService
+    from dsarsa.master.service import MasterOptions, MasterService
 
     class Rx:
         def __init__(self):
@@ -336,9 +337,9 @@ def _master(items):
             pass
 
     cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=3, steps=10, runs=1).resolve()
-    args = types.SimpleNamespace(step_timeout=0.01, env_timeout=0.01, ready_timeout=0.01,
-                                 link_latency_ms=None, progress_every=10**9)
-    svc = MasterService(cfg, Keys(RID), _Out(), Rx(), args)
+    opts = MasterOptions(out=Path("unused.json"), step_timeout=0.01, env_timeout=0.01,
+                         ready_timeout=0.01, progress_every=10**9)
+    svc = MasterService(cfg, Keys(RID), _Out(), Rx(), opts)
     svc.run = 0
     return svc
 

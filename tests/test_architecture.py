@@ -1,0 +1,189 @@
+"""The import contract (docs/ARCHITECTURE.md), read from the source with `ast`:
+
+* the pure core imports no zenoh and no I/O module, and calls no open/print/input;
+* only the role services and the one transport helper import zenoh;
+* a role (envsvc, slave, master) imports only itself and common, never another role or deploy;
+* in common, only the composition root imports roles;
+* no import of a dsarsa module is deferred into a function, and there is no import cycle.
+
+And the installed layout: one `dsarsa` namespace, no generic top-level name.
+"""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+FOLDERS = ("common", "envsvc", "slave", "master", "deploy")
+ROLES = ("envsvc", "slave", "master")
+#: The shell: everything else is the pure core.
+SHELL = {"dsarsa.common.transport", "dsarsa.common.compose", "dsarsa.common.control"}
+ZENOH_ALLOWED = {"dsarsa.common.transport"}
+IO_MODULES = {"os", "sys", "io", "socket", "subprocess", "threading", "time", "pathlib", "shutil",
+              "select", "selectors", "signal", "multiprocessing", "asyncio", "logging", "tempfile",
+              "stat", "urllib", "http", "importlib", "json", "concurrent", "queue", "zenoh"}
+IO_CALLS = {"open", "print", "input", "breakpoint"}
+
+
+def module_name(path: Path) -> str:
+    rel = path.relative_to(ROOT).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(["dsarsa", *parts])
+
+
+def is_shell(name: str) -> bool:
+    return name in SHELL or name.endswith(".service") or name.startswith("dsarsa.deploy")
+
+
+class Imports(ast.NodeVisitor):
+    """(module imported, line, inside a function?) for every import of one file."""
+
+    def __init__(self, name: str):
+        self.name, self.found, self.calls, self.depth = name, [], [], 0
+
+    def _function(self, node) -> None:
+        self.depth += 1
+        self.generic_visit(node)
+        self.depth -= 1
+
+    visit_FunctionDef = visit_AsyncFunctionDef = visit_Lambda = _function
+
+    def visit_Import(self, node: ast.Import) -> None:
+        for a in node.names:
+            self.found.append((a.name, node.lineno, self.depth > 0))
+
+    def visit_ImportFrom(self, node: ast.ImportFrom) -> None:
+        base = node.module or ""
+        if node.level:                       # relative: resolve against this package
+            pkg = self.name.split(".")[: -node.level]
+            base = ".".join([*pkg, base]) if base else ".".join(pkg)
+        self.found.append((base, node.lineno, self.depth > 0))
+
+    def visit_Call(self, node: ast.Call) -> None:
+        if isinstance(node.func, ast.Name) and node.func.id in IO_CALLS:
+            self.calls.append((node.func.id, node.lineno))
+        self.generic_visit(node)
+
+
+def scan(root: Path = ROOT) -> dict[str, Imports]:
+    out = {}
+    for folder in FOLDERS:
+        for path in sorted((root / folder).rglob("*.py")):
+            name = module_name(path) if root == ROOT else module_name(ROOT / path.relative_to(root))
+            v = Imports(name)
+            v.visit(ast.parse(path.read_text(encoding="utf-8"), str(path)))
+            out[name] = v
+    return out
+
+
+def violations(mods: dict[str, Imports]) -> list[str]:
+    bad = []
+    for name, v in mods.items():
+        pkg = name.split(".")[1]
+        for target, line, deferred in v.found:
+            top = target.split(".")[0]
+            where = f"{name}:{line} imports {target}"
+            if top == "zenoh" and not (name in ZENOH_ALLOWED or name.endswith(".service")):
+                bad.append(f"{where}: only the role services and common.transport import zenoh")
+            if not is_shell(name) and top in IO_MODULES:
+                bad.append(f"{where}: the pure core does no I/O")
+            if target.startswith("dsarsa."):
+                other = target.split(".")[1]
+                if deferred:
+                    bad.append(f"{where} inside a function: no deferred imports of our modules")
+                if pkg in ROLES and other != pkg and other != "common":
+                    bad.append(f"{where}: a role imports only itself and common")
+                if pkg == "common" and other in ROLES and name != "dsarsa.common.compose":
+                    bad.append(f"{where}: in common only the composition root imports roles")
+        if not is_shell(name):
+            bad += [f"{name}:{line} calls {fn}(): the pure core does no I/O" for fn, line in v.calls]
+    return bad + cycles(mods)
+
+
+def cycles(mods: dict[str, Imports]) -> list[str]:
+    """Import cycles among our modules (module-level imports), by depth-first search."""
+    graph = {n: sorted({t for t, _, d in v.found if not d and t in mods and t != n})
+             for n, v in mods.items()}
+    state: dict[str, int] = {}          # 1: on the current path, 2: done
+    found: list[str] = []
+
+    def visit(n: str, stack: list[str]) -> None:
+        state[n] = 1
+        stack.append(n)
+        for m in graph[n]:
+            if state.get(m) == 1:
+                found.append(" -> ".join(stack[stack.index(m):] + [m]))
+            elif m not in state:
+                visit(m, stack)
+        stack.pop()
+        state[n] = 2
+
+    for n in graph:
+        if n not in state:
+            visit(n, [])
+    return [f"import cycle: {c}" for c in found]
+
+
+def test_the_import_contract_holds():
+    mods = scan()
+    assert "dsarsa.master.loop" in mods and "dsarsa.common.compose" in mods
+    assert violations(mods) == []
+
+
+@pytest.mark.parametrize("module, line, rule", [
+    ("envsvc/worlds.py", "import zenoh", "only the role services"),
+    ("slave/bank.py", "import time", "the pure core does no I/O"),
+    ("master/choice.py", "from dsarsa.slave.bank import DSarsaBank", "a role imports only itself"),
+    ("slave/single.py", "from dsarsa.deploy.report import summary", "a role imports only itself"),
+    ("common/wire.py", "from dsarsa.envsvc.core import EnvCore", "only the composition root"),
+    ("master/core.py", "def f():\n    from dsarsa.master.choice import Master", "no deferred imports"),
+    ("common/errors.py", "from dsarsa.common.config import RunConfig", "import cycle"),
+    ("envsvc/core.py", "def f():\n    print('hi')", "calls print()"),
+])
+def test_the_contract_catches_a_forbidden_import(tmp_path, module, line, rule):
+    """Copy the tree, add one forbidden line, and the contract names it."""
+    for folder in FOLDERS:
+        for path in (ROOT / folder).rglob("*.py"):
+            dest = tmp_path / path.relative_to(ROOT)
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            dest.write_text(path.read_text(encoding="utf-8"), encoding="utf-8")
+    target = tmp_path / module
+    target.write_text(target.read_text(encoding="utf-8") + "\n" + line + "\n", encoding="utf-8")
+    found = violations(scan(tmp_path))
+    assert any(rule in v for v in found), found
+
+
+def test_the_wheel_installs_one_dsarsa_namespace(tmp_path):
+    """The built wheel's top-level names: dsarsa only (and its dist-info)."""
+    proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
+                           "-q", "-w", str(tmp_path), str(ROOT)], capture_output=True, text=True,
+                          timeout=240)
+    assert proc.returncode == 0, proc.stderr
+    (wheel,) = tmp_path.glob("dsarsa-*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    tops = {n.split("/")[0] for n in names}
+    assert {t for t in tops if not t.endswith(".dist-info")} == {"dsarsa"}
+    for pkg in FOLDERS:
+        assert f"dsarsa/{pkg}/__init__.py" in names
+    assert "dsarsa/envsvc/data/wmaze.txt" in names
+    assert "dsarsa.deploy.cli:main" in zipfile.ZipFile(wheel).read(
+        next(n for n in names if n.endswith("entry_points.txt"))).decode()
+
+
+def test_installed_dsarsa_imports_and_common_does_not(tmp_path):
+    """From outside the repository, dsarsa.master imports and a bare `common` does not."""
+    ok = subprocess.run([sys.executable, "-c", "import dsarsa.master, dsarsa.common.compose"],
+                        cwd=tmp_path, capture_output=True, text=True)
+    assert ok.returncode == 0, ok.stderr
+    for generic in ("common", "master", "slave", "envsvc", "deploy"):
+        no = subprocess.run([sys.executable, "-c", f"import {generic}"], cwd=tmp_path,
+                            capture_output=True, text=True)
+        assert no.returncode != 0 and "ModuleNotFoundError" in no.stderr, generic
