@@ -49,7 +49,8 @@ def summary(payload: dict, elapsed: float) -> str:
     cfg, runs = payload["config"], payload["runs"]
     lines = [f"dsarsa {cfg['algo']} on {cfg['world']} (slip {cfg['slip']}), true delay {cfg['delay']}, "
              f"prefill {cfg['prefill']}, {len(runs)} run(s), seed {cfg['seed']}"]
-    learner = f"α={cfg['alpha']} γ={cfg['gamma']} λ={cfg['lam']} policy={cfg['policy']}"
+    learner = (f"γ={cfg['gamma']} policy={cfg['policy']}" if cfg["algo"] == "mbs-rmax" else
+               f"α={cfg['alpha']} γ={cfg['gamma']} λ={cfg['lam']} policy={cfg['policy']}")
     if cfg["algo"] == "dsarsa-x":
         learner += f" kmax={cfg['kmax']} confidence={cfg['confidence_scope']}"
     elif cfg["k"] is not None:

@@ -302,12 +302,14 @@ class MasterService:
                     self.event(f"slave {k} answers in time again: waited for from step {n + 1}")
                 f.in_a_row = 0
                 continue
+            if f.demoted:                    # not waited for: no deadline to miss
+                continue
             f.missed += 1
             f.in_a_row += 1
-            if not f.demoted and f.in_a_row >= self.demote_after:
+            if f.in_a_row >= self.demote_after:
                 f.demote(n)
                 self.event(f"slave {k} missed {f.in_a_row} deadlines in a row: no longer waited for")
-            elif not f.demoted and f.in_a_row == 1:
+            elif f.in_a_row == 1:
                 self.event(f"slave {k} missed the {self.step_timeout:g} s deadline of step {step}")
 
     def run_episodes(self, core: MasterCore, participants: list, decision: list) -> None:
@@ -342,8 +344,10 @@ class MasterService:
         recent = core.record.predicted_delay[-200:]
         est = Counter(recent).most_common(1)[0][0] if recent else -1
         rate = core.steps / max(time.perf_counter() - self.run_t0, 1e-9)
+        slow = sum(self.faults[k].demoted for k in self.members)
+        demoted = f" ({slow} not waited for)" if slow else ""
         print(f"run {self.run} step {core.steps} episode {len(core.record.episode_lengths)} "
-              f"estimated delay {est} slaves {len(self.members)} {rate:,.0f} steps/s", flush=True)
+              f"estimated delay {est} slaves {len(self.members)}{demoted} {rate:,.0f} steps/s", flush=True)
 
     def env_report(self, steps: int) -> EnvReport:
         self.send(self.keys.end, End(steps))

@@ -383,3 +383,36 @@ def test_external_slaves_must_be_slaves_of_the_run():
         parse_external("1,5", [0, 1, 2, 3])
     with pytest.raises(ConfigError, match="--external-slaves must be like 2,3, got '1;3'"):
         parse_external("1;3", [0, 1, 2, 3])
+
+
+def test_a_paused_slave_is_demoted_then_taken_back_and_costs_only_its_deadlines(up):
+    """SIGSTOP a slave: after --demote-after missed deadlines the master stops waiting for
+    it, so the run goes on at full speed; after SIGCONT it catches up and is waited for
+    again. Its fault record is counts and spans, not one entry per step."""
+    u = up("--world", "cliff", "--kmax", "3", "--steps", "4000", "--runs", "1",
+           "--progress-every", "100", "--step-timeout", "0.5", "--demote-after", "3")
+    u.wait_for("step 500 ")
+    pid = u.pids()["slave2"]
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        # 1,000 steps at 0.5 s each would take 500 s: the test's timeout fails it long before.
+        line = u.wait_for("step 1600 ")
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    assert "slaves 4 (1 not waited for)" in line, line
+    rc, data = u.finish()
+    assert rc == 0, u.dump()
+    run = data["runs"][0]
+    faults = run["slave_faults"]["2"]
+    assert faults["missed"] == 3, faults          # only the deadlines before it was demoted
+    (first, last), = faults["demoted_spans"]
+    assert 500 <= first < last < 4000 and last - first >= 1000, faults
+    assert set(run["slave_faults"]) == {"2"}
+    parts = run["participants"]
+    assert parts[0][2] == [0, 1, 2, 3] and parts[-1][2] == [0, 1, 2, 3], parts
+    assert any(ks == [0, 1, 3] and n >= 1000 for _, n, ks in parts), parts
+    assert sum(n for _, n, _ in parts) == 4000
+    events = data["distributed"]["events"]
+    assert any("slave 2 missed 3 deadlines in a row" in e for e in events), events
+    assert any("slave 2 answers in time again" in e for e in events), events
+    assert len(events) < 10, events
