@@ -30,12 +30,25 @@ def run_cli(args, capsys):
     (["--prefill", "9"], "--prefill action index must be >= 0 < 4, got 9"),
     (["--runs", "0"], "--runs must be >= 1, got 0"),
     (["--kmax", "x"], "invalid int value: 'x'"),
+    (["--algo", "mbs-rmax", "--alpha", "0.5"], "--alpha does not apply to --algo mbs-rmax"),
+    (["--algo", "mbs-rmax", "--lam", "0.9"], "--lam does not apply to --algo mbs-rmax"),
+    (["--algo", "mbs-rmax", "--policy", "softmax:0.2"], "--policy does not apply to --algo mbs-rmax"),
 ])
 def test_bad_argument_is_one_line_and_exit_2(args, fragment, tmp_path, capsys):
     rc, out, err = run_cli(["run", *args, "--out", str(tmp_path / "r.json")], capsys)
     assert rc == 2
     assert err.count("\n") == 1 and fragment in err, err
     assert not (tmp_path / "r.json").exists()
+
+
+def test_mbs_rmax_records_the_policy_it_acts_on(tmp_path, capsys):
+    """MBS+R-max acts greedily and has no step size or trace: its config says so."""
+    out = tmp_path / "r.json"
+    rc, text, _ = run_cli(["run", "--world", "cliff", "--algo", "mbs-rmax", "--policy", "greedy",
+                           "--steps", "50", "--runs", "1", "--out", str(out)], capsys)
+    assert rc == 0 and "α=" not in text and "policy=greedy" in text
+    cfg = json.loads(out.read_text())["config"]
+    assert (cfg["policy"], cfg["alpha"], cfg["lam"]) == ("greedy", None, None)
 
 
 def test_bad_maze_file_names_line_and_column(tmp_path, capsys):
