@@ -134,3 +134,20 @@ def test_interrupt_keeps_the_finished_runs(tmp_path, capsys, monkeypatch):
     data = json.loads(out.read_text())
     assert rc == 130 and "wrote 2 finished run(s) of 5" in err
     assert data["incomplete"] is True and [r["seed"] for r in data["runs"]] == [0, 1]
+
+
+@pytest.mark.parametrize("flag, value, fragment", [
+    ("--step-timeout", "0", "--step-timeout must be > 0 and finite, got 0.0"),
+    ("--step-timeout", "nan", "--step-timeout must be > 0 and finite, got nan"),
+    ("--env-timeout", "inf", "--env-timeout must be > 0 and finite, got inf"),
+    ("--ready-timeout", "nan", "--ready-timeout must be > 0 and finite, got nan"),
+    ("--demote-after", "0", "--demote-after must be >= 1, got 0"),
+    ("--progress-every", "0", "--progress-every must be >= 1, got 0"),
+    ("--link-latency-ms", "5:10", "--link-latency-ms needs D >= 0 and 0 <= J <= D, got '5:10'"),
+])
+def test_up_checks_the_masters_flags_before_starting_anything(flag, value, fragment, tmp_path, capsys):
+    out = tmp_path / "r.json"
+    rc, _, err = run_cli(["up", "--world", "cliff", "--kmax", "1", "--steps", "10", flag, value,
+                          "--out", str(out)], capsys)
+    assert rc == 2 and err.count("\n") == 1 and fragment in err, err
+    assert not out.with_suffix(".run").exists()         # no process was started
