@@ -122,6 +122,8 @@ class MasterService:
         self.events: list[str] = []
         self.events_dropped = 0
         self.faults: dict[int, SlaveFaults] = {}
+        self.demoted: set[int] = set()
+        self.behind: set[int] = set()
         self.t0 = time.perf_counter()
 
     # -- messages ------------------------------------------------------------------
@@ -168,7 +170,8 @@ class MasterService:
             faults = self.faults.get(who[1])
             if faults is not None and faults.demoted:
                 faults.restore(self.core.steps)
-                faults.in_a_row = 0
+            self.demoted.discard(who[1])
+            self.behind.discard(who[1])
             self.event(f"{name} lost (token gone); going on with {len(self.members)} slave(s)")
         elif self.run >= 0 and who[0] != "master" and not self.stopping:
             self.event(f"{name} {'present' if alive else 'gone'}")
@@ -250,11 +253,15 @@ class MasterService:
         decided) is waited for again from the next step on."""
         got: dict[int, Proposal] = {}
         deadline = time.monotonic() + self.step_timeout
-        members, prop_keys, faults = self.members, self.prop_keys, self.faults
+        members, prop_keys, demoted = self.members, self.prop_keys, self.demoted
         back: set[int] = set()
+        size = -1
         while True:
-            wait_for = {k for k in members if not faults[k].demoted} or members
-            if wait_for <= got.keys():
+            if len(members) != size:           # a member may leave while we wait
+                size = len(members)
+                wait_for = (members - demoted) or members
+                have = len(wait_for & got.keys())
+            if have >= len(wait_for):
                 break
             item = self.next_message(deadline)
             if item is None:
@@ -274,13 +281,14 @@ class MasterService:
             if key != (prop_keys.get(body.k) or self.keys.proposal(body.k)):
                 self.drop(Drop("range", f"proposal of slave {body.k} on {key}"), key)
             elif (body.episode, body.step) != (episode, step):
-                if body.k in members and faults[body.k].demoted and self._just_decided(body):
+                if body.k in demoted and body.k in members and self._just_decided(body):
                     back.add(body.k)
                 self.drop(Drop("late", f"proposal of slave {body.k} for {body.episode}/{body.step}"), key)
             elif body.k in got or body.k not in members:
                 self.drop(Drop("stale", f"duplicate or non-member proposal of slave {body.k}"), key)
             else:
                 got[body.k] = body
+                have += body.k in wait_for
         if not got:
             raise Abort("every slave is gone")
         self._account(step, got.keys(), back)
@@ -293,21 +301,27 @@ class MasterService:
 
     def _account(self, step: int, answered, back: set[int]) -> None:
         """Each member's fault record after a step's collection (counts, not entries)."""
+        if len(answered) == len(self.members) and not self.behind:
+            return                              # the common case: all in time, none behind
         n = self.core.steps
         for k in sorted(self.members):
             f = self.faults[k]
             if k in answered or k in back:
                 if f.demoted:
                     f.restore(n)
+                    self.demoted.discard(k)
                     self.event(f"slave {k} answers in time again: waited for from step {n + 1}")
                 f.in_a_row = 0
+                self.behind.discard(k)
                 continue
             if f.demoted:                    # not waited for: no deadline to miss
                 continue
             f.missed += 1
             f.in_a_row += 1
+            self.behind.add(k)
             if f.in_a_row >= self.demote_after:
                 f.demote(n)
+                self.demoted.add(k)
                 self.event(f"slave {k} missed {f.in_a_row} deadlines in a row: no longer waited for")
             elif f.in_a_row == 1:
                 self.event(f"slave {k} missed the {self.step_timeout:g} s deadline of step {step}")
@@ -344,7 +358,7 @@ class MasterService:
         recent = core.record.predicted_delay[-200:]
         est = Counter(recent).most_common(1)[0][0] if recent else -1
         rate = core.steps / max(time.perf_counter() - self.run_t0, 1e-9)
-        slow = sum(self.faults[k].demoted for k in self.members)
+        slow = len(self.demoted)
         demoted = f" ({slow} not waited for)" if slow else ""
         print(f"run {self.run} step {core.steps} episode {len(core.record.episode_lengths)} "
               f"estimated delay {est} slaves {len(self.members)}{demoted} {rate:,.0f} steps/s", flush=True)
@@ -377,6 +391,7 @@ class MasterService:
         self.core = core = build_master(self.cfg, seed)
         self.start_run(run, seed)
         self.faults = {k: SlaveFaults() for k in self.ks}
+        self.demoted, self.behind = set(), set()    # members not waited for; with misses
         self.rx.set_link(DelayedIntake(self.latency, generator(seed, "link", 1))
                          if self.latency.active else None, (self.keys.obs,))
         self.run_t0 = time.perf_counter()
