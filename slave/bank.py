@@ -6,6 +6,10 @@ slave's k is only an offset into it: the bank runs every slave with a handful of
 operations per step. A bank of one is a single learner; a bank of kmax+1 is the whole
 slave side of dSARSA(λ)X in one process. Tests hold the two equal, slave for slave.
 
+Only the history Algorithm 1 still reads is kept (s_{n-2..n}, r_{n-1..n} and
+a_{n-kmax-2..n-1}, cut back every TRIM_EVERY steps), so one endless episode (the cliff)
+runs in bounded memory.
+
 Variants, all on the same code:
   * dSARSA(λ)k        predict=True,  clear_traces=True
   * Sarsa(λ)          dSARSA(λ)k with k = 0 (the paper, section 5 (1))
@@ -78,6 +82,9 @@ class Algorithm1Step:
 class DSarsaBank(Algorithm1Step):
     """A stack of dSARSA(λ)k slaves with delays `ks` (strictly increasing)."""
 
+    #: how often the history lists are cut back to what Algorithm 1 still reads.
+    TRIM_EVERY = 64
+
     def __init__(self, n_states: int, n_actions: int, ks: list[int], options: LearnerOptions,
                  rngs: list[np.random.Generator]):
         ks = [int(k) for k in ks]
@@ -103,10 +110,16 @@ class DSarsaBank(Algorithm1Step):
                         if options.confidence_window else None)
         self._uniforms = UniformStream(rngs)
         self._gl = options.gamma * options.lam
-        self._states: list[int] = []
-        self._actions: list[int] = []
-        self._rewards: list[float] = []
-        self._acts = np.zeros(1024, dtype=np.int64)     # executed actions as an array
+        # The tails of the episode's history, each ending at the last step n observed.
+        self._states: list[int] = []                     # ..., s_{n-1}, s_n
+        self._actions: list[int] = []                    # ..., a_{n-2}, a_{n-1}
+        self._rewards: list[float] = []                  # ..., r_{n-1}, r_n
+        self._keep = ks[-1] + 2                          # a_{n-kmax-2}, ..., a_{n-1}
+        self._n = -1                                     # the last step observed
+        self._trim_at = self.TRIM_EVERY
+        # _actions as a numpy array for `take`: both hold a_j at index j - _off.
+        self._acts = np.zeros(self._keep + self.TRIM_EVERY, dtype=np.int64)
+        self._off = 0
         self.episode = -1
         # Flat views and per-slave offsets: one `take` beats three-array fancy indexing.
         self._Qf, self._ef, self._mlf = self.Q.reshape(-1), self.e.reshape(-1), self.ml.reshape(-1)
@@ -140,6 +153,7 @@ class DSarsaBank(Algorithm1Step):
             self.episode = fb.episode
             self.e.fill(0.0)
             self._states, self._actions, self._rewards = [fb.state], [], [0.0]
+            self._n, self._trim_at, self._off = 0, self.TRIM_EVERY, 0
             if self.opt.confidence_scope == "episode":
                 self.hits.fill(0)
                 self.tries.fill(0)
@@ -147,16 +161,26 @@ class DSarsaBank(Algorithm1Step):
                 if self._window is not None:
                     self._window.fill(False)
             return 0
-        if fb.episode != self.episode or n != len(self._states) or fb.action == NO_ACTION:
+        if fb.episode != self.episode or n != self._n + 1 or fb.action == NO_ACTION:
             raise ValueError(f"feedback out of order: episode {fb.episode} step {n}, "
-                             f"expected episode {self.episode} step {len(self._states)}")
-        if n > len(self._acts):
-            self._acts = np.concatenate([self._acts, np.zeros_like(self._acts)])
-        self._acts[n - 1] = fb.action                     # a_{n-1}, executed by the master
+                             f"expected episode {self.episode} step {self._n + 1}")
+        self._n = n
+        self._acts[n - 1 - self._off] = fb.action         # a_{n-1}, executed by the master
         self._actions.append(fb.action)
         self._rewards.append(fb.reward)                   # r_n
         self._states.append(fb.state)                     # s_n
+        if n >= self._trim_at:
+            self._trim(n)
         return n
+
+    def _trim(self, n: int) -> None:
+        """Cut the history back to what steps n and n+1 read."""
+        del self._states[:-3]
+        del self._rewards[:-2]
+        del self._actions[:-self._keep]
+        off, self._off = self._off, max(0, n - self._keep)      # _actions[0] is a_{_off}
+        self._acts[:n - self._off] = self._acts[self._off - off:n - off].copy()
+        self._trim_at = n + self.TRIM_EVERY
 
     def _active(self, n: int) -> int:
         """How many slaves (a prefix, as ks is sorted) have n >= k + 2 (line 10)."""
@@ -171,8 +195,9 @@ class DSarsaBank(Algorithm1Step):
         S, A = self.n_states, self.n_actions
         whole = m == len(self.ks)
         base = self._base if whole else self._base[:m]
-        s2, s1, s0 = self._states[n - 2], self._states[n - 1], self._states[n]
-        at = (self._minus_k if whole else self._minus_k[:m]) + (n - 2)
+        states = self._states
+        s2, s1, s0 = states[-3], states[-2], states[-1]
+        at = (self._minus_k if whole else self._minus_k[:m]) + (n - 2 - self._off)
         b = self._acts.take(at)                           # a_{n-k-2}
         c = self._acts.take(at + 1)                       # a_{n-k-1}
         at2 = base + s2 * A + b                           # flat index of (s_{n-2}, a_{n-k-2})
@@ -183,7 +208,7 @@ class DSarsaBank(Algorithm1Step):
             e[:, s2, :] = 0.0                             # lines 14-15
         self._ef[at2] = 1.0                               # lines 12-13
         Qf = self._Qf
-        delta = self._rewards[n - 1] + o.gamma * Qf.take(at1) - Qf.take(at2)   # line 18
+        delta = self._rewards[-2] + o.gamma * Qf.take(at1) - Qf.take(at2)     # line 18
         self.Q[:m] += (o.alpha * delta)[:, None, None] * e                    # lines 19-20
         if not o.predict:
             return
@@ -218,20 +243,25 @@ class DSarsaBank(Algorithm1Step):
         if m == 0:
             return
         rows, k = self._rows[:m], self._k[:m]
-        s1 = self._states[n - 1]
-        c = self._acts[n - k - 1]
+        s1 = self._states[-2]
+        c = self._acts[n - k - 1 - self._off]             # a_{n-k-1}
         e = self.e[:m]
         e *= self._gl
         if self.opt.clear_traces:
             e[:, s1, :] = 0.0
         e[rows, s1, c] = 1.0
-        delta = self._rewards[n] - self.Q[rows, s1, c]
+        delta = self._rewards[-1] - self.Q[rows, s1, c]
         self.Q[:m] += (self.opt.alpha * delta)[:, None, None] * e
 
     def predicted_states(self, n: int) -> np.ndarray:
         """ŝ_{n+k} = Predict(s_n, {a_{n-k}, ..., a_{n-1}}) per slave (line 22), or s_n where
-        the slave does not predict yet (line 25)."""
-        s_now = self._states[n]
+        the slave does not predict yet (line 25); n is the step last observed."""
+        if n != self._n:
+            raise ValueError(f"predicted_states: the history holds step {self._n}, not {n}")
+        return self._predict(n)
+
+    def _predict(self, n: int) -> np.ndarray:
+        s_now = self._states[-1]
         out = [s_now] * len(self.ks)
         if not self.opt.predict:
             return np.array(out)
@@ -243,7 +273,7 @@ class DSarsaBank(Algorithm1Step):
                 break                                      # ks sorted: the rest wait too
             table = self._ml_list[i]
             s = s_now
-            for a in acts[max(0, n - k):n]:               # the pending actions
+            for a in acts[-k:]:                           # the pending a_{max(0,n-k)..n-1}
                 s = table[s][a]
             out[i] = s
         return np.array(out)
@@ -253,6 +283,6 @@ class DSarsaBank(Algorithm1Step):
 
         Line 8 and line 25 at n = 0 both select a_0; we read them as one selection, one draw.
         """
-        s_hat = self.predicted_states(n)
+        s_hat = self._predict(n)
         q = self.Q[self._rows, s_hat]
         return self.opt.policy.select(q, self._uniforms.next())

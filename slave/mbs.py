@@ -6,6 +6,9 @@ freezes them). Unknown pairs are worth R_max at every step (the optimistic absor
 state of R-max). Q comes from T steps of value iteration, redone when a pair becomes known
 or a terminal state is first seen. The action is greedy at ŝ_{n+k}, the state reached by
 rolling the most likely model through the pending actions a_{n-k}, ..., a_{n-1}.
+
+Only the history those read is kept (s_{n-1}, s_n and a_{n-k-1}, ..., a_{n-1}), so one
+endless episode runs in bounded memory.
 """
 
 from __future__ import annotations
@@ -18,6 +21,9 @@ from dsarsa.slave.policies import Policy, UniformStream
 
 
 class MbsRmax:
+    #: how often the history lists are cut back to what a step still reads.
+    TRIM_EVERY = 64
+
     def __init__(self, n_states: int, n_actions: int, k: int, gamma: float, horizon: int,
                  k1: int, r_max: float, rng: np.random.Generator):
         require(k >= 0, f"--k must be >= 0, got {k}")
@@ -37,8 +43,11 @@ class MbsRmax:
         self.tries = 0
         self._policy = Policy("greedy")
         self._uniforms = UniformStream([rng])
-        self._states: list[int] = []
-        self._actions: list[int] = []
+        # The tails of the episode's history, each ending at the last step n observed.
+        self._states: list[int] = []               # ..., s_{n-1}, s_n
+        self._actions: list[int] = []              # ..., a_{n-2}, a_{n-1}
+        self._n = -1                               # the last step observed
+        self._trim_at = self.TRIM_EVERY
         self.plans = 0
         self._plan()
 
@@ -61,19 +70,25 @@ class MbsRmax:
         n = fb.step
         if n == 0:
             self._states, self._actions = [fb.state], []
+            self._n, self._trim_at = 0, self.TRIM_EVERY
             self.hits = self.tries = 0
         else:
-            if n != len(self._states) or fb.action == NO_ACTION:
-                raise ValueError(f"feedback out of order: step {n}, expected {len(self._states)}")
+            if n != self._n + 1 or fb.action == NO_ACTION:
+                raise ValueError(f"feedback out of order: step {n}, expected {self._n + 1}")
+            self._n = n
             self._actions.append(fb.action)
             self._states.append(fb.state)
+            if n >= self._trim_at:
+                del self._states[:-2]
+                del self._actions[:-(self.k + 1)]
+                self._trim_at = n + self.TRIM_EVERY
             replan = False
             if fb.done and not self.terminal[fb.state]:
                 self.terminal[fb.state] = True
                 replan = True
             j = n - self.k - 1                      # the action that caused s_{n-1} -> s_n
             if j >= 0:
-                s, a, s_next = self._states[n - 1], self._actions[j], fb.state
+                s, a, s_next = self._states[-2], self._actions[-self.k - 1], fb.state
                 self.tries += 1
                 self.hits += int(self.ml[s, a] == s_next)
                 if self.visits[s, a] < self.k1:
@@ -88,7 +103,7 @@ class MbsRmax:
         if fb.last:
             return []
         s_hat = fb.state
-        for a in self._actions[max(0, n - self.k):n]:
+        for a in self._actions[-self.k:] if self.k else ():    # a_{max(0,n-k)}..a_{n-1}
             s_hat = int(self.ml[s_hat, a])
         action = int(self._policy.select(self.Q[s_hat][None, :], self._uniforms.next())[0])
         conf = self.hits / self.tries if self.tries else 0.0

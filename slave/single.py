@@ -8,6 +8,11 @@ the eligibility traces a dict of their non-zero entries, which is several times 
 above all with 16 processes taking turns on 2 cores and each starting from a cold cache.
 
 Skipping the zero traces is exact: Q + αδ·0 is Q (Q is never -0.0 and αδ is finite).
+
+Memory is bounded: Algorithm 1 at step n reads only s_{n-2..n}, r_{n-1..n} and
+a_{n-k-2..n-1}, so the history lists end at step n (index -1 is s_n, r_n and a_{n-1}) and
+are cut back to those tails every TRIM_EVERY steps; one endless episode (the cliff) stays
+small.
 """
 
 from __future__ import annotations
@@ -25,6 +30,9 @@ from dsarsa.slave.policies import UniformStream
 class Slave(Algorithm1Step):
     """A dSARSA(λ)k slave with delay `k` (Algorithm 1 with section 4's slave changes)."""
 
+    #: how often the history lists are cut back to what Algorithm 1 still reads.
+    TRIM_EVERY = 64
+
     def __init__(self, n_states: int, n_actions: int, k: int, options: LearnerOptions,
                  rng: np.random.Generator):
         require(k >= 0, f"slave delays must be >= 0, got {k}")
@@ -40,9 +48,13 @@ class Slave(Algorithm1Step):
         self._conf = 0.0
         self._uniforms = UniformStream([rng])
         self._gl = options.gamma * options.lam
-        self._states: list[int] = []
-        self._actions: list[int] = []
-        self._rewards: list[float] = []
+        # The tails of the episode's history, each ending at the last step n observed.
+        self._states: list[int] = []                       # ..., s_{n-1}, s_n
+        self._actions: list[int] = []                      # ..., a_{n-2}, a_{n-1}
+        self._rewards: list[float] = []                    # ..., r_{n-1}, r_n
+        self._keep = k + 2                                 # a_{n-k-2}, ..., a_{n-1}
+        self._n = -1                                       # the last step observed
+        self._trim_at = self.TRIM_EVERY
         self.episode = -1
 
     # -- the tables, as DSarsaBank holds them (one row per slave) ----------------------
@@ -88,19 +100,30 @@ class Slave(Algorithm1Step):
             self.episode = fb.episode
             self._e.clear()
             self._states, self._actions, self._rewards = [fb.state], [], [0.0]
+            self._n, self._trim_at = 0, self.TRIM_EVERY
             if self.opt.confidence_scope == "episode":
                 self._t = self._T = 0
                 self._conf = 0.0
                 if self._window is not None:
                     self._window.clear()
             return 0
-        if fb.episode != self.episode or n != len(self._states) or fb.action == NO_ACTION:
+        if fb.episode != self.episode or n != self._n + 1 or fb.action == NO_ACTION:
             raise ValueError(f"feedback out of order: episode {fb.episode} step {n}, "
-                             f"expected episode {self.episode} step {len(self._states)}")
+                             f"expected episode {self.episode} step {self._n + 1}")
+        self._n = n
         self._actions.append(fb.action)                     # a_{n-1}, executed by the master
         self._rewards.append(fb.reward)                     # r_n
         self._states.append(fb.state)                       # s_n
+        if n >= self._trim_at:
+            self._trim(n)
         return n
+
+    def _trim(self, n: int) -> None:
+        """Cut the history back to what steps n and n+1 read (see the module docstring)."""
+        del self._states[:-3]
+        del self._rewards[:-2]
+        del self._actions[:-self._keep]
+        self._trim_at = n + self.TRIM_EVERY
 
     def _trace_update(self, s: int, at: int, delta: float) -> None:
         """Lines 12-20: decay, clear the other actions of s, set (s, a) to 1, Q += αδe."""
@@ -121,11 +144,12 @@ class Slave(Algorithm1Step):
         if n < k + 2:
             return
         o, A, Q = self.opt, self.n_actions, self._Q
-        s2, s1, s0 = self._states[n - 2], self._states[n - 1], self._states[n]
-        at2 = s2 * A + self._actions[n - k - 2]             # (s_{n-2}, a_{n-k-2})
-        at1 = s1 * A + self._actions[n - k - 1]             # (s_{n-1}, a_{n-k-1})
+        states, actions = self._states, self._actions
+        s2, s1, s0 = states[-3], states[-2], states[-1]
+        at2 = s2 * A + actions[-k - 2]                      # (s_{n-2}, a_{n-k-2})
+        at1 = s1 * A + actions[-k - 1]                      # (s_{n-1}, a_{n-k-1})
         # Line 18, read before the trace update changes nothing in Q (as in DSarsaBank).
-        delta = self._rewards[n - 1] + o.gamma * Q[at1] - Q[at2]
+        delta = self._rewards[-2] + o.gamma * Q[at1] - Q[at2]
         self._trace_update(s2, at2, delta)
         if not o.predict:
             return
@@ -149,18 +173,23 @@ class Slave(Algorithm1Step):
         k = self.k
         if n < k + 1:
             return
-        s1 = self._states[n - 1]
-        at = s1 * self.n_actions + self._actions[n - k - 1]
-        self._trace_update(s1, at, self._rewards[n] - self._Q[at])
+        s1 = self._states[-2]
+        at = s1 * self.n_actions + self._actions[-k - 1]
+        self._trace_update(s1, at, self._rewards[-1] - self._Q[at])
 
     def predicted_state(self, n: int) -> int:
         """ŝ_{n+k} = Predict(s_n, {a_{n-k}, ..., a_{n-1}}) (line 22), or s_n where the slave
-        does not predict yet (line 25)."""
-        s = self._states[n]
+        does not predict yet (line 25); n is the step last observed."""
+        if n != self._n:
+            raise ValueError(f"predicted_state: the history holds step {self._n}, not {n}")
+        return self._predict(n)
+
+    def _predict(self, n: int) -> int:
+        s = self._states[-1]
         k, A, o = self.k, self.n_actions, self.opt
         if o.predict and k and (n >= k + 2 or o.early_predict):
             ml = self._ml
-            for a in self._actions[max(0, n - k):n]:        # the pending actions
+            for a in self._actions[-k:]:                    # the pending a_{max(0,n-k)..n-1}
                 s = ml[s * A + a]
         return s
 
@@ -170,6 +199,6 @@ class Slave(Algorithm1Step):
     def _choose(self, n: int) -> int:
         """Lines 22-25, slave form: the proposal â from Q(ŝ_{n+k}, ·) or Q(s_n, ·) (one
         selection for lines 8 and 25 at n = 0, as in DSarsaBank)."""
-        s, A = self.predicted_state(n), self.n_actions
+        s, A = self._predict(n), self.n_actions
         u0, u1 = self._uniforms.next_one()
         return self.opt.policy.select_one(self._Q[s * A:s * A + A], u0, u1)
