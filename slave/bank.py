@@ -20,7 +20,7 @@ Variants, all on the same code:
 
 from __future__ import annotations
 
-from bisect import bisect_right
+from bisect import bisect_left, bisect_right
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,6 +50,12 @@ class LearnerOptions:
     early_predict: bool = False
     #: learn the episode's last transitions when it terminates (Algorithm 1 never does).
     terminal_update: bool = True
+    #: "sarsa" (the paper): line 18 bootstraps on Q(s_{n-1}, a_{n-k-1}) at every step.
+    #: "greedy" is a labelled diagnostic counterfactual, NOT the paper's algorithm: in the
+    #: Sarsa updates whose bootstrapped action a_{n-k-1} was chosen in the warm-up (by line
+    #: 25 on Q(s_n), not for the state it met), i.e. k+2 <= n < 2k+3, line 18's target
+    #: uses max_a Q(s_{n-1}, a) instead. Memorize still sees the executed action.
+    warmup_bootstrap: str = "sarsa"
 
     def __post_init__(self) -> None:
         require(0 < self.alpha <= 1, f"--alpha must be in (0, 1], got {self.alpha}")
@@ -59,6 +65,9 @@ class LearnerOptions:
                 f"--confidence-scope must be episode or run, got {self.confidence_scope!r}")
         require(self.confidence_window >= 0,
                 f"--confidence-window must be >= 0, got {self.confidence_window}")
+        require(self.warmup_bootstrap in ("sarsa", "greedy"),
+                "warmup_bootstrap must be 'sarsa' (the paper) or 'greedy' (a diagnostic), "
+                f"got {self.warmup_bootstrap!r}")
 
 
 class Algorithm1Step:
@@ -127,6 +136,8 @@ class DSarsaBank(Algorithm1Step):
         self._base = self._rows * (S * A)
         self._minus_k = -self._k
         self._conf = np.zeros(K)
+        if options.warmup_bootstrap == "greedy":     # chosen once: the paper's rule pays nothing
+            self._learn = self._learn_greedy_warmup
 
     # -- public ----------------------------------------------------------------------
     @property
@@ -221,6 +232,22 @@ class DSarsaBank(Algorithm1Step):
             self._window[:m, -1] = hit
         self._update_confidence(m)                        # conf_n <- t / T
         self._memorize(at1, at1 * S, guess, s0)           # line 21
+
+    def _learn_greedy_warmup(self, n: int) -> None:
+        """_learn with warmup_bootstrap="greedy" (a diagnostic, not the paper's): for the
+        slaves with k+2 <= n < 2k+3, line 18 reads max_a Q(s_{n-1}, a) in place of
+        Q(s_{n-1}, a_{n-k-1}), which keeps only the update's own change afterwards."""
+        m = self._active(n)
+        lo = bisect_left(self.ks, (n - 1) // 2)          # n < 2k + 3
+        if lo >= m:
+            return DSarsaBank._learn(self, n)
+        rows, k = self._rows[lo:m], self._k[lo:m]
+        s1 = self._states[-2]
+        c = self._acts[n - k - 1 - self._off]            # a_{n-k-1}
+        held, best = self.Q[rows, s1, c], self.Q[rows, s1].max(axis=1)
+        self.Q[rows, s1, c] = best                       # line 18 reads Q(s_{n-1}, a_{n-k-1})
+        DSarsaBank._learn(self, n)
+        self.Q[rows, s1, c] += held - best               # keep the update's own change
 
     def _memorize(self, at: np.ndarray, row: np.ndarray, old: np.ndarray, s_next: int) -> None:
         """Memorize(s, a, s') for each slave's (s, a) at flat index `at` (count row `row`),

@@ -56,6 +56,8 @@ class Slave(Algorithm1Step):
         self._n = -1                                       # the last step observed
         self._trim_at = self.TRIM_EVERY
         self.episode = -1
+        if options.warmup_bootstrap == "greedy":     # chosen once: the paper's rule pays nothing
+            self._learn = self._learn_greedy_warmup
 
     # -- the tables, as DSarsaBank holds them (one row per slave) ----------------------
     @property
@@ -167,6 +169,21 @@ class Slave(Algorithm1Step):
         c_new, c_old = counts[row + s0], counts[row + guess]
         if c_new > c_old or (c_new == c_old and s0 < guess):
             self._ml[at1] = s0
+
+    def _learn_greedy_warmup(self, n: int) -> None:
+        """_learn with warmup_bootstrap="greedy" (a diagnostic, not the paper's): while
+        k+2 <= n < 2k+3, line 18 reads max_a Q(s_{n-1}, a) in place of Q(s_{n-1}, a_{n-k-1}),
+        which keeps only the update's own change afterwards (DSarsaBank's float operations)."""
+        k = self.k
+        if not k + 2 <= n < 2 * k + 3:
+            return Slave._learn(self, n)
+        A, Q = self.n_actions, self._Q
+        s1 = self._states[-2]
+        at1 = s1 * A + self._actions[-k - 1]                # (s_{n-1}, a_{n-k-1})
+        held, best = Q[at1], max(Q[s1 * A:s1 * A + A])
+        Q[at1] = best                                       # line 18 reads Q(s_{n-1}, a_{n-k-1})
+        Slave._learn(self, n)
+        Q[at1] += held - best                               # keep the update's own change
 
     def _terminal(self, n: int) -> None:
         """The final transition into a terminal s_n: δ = r_n - Q(s_{n-1}, a_{n-k-1})."""

@@ -8,6 +8,7 @@
 (e) a bank of slaves k = 0..K is K+1 single slaves (slave.single), and a single slave is
     a bank of one.
 (f) the master takes a most confident proposal; ties are uniform and use its own Generator.
+(g) warmup_bootstrap="greedy" is the diagnostic subclass deploy/figures.py used to define.
 """
 
 from __future__ import annotations
@@ -275,13 +276,14 @@ def test_run_once_is_deterministic_given_the_seed(algo, extra):
 @given(K=st.integers(0, 4), policy=policies, seed=st.integers(0, 2**16),
        scope=st.sampled_from(["episode", "run"]), early=st.booleans(),
        terminal=st.booleans(), window=st.sampled_from([0, 0, 3]),
-       clear=st.booleans(), data=st.data())
+       clear=st.booleans(), warmup=st.sampled_from(["sarsa", "greedy"]), data=st.data())
 def test_stacked_bank_equals_separate_banks(K, policy, seed, scope, early, terminal, window,
-                                            clear, data):
+                                            clear, warmup, data):
     S, A = 4, 3
     opt = LearnerOptions(alpha=0.7, gamma=0.6, lam=0.5, policy=Policy.parse(policy),
                          confidence_scope=scope, confidence_window=window,
-                         early_predict=early, terminal_update=terminal, clear_traces=clear)
+                         early_predict=early, terminal_update=terminal, clear_traces=clear,
+                         warmup_bootstrap=warmup)
     ks = list(range(K + 1))
     stacked = DSarsaBank(S, A, ks, opt, [generator(seed, "slave", k) for k in ks])
     alone = [Slave(S, A, k, opt, generator(seed, "slave", k)) for k in ks]
@@ -313,15 +315,16 @@ def test_stacked_bank_equals_separate_banks(K, policy, seed, scope, early, termi
 @given(k=st.integers(0, 5), policy=policies, seed=st.integers(0, 2**16),
        predict=st.booleans(), scope=st.sampled_from(["episode", "run"]), early=st.booleans(),
        terminal=st.booleans(), clear=st.booleans(), window=st.sampled_from([0, 0, 1, 4]),
-       data=st.data())
+       warmup=st.sampled_from(["sarsa", "greedy"]), data=st.data())
 def test_scalar_slave_equals_a_bank_of_one(k, policy, seed, predict, scope, early, terminal,
-                                           clear, window, data):
+                                           clear, window, warmup, data):
     """slave.single.Slave (Python scalars) and DSarsaBank([k]) (numpy) give the same
     proposals and the same tables, bit for bit (float rewards, long episodes)."""
     S, A = 5, 3
     opt = LearnerOptions(alpha=0.35, gamma=0.9, lam=0.7, policy=Policy.parse(policy),
                          predict=predict, confidence_scope=scope, early_predict=early,
-                         terminal_update=terminal, clear_traces=clear, confidence_window=window)
+                         terminal_update=terminal, clear_traces=clear, confidence_window=window,
+                         warmup_bootstrap=warmup)
     fast = Slave(S, A, k, opt, generator(seed, "slave", k))
     bank = DSarsaBank(S, A, [k], opt, [generator(seed, "slave", k)])
     rng = np.random.default_rng(seed)
@@ -393,6 +396,70 @@ def test_master_draws_depend_only_on_its_own_generator():
     assert a == b
     assert set(a) == {1, 3, 5}
     assert picks(1, master_seed=8) != a           # ... and it is that Generator that decides
+
+
+# ---------------------------------------------------------------------------------------
+# (g) the warm-up counterfactual: the option is the subclass it replaces, bit for bit
+# ---------------------------------------------------------------------------------------
+def _greedy_bootstrap_bank():
+    """deploy/figures.py's diagnostic subclass, copied as it was. Its indexing of the
+    history (_states[n-1], _acts[n-k-1]) is still right: it reads only while n < 2k+3,
+    before the bank first cuts its history back (TRIM_EVERY steps into an episode)."""
+
+    class GreedyBootstrapBank(DSarsaBank):
+        def _learn(self, n: int) -> None:
+            k = self.ks[0]
+            if not (k + 2 <= n < 2 * k + 3):
+                return super()._learn(n)
+            s1, c = self._states[n - 1], int(self._acts[n - k - 1])
+            held, best = self.Q[0, s1, c], self.Q[0, s1].max()
+            self.Q[0, s1, c] = best                      # line 18 reads Q(s_{n-1}, a_{n-k-1})
+            super()._learn(n)
+            self.Q[0, s1, c] += held - best              # keep the update's own change
+    return GreedyBootstrapBank
+
+
+@pytest.mark.parametrize("k", [2, 5])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_greedy_warmup_bootstrap_equals_the_diagnostic_subclass(k, seed):
+    """wmaze, delay k (hold), 25 episodes of at most 120 steps, the reference's actions
+    executed: Slave and DSarsaBank with warmup_bootstrap="greedy" give the reference's
+    proposals and Q bit for bit, and differ from the paper's rule."""
+    from dsarsa.common.compose import make_world
+    assert 2 * k + 3 <= DSarsaBank.TRIM_EVERY                # see _greedy_bootstrap_bank
+    world = make_world("wmaze")
+    S, A = world.n_states, world.n_actions
+    paper = LearnerOptions(alpha=1.0, gamma=0.5, lam=0.5, policy=Policy.parse("greedy"))
+    greedy = replace(paper, warmup_bootstrap="greedy")
+    ref = _greedy_bootstrap_bank()(S, A, [k], paper, [generator(seed, "slave", k)])
+    learners = [Slave(S, A, k, greedy, generator(seed, "slave", k)),
+                DSarsaBank(S, A, [k], greedy, [generator(seed, "slave", k)])]
+    sarsa = Slave(S, A, k, paper, generator(seed, "slave", k))
+    env = EnvCore(world, DelaySchedule.parse(str(k)), "hold", generator(seed, "world"),
+                  generator(seed, "delay"), max_steps=120)
+    differs = False
+    for ep in range(25):
+        obs = env.reset(ep)
+        fb = Feedback(ep, 0, NO_ACTION, 0.0, obs.state, obs.done, obs.truncated)
+        while True:
+            want = ref.observe(fb)
+            for learner in learners:
+                assert learner.observe(fb) == want, (type(learner).__name__, ep, fb.step)
+                np.testing.assert_array_equal(learner.Q, ref.Q)
+            sarsa.observe(fb)
+            differs |= not np.array_equal(sarsa.Q, ref.Q)
+            if not want:
+                break
+            obs = env.step(Command(ep, fb.step, want[0].action))
+            fb = Feedback(ep, obs.step, want[0].action, obs.reward, obs.state, obs.done,
+                          obs.truncated)
+    assert differs                                # the window was met: the test has teeth
+
+
+def test_warmup_bootstrap_is_validated():
+    with pytest.raises(ConfigError, match="warmup_bootstrap.*'sarsa'.*'greedy'.*'max'"):
+        LearnerOptions(alpha=0.5, gamma=0.5, lam=0.5, policy=Policy.parse("greedy"),
+                       warmup_bootstrap="max")
 
 
 # ---------------------------------------------------------------------------------------
