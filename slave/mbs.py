@@ -4,8 +4,16 @@ The model is learned from (s_{n-1}, a_{n-k-1}, s_n): the transition the k-delaye
 really caused. A pair is known after K1 visits; its first K1 outcomes are its model (R-max
 freezes them). Unknown pairs are worth R_max at every step (the optimistic absorbing
 state of R-max). Q comes from T steps of value iteration, redone when a pair becomes known
-or a terminal state is first seen. The action is greedy at ŝ_{n+k}, the state reached by
-rolling the most likely model through the pending actions a_{n-k}, ..., a_{n-1}.
+or a terminal state is first seen. The action is greedy (R-max explores by optimism) at
+ŝ_{n+k}, the state reached by rolling the most likely model through the pending actions
+a_{n-k}, ..., a_{n-1}.
+
+On equal terms with dSARSA(λ)k: the model (counts, visits, rewards, ml, hits/tries)
+learns only from n >= k+2, as Memorize does inside Algorithm 1's line 10 block (so, as
+there, an episode's transition at n = k+1 is never learned), and before n = k+2 the
+action is greedy at s_n itself (line 25). With early_predict it rolls out from step 0
+through the actions sent so far, as dSARSA(λ)k's --early-predict does; what it learns is
+the same either way. A terminal state is marked whenever it is seen (no action involved).
 
 Only the history those read is kept (s_{n-1}, s_n and a_{n-k-1}, ..., a_{n-1}), so one
 endless episode runs in bounded memory.
@@ -25,12 +33,13 @@ class MbsRmax:
     TRIM_EVERY = 64
 
     def __init__(self, n_states: int, n_actions: int, k: int, gamma: float, horizon: int,
-                 k1: int, r_max: float, rng: np.random.Generator):
+                 k1: int, r_max: float, rng: np.random.Generator, early_predict: bool = False):
         require(k >= 0, f"--k must be >= 0, got {k}")
         require(horizon >= 1, f"--rmax-t must be >= 1, got {horizon}")
         require(k1 >= 1, f"--rmax-k1 must be >= 1, got {k1}")
         self.ks = [k]
         self.k, self.gamma, self.horizon, self.k1, self.r_max = k, gamma, horizon, k1, r_max
+        self.early_predict = early_predict
         S, A = n_states, n_actions
         self.counts = np.zeros((S, A, S), dtype=np.int64)
         self.visits = np.zeros((S, A), dtype=np.int64)
@@ -83,11 +92,12 @@ class MbsRmax:
                 del self._actions[:-(self.k + 1)]
                 self._trim_at = n + self.TRIM_EVERY
             replan = False
-            if fb.done and not self.terminal[fb.state]:
+            if fb.done and not self.terminal[fb.state]:   # s_n itself: no delayed action involved
                 self.terminal[fb.state] = True
                 replan = True
-            j = n - self.k - 1                      # the action that caused s_{n-1} -> s_n
-            if j >= 0:
+            # Our choice (Walsh et al. and the paper are silent): Algorithm 1's n >= k+2 warm-up.
+            if n >= self.k + 2:
+                # a_{n-k-1} is the action that caused s_{n-1} -> s_n
                 s, a, s_next = self._states[-2], self._actions[-self.k - 1], fb.state
                 self.tries += 1
                 self.hits += int(self.ml[s, a] == s_next)
@@ -102,9 +112,22 @@ class MbsRmax:
                 self._plan()
         if fb.last:
             return []
-        s_hat = fb.state
-        for a in self._actions[-self.k:] if self.k else ():    # a_{max(0,n-k)}..a_{n-1}
-            s_hat = int(self.ml[s_hat, a])
+        s_hat = self._predict(n)
         action = int(self._policy.select(self.Q[s_hat][None, :], self._uniforms.next())[0])
         conf = self.hits / self.tries if self.tries else 0.0
         return [Proposal(fb.episode, n, self.k, action, conf)]
+
+    def predicted_state(self, n: int) -> int:
+        """The state the action is chosen at, n being the step last observed: ŝ_{n+k},
+        rolled through the pending actions, from n = k+2 (with early_predict from step 0,
+        through those sent so far); before that s_n itself."""
+        if n != self._n:
+            raise ValueError(f"predicted_state: the history holds step {self._n}, not {n}")
+        return self._predict(n)
+
+    def _predict(self, n: int) -> int:
+        s, k = self._states[-1], self.k
+        if k and (n >= k + 2 or self.early_predict):
+            for a in self._actions[-k:]:                   # a_{max(0,n-k)}, ..., a_{n-1}
+                s = int(self.ml[s, a])
+        return s
