@@ -58,7 +58,7 @@ def test_cutting_the_history_changes_no_bit(ks, every, seed, policy, early, pred
          trimming(DSarsaBank, NEVER)(S, A, ks, opt, [generator(seed, "slave", j) for j in ks])),
     ]
     mbs = [trimming(MbsRmax, t)(S, A, k, 0.9, 4, 2, 3.0, generator(seed, "slave", k),
-                                ) for t in (every, NEVER)]
+                                early_predict=early) for t in (every, NEVER)]
     for fb in stream(np.random.default_rng(seed), S, A, lengths):
         for cut, whole in pairs:
             assert cut.observe(fb) == whole.observe(fb)
