@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
+from dsarsa.common.compose import run_once
 from dsarsa.common.config import RunConfig
 from dsarsa.deploy.cli import main as cli_main
-from dsarsa.deploy.figures import FIGURES
-from dsarsa.common.compose import run_once
+from dsarsa.deploy.repro.specs import FIGURES
 
 
 @pytest.fixture(scope="module")
@@ -33,16 +33,41 @@ def test_every_figure_has_a_png_and_a_csv(smoke, key):
     assert len((out / f"{key}.csv").read_text(encoding="utf-8").splitlines()) >= 2
 
 
+def test_curve_ids_are_unique_in_each_figure():
+    for f in FIGURES:
+        ids = [c.id for c in f.curves]
+        assert len(ids) == len(set(ids)), f.key
+
+
 def test_summary_and_report(smoke):
     out, report = smoke
     summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
     assert set(summary["figures"]) == {f.key for f in FIGURES}
+    for f in FIGURES:                     # curves keyed by id, each with its legend label
+        if f.curves:
+            assert {cid: c["label"] for cid, c in summary["figures"][f.key]["curves"].items()} == \
+                {c.id: c.label for c in f.curves}
     assert summary["elapsed_seconds"] > 0 and summary["runs"] == 1
     assert summary["incomplete"] is False
     assert summary["claims"] and all(c["verdict"] in ("reproduced", "partly", "not", "inconclusive")
                                      for c in summary["claims"])
     text = report.read_text(encoding="utf-8")
     assert "## Claims of section 5" in text and "fig2.png" in text
+
+
+def test_the_report_quotes_the_settings_not_constants(smoke):
+    from dsarsa.deploy.repro.report import render
+    out, _ = smoke
+    summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
+    for s in summary["settings"]:
+        if s["algo"] == "mbs-rmax":
+            s["rmax_t"] = 7
+        if s["figure"] == "fig3":             # as if the world's delay were 3
+            s["delay"] = "3"
+            s["k"] = 3 if s["k"] == 5 else s["k"]
+    text = render(summary, ".")
+    assert "T = 7 value-iteration steps" in text and "T = 10" not in text
+    assert "a wrong k (4, 6) converges very slowly compared to the true k = 3" in text
 
 
 def test_only_and_bad_input(tmp_path, capsys):
@@ -74,9 +99,9 @@ def test_a_growing_delay_takes_the_prefill_for_the_gap():
 
 
 def test_interrupt_writes_the_finished_figures_and_an_incomplete_summary(tmp_path, monkeypatch, capsys):
-    import dsarsa.deploy.figures as figures
+    import dsarsa.deploy.repro.running as running
 
-    real = figures.execute
+    real = running.execute
     seen = []
 
     def interrupted_execute(tasks, jobs, on_progress=None, on_result=None):
@@ -87,7 +112,7 @@ def test_interrupt_writes_the_finished_figures_and_an_incomplete_summary(tmp_pat
             on_result(i, res)
         return real(tasks, 1, on_progress, stop_late)
 
-    monkeypatch.setattr(figures, "execute", interrupted_execute)
+    monkeypatch.setattr(running, "execute", interrupted_execute)
     report = tmp_path / "REPORT.md"
     rc = cli_main(["figures", "--out", str(tmp_path), "--report", str(report), "--runs", "1",
                    "--only", "1,3,8,10", "--episodes", "2", "--steps", "60", "--max-steps", "150"])

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from dataclasses import fields
 
 import numpy as np
 import pytest
@@ -12,7 +11,6 @@ from dsarsa.common.compose import run_once
 from dsarsa.common.config import RunConfig
 from dsarsa.deploy.repro import metrics, running
 from dsarsa.master.core import RunRecord
-from dsarsa.slave.bank import LearnerOptions
 
 
 def rec(lengths=(), returns=(), rewards=(), pred=()) -> RunRecord:
@@ -160,8 +158,6 @@ def _observed(cfg: RunConfig, run: int) -> list:
     return watch.seen
 
 
-@pytest.mark.skipif("warmup_bootstrap" not in {f.name for f in fields(LearnerOptions)},
-                    reason="LearnerOptions.warmup_bootstrap has not landed")
 def test_the_warmup_diagnostics_paper_variant_is_the_plain_run():
     cfg = RunConfig(world="wmaze", algo="dsarsa-k", episodes=12, runs=1).resolve()
     d = running.warmup_diagnostic(cfg, 2)
