@@ -12,6 +12,7 @@ And the installed layout: one `dsarsa` namespace, no generic top-level name.
 from __future__ import annotations
 
 import ast
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -162,9 +163,16 @@ def test_the_contract_catches_a_forbidden_import(tmp_path, module, line, rule):
 
 
 def test_the_wheel_installs_one_dsarsa_namespace(tmp_path):
-    """The built wheel's top-level names: dsarsa only (and its dist-info)."""
+    """The built wheel's top-level names: dsarsa only (and its dist-info). Built from a
+    copy of the sources, so a stale build/ folder of this checkout cannot leak into it."""
+    src = tmp_path / "src"
+    src.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, src / name)
+    for folder in FOLDERS:
+        shutil.copytree(ROOT / folder, src / folder, ignore=shutil.ignore_patterns("__pycache__"))
     proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
-                           "-q", "-w", str(tmp_path), str(ROOT)], capture_output=True, text=True,
+                           "-q", "-w", str(tmp_path), str(src)], capture_output=True, text=True,
                           timeout=240)
     assert proc.returncode == 0, proc.stderr
     (wheel,) = tmp_path.glob("dsarsa-*.whl")

@@ -250,6 +250,9 @@ def _comparison_claims(v: _View, cmp_: str, wrong: str, delay: str, hold_opt: fl
 
     mbs = v.c(cmp_, R["mbs"])[met]
     verdict = rules.mbs_verdict(mbs, k)
+    gates = (f"gates: MBS+R-max ≥ dSARSA(λ)k − {rules.tolerance(mbs, k):.2f} "
+             f"{'yes' if as_good(mbs, k) else 'no'}; dSARSA(λ)k ≥ MBS+R-max − {rules.tolerance(k, mbs):.2f} "
+             f"{'yes' if as_good(k, mbs) else 'no'}")
     if verdict == "reproduced":
         reason = "Equal within the rule."
     elif verdict == "not":
@@ -274,7 +277,7 @@ def _comparison_claims(v: _View, cmp_: str, wrong: str, delay: str, hold_opt: fl
     out.append(dict(id=f"{cmp_}-mbs", figure=cmp_, world=name,
                     paper="MBS+R-max is as good as dSARSA(λ)k (5.1.1, 6: \"dSARSA(λ)k performs as "
                           "accurate as MBS+R-max\"); not run on the cliff by the paper.",
-                    ours=f"{what}: MBS+R-max {_m(mbs)}, dSARSA(λ)k {_m(k)}",
+                    ours=f"{what}: MBS+R-max {_m(mbs)}, dSARSA(λ)k {_m(k)}; {gates}",
                     verdict=verdict, reason=reason))
 
     if v.has(delay):
@@ -301,7 +304,9 @@ def _known_delay_claim(v: _View) -> dict:
                       "all stay below Sarsa(λ) with no delay (5.1.2).",
                 ours=f"mean return over the {v.setting('fig5', R['k'])['episodes']} episodes: dSARSA(λ)k {_m(k)}; "
                      + "; ".join(f"{lb} {_m(st)}" for lb, st in others.items())
-                     + f"; no delay {_m(ideal)}",
+                     + f"; no delay {_m(ideal)}; gates: dSARSA(λ)k better than each other, beyond the "
+                     + "tolerance: " + ", ".join(f"{lb} {'yes' if b else 'no'}" for lb, b in beats.items())
+                     + f"; all below no delay: {'no' if above else 'yes'}",
                 verdict=rules.known_delay_verdict(k, others, ideal), reason=reason)
 
 
@@ -487,7 +492,13 @@ choices in the code, none is hidden):
   paper names none).
 * **MBS+R-max**: R_max = 0 on the maze (the value at the goal; every step costs -1) and h on the
   cliff; the discount is the world's γ ({gamma_maze} maze, {gamma_cliff} cliff); T = {rmax_t} value-iteration steps; K1 = {k1}
-  noiseless, {k1_noisy} noisy; a pair's model is its first K1 outcomes.
+  noiseless, {k1_noisy} noisy; a pair's model is its first K1 outcomes. It is compared with
+  dSARSA(λ)k on equal terms: its policy is {mbs_policy} (R-max explores by optimism; the config
+  records it, and `--policy`, `--alpha` and `--lam` are refused for it); like dSARSA(λ)k it learns
+  its model from (s_(n−1), a_(n−k−1), s_n) only from n = k+2 on (Algorithm 1 line 10) and acts on
+  s_n until then (line 25), rolling the model through the k pending actions from n = k+2;
+  `--early-predict` makes it roll out from step 0, as it does dSARSA(λ)k. So it never rolls
+  through an action it has not sent, and `--prefill random` needs no special case.
 * **Noise**: the action is replaced by one of the other actions uniformly ({slip_maze} maze, so {each_maze} each;
   {slip_cliff} cliff, so {each_cliff} each). A hold never slips.
 * **Budgets**: a maze episode is cut at {max_steps} steps (counted as a return of -{max_steps});
@@ -522,7 +533,7 @@ def _readings(v: _View) -> str:
         dsarsa_noisy="n/a" if dsarsa_noisy == "n/a" else _policy(dsarsa_noisy),
         gamma_maze=g(v.first("gamma", algo="mbs-rmax", world="wmaze")),
         gamma_cliff=g(v.first("gamma", algo="mbs-rmax", world="cliff")),
-        rmax_t=v.first("rmax_t", algo="mbs-rmax"),
+        rmax_t=v.first("rmax_t", algo="mbs-rmax"), mbs_policy=v.first("policy", algo="mbs-rmax"),
         k1=v.first("rmax_k1", algo="mbs-rmax", world="wmaze"),
         k1_noisy=v.first("rmax_k1", algo="mbs-rmax", world="wmaze-noisy"),
         slip_maze=g(v.first("slip", world="wmaze-noisy")), each_maze=each("wmaze-noisy", maze.get("actions")),
