@@ -181,7 +181,7 @@ def run_once(cfg: RunConfig, run: int, progress: Callable[[int], None] | None = 
     direct calls to the env core and the learners (cf. Acme's EnvironmentLoop)."""
     seed = run_seed(cfg.seed, run)
     env = build_env(cfg, seed)
-    learners = [build_learner(cfg, env.world, seed, options=options)]
+    learner = build_learner(cfg, env.world, seed, options=options)   # every slave of the run
     master = build_master(cfg, seed)
     watch = list(observers)
     if progress is not None:
@@ -190,11 +190,12 @@ def run_once(cfg: RunConfig, run: int, progress: Callable[[int], None] | None = 
                 progress(progress_every)
         watch.append(tick)
     loop = build_loop(cfg, master, watch)
+    on_observation, on_proposals, observe, step = (
+        loop.on_observation, loop.on_proposals, learner.observe, env.step)   # the hot path
     request = loop.start()
-    while not isinstance(request, Finished):
-        obs = env.reset(request.episode) if isinstance(request, EpisodeStart) else env.step(request)
-        fb = loop.on_observation(obs)
-        request = loop.on_proposals([p for learner in learners for p in learner.observe(fb)])
+    while type(request) is not Finished:
+        obs = env.reset(request.episode) if type(request) is EpisodeStart else step(request)
+        request = on_proposals(observe(on_observation(obs)))
     if progress is not None:
         progress(master.steps % progress_every)
     return RunOutput(master.record, env.lags)
