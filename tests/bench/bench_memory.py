@@ -10,7 +10,7 @@ no master RNG); the env's own per-step record of lags is cleared, being no learn
 
 Run: .venv/bin/python tests/bench/bench_memory.py [--steps N] [--every M]
 Against an older checkout whose folders import at top level (slave.single, common.messages):
-     .venv/bin/python tests/bench/bench_memory.py --python /work/old/.venv/bin/python --old /work/old
+     .venv/bin/python tests/bench/bench_memory.py --python OLD/.venv/bin/python --old OLD
 Prints one RSS table (KiB per sample) and a verdict line per learner: the growth from the
 first sample to the last. Not a test: tests/bench is not collected.
 """
