@@ -7,7 +7,6 @@ import time
 
 import numpy as np
 
-from dsarsa.common.compose import write_json  # noqa: F401  (re-exported for the commands)
 
 
 class Progress:
