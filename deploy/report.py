@@ -1,4 +1,4 @@
-"""Terminal output: a progress bar for long work, the one-screen summary, atomic JSON."""
+"""Terminal output: a progress bar for long work, and the one-screen summary."""
 
 from __future__ import annotations
 
@@ -6,7 +6,6 @@ import sys
 import time
 
 import numpy as np
-
 
 
 class Progress:
