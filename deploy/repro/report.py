@@ -601,10 +601,18 @@ def _scope(v: _View, rel: str) -> str:
               "what it does to the return is in the table.\n")
 
 
+EPISODE_COLUMNS = ("curve", "mean return, all episodes", "last 10 episodes", "first episode, steps")
+
+
+def _episode_rows(curves: dict) -> list[tuple]:
+    """One table row per maze curve: its label and its episode metrics."""
+    return [(m["label"], _m(m["return_all"]), _m(m["return_last10"]), _m(m["first_episode_steps"]))
+            for m in curves.values()]
+
+
 def _early_predict(v: _View, rel: str) -> str:
     c = v.f["early"]["curves"]
-    rows = [(m["label"], _m(m["return_all"]), _m(m["return_last10"]), _m(m["first_episode_steps"]))
-            for m in c.values()]
+    rows = _episode_rows(c)
     pairs = []
     for cid in v.ids("early"):
         s = v.setting("early", cid)
@@ -618,14 +626,13 @@ def _early_predict(v: _View, rel: str) -> str:
             f"![early]({rel}/early.png)\n\n"
             "With the hold prefill the pending actions are known from step 0, so a slave can predict "
             "ŝ_(n+k) at once instead of acting on Q(s_n) until n ≥ k+2 (Algorithm 1 lines 10, 25).\n\n"
-            + _table(("curve", "mean return, all episodes", "last 10 episodes", "first episode, steps"), rows)
+            + _table(EPISODE_COLUMNS, rows)
             + f"\n\n{verdicts}.\n")
 
 
 def _prefill(v: _View, rel: str) -> str:
     c = v.f["prefill"]["curves"]
-    rows = [(m["label"], _m(m["return_all"]), _m(m["return_last10"]), _m(m["first_episode_steps"]))
-            for m in c.values()]
+    rows = _episode_rows(c)
     algos = list(dict.fromkeys(v.setting("prefill", cid)["algo"] for cid in v.ids("prefill")))
     pairs = [(a, c[v.find("prefill", algo=a, prefill="random")], c[v.find("prefill", algo=a, prefill="hold")])
              for a in algos]
@@ -635,7 +642,7 @@ def _prefill(v: _View, rel: str) -> str:
             f"![prefill]({rel}/prefill.png)\n\n"
             "Before the first command arrives (k steps each episode) the world either holds (ours) or "
             "applies seeded random actions, which the learner does not see.\n\n"
-            + _table(("curve", "mean return, all episodes", "last 10 episodes", "first episode, steps"), rows)
+            + _table(EPISODE_COLUMNS, rows)
             + f"\n\n{verdicts}.\n")
 
 
