@@ -13,6 +13,7 @@ Python code.
 from __future__ import annotations
 
 import argparse
+import base64
 import collections
 import json
 import logging
@@ -26,7 +27,9 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 
 
-from dsarsa.common.errors import require
+from dsarsa.common.access import endpoint_host
+from dsarsa.common.credentials import Bundle
+from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.link import DelayedIntake
 from dsarsa.common.wire import Drop
 
@@ -50,32 +53,94 @@ def add_session_arguments(p: argparse.ArgumentParser, mode: str = "client") -> N
     g.add_argument("--mode", default=mode, choices=("client", "peer", "router"),
                    help="zenoh session mode (default %(default)s)")
     g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+                   help="endpoint to connect to, e.g. tls/127.0.0.1:7447 (repeatable)")
     g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to listen on (repeatable)")
+    g.add_argument("--credentials", metavar="BUNDLE",
+                   help="this role's credentials (CA, certificate, key), e.g. from "
+                        "`dsarsa credentials issue`; needed unless --insecure")
+    g.add_argument("--insecure", action="store_true",
+                   help="plain TCP, no authentication, no access control (benchmarks, debugging)")
 
 
-def session_config(mode: str, connect: list[str], listen: list[str]) -> "zenoh.Config":
-    require(mode in ("client", "peer", "router"), f"--mode must be client, peer or router, got {mode!r}")
-    require(mode != "client" or connect, "--mode client needs at least one --connect ENDPOINT")
+@dataclass(frozen=True)
+class Link:
+    """How a role joins the bus: its zenoh mode and endpoints, and either its credentials
+    (TLS with mutual authentication) or none (--insecure, plain TCP). A router also holds
+    the run's access-control policy."""
+
+    mode: str
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    credentials: Bundle | None = None
+    access: dict | None = None
+
+    def __post_init__(self) -> None:
+        require(self.mode in ("client", "peer", "router"),
+                f"--mode must be client, peer or router, got {self.mode!r}")
+        require(self.mode != "client" or self.connect, "--mode client needs at least one --connect ENDPOINT")
+        scheme = "tls" if self.credentials is not None else "tcp"
+        for e in (*self.connect, *self.listen):
+            require(e.startswith(f"{scheme}/"), f"endpoint {e!r}: with "
+                    + ("--credentials the bus is tls/HOST:PORT" if self.credentials is not None else
+                       "--insecure the bus is tcp/HOST:PORT (tls needs --credentials)"))
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace, role: str, access: dict | None = None) -> "Link":
+        """The link of a role's flags: `--credentials` checked for `role` (its common name),
+        or `--insecure`; one of the two is needed."""
+        require(bool(args.credentials) != bool(args.insecure),
+                f"dsarsa {role.split('-')[0]} needs --credentials BUNDLE or, to run without "
+                "authentication and encryption, --insecure (got "
+                + ("both" if args.credentials else "neither") + ")")
+        bundle = None
+        if args.credentials:
+            bundle = Bundle.load(args.credentials)
+            hosts = [endpoint_host(e) for e in args.listen] if role == "router" else [None]
+            for host in hosts:
+                bundle.check(role, host)
+        return cls(args.mode, tuple(args.connect), tuple(args.listen), bundle, access)
+
+
+def _b64(pem: bytes) -> str:
+    return json.dumps(base64.b64encode(pem).decode())
+
+
+def session_config(link: Link) -> "zenoh.Config":
     conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
-    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("mode", json.dumps(link.mode))
+    conf.insert_json5("connect/endpoints", json.dumps(list(link.connect)))
+    conf.insert_json5("listen/endpoints", json.dumps(list(link.listen)))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
     conf.insert_json5("transport/unicast/lowlatency", "true")
     conf.insert_json5("transport/unicast/qos/enabled", "false")
     conf.insert_json5("transport/link/tx/lease", str(LEASE_MS))
-    if mode != "router":
+    if link.mode != "router":
         # A client that starts before its router retries instead of failing.
         conf.insert_json5("connect/timeout_ms", "-1")
+    b = link.credentials
+    if b is not None:
+        side = "listen" if link.mode == "router" else "connect"
+        conf.insert_json5("transport/link/protocols", '["tls"]')
+        conf.insert_json5("transport/link/tls/root_ca_certificate_base64", _b64(b.ca))
+        conf.insert_json5(f"transport/link/tls/{side}_certificate_base64", _b64(b.cert))
+        conf.insert_json5(f"transport/link/tls/{side}_private_key_base64", _b64(b.key))
+        conf.insert_json5("transport/link/tls/enable_mtls", "true")
+        conf.insert_json5("transport/link/tls/verify_name_on_connect", "true")
+        # close_link_on_expiration stays off: with the low-latency transport zenoh 1.10.2
+        # panics ("handle should be set") in its expiration task whenever a link closes.
+    if link.access is not None:
+        try:
+            conf.insert_json5("access_control", json.dumps(link.access))
+        except zenoh.ZError as exc:
+            raise ConfigError(f"--acl: zenoh refuses the policy: {exc}") from None
     return conf
 
 
 @contextmanager
-def open_session(mode: str, connect: list[str], listen: list[str]):
-    with zenoh.open(session_config(mode, connect, listen)) as session:
+def open_session(link: Link):
+    with zenoh.open(session_config(link)) as session:
         yield session
 
 

@@ -16,6 +16,7 @@ COMMANDS = {
     "master": ("dsarsa.deploy.mastercmd", "the master role (Zenoh); writes FILE.json"),
     "slave": ("dsarsa.slave.service", "one slave role (Zenoh), --k K"),
     "router": ("dsarsa.deploy.router", "a Zenoh router session (no zenohd needed)"),
+    "credentials": ("dsarsa.deploy.credcmd", "credentials for a role that joins from another host"),
     "figures": ("dsarsa.deploy.figures", "regenerate the paper's Figures 1-14 and the ablations, "
                 "with CSVs, summary.json and the reproduction report"),
 }

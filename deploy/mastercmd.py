@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from dsarsa.common.transport import add_role_arguments
+from dsarsa.common.transport import Link, add_role_arguments
 from dsarsa.deploy.runargs import (add_master_arguments, add_run_arguments, check_out_path,
                                    config_from_args, master_options)
 from dsarsa.master.service import serve
@@ -19,4 +19,4 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     opts = master_options(args, check_out_path(args.out))
-    return serve(cfg, opts, args.run_id, args.mode, args.connect, args.listen)
+    return serve(cfg, opts, args.run_id, Link.from_args(args, "master"))

@@ -6,12 +6,14 @@ It prints `ready <endpoints>` on stdout once listening, then serves until SIGTER
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import signal
 import threading
 
-from dsarsa.common.errors import require
-from dsarsa.common.transport import USER_RUNTIME, WAKE, add_session_arguments, open_session, role_logger
+from dsarsa.common.errors import ConfigError, require
+from dsarsa.common.transport import (USER_RUNTIME, WAKE, Link, add_session_arguments, open_session,
+                                     role_logger)
 
 #: The router serves every link: with the roles' single-worker runtime, one slow client's
 #: socket stalled the whole router until the leases expired.
@@ -19,19 +21,43 @@ ROUTER_RUNTIME = ("(app: (worker_threads: 2), net: (worker_threads: 2), rx: (wor
                   "tx: (worker_threads: 2))")
 
 
+MAX_POLICY = 4 << 20
+"""Bytes: an access-control policy is a few KiB a slave."""
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_session_arguments(p, mode="router")
+    p.add_argument("--acl", metavar="POLICY.json",
+                   help="the run's access-control policy (dsarsa up writes one); needed with --credentials")
+
+
+def load_policy(path: str) -> dict:
+    try:
+        with open(path, "rb") as f:
+            data = f.read(MAX_POLICY + 1)
+        require(len(data) <= MAX_POLICY, f"--acl {path}: larger than {MAX_POLICY} bytes")
+        policy = json.loads(data)
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"--acl {path!r}: cannot read a policy ({type(exc).__name__}: {exc})") from None
+    require(isinstance(policy, dict) and policy.get("default_permission") == "deny",
+            f"--acl {path}: a policy must be a JSON object whose default_permission is deny")
+    return policy
 
 
 def main(args: argparse.Namespace) -> int:
     require(args.listen or args.connect, "dsarsa router needs --listen ENDPOINT (or --connect)")
+    require(not args.credentials or args.acl,
+            "dsarsa router --credentials needs --acl POLICY.json: without one every holder of a "
+            "run certificate could publish on every key")
+    require(not (args.insecure and args.acl), "--acl needs TLS: it names certificates (drop --insecure)")
+    link = Link.from_args(args, "router", load_policy(args.acl) if args.acl else None)
     log = role_logger("router")
     if not USER_RUNTIME:
         os.environ["ZENOH_RUNTIME"] = ROUTER_RUNTIME   # read by zenoh when the session opens
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda signum, frame: stop.set())
-    with open_session(args.mode, args.connect, args.listen):
+    with open_session(link):
         log.info("router up, listening on %s", ", ".join(args.listen))
         print("ready " + " ".join(args.listen), flush=True)
         while not stop.wait(WAKE):   # a bounded wait, so the handler gets to run

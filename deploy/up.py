@@ -21,8 +21,11 @@ import time
 from dataclasses import fields
 from pathlib import Path
 
+from dsarsa.common.access import access_control, endpoint_host
 from dsarsa.common.config import RunConfig
+from dsarsa.common.credentials import Authority
 from dsarsa.common.errors import ConfigError, require
+from dsarsa.common.wire import Keys
 from dsarsa.deploy.report import summary
 from dsarsa.deploy.runargs import (add_master_arguments, add_run_arguments, check_out_path,
                                    config_from_args, master_flags, master_options)
@@ -36,7 +39,10 @@ CHILD_ENV = {**os.environ, **{v: os.environ.get(v, "1") for v in
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_run_arguments(p)
     g = p.add_argument_group("distributed")
-    g.add_argument("--listen", help="router endpoint (default: a free tcp/127.0.0.1 port, printed)")
+    g.add_argument("--listen", help="router endpoint (default: a free tls/127.0.0.1 port, printed; "
+                   "tcp/ with --insecure)")
+    g.add_argument("--insecure", action="store_true",
+                   help="plain TCP with no credentials and no access control (benchmarks, debugging)")
     g.add_argument("--cpus", help="CPUs for the slaves, e.g. 0,1 or 0-3 (default: all)")
     g.add_argument("--external-slaves", metavar="K,K", default="",
                    help="slaves not started here: they join from other hosts through the router")
@@ -72,10 +78,29 @@ def parse_external(text: str, slave_ks: list[int]) -> list[int]:
     return ks
 
 
-def free_endpoint() -> str:
+def free_endpoint(scheme: str = "tcp") -> str:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+        return f"{scheme}/127.0.0.1:{s.getsockname()[1]}"
+
+
+def slave_name(k: int) -> str:
+    return f"slave-{k}"
+
+
+def run_credentials(run_dir: Path, run_id: str, slave_ks: list[int], external: list[int],
+                    host: str) -> dict[str, list[str]]:
+    """Each role's flags for a secure run: the run folder's CA (made once, then reused),
+    a bundle per role started here, and the router's access-control policy."""
+    require(host not in ("0.0.0.0", "::", ""), f"--listen {host!r}: name the address the roles "
+            "dial (it goes into the router's certificate), not a wildcard")
+    authority = Authority.open(run_dir)
+    policy = authority.folder / "acl.json"
+    policy.write_text(json.dumps(access_control(Keys(run_id), slave_ks), indent=1))
+    names = ["env", "master", *(slave_name(k) for k in slave_ks if k not in external)]
+    flags = {name: ["--credentials", str(authority.bundle(name))] for name in names}
+    flags["router"] = ["--credentials", str(authority.bundle("router", (host,))), "--acl", str(policy)]
+    return flags
 
 
 def run_flags(args: argparse.Namespace) -> list[str]:
@@ -174,9 +199,17 @@ def main(args: argparse.Namespace) -> int:
     run_id = args.run_id or os.urandom(4).hex()
     require(re.match(r"^[A-Za-z0-9_-]{1,64}$", run_id) is not None,
             f"--run-id must be letters, digits, _ or -, got {run_id!r}")
+    scheme = "tcp" if args.insecure else "tls"
+    endpoint = args.listen or free_endpoint(scheme)
+    require(endpoint.startswith(f"{scheme}/"), f"--listen must be {scheme}/HOST:PORT"
+            + (" (plain tcp/ needs --insecure)" if scheme == "tls" else "") + f", got {endpoint!r}")
     run_dir = Path(args.run_dir) if args.run_dir else out.with_suffix(".run")
     run_dir.mkdir(parents=True, exist_ok=True)
-    endpoint = args.listen or free_endpoint()
+    if args.insecure:
+        print("dsarsa up: INSECURE: plain TCP, no authentication, no access control", flush=True)
+        creds = {name: ["--insecure"] for name in ("router", "env", "master", *map(slave_name, cfg.slave_ks))}
+    else:
+        creds = run_credentials(run_dir, run_id, cfg.slave_ks, external, endpoint_host(endpoint))
     print(f"dsarsa up: run {run_id}, router {endpoint}, logs in {run_dir}/", flush=True)
     signal.signal(signal.SIGTERM, _terminate)
     fleet = Fleet(run_dir)
@@ -184,21 +217,26 @@ def main(args: argparse.Namespace) -> int:
     role = ["--run-id", run_id, "--connect", endpoint]
     failed: dict[str, int] = {}
     try:
-        router = fleet.start("router", ["router", "--listen", endpoint], stdout=subprocess.PIPE)
+        router = fleet.start("router", ["router", "--listen", endpoint, *creds["router"]],
+                             stdout=subprocess.PIPE)
         line = _read_line(router, 20.0)
         if not line or not line.startswith("ready"):
             raise ConfigError(f"the router did not start on {endpoint} (see {run_dir}/router.log)")
         env_flags = ["--tick-ms", str(args.tick_ms)]
         if args.link_latency_ms:
             env_flags += ["--link-latency-ms", args.link_latency_ms]
-        fleet.start("env", ["envsvc", *role, *env_flags], cpus)
+        fleet.start("env", ["envsvc", *role, *env_flags, *creds["env"]], cpus)
         if external:
-            print(f"dsarsa up: waiting for external slave(s) k={','.join(map(str, external))}: "
-                  f"dsarsa slave --k K --run-id {run_id} --connect {endpoint}", flush=True)
+            issue = ("" if args.insecure else f"dsarsa credentials issue --run {run_dir} --role slave "
+                     "--k K --out BUNDLE, then ")
+            print(f"dsarsa up: waiting for external slave(s) k={','.join(map(str, external))}: {issue}"
+                  f"dsarsa slave --k K --run-id {run_id} --connect {endpoint} "
+                  + ("--insecure" if args.insecure else "--credentials BUNDLE"), flush=True)
         for i, k in enumerate(k for k in cfg.slave_ks if k not in external):
-            fleet.start(f"slave{k}", ["slave", "--k", str(k), *role], [cpus[i % len(cpus)]])
+            fleet.start(f"slave{k}", ["slave", "--k", str(k), *role, *creds[slave_name(k)]],
+                        [cpus[i % len(cpus)]])
         master = fleet.start("master", ["master", *run_flags(args), *role, *master_flags(args),
-                                        "--out", str(out)], cpus,
+                                        *creds["master"], "--out", str(out)], cpus,
                              stdout=subprocess.PIPE)
         others = [n for n in fleet.procs if n not in ("master", "router")]
         while True:

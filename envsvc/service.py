@@ -17,7 +17,7 @@ from dsarsa.common.compose import build_env
 from dsarsa.common.control import ControlRole
 from dsarsa.common.link import DelayedIntake, Latency
 from dsarsa.common.seeding import generator
-from dsarsa.common.transport import (DropLog, Inbox, Outbox, Receiver, add_role_arguments,
+from dsarsa.common.transport import (DropLog, Inbox, Link, Outbox, Receiver, add_role_arguments,
                                      declare_token, open_session, role_logger)
 from dsarsa.common.wire import Drop, End, EpisodeStart, Keys, Limits, Start, report_parts
 
@@ -144,7 +144,7 @@ def serve(args: argparse.Namespace) -> int:
     require(args.tick_ms >= 0, f"--tick-ms must be >= 0, got {args.tick_ms}")
     require(args.master_timeout > 0, f"--master-timeout must be > 0, got {args.master_timeout}")
     latency = Latency.parse(args.link_latency_ms)
-    with open_session(args.mode, args.connect, args.listen) as session:
+    with open_session(Link.from_args(args, "env")) as session:
         inbox, out = Inbox(session, keys.to_env, keys.wake("env")), Outbox(session)
         inbox.side(keys.to_all)
         inbox.watch(keys.alive_master)

@@ -26,7 +26,7 @@ from dsarsa.common.errors import require
 from dsarsa.common.link import DelayedIntake, Latency
 from dsarsa.common.messages import Command, Observation, Proposal
 from dsarsa.common.seeding import generator, run_seed
-from dsarsa.common.transport import (DropLog, Inbox, Outbox, Receiver, declare_token,
+from dsarsa.common.transport import (DropLog, Inbox, Link, Outbox, Receiver, declare_token,
                                      open_session, role_logger)
 from dsarsa.common.wire import (Drop, DropReport, End, EnvReport, EpisodeStart, Keys, Limits,
                                 Ready, Start, Stop, decode, encode)
@@ -442,13 +442,12 @@ def _interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
-def serve(cfg: RunConfig, opts: MasterOptions, run_id: str, mode: str, connect: list[str],
-          listen: list[str]) -> int:
+def serve(cfg: RunConfig, opts: MasterOptions, run_id: str, link: Link) -> int:
     """Run the batch of `cfg` as the master of run `run_id`; write opts.out; exit status."""
     path = opts.out
     keys = Keys(run_id)
     signal.signal(signal.SIGTERM, _interrupt)
-    with open_session(mode, connect, listen) as session:
+    with open_session(link) as session:
         inbox, out = Inbox(session, keys.to_master, keys.wake("master")), Outbox(session)
         inbox.watch(keys.alive_any)
         svc = MasterService(cfg, keys, out, Receiver(inbox), opts)

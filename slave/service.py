@@ -11,8 +11,8 @@ import time
 
 from dsarsa.common.errors import require
 from dsarsa.common.messages import Feedback
-from dsarsa.common.transport import (DropLog, Inbox, Outbox, Receiver, add_role_arguments,
-                              declare_token, open_session, role_logger)
+from dsarsa.common.transport import (DropLog, Inbox, Link, Outbox, Receiver, add_role_arguments,
+                                     declare_token, open_session, role_logger)
 from dsarsa.common.compose import build_learner
 from dsarsa.common.control import ControlRole
 from dsarsa.common.wire import Drop, Keys, Limits, Start
@@ -84,7 +84,7 @@ def main(args: argparse.Namespace) -> int:
     require(args.k >= 0, f"--k must be >= 0, got {args.k}")
     log = role_logger(f"slave{args.k}")
     keys = Keys(args.run_id)
-    with open_session(args.mode, args.connect, args.listen) as session:
+    with open_session(Link.from_args(args, f"slave-{args.k}")) as session:
         inbox, out = Inbox(session, keys.to_slaves, keys.wake("slaves")), Outbox(session)
         inbox.side(keys.to_all)
         inbox.watch(keys.alive_master)

@@ -24,7 +24,8 @@ ROOT = Path(__file__).resolve().parents[1]
 FOLDERS = ("common", "envsvc", "slave", "master", "deploy")
 ROLES = ("envsvc", "slave", "master")
 #: The shell: everything else is the pure core.
-SHELL = {"dsarsa.common.transport", "dsarsa.common.compose", "dsarsa.common.control"}
+SHELL = {"dsarsa.common.transport", "dsarsa.common.compose", "dsarsa.common.control",
+         "dsarsa.common.credentials"}
 ZENOH_ALLOWED = {"dsarsa.common.transport"}
 IO_MODULES = {"os", "sys", "io", "socket", "subprocess", "threading", "time", "pathlib", "shutil",
               "select", "selectors", "signal", "multiprocessing", "asyncio", "logging", "tempfile",

@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 
 from dsarsa.common.errors import ConfigError
+from dsarsa.deploy.cli import main
 from dsarsa.deploy.runargs import ArgumentParser, add_run_arguments, config_from_args
 from dsarsa.common.compose import results as payload, run_once
 from dsarsa.deploy.up import free_endpoint, parse_external
@@ -182,9 +183,12 @@ def test_sigkill_of_one_slave_mid_run_completes_and_says_so(up):
 
 HOSTILE = r"""
 import os, sys, time, msgpack, numpy as np
-from dsarsa.common.transport import open_session
+from dsarsa.common.credentials import Bundle
+from dsarsa.common.transport import Link, open_session
 from dsarsa.common.wire import Keys, SCHEMA
 keys = Keys(sys.argv[2])
+link = Link("client", (sys.argv[1],), credentials=Bundle.load(sys.argv[3])) if len(sys.argv) > 3 \
+    else Link("client", (sys.argv[1],))
 rng = np.random.default_rng(7)
 rid = keys.run_id
 bad = [lambda: os.urandom(int(rng.integers(0, 60))),
@@ -195,7 +199,7 @@ bad = [lambda: os.urandom(int(rng.integers(0, 60))),
        lambda: msgpack.packb([SCHEMA, rid, 0, 0, 0, 10**6, 0, 0.0, False, False]),  # state
        lambda: msgpack.packb([SCHEMA, rid, 1, 0, "x", 1, 0, 0.0, 0, False, False]),  # types
        lambda: msgpack.packb({"not": "an envelope"})]
-with open_session("client", [sys.argv[1]], []) as s:
+with open_session(link) as s:
     pubs = [s.declare_publisher(k) for k in keys.data_keys(15)]
     print("hostile ready", flush=True)
     i = 0
@@ -208,12 +212,16 @@ with open_session("client", [sys.argv[1]], []) as s:
 
 
 def test_hostile_publisher_leaves_results_identical_and_counts_drops(up, tmp_path):
-    endpoint = free_endpoint()
+    """A compromised slave: slave 1's own valid credentials, garbage on every data key. The
+    router lets through only what slave 1 may send (its proposal, ready and report keys),
+    and validation drops that; nothing reaches the env or the other slaves."""
+    endpoint = free_endpoint("tls")
     flags = (*CLIFF_NOISY, "--run-id", "hostile-test", "--listen", endpoint)
     u = up(*flags)
     u.wait_for("dsarsa up: run")
-    hostile = subprocess.Popen([sys.executable, "-c", HOSTILE, endpoint, "hostile-test"], cwd=ROOT,
-                               stdout=subprocess.PIPE, text=True, start_new_session=True)
+    bundle = u.run_dir / "credentials" / "slave-1.json"
+    hostile = subprocess.Popen([sys.executable, "-c", HOSTILE, endpoint, "hostile-test", str(bundle)],
+                               cwd=ROOT, stdout=subprocess.PIPE, text=True, start_new_session=True)
     try:
         assert "hostile ready" in hostile.stdout.readline()
         rc, data = u.finish()
@@ -223,8 +231,9 @@ def test_hostile_publisher_leaves_results_identical_and_counts_drops(up, tmp_pat
     assert rc == 0, u.dump()
     assert standard(data) == standard(reference(*CLIFF_NOISY))
     drops = data["distributed"]["drops"]
-    assert sum(drops["master"].values()) > 0 and sum(drops["env"].values()) > 0
-    assert sum(sum(d.values()) for r, d in drops.items() if r.startswith("slave")) > 0
+    assert sum(drops["master"].values()) > 0                # slave 1's keys: validation drops
+    assert sum(drops["env"].values()) == 0                  # the router denied the rest
+    assert sum(sum(d.values()) for r, d in drops.items() if r.startswith("slave")) == 0
 
 
 def test_env_lost_writes_results_and_fails_clearly(up):
@@ -294,7 +303,7 @@ class Hosts:
     def free_endpoint(self) -> str:
         with socket.socket() as s:
             s.bind((self.router_ip, 0))
-            return f"tcp/{self.router_ip}:{s.getsockname()[1]}"
+            return f"tls/{self.router_ip}:{s.getsockname()[1]}"
 
     def start(self, host: int, argv: list[str], log: Path) -> subprocess.Popen:
         """argv (a `dsarsa` role) inside namespace `host` (0-based), its stderr into log."""
@@ -360,9 +369,15 @@ def test_slaves_in_network_namespaces_join_through_connect(up, hosts, tmp_path):
     endpoint = net.free_endpoint()
     u = up(*MULTIHOST, "--run-id", "multihost", "--listen", endpoint, "--external-slaves", "1,3")
     u.wait_for("waiting for external slave(s) k=1,3")
+    bundles = {}
+    for k in (1, 3):   # what the README says a remote host does
+        bundles[k] = tmp_path / f"slave-{k}.json"
+        assert main(["credentials", "issue", "--run", str(u.run_dir), "--role", "slave", "--k", str(k),
+                     "--out", str(bundles[k])]) == 0
+        assert oct(bundles[k].stat().st_mode & 0o777) == "0o600"
     logs = {k: tmp_path / f"h{h + 1}-slave{k}.log" for h, k in ((0, 1), (1, 3))}
-    remote = {k: net.start(h, ["slave", "--k", str(k), "--run-id", "multihost", "--connect", endpoint],
-                           logs[k]) for h, k in ((0, 1), (1, 3))}
+    remote = {k: net.start(h, ["slave", "--k", str(k), "--run-id", "multihost", "--connect", endpoint,
+                               "--credentials", str(bundles[k])], logs[k]) for h, k in ((0, 1), (1, 3))}
     rc, data = u.finish(timeout=60)
     slave_logs = "".join(f"\n--- {p.name}\n{p.read_text()}" for p in logs.values())
     assert rc == 0, u.dump() + slave_logs

@@ -1,0 +1,63 @@
+"""Who may do what on a run's bus: zenoh's access-control policy, derived from the run's
+keys. The router enforces it; subjects are certificate common names (router, env, master,
+slave-K), and anything a rule does not allow is denied.
+
+Flows are the router's view: `ingress` is what a client sends it, `egress` what it sends
+a client. Subscribing needs both halves (declare ingress, the data egress); a declared
+publisher's puts leave its session only if the matching subscriber's declaration reaches
+it (declare_subscriber egress on the folder it publishes into).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from dsarsa.common.wire import Keys
+
+
+def role_grants(keys: Keys, name: str) -> dict[str, list[str]]:
+    """The keys of one role, by its certificate's common name: env, master or slave-K."""
+    if name == "env":
+        return {"put": [keys.obs, keys.ready("env"), keys.report("env")],
+                "publish_into": [keys.to_master], "subscribe": [keys.to_env, keys.to_all],
+                "token": [keys.alive_env], "watch": [keys.alive_master]}
+    if name == "master":
+        return {"put": [keys.cmd, keys.episode, keys.feedback, keys.start, keys.end, keys.stop],
+                "publish_into": [keys.to_env, keys.to_slaves, keys.to_all],
+                "subscribe": [keys.to_master], "token": [keys.alive_master], "watch": [keys.alive_any]}
+    k = int(name.removeprefix("slave-"))
+    return {"put": [keys.proposal(k), keys.ready(f"slave/{k}"), keys.report(f"slave/{k}")],
+            "publish_into": [keys.to_master], "subscribe": [keys.to_slaves, keys.to_all],
+            "token": [keys.alive_slave(k)], "watch": [keys.alive_master]}
+
+
+def _rules(name: str, g: dict[str, list[str]]) -> list[dict]:
+    def rule(what: str, flow: str, messages: list[str], key_exprs: list[str]) -> dict:
+        return {"id": f"{name}-{what}", "permission": "allow", "flows": [flow],
+                "messages": messages, "key_exprs": key_exprs}
+    return [rule("put", "ingress", ["put"], g["put"]),
+            rule("publish", "egress", ["declare_subscriber"], g["publish_into"]),
+            rule("subscribe", "ingress", ["declare_subscriber"], g["subscribe"]),
+            rule("receive", "egress", ["put"], g["subscribe"]),
+            rule("token", "ingress", ["liveliness_token"], g["token"]),
+            rule("watch", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], g["watch"]),
+            rule("see", "egress", ["liveliness_token"], g["watch"])]
+
+
+def access_control(keys: Keys, slave_ks: Sequence[int]) -> dict:
+    """The router's `access_control` section for a run whose slaves are `slave_ks`."""
+    rules, subjects, policies = [], [], []
+    for name in ["env", "master", *(f"slave-{k}" for k in slave_ks)]:
+        mine = _rules(name, role_grants(keys, name))
+        rules += mine
+        subjects.append({"id": name, "cert_common_names": [name]})
+        policies.append({"id": name, "subjects": [name], "rules": [r["id"] for r in mine]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}
+
+
+def endpoint_host(endpoint: str) -> str:
+    """The host of tcp/HOST:PORT or tls/HOST:PORT (brackets of an IPv6 address removed)."""
+    rest = endpoint.split("/", 1)[-1].split("#")[0]
+    host = rest.rsplit(":", 1)[0]
+    return host[1:-1] if host.startswith("[") else host
