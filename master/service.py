@@ -35,10 +35,17 @@ from dsarsa.master.loop import Finished
 
 log = role_logger("master")
 
-MAX_EVENTS = 200
-"""Events kept in the results (the first ones; later ones are only counted)."""
+MAX_EVENTS = 100
+"""Events kept in the results: the first and the last MAX_EVENTS; the rest are counted."""
 MAX_SPANS = 32
 """Demotion spans kept per slave (the most recent; older ones are only counted)."""
+MAX_LEAD = 500
+"""Steps a demoted slave may fall behind before the master waits for it again. zenoh's
+queues toward a reader that stopped fill after some thousands of messages and then block
+the router for everyone; past this lead a stopped slave costs deadlines, as it did before
+demotion, until its lease ends and it is lost."""
+DECISIONS = 10_000
+"""Decision times kept for the p50/p99 of the results: the last DECISIONS steps."""
 
 
 @dataclass(frozen=True)
@@ -69,27 +76,33 @@ class MasterOptions:
 
 
 class SlaveFaults:
-    """One slave's fault record, bounded: counts, and the spans of steps it was demoted."""
+    """One slave's fault record, bounded: counts, and the spans of the steps (global step
+    indices, first and last) at which the master did not wait for it."""
 
-    __slots__ = ("missed", "in_a_row", "spans", "older_spans")
+    __slots__ = ("missed", "in_a_row", "spans", "older_spans", "heard", "stalled")
 
     def __init__(self):
         self.missed = 0              # deadlines missed in all
         self.in_a_row = 0            # deadlines missed since its last answer in time
-        self.spans: deque[list[int]] = deque(maxlen=MAX_SPANS)   # [first, last] demoted steps
+        self.spans: deque[list[int]] = deque(maxlen=MAX_SPANS)   # [first, last]; last -1: open
         self.older_spans = 0
+        self.heard = 0               # the master's step when it last heard from it (demoted)
+        self.stalled = False         # too far behind: waited for, not demoted again until it answers
 
     @property
     def demoted(self) -> bool:
         return bool(self.spans) and self.spans[-1][1] < 0
 
-    def demote(self, step: int) -> None:
+    def demote(self, after: int) -> None:
+        """Not waited for from the step after `after`."""
         if len(self.spans) == MAX_SPANS:
             self.older_spans += 1
-        self.spans.append([step, -1])
+        self.spans.append([after + 1, -1])
+        self.heard = after
 
-    def restore(self, step: int) -> None:
-        self.spans[-1][1] = step - 1
+    def restore(self, last: int) -> None:
+        """Waited for again after step `last`, the last one it was not waited for."""
+        self.spans[-1][1] = last
 
     def as_json(self) -> dict:
         return {"missed": self.missed, "demoted_spans": [list(s) for s in self.spans],
@@ -119,11 +132,14 @@ class MasterService:
         self.stopping = False
         self.early: deque[Observation] = deque()
         self.reports: dict[str, dict] = {}
-        self.events: list[str] = []
+        self.events: list[str] = []               # the first MAX_EVENTS
+        self.last_events: deque[str] = deque(maxlen=MAX_EVENTS)
         self.events_dropped = 0
         self.faults: dict[int, SlaveFaults] = {}
         self.demoted: set[int] = set()
         self.behind: set[int] = set()
+        self.back: set[int] = set()
+        self.sent: dict[tuple[int, int], float] = {}
         self.t0 = time.perf_counter()
 
     # -- messages ------------------------------------------------------------------
@@ -169,7 +185,7 @@ class MasterService:
             self.members.discard(who[1])
             faults = self.faults.get(who[1])
             if faults is not None and faults.demoted:
-                faults.restore(self.core.steps)
+                faults.restore(self.core.steps - 1)
             self.demoted.discard(who[1])
             self.behind.discard(who[1])
             self.event(f"{name} lost (token gone); going on with {len(self.members)} slave(s)")
@@ -178,10 +194,12 @@ class MasterService:
 
     def event(self, text: str) -> None:
         log.warning("%s", text)
+        line = f"run {self.run} step {self.core.steps if self.run >= 0 else 0}: {text}"
         if len(self.events) < MAX_EVENTS:
-            self.events.append(f"run {self.run} step {self.core.steps if self.run >= 0 else 0}: {text}")
+            self.events.append(line)
         else:
-            self.events_dropped += 1
+            self.events_dropped += len(self.last_events) == MAX_EVENTS
+            self.last_events.append(line)
 
     # -- readiness (liveliness, then the Start/Ready hello) ------------------------------
     def wait_present(self) -> None:
@@ -245,16 +263,17 @@ class MasterService:
                 self.drop(Drop("stale", f"observation {body.episode}/{body.step}, "
                                         f"expected {episode}/{step}"), key)
             elif isinstance(body, Proposal):
+                if body.k in self.demoted:
+                    self._heard(body)
                 self.drop(Drop("late", f"proposal of slave {body.k} for step {body.step}"), key)
 
     def collect(self, episode: int, step: int) -> list[Proposal]:
         """Line 7: the proposals of the members for this step, until the deadline. Demoted
-        slaves are not waited for; one that answers this step (or, caught up, the step just
-        decided) is waited for again from the next step on."""
+        slaves are not waited for; one that answers any step within the deadline of that
+        step's feedback is waited for again from the next step on."""
         got: dict[int, Proposal] = {}
         deadline = time.monotonic() + self.step_timeout
         members, prop_keys, demoted = self.members, self.prop_keys, self.demoted
-        back: set[int] = set()
         size = -1
         while True:
             if len(members) != size:           # a member may leave while we wait
@@ -281,29 +300,35 @@ class MasterService:
             if key != (prop_keys.get(body.k) or self.keys.proposal(body.k)):
                 self.drop(Drop("range", f"proposal of slave {body.k} on {key}"), key)
             elif (body.episode, body.step) != (episode, step):
-                if body.k in demoted and body.k in members and self._just_decided(body):
-                    back.add(body.k)
+                if body.k in demoted:
+                    self._heard(body)
                 self.drop(Drop("late", f"proposal of slave {body.k} for {body.episode}/{body.step}"), key)
             elif body.k in got or body.k not in members:
                 self.drop(Drop("stale", f"duplicate or non-member proposal of slave {body.k}"), key)
             else:
                 got[body.k] = body
                 have += body.k in wait_for
+                if body.k in demoted:
+                    self._heard(body)
         if not got:
             raise Abort("every slave is gone")
-        self._account(step, got.keys(), back)
+        self._account(step, got.keys())
         return [got[k] for k in sorted(got)]
 
-    def _just_decided(self, p: Proposal) -> bool:
-        """A proposal for the step the master decided last: its slave has caught up."""
-        last = self.core.last_command
-        return last is not None and (p.episode, p.step) == (last.episode, last.step)
+    def _heard(self, p: Proposal) -> None:
+        """A demoted slave's proposal, for any step: it is back if it came within the
+        deadline of that step's feedback."""
+        f = self.faults[p.k]
+        f.heard = self.core.steps
+        sent = self.sent.get((p.episode, p.step))
+        if sent is not None and time.monotonic() - sent <= self.step_timeout:
+            self.back.add(p.k)
 
-    def _account(self, step: int, answered, back: set[int]) -> None:
+    def _account(self, step: int, answered) -> None:
         """Each member's fault record after a step's collection (counts, not entries)."""
-        if len(answered) == len(self.members) and not self.behind:
+        if self.members <= answered and not self.behind:
             return                              # the common case: all in time, none behind
-        n = self.core.steps
+        n, back = self.core.steps, self.back
         for k in sorted(self.members):
             f = self.faults[k]
             if k in answered or k in back:
@@ -311,20 +336,28 @@ class MasterService:
                     f.restore(n)
                     self.demoted.discard(k)
                     self.event(f"slave {k} answers in time again: waited for from step {n + 1}")
-                f.in_a_row = 0
+                f.in_a_row, f.stalled = 0, False
                 self.behind.discard(k)
                 continue
             if f.demoted:                    # not waited for: no deadline to miss
+                if n - f.heard > MAX_LEAD:
+                    f.restore(n)
+                    f.stalled = True
+                    self.demoted.discard(k)
+                    self.event(f"slave {k} is {n - f.heard} steps behind: waited for again from "
+                               f"step {n + 1}, so that its backlog on the bus stays bounded")
                 continue
             f.missed += 1
             f.in_a_row += 1
             self.behind.add(k)
-            if f.in_a_row >= self.demote_after:
+            if f.in_a_row >= self.demote_after and not f.stalled:
                 f.demote(n)
                 self.demoted.add(k)
-                self.event(f"slave {k} missed {f.in_a_row} deadlines in a row: no longer waited for")
+                self.event(f"slave {k} missed {f.in_a_row} deadlines in a row: not waited for "
+                           f"from step {n + 1}")
             elif f.in_a_row == 1:
                 self.event(f"slave {k} missed the {self.step_timeout:g} s deadline of step {step}")
+        back.clear()
 
     def run_episodes(self, core: MasterCore, participants: list, decision: list) -> None:
         """Algorithm 2's loop (MasterLoop), its requests answered with messages."""
@@ -340,6 +373,7 @@ class MasterService:
                 self.progress(core)
 
         loop = build_loop(self.cfg, core, [track])
+        sent = self.sent
         request = loop.start()
         while not isinstance(request, Finished):
             if isinstance(request, EpisodeStart):
@@ -352,6 +386,10 @@ class MasterService:
             t_obs = time.perf_counter()
             fb = loop.on_observation(obs)
             self.send(self.keys.feedback, fb)                             # line 9
+            if self.demoted:                 # when it went out, to judge a demoted slave's answer
+                sent[(fb.episode, fb.step)] = time.monotonic()
+                if len(sent) > MAX_LEAD:
+                    del sent[next(iter(sent))]
             request = loop.on_proposals([] if fb.last else self.collect(fb.episode, fb.step))
 
     def progress(self, core: MasterCore) -> None:
@@ -392,11 +430,13 @@ class MasterService:
         self.start_run(run, seed)
         self.faults = {k: SlaveFaults() for k in self.ks}
         self.demoted, self.behind = set(), set()    # members not waited for; with misses
+        self.back: set[int] = set()                 # demoted members that answered in time
+        self.sent: dict[tuple[int, int], float] = {}  # feedback send times, while some are demoted
         self.rx.set_link(DelayedIntake(self.latency, generator(seed, "link", 1))
                          if self.latency.active else None, (self.keys.obs,))
         self.run_t0 = time.perf_counter()
         participants: list = []
-        decision: list[float] = []
+        decision: deque[float] = deque(maxlen=DECISIONS)
         self.partial = (core, participants)
         self.run_episodes(core, participants, decision)
         elapsed = time.perf_counter() - self.run_t0
@@ -430,7 +470,7 @@ def write_results(cfg: RunConfig, path, outputs, extras, svc: MasterService, err
     data["distributed"] = {
         "run_id": svc.keys.run_id, "slaves": svc.ks, "step_timeout": svc.step_timeout,
         "demote_after": svc.demote_after, "link_latency_ms": str(svc.latency),
-        "events": svc.events, "events_not_kept": svc.events_dropped,
+        "events": svc.events + list(svc.last_events), "events_not_kept": svc.events_dropped,
         "drops": {"master": svc.drop.counts, **svc.reports}, "error": error}
     if partial is not None:
         data["partial_run"] = partial

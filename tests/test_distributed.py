@@ -410,8 +410,8 @@ def test_a_paused_slave_is_demoted_then_taken_back_and_costs_only_its_deadlines(
     pid = u.pids()["slave2"]
     os.kill(pid, signal.SIGSTOP)
     try:
-        # 1,000 steps at 0.5 s each would take 500 s: the test's timeout fails it long before.
-        line = u.wait_for("step 1600 ")
+        # 300 steps at 0.5 s each would take 150 s: the test's timeout fails it long before.
+        line = u.wait_for("step 800 ")
     finally:
         os.kill(pid, signal.SIGCONT)
     assert "slaves 4 (1 not waited for)" in line, line
@@ -421,13 +421,40 @@ def test_a_paused_slave_is_demoted_then_taken_back_and_costs_only_its_deadlines(
     faults = run["slave_faults"]["2"]
     assert faults["missed"] == 3, faults          # only the deadlines before it was demoted
     (first, last), = faults["demoted_spans"]
-    assert 500 <= first < last < 4000 and last - first >= 1000, faults
+    assert 500 <= first < last < 4000 and last - first >= 250, faults
     assert set(run["slave_faults"]) == {"2"}
     parts = run["participants"]
     assert parts[0][2] == [0, 1, 2, 3] and parts[-1][2] == [0, 1, 2, 3], parts
-    assert any(ks == [0, 1, 3] and n >= 1000 for _, n, ks in parts), parts
+    # The steps without slave 2 are the three missed deadlines and the span not waited for.
+    without = [(s, n) for s, n, ks in parts if ks == [0, 1, 3]]
+    assert sum(n for _, n in without) == 3 + last - first + 1, (parts, faults)
     assert sum(n for _, n, _ in parts) == 4000
     events = data["distributed"]["events"]
-    assert any("slave 2 missed 3 deadlines in a row" in e for e in events), events
-    assert any("slave 2 answers in time again" in e for e in events), events
+    assert any(f"slave 2 missed 3 deadlines in a row: not waited for from step {first}" in e
+               for e in events), events
+    assert any(f"slave 2 answers in time again: waited for from step {last + 1}" in e for e in events), events
     assert len(events) < 10, events
+
+
+def test_a_slave_paused_past_its_lease_is_lost_and_the_run_goes_on(up):
+    """A slave stopped for longer than zenoh's lease: demoted, then waited for again once
+    it is MAX_LEAD steps behind (its backlog on the bus stays bounded, so the router never
+    blocks the others), then lost when its lease ends; the run finishes without it."""
+    u = up("--world", "cliff", "--kmax", "3", "--steps", "3000", "--runs", "1",
+           "--progress-every", "100", "--step-timeout", "0.5", "--demote-after", "3")
+    u.wait_for("step 300 ")
+    pid = u.pids()["slave2"]
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        u.wait_for("step 1000 ")                 # past the lease: going on without slave 2
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    rc, data = u.finish()
+    assert data["distributed"]["error"] is None, u.dump()
+    run = data["runs"][0]
+    assert len(run["predicted_delay"]) == 3000
+    events = " | ".join(data["distributed"]["events"])
+    assert "slave 2 missed 3 deadlines in a row" in events, events
+    assert "steps behind: waited for again" in events, events
+    assert "slave 2 lost (token gone)" in events, events
+    assert run["participants"][-1][2] == [0, 1, 3]
