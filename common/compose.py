@@ -119,7 +119,7 @@ def build_learner(cfg: RunConfig, world, seed: int, ks: Sequence[int] | None = N
         (k,) = ks
         return MbsRmax(world.n_states, world.n_actions, k, cfg.gamma, cfg.rmax_t,
                        cfg.rmax_k1, world.r_max, generator(seed, "slave", k),
-                       early_predict=cfg.early_predict)
+                       early_predict=cfg.early_predict, terminal_update=cfg.terminal_update)
     options = options or learner_options(cfg)
     if len(ks) == 1:                       # one slave: the scalar form, bitwise the same
         return Slave(world.n_states, world.n_actions, ks[0], options, generator(seed, "slave", ks[0]))

@@ -237,6 +237,9 @@ class RunConfig:
                                        f"(it plans by value iteration), got {value}")
             require(self.policy in (None, "greedy"), "--policy does not apply to --algo mbs-rmax "
                     f"(R-max acts greedily on its planned values), got {self.policy!r}")
+            require(self.confidence_scope == "episode" and self.confidence_window == 0,
+                    "--confidence-scope and --confidence-window do not apply to --algo mbs-rmax "
+                    "(a single learner: no master chooses by confidence)")
         policy = self.policy or (paper["dsarsa_policy"] if self.algo == "dsarsa" else paper["policy"])
         policy = "greedy" if mbs else policy_name(*parse_policy(policy))
         rmax_k1 = paper["rmax_k1"] if self.rmax_k1 is None else self.rmax_k1

@@ -11,6 +11,12 @@ import numpy as np
 from dsarsa.common.errors import require
 
 
+MAX_LATENCY_MS = 60_000.0
+"""A minute: a longer hold is a mistake, not a link (and inf or nan never ends)."""
+MAX_TICK_MS = 60_000.0
+"""Real-time mode's step period, at most a minute (inf or nan would never tick)."""
+
+
 @dataclass(frozen=True)
 class Latency:
     """--link-latency-ms D[:J]: hold each message D ms, ± J ms uniform jitter."""
@@ -28,8 +34,8 @@ class Latency:
         except ValueError:
             out = None
         require(out is not None, f"--link-latency-ms must be D or D:J in ms, got {text!r}")
-        require(out.delay_ms >= 0 and 0 <= out.jitter_ms <= out.delay_ms,
-                f"--link-latency-ms needs D >= 0 and 0 <= J <= D, got {text!r}")
+        require(0 <= out.delay_ms <= MAX_LATENCY_MS and 0 <= out.jitter_ms <= out.delay_ms,
+                f"--link-latency-ms needs 0 <= D <= {MAX_LATENCY_MS:g} and 0 <= J <= D, got {text!r}")
         return out
 
     def __str__(self) -> str:

@@ -25,6 +25,7 @@ from dsarsa.common.access import access_control, endpoint_host
 from dsarsa.common.config import RunConfig
 from dsarsa.common.credentials import Authority
 from dsarsa.common.errors import ConfigError, require
+from dsarsa.common.link import MAX_TICK_MS
 from dsarsa.common.wire import Keys
 from dsarsa.deploy.report import summary
 from dsarsa.deploy.runargs import (add_master_arguments, add_run_arguments, check_out_path,
@@ -193,7 +194,7 @@ def main(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     out = check_out_path(args.out)
     master_options(args, out)                 # the master's flags, checked before any process starts
-    require(args.tick_ms >= 0, f"--tick-ms must be >= 0, got {args.tick_ms}")
+    require(0 <= args.tick_ms <= MAX_TICK_MS, f"--tick-ms must be in [0, {MAX_TICK_MS:g}], got {args.tick_ms}")
     cpus = parse_cpus(args.cpus)
     external = parse_external(args.external_slaves, cfg.slave_ks)
     run_id = args.run_id or os.urandom(4).hex()

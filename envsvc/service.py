@@ -15,14 +15,13 @@ from dsarsa.common.errors import require
 from dsarsa.common.messages import Command, Observation
 from dsarsa.common.compose import build_env
 from dsarsa.common.control import ControlRole
-from dsarsa.common.link import DelayedIntake, Latency
+from dsarsa.common.link import MAX_TICK_MS, DelayedIntake, Latency
 from dsarsa.common.seeding import generator
 from dsarsa.common.transport import (DropLog, Inbox, Link, Outbox, Receiver, add_role_arguments,
                                      declare_token, open_session, role_logger)
 from dsarsa.common.wire import Drop, End, EpisodeStart, Keys, Limits, Start, report_parts
 
 log = role_logger("env")
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_role_arguments(p)
@@ -141,7 +140,7 @@ class EnvService(ControlRole):
 
 def serve(args: argparse.Namespace) -> int:
     keys = Keys(args.run_id)
-    require(args.tick_ms >= 0, f"--tick-ms must be >= 0, got {args.tick_ms}")
+    require(0 <= args.tick_ms <= MAX_TICK_MS, f"--tick-ms must be in [0, {MAX_TICK_MS:g}], got {args.tick_ms}")
     require(args.master_timeout > 0, f"--master-timeout must be > 0, got {args.master_timeout}")
     latency = Latency.parse(args.link_latency_ms)
     with open_session(Link.from_args(args, "env")) as session:

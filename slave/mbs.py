@@ -33,13 +33,15 @@ class MbsRmax:
     TRIM_EVERY = 64
 
     def __init__(self, n_states: int, n_actions: int, k: int, gamma: float, horizon: int,
-                 k1: int, r_max: float, rng: np.random.Generator, early_predict: bool = False):
+                 k1: int, r_max: float, rng: np.random.Generator, early_predict: bool = False,
+                 terminal_update: bool = True):
         require(k >= 0, f"--k must be >= 0, got {k}")
         require(horizon >= 1, f"--rmax-t must be >= 1, got {horizon}")
         require(k1 >= 1, f"--rmax-k1 must be >= 1, got {k1}")
         self.ks = [k]
         self.k, self.gamma, self.horizon, self.k1, self.r_max = k, gamma, horizon, k1, r_max
         self.early_predict = early_predict
+        self.terminal_update = terminal_update     # learn at an episode's last step (as dSARSA(λ)k)
         S, A = n_states, n_actions
         self.counts = np.zeros((S, A, S), dtype=np.int64)
         self.visits = np.zeros((S, A), dtype=np.int64)
@@ -92,11 +94,12 @@ class MbsRmax:
                 del self._actions[:-(self.k + 1)]
                 self._trim_at = n + self.TRIM_EVERY
             replan = False
-            if fb.done and not self.terminal[fb.state]:   # s_n itself: no delayed action involved
+            learn = self.terminal_update or not fb.last
+            if learn and fb.done and not self.terminal[fb.state]:   # s_n itself: no delayed action involved
                 self.terminal[fb.state] = True
                 replan = True
             # Our choice (Walsh et al. and the paper are silent): Algorithm 1's n >= k+2 warm-up.
-            if n >= self.k + 2:
+            if learn and n >= self.k + 2:
                 # a_{n-k-1} is the action that caused s_{n-1} -> s_n
                 s, a, s_next = self._states[-2], self._actions[-self.k - 1], fb.state
                 self.tries += 1

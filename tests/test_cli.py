@@ -33,6 +33,8 @@ def run_cli(args, capsys):
     (["--algo", "mbs-rmax", "--alpha", "0.5"], "--alpha does not apply to --algo mbs-rmax"),
     (["--algo", "mbs-rmax", "--lam", "0.9"], "--lam does not apply to --algo mbs-rmax"),
     (["--algo", "mbs-rmax", "--policy", "softmax:0.2"], "--policy does not apply to --algo mbs-rmax"),
+    (["--algo", "mbs-rmax", "--confidence-scope", "run"], "do not apply to --algo mbs-rmax"),
+    (["--algo", "mbs-rmax", "--confidence-window", "3"], "do not apply to --algo mbs-rmax"),
 ])
 def test_bad_argument_is_one_line_and_exit_2(args, fragment, tmp_path, capsys):
     rc, out, err = run_cli(["run", *args, "--out", str(tmp_path / "r.json")], capsys)
@@ -143,7 +145,11 @@ def test_interrupt_keeps_the_finished_runs(tmp_path, capsys, monkeypatch):
     ("--ready-timeout", "nan", "--ready-timeout must be > 0 and finite, got nan"),
     ("--demote-after", "0", "--demote-after must be >= 1, got 0"),
     ("--progress-every", "0", "--progress-every must be >= 1, got 0"),
-    ("--link-latency-ms", "5:10", "--link-latency-ms needs D >= 0 and 0 <= J <= D, got '5:10'"),
+    ("--link-latency-ms", "5:10", "--link-latency-ms needs 0 <= D <= 60000 and 0 <= J <= D, got '5:10'"),
+    ("--link-latency-ms", "inf", "--link-latency-ms needs 0 <= D <= 60000"),
+    ("--link-latency-ms", "1e308", "--link-latency-ms needs 0 <= D <= 60000"),
+    ("--tick-ms", "inf", "--tick-ms must be in [0, 60000], got inf"),
+    ("--tick-ms", "nan", "--tick-ms must be in [0, 60000], got nan"),
 ])
 def test_up_checks_the_masters_flags_before_starting_anything(flag, value, fragment, tmp_path, capsys):
     out = tmp_path / "r.json"

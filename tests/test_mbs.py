@@ -203,3 +203,17 @@ def test_no_proposal_at_the_end_of_an_episode():
     agent = make()
     out = feed(agent, [(1, -1.0, 1, False), (1, -1.0, 2, True)])
     assert out[-1] == [] and len(out[1]) == 1
+
+
+def test_without_the_terminal_update_the_last_step_teaches_nothing():
+    """--no-terminal-update on equal terms with dSARSA(λ)k: the transition into the
+    terminal state and the terminal state itself are not learned; with it (the default)
+    both are."""
+    script = [WARM, (1, -1.0, 1, False), (1, -1.0, 2, True)]      # n = 3 ends in s = 2
+    on = make(n_states=3)
+    off = MbsRmax(3, 2, 0, 0.5, 3, 1, 1.0, generator(0, "slave", 0), terminal_update=False)
+    feed(on, script)
+    feed(off, script)
+    assert on.visits[1, 1] == 1 and on.terminal[2]                 # learned at the last step
+    assert off.visits[1, 1] == 0 and not off.terminal[2]           # nothing at the last step
+    assert off.visits[0, 1] == 1 and on.visits[0, 1] == 1          # the step before: both
