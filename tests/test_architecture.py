@@ -29,8 +29,12 @@ SHELL = {"dsarsa.common.transport", "dsarsa.common.compose", "dsarsa.common.cont
 ZENOH_ALLOWED = {"dsarsa.common.transport"}
 IO_MODULES = {"os", "sys", "io", "socket", "subprocess", "threading", "time", "pathlib", "shutil",
               "select", "selectors", "signal", "multiprocessing", "asyncio", "logging", "tempfile",
-              "stat", "urllib", "http", "importlib", "json", "concurrent", "queue", "zenoh"}
-IO_CALLS = {"open", "print", "input", "breakpoint"}
+              "stat", "urllib", "http", "importlib", "json", "concurrent", "queue", "zenoh",
+              "datetime", "random", "uuid", "secrets", "builtins", "cryptography"}
+IO_CALLS = {"open", "print", "input", "breakpoint", "__import__", "exec", "eval", "compile",
+            "import_module"}
+#: numpy.random names a pure module may use: Generators it is handed or derives, never the global RNG.
+NP_RANDOM_OK = {"Generator", "PCG64", "SeedSequence"}
 
 
 def module_name(path: Path) -> str:
@@ -68,10 +72,18 @@ class Imports(ast.NodeVisitor):
             pkg = self.name.split(".")[: -node.level]
             base = ".".join([*pkg, base]) if base else ".".join(pkg)
         self.found.append((base, node.lineno, self.depth > 0))
+        for a in node.names:                 # `from dsarsa import slave` imports dsarsa.slave
+            self.found.append((f"{base}.{a.name}", node.lineno, self.depth > 0))
 
     def visit_Call(self, node: ast.Call) -> None:
-        if isinstance(node.func, ast.Name) and node.func.id in IO_CALLS:
-            self.calls.append((node.func.id, node.lineno))
+        f = node.func
+        if isinstance(f, ast.Name) and f.id in IO_CALLS or (
+                isinstance(f, ast.Attribute) and f.attr == "import_module"):
+            self.calls.append((f.id if isinstance(f, ast.Name) else f.attr, node.lineno))
+        if (isinstance(f, ast.Attribute) and isinstance(f.value, ast.Attribute) and f.value.attr == "random"
+                and isinstance(f.value.value, ast.Name) and f.value.value.id in ("np", "numpy")
+                and f.attr not in NP_RANDOM_OK):
+            self.calls.append((f"np.random.{f.attr}", node.lineno))
         self.generic_visit(node)
 
 
@@ -90,7 +102,11 @@ def violations(mods: dict[str, Imports]) -> list[str]:
     bad = []
     for name, v in mods.items():
         pkg = name.split(".")[1]
-        for target, line, deferred in v.found:
+        # `from X import name` is a module import only where X.name is one of ours.
+        found = [(t, line, d) for t, line, d in v.found
+                 if not (t.startswith("dsarsa.") and t.count(".") >= 2 and t not in mods
+                         and t.rsplit(".", 1)[0] in mods)]
+        for target, line, deferred in found:
             top = target.split(".")[0]
             where = f"{name}:{line} imports {target}"
             if top == "zenoh" and not (name in ZENOH_ALLOWED or name.endswith(".service")):
@@ -105,6 +121,8 @@ def violations(mods: dict[str, Imports]) -> list[str]:
                     bad.append(f"{where}: a role imports only itself and common")
                 if pkg == "common" and other in ROLES and name != "dsarsa.common.compose":
                     bad.append(f"{where}: in common only the composition root imports roles")
+                if not is_shell(name) and target in mods and is_shell(target):
+                    bad.append(f"{where}: the pure core imports no shell module")
         if not is_shell(name):
             bad += [f"{name}:{line} calls {fn}(): the pure core does no I/O" for fn, line in v.calls]
     return bad + cycles(mods)
@@ -112,7 +130,7 @@ def violations(mods: dict[str, Imports]) -> list[str]:
 
 def cycles(mods: dict[str, Imports]) -> list[str]:
     """Import cycles among our modules (module-level imports), by depth-first search."""
-    graph = {n: sorted({t for t, _, d in v.found if not d and t in mods and t != n})
+    graph = {n: sorted({t for t, _, d in v.found if not d and t in mods and t != n and t != "dsarsa"})
              for n, v in mods.items()}
     state: dict[str, int] = {}          # 1: on the current path, 2: done
     found: list[str] = []
@@ -149,6 +167,13 @@ def test_the_import_contract_holds():
     ("master/core.py", "def f():\n    from dsarsa.master.choice import Master", "no deferred imports"),
     ("common/errors.py", "from dsarsa.common.config import RunConfig", "import cycle"),
     ("envsvc/core.py", "def f():\n    print('hi')", "calls print()"),
+    ("master/loop.py", "from dsarsa import slave", "a role imports only itself"),
+    ("common/wire.py", "from dsarsa.common import compose", "the pure core imports no shell module"),
+    ("master/choice.py", "from dsarsa.common.transport import Inbox", "the pure core imports no shell"),
+    ("slave/bank.py", "x = __import__('zenoh')", "calls __import__()"),
+    ("master/core.py", "import importlib\nm = importlib.import_module('dsarsa.slave.bank')", "import_module"),
+    ("envsvc/worlds.py", "import datetime", "the pure core does no I/O"),
+    ("slave/policies.py", "def f():\n    return np.random.rand()", "np.random.rand"),
 ])
 def test_the_contract_catches_a_forbidden_import(tmp_path, module, line, rule):
     """Copy the tree, add one forbidden line, and the contract names it."""
@@ -180,8 +205,10 @@ def test_the_wheel_installs_one_dsarsa_namespace(tmp_path):
     names = zipfile.ZipFile(wheel).namelist()
     tops = {n.split("/")[0] for n in names}
     assert {t for t in tops if not t.endswith(".dist-info")} == {"dsarsa"}
-    for pkg in FOLDERS:
-        assert f"dsarsa/{pkg}/__init__.py" in names
+    packages = [p.parent.relative_to(ROOT) for f in FOLDERS for p in (ROOT / f).rglob("__init__.py")]
+    assert len(packages) > len(FOLDERS)                 # subpackages too (deploy/repro, ...)
+    for pkg in packages:                                # every package of the tree is shipped
+        assert f"dsarsa/{pkg.as_posix()}/__init__.py" in names, pkg
     assert "dsarsa/envsvc/data/wmaze.txt" in names
     assert "dsarsa.deploy.cli:main" in zipfile.ZipFile(wheel).read(
         next(n for n in names if n.endswith("entry_points.txt"))).decode()
