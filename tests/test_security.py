@@ -1,0 +1,264 @@
+"""Only invited processes on the bus: mutual TLS, the run's CA, and per-role access control.
+
+The unit tests check the credentials and the policy; the `distributed` ones attack a real
+secure `dsarsa up` on loopback as an outsider and as a compromised slave would.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from dsarsa.common.access import access_control, role_grants
+from dsarsa.common.credentials import Authority, Bundle, role_name
+from dsarsa.common.errors import ConfigError
+from dsarsa.common.wire import Keys
+from dsarsa.deploy.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+NOW = dt.datetime.now(dt.timezone.utc)
+
+
+# -- credentials ------------------------------------------------------------------------
+
+def test_a_run_folder_gets_one_ca_and_reuses_it(tmp_path):
+    a = Authority.open(tmp_path)
+    path = a.bundle("slave-2")
+    assert oct((tmp_path / "credentials" / "ca.key").stat().st_mode & 0o777) == "0o600"
+    assert oct(path.stat().st_mode & 0o777) == "0o600"
+    before = path.read_bytes()
+    again = Authority.open(tmp_path)
+    assert again.cert == a.cert and again.bundle("slave-2").read_bytes() == before   # reused
+    Bundle.load(path).check("slave-2")
+
+
+def test_a_bundle_is_refused_with_its_reason(tmp_path):
+    a = Authority.open(tmp_path / "run")
+    other = Authority.open(tmp_path / "other")
+    good = a.issue("slave-1")
+    cases = {
+        "expired at": a.issue("slave-1", not_before=NOW - dt.timedelta(days=10),
+                              not_after=NOW - dt.timedelta(days=1)),
+        "not valid before": a.issue("slave-1", not_before=NOW + dt.timedelta(days=1),
+                                    not_after=NOW + dt.timedelta(days=10)),
+        "not issued by the bundle's CA": Bundle("slave-1", good.ca, other.issue("slave-1").cert,
+                                                good.key),
+        "the key is not the certificate's": Bundle("slave-1", good.ca, good.cert,
+                                                   a.issue("slave-1").key),
+        "this role is 'slave-3'": good,
+    }
+    for reason, bundle in cases.items():
+        with pytest.raises(ConfigError, match=reason):
+            bundle.check("slave-3" if reason.startswith("this role") else "slave-1")
+    good.check("slave-1")
+    router = a.issue("router", ("127.0.0.1",))
+    router.check("router", "127.0.0.1")
+    with pytest.raises(ConfigError, match="does not name the host '10.0.0.9'"):
+        router.check("router", "10.0.0.9")
+
+
+def test_a_bundle_file_that_is_not_one_is_a_one_line_error(tmp_path):
+    for text, reason in (("{", "cannot read a bundle"), ('{"format": "x"}', "not a dsarsa-credentials/1"),
+                         ('{"format": "dsarsa-credentials/1", "role": 1}', "needs the strings")):
+        p = tmp_path / "b.json"
+        p.write_text(text)
+        with pytest.raises(ConfigError, match=reason):
+            Bundle.load(p)
+    with pytest.raises(ConfigError, match="cannot read a bundle"):
+        Bundle.load(tmp_path / "missing.json")
+
+
+def test_role_names_follow_the_rules():
+    assert role_name("slave", 3) == "slave-3" and role_name("env") == "env"
+    for role, k, reason in (("slave", None, "--k goes with --role slave"), ("env", 2, "--k goes with"),
+                            ("slave", -1, "--k must be >= 0"), ("spy", None, "--role must be")):
+        with pytest.raises(ConfigError, match=reason):
+            role_name(role, k)
+
+
+# -- the policy ---------------------------------------------------------------------------
+
+def test_the_policy_grants_each_role_exactly_its_own_keys():
+    keys = Keys("r1")
+    acl = access_control(keys, [0, 1])
+    assert acl["default_permission"] == "deny"
+    assert [s["cert_common_names"] for s in acl["subjects"]] == [["env"], ["master"], ["slave-0"], ["slave-1"]]
+    puts = {r["id"]: r["key_exprs"] for r in acl["rules"] if r["messages"] == ["put"]
+            and r["flows"] == ["ingress"]}
+    assert puts["slave-1-put"] == [keys.proposal(1), keys.ready("slave/1"), keys.report("slave/1")]
+    assert puts["env-put"] == [keys.obs, keys.ready("env"), keys.report("env")]
+    assert set(puts["master-put"]) == {keys.cmd, keys.episode, keys.feedback, keys.start, keys.end, keys.stop}
+    assert role_grants(keys, "slave-1")["subscribe"] == [keys.to_slaves, keys.to_all]
+    for p in acl["policies"]:       # a policy's rules are its own role's
+        assert all(r.startswith(p["id"] + "-") for r in p["rules"]) and p["subjects"] == [p["id"]]
+
+
+# -- the bus, attacked ----------------------------------------------------------------------
+
+ATTACK = r"""
+import json, sys, time, zenoh
+from dsarsa.common.wire import Keys, Stop, Start, encode
+from dsarsa.common.messages import Command, Proposal
+endpoint, run_id, mode = sys.argv[1], sys.argv[2], sys.argv[3]
+conf = zenoh.Config()
+conf.insert_json5("mode", '"client"')
+conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+conf.insert_json5("connect/timeout_ms", "3000")
+conf.insert_json5("scouting/multicast/enabled", "false")
+if mode != "none":
+    b = json.load(open(sys.argv[4]))
+    import base64
+    enc = lambda s: json.dumps(base64.b64encode(s.encode()).decode())
+    conf.insert_json5("transport/link/tls/root_ca_certificate_base64", enc(b["ca"]))
+    conf.insert_json5("transport/link/tls/connect_certificate_base64", enc(b["cert"]))
+    conf.insert_json5("transport/link/tls/connect_private_key_base64", enc(b["key"]))
+    conf.insert_json5("transport/link/tls/enable_mtls", "true")
+try:
+    s = zenoh.open(conf)
+except zenoh.ZError as exc:
+    print("refused:", exc, flush=True)
+    sys.exit(0)
+keys = Keys(run_id)
+seen = []
+sub = s.declare_subscriber("**", lambda sample: seen.append(str(sample.key_expr)),
+                           allowed_origin=zenoh.Locality.REMOTE)   # not its own puts
+alive = s.liveliness().declare_subscriber("**", lambda sample: seen.append(str(sample.key_expr)))
+print("connected", flush=True)
+end = time.monotonic() + float(sys.argv[5])
+n = 0
+while time.monotonic() < end:
+    if mode == "attack":     # speak for slave 3, command the env, reconfigure and stop the run
+        s.put(keys.proposal(3), encode(run_id, 0, Proposal(0, n, 3, 2, 1.0)))
+        s.put(keys.cmd, encode(run_id, 0, Command(0, n, 0)))
+        s.put(keys.start, encode(run_id, 0, Start(0, {"world": "cliff", "kmax": 9})))
+        s.put(keys.stop, encode(run_id, 0, Stop("forged")))
+        n += 1
+    time.sleep(0.005)
+print("seen", len(seen), sorted(set(seen))[:5], "sent", n, flush=True)
+s.close()
+"""
+
+
+def attack(endpoint: str, run_id: str, mode: str, bundle: Path | None = None,
+           seconds: float = 3.0) -> str:
+    argv = [sys.executable, "-c", ATTACK, endpoint, run_id, mode, str(bundle or ""), str(seconds)]
+    proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc.stdout
+
+
+class SecureUp:
+    """A secure `dsarsa up` with a long enough run to attack; stopped and checked on close."""
+
+    def __init__(self, tmp: Path, *flags: str):
+        self.out = tmp / "out.json"
+        self.run_dir = tmp / "out.run"
+        self.proc = subprocess.Popen([sys.executable, "-m", "dsarsa.deploy.cli", "up", *flags,
+                                      "--out", str(self.out)], cwd=ROOT, stdout=subprocess.PIPE,
+                                     stderr=subprocess.STDOUT, text=True, start_new_session=True)
+        first = self.proc.stdout.readline()
+        assert first.startswith("dsarsa up: run "), first
+        self.run_id = first.split()[3].rstrip(",")
+        self.endpoint = first.split("router ")[1].split(",")[0]
+        self.lines = [first]
+
+    def finish(self, timeout: float = 90) -> tuple[int, dict]:
+        rest, _ = self.proc.communicate(timeout=timeout)
+        self.lines.append(rest)
+        return self.proc.returncode, json.loads(self.out.read_text())
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGTERM)
+            self.proc.wait(20)
+
+
+@pytest.fixture
+def secure(tmp_path):
+    started = []
+
+    def start(*flags: str) -> SecureUp:
+        started.append(SecureUp(tmp_path, *flags))
+        return started[-1]
+    yield start
+    for u in started:
+        u.close()
+
+
+RUN = ("--world", "cliff", "--kmax", "3", "--steps", "12000", "--runs", "1", "--seed", "4")
+
+
+@pytest.mark.distributed
+@pytest.mark.timeout(180)
+def test_outsiders_are_refused_and_a_slave_cannot_speak_for_another(secure, tmp_path):
+    u = secure(*RUN)
+    # A valid slave-1 certificate: it connects, but subscribing to ** shows it nothing,
+    # and its forged proposals as slave 3, commands, Start and Stop are denied by the router.
+    bundle = u.run_dir / "credentials" / "slave-1.json"
+    out = attack(u.endpoint, u.run_id, "attack", bundle, seconds=4.0)
+    assert "connected" in out and "seen 0 []" in out, out
+    # No certificate: the TLS handshake fails (and plain TCP to the TLS port too).
+    assert "refused" in attack(u.endpoint, u.run_id, "none")
+    assert "refused" in attack(u.endpoint.replace("tls/", "tcp/"), u.run_id, "none")
+    # A certificate with the right name from another CA: refused.
+    foreign = tmp_path / "foreign.json"
+    Authority.open(tmp_path / "elsewhere").issue("slave-1").save(foreign)
+    assert "refused" in attack(u.endpoint, u.run_id, "cert", foreign)
+    assert u.proc.poll() is None, "the run ended before the attacks did: lengthen RUN"
+    rc, data = u.finish()
+    assert rc == 0, "".join(u.lines)
+    assert data["distributed"]["error"] is None
+    drops = data["distributed"]["drops"]
+    assert all(not d for d in drops.values()), drops      # nothing forged even reached a role
+    ref = tmp_path / "ref.json"
+    assert main(["run", *RUN, "--out", str(ref)]) == 0
+    ours, theirs = data["runs"][0], json.loads(ref.read_text())["runs"][0]
+    assert all(ours[k] == theirs[k] for k in theirs)
+
+
+@pytest.mark.distributed
+def test_an_expired_or_not_yet_valid_certificate_is_a_clear_one_line_error(tmp_path):
+    a = Authority.open(tmp_path)
+    for name, window in (("expired", (-10, -1)), ("future", (1, 10))):
+        path = tmp_path / f"{name}.json"
+        a.issue("slave-1", not_before=NOW + dt.timedelta(days=window[0]),
+                not_after=NOW + dt.timedelta(days=window[1])).save(path)
+        proc = subprocess.run([sys.executable, "-m", "dsarsa.deploy.cli", "slave", "--k", "1",
+                               "--run-id", "r", "--connect", "tls/127.0.0.1:9", "--credentials", str(path)],
+                              cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
+        assert ("expired at" if name == "expired" else "not valid before") in proc.stderr, proc.stderr
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["slave", "--k", "1", "--run-id", "r", "--connect", "tcp/127.0.0.1:9"], "needs --credentials BUNDLE or"),
+    (["slave", "--k", "1", "--run-id", "r", "--connect", "tls/127.0.0.1:9", "--insecure"],
+     "--insecure the bus is tcp/HOST:PORT"),
+    (["router", "--listen", "tls/127.0.0.1:9", "--insecure", "--acl", "x.json"], "--acl needs TLS"),
+    (["up", "--world", "cliff", "--steps", "5", "--listen", "tcp/127.0.0.1:9"], "plain tcp/ needs --insecure"),
+    (["credentials", "issue", "--run", "nowhere", "--role", "slave", "--k", "1", "--out", "b.json"],
+     "holds no credentials"),
+])
+def test_insecure_use_must_be_asked_for_and_is_checked(argv, fragment, tmp_path, capsys):
+    rc = main([*argv, *(["--out", str(tmp_path / "o.json")] if argv[0] == "up" else [])])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and fragment in err, err
+
+
+@pytest.mark.distributed
+def test_insecure_says_so_on_its_first_line(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "dsarsa.deploy.cli", "up", "--insecure", "--world", "cliff",
+                           "--kmax", "1", "--steps", "50", "--runs", "1", "--out", str(tmp_path / "o.json")],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    first = proc.stdout.splitlines()[0]
+    assert first.startswith("dsarsa up: INSECURE"), first
+    assert not (tmp_path / "o.run" / "credentials").exists()
