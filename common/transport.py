@@ -63,6 +63,10 @@ def add_session_arguments(p: argparse.ArgumentParser, mode: str = "client") -> N
                    help="plain TCP, no authentication, no access control (benchmarks, debugging)")
 
 
+#: The command that runs each role (a slave's role is slave-K).
+COMMANDS = {"router": "router", "env": "envsvc", "master": "master"}
+
+
 @dataclass(frozen=True)
 class Link:
     """How a role joins the bus: its zenoh mode and endpoints, and either its credentials
@@ -90,7 +94,7 @@ class Link:
         """The link of a role's flags: `--credentials` checked for `role` (its common name),
         or `--insecure`; one of the two is needed."""
         require(bool(args.credentials) != bool(args.insecure),
-                f"dsarsa {role.split('-')[0]} needs --credentials BUNDLE or, to run without "
+                f"dsarsa {COMMANDS.get(role, 'slave')} needs --credentials BUNDLE or, to run without "
                 "authentication and encryption, --insecure (got "
                 + ("both" if args.credentials else "neither") + ")")
         bundle = None
