@@ -1,12 +1,14 @@
 """Distributed steps/s and decision latency against the bare Zenoh floor of the same shape.
 
-    .venv/bin/python tests/bench/bench_distributed.py [--steps 2000] [--kmax 0,5,15,31]
+    .venv/bin/python tests/bench/bench_distributed.py [--steps 2000] [--kmax 0,5,15,31] [--secure]
 
 For each kmax: (1) the floor: a driver and one env echo plus kmax+1 slave echo processes,
 each step a 50-byte put to the env echo and its answer, then one put fanned out to the
-slave echoes and their kmax+1 answers (the master's step, with no learning or codec);
-(2) `dsarsa up` on the cliff with dsarsa-x and that kmax, lock-step. Decision latency is
-the master's time from an observation received to its command published.
+slave echoes and their kmax+1 answers (the master's step, with no learning or codec), on
+plain TCP; (2) `dsarsa up --insecure` (plain TCP too) on the cliff with dsarsa-x and that
+kmax, lock-step; (3) with --secure, the same `dsarsa up` on mutual TLS with its per-run
+credentials and access control. Decision latency is the master's time from an observation
+received to its command published. Ratios are medians of the per-repeat pair ratios.
 """
 
 from __future__ import annotations
@@ -27,7 +29,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from dsarsa.common.transport import open_session, zenoh  # noqa: E402  (zenoh via the one module that imports it)
+from dsarsa.common.transport import Link, open_session, zenoh  # noqa: E402  (zenoh via the one module that imports it)
+from dsarsa.deploy.up import free_endpoint  # noqa: E402
 
 PAYLOAD = b"x" * 50
 
@@ -35,7 +38,7 @@ PAYLOAD = b"x" * 50
 def echo(k: int, endpoint: str, callback: bool = False) -> None:
     """A slave (k >= 0) or env (k = -1) echo: answer each put on bench/<role> at once."""
     role = "env" if k < 0 else "fan"
-    with open_session("client", [endpoint], []) as s:
+    with open_session(Link("client", (endpoint,))) as s:
         if callback:
             inbox: queue.SimpleQueue = queue.SimpleQueue()
             sub = s.declare_subscriber(f"bench/{role}", (lambda x: inbox.put(x), inbox))
@@ -55,7 +58,7 @@ def echo(k: int, endpoint: str, callback: bool = False) -> None:
 
 def drive(n: int, endpoint: str, steps: int) -> None:
     """The floor's master: print steps/s and fan-out/fan-in p50/p99 (ms) as JSON."""
-    with open_session("client", [endpoint], []) as s:
+    with open_session(Link("client", (endpoint,))) as s:
         back = s.declare_subscriber("bench/back/**", zenoh.handlers.FifoChannel(256))
         tokens: queue.SimpleQueue = queue.SimpleQueue()
         alive = s.liveliness().declare_subscriber("bench/alive/**", (lambda x: tokens.put(x), tokens),
@@ -102,10 +105,13 @@ def floor(n: int, endpoint: str, steps: int, callback: bool = False) -> tuple[fl
             p.wait()
 
 
-def distributed(kmax: int, steps: int, folder: Path) -> tuple[float, float, float]:
-    out = folder / f"up-k{kmax}.json"
+def distributed(kmax: int, steps: int, folder: Path, secure: bool) -> tuple[float, float, float]:
+    """One `dsarsa up`: secure (mutual TLS, credentials, access control) or --insecure (plain TCP)."""
+    mode = "secure" if secure else "insecure"
+    out = Path(tempfile.mkdtemp(prefix=f"up-k{kmax}-{mode}-", dir=folder)) / "up.json"   # fresh: no stale result
+    flags = ["--listen", free_endpoint("tls")] if secure else ["--insecure", "--listen", free_endpoint("tcp")]
     up = subprocess.Popen([sys.executable, "-m", "dsarsa.deploy.cli", "up", "--world", "cliff", "--algo", "dsarsa-x",
-                           "--kmax", str(kmax), "--steps", str(steps), "--runs", "1",
+                           "--kmax", str(kmax), "--steps", str(steps), "--runs", "1", *flags,
                            "--progress-every", str(10**9), "--out", str(out)],
                           cwd=ROOT, stdout=subprocess.DEVNULL)
     try:
@@ -113,23 +119,23 @@ def distributed(kmax: int, steps: int, folder: Path) -> tuple[float, float, floa
     except subprocess.TimeoutExpired:
         up.terminate()                  # SIGTERM: dsarsa up stops every role it started
         up.wait(30)
-        raise RuntimeError(f"dsarsa up at kmax {kmax} took longer than {120 + steps / 20:.0f} s") from None
+        raise RuntimeError(f"dsarsa up ({mode}) at kmax {kmax} took longer than {120 + steps / 20:.0f} s") from None
     data = json.loads(out.read_text()) if out.exists() else {}
     if not data.get("runs"):
-        kept = Path(tempfile.mkdtemp(prefix=f"dsarsa-bench-k{kmax}-"))
+        kept = Path(tempfile.mkdtemp(prefix=f"dsarsa-bench-k{kmax}-{mode}-"))
         if out.with_suffix(".run").exists():
             shutil.copytree(out.with_suffix(".run"), kept / "logs")
-        raise RuntimeError(f"dsarsa up failed at kmax {kmax}: "
+        raise RuntimeError(f"dsarsa up ({mode}) failed at kmax {kmax} with status {up.returncode}: "
                            f"{data.get('distributed', {}).get('error')} (every role's log kept in {kept}/logs)")
     run = data["runs"][0]
     return run["steps_per_s"], run["decision_ms"]["p50"], run["decision_ms"]["p99"]
 
 
 def floor_once(kmax: int, steps: int, callback: bool) -> tuple[float, float, float]:
-    """The floor at one kmax, behind a router of its own (as `dsarsa up` has)."""
-    from dsarsa.deploy.up import free_endpoint
-    endpoint = free_endpoint()
-    router = subprocess.Popen([sys.executable, "-m", "dsarsa.deploy.cli", "router", "--listen", endpoint],
+    """The floor at one kmax, behind a router of its own (as `dsarsa up` has), on plain TCP."""
+    endpoint = free_endpoint("tcp")
+    router = subprocess.Popen([sys.executable, "-m", "dsarsa.deploy.cli", "router", "--listen", endpoint,
+                               "--insecure"],
                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                               start_new_session=True)
     try:
@@ -148,13 +154,28 @@ def median(xs: list[float]) -> float:
     return float(statistics.median(xs)) if xs else float("nan")
 
 
+def medians(runs: list[tuple[float, float, float]], width: int) -> str:
+    """Median steps/s, p50 and p99 ms of a list of runs."""
+    m = [median([r[i] for r in runs]) for i in range(3)]
+    return f"{m[0]:>{width},.0f} {m[1]:>7.2f} {m[2]:>7.2f}"
+
+
+def ratio(num: list[tuple[float, float, float]], den: list[tuple[float, float, float]]) -> str:
+    """Median and range of the per-repeat steps/s ratios num/den."""
+    pairs = sorted(a[0] / b[0] for a, b in zip(num, den))
+    return f"{median(pairs):.2f} ({pairs[0]:.2f}-{pairs[-1]:.2f})"
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--kmax", default="0,5,15,31")
     p.add_argument("--repeat", type=int, default=3,
-                   help="floor/service pairs per kmax, alternated; medians are printed (default 3)")
+                   help="repeats per kmax, each a floor run then each service run; medians are printed "
+                        "(default 3)")
     p.add_argument("--floor-only", action="store_true", help="measure the floor only")
+    p.add_argument("--secure", action="store_true",
+                   help="also a secure (mutual TLS) service run each repeat, against the insecure one")
     p.add_argument("--echo", type=int, help=argparse.SUPPRESS)
     p.add_argument("--drive", type=int, help=argparse.SUPPRESS)
     p.add_argument("--callback", action="store_true", help="floor echoes receive through a queue callback")
@@ -167,30 +188,35 @@ def main() -> int:
         echo(args.echo, args.connect, args.callback)     # SIGTERM keeps its default: it kills
         return 0
     signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(143))
-    print(f"median of {args.repeat} alternated floor/service pairs of {args.steps} steps each", flush=True)
-    print(f"{'kmax':>4} {'floor steps/s':>13} {'p50 ms':>7} {'p99 ms':>7} | {'dsarsa steps/s':>14} "
-          f"{'p50 ms':>7} {'p99 ms':>7} | ratio (pairs)", flush=True)
+    modes = [] if args.floor_only else [False, True] if args.secure else [False]
+    names = "/".join(["floor", "insecure", "secure"][:len(modes) + 1])
+    print(f"median of {args.repeat} alternated {names} runs of {args.steps} steps each "
+          "(ratios: steps/s, median and range over repeats)", flush=True)
+    head = f"{'kmax':>4} {'floor steps/s':>13} {'p50 ms':>7} {'p99 ms':>7}"
+    if modes:
+        head += f" | {'insecure steps/s':>16} {'p50 ms':>7} {'p99 ms':>7} | {'/floor':<16}"
+    if True in modes:
+        head += f" | {'secure steps/s':>14} {'p50 ms':>7} {'p99 ms':>7} | /insecure"
+    print(head.rstrip(), flush=True)
     failed = False
     with tempfile.TemporaryDirectory() as tmp:
         for kmax in [int(k) for k in args.kmax.split(",")]:
-            fl, sv = [], []
+            fl, sv = [], {m: [] for m in modes}
             try:
                 for _ in range(args.repeat):
                     fl.append(floor_once(kmax, args.steps, args.callback))
-                    if not args.floor_only:
-                        sv.append(distributed(kmax, args.steps, Path(tmp)))
+                    for secure in modes:
+                        sv[secure].append(distributed(kmax, args.steps, Path(tmp), secure))
             except Exception as exc:      # report it and go on with the next kmax
                 print(f"{kmax:>4} failed: {type(exc).__name__}: {exc}", flush=True)
                 failed = True
                 continue
-            f = [median([x[i] for x in fl]) for i in range(3)]
-            line = f"{kmax:>4} {f[0]:>13,.0f} {f[1]:>7.2f} {f[2]:>7.2f}"
-            if sv:
-                d = [median([x[i] for x in sv]) for i in range(3)]
-                pairs = sorted(b[0] / a[0] for a, b in zip(fl, sv))
-                line += (f" | {d[0]:>14,.0f} {d[1]:>7.2f} {d[2]:>7.2f} | {d[0] / f[0]:.2f} "
-                         f"({pairs[0]:.2f}-{pairs[-1]:.2f})")
-            print(line, flush=True)
+            line = f"{kmax:>4} {medians(fl, 13)}"
+            if modes:
+                line += f" | {medians(sv[False], 16)} | {ratio(sv[False], fl):<16}"
+            if True in sv:
+                line += f" | {medians(sv[True], 14)} | {ratio(sv[True], sv[False])}"
+            print(line.rstrip(), flush=True)
     return 1 if failed else 0
 
 
