@@ -400,20 +400,28 @@ def test_external_slaves_must_be_slaves_of_the_run():
         parse_external("1;3", [0, 1, 2, 3])
 
 
+PAUSABLE = ("--world", "cliff", "--kmax", "3", "--runs", "1", "--progress-every", "100",
+            "--step-timeout", "0.5", "--demote-after", "3")
+
+
+def pause_slave(u: Up, k: int, at: str, until: str) -> str:
+    """SIGSTOP slave k once up prints `at`, SIGCONT it once up prints `until` (returned)."""
+    u.wait_for(at)
+    pid = u.pids()[f"slave{k}"]
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        return u.wait_for(until)
+    finally:
+        os.kill(pid, signal.SIGCONT)
+
+
 def test_a_paused_slave_is_demoted_then_taken_back_and_costs_only_its_deadlines(up):
     """SIGSTOP a slave: after --demote-after missed deadlines the master stops waiting for
     it, so the run goes on at full speed; after SIGCONT it catches up and is waited for
     again. Its fault record is counts and spans, not one entry per step."""
-    u = up("--world", "cliff", "--kmax", "3", "--steps", "4000", "--runs", "1",
-           "--progress-every", "100", "--step-timeout", "0.5", "--demote-after", "3")
-    u.wait_for("step 500 ")
-    pid = u.pids()["slave2"]
-    os.kill(pid, signal.SIGSTOP)
-    try:
-        # 300 steps at 0.5 s each would take 150 s: the test's timeout fails it long before.
-        line = u.wait_for("step 800 ")
-    finally:
-        os.kill(pid, signal.SIGCONT)
+    u = up(*PAUSABLE, "--steps", "4000")
+    # 300 steps at 0.5 s each would take 150 s: the test's timeout fails it long before.
+    line = pause_slave(u, 2, "step 500 ", "step 800 ")
     assert "slaves 4 (1 not waited for)" in line, line
     rc, data = u.finish()
     assert rc == 0, u.dump()
@@ -440,15 +448,8 @@ def test_a_slave_paused_past_its_lease_is_lost_and_the_run_goes_on(up):
     """A slave stopped for longer than zenoh's lease: demoted, then waited for again once
     it is MAX_LEAD steps behind (its backlog on the bus stays bounded, so the router never
     blocks the others), then lost when its lease ends; the run finishes without it."""
-    u = up("--world", "cliff", "--kmax", "3", "--steps", "3000", "--runs", "1",
-           "--progress-every", "100", "--step-timeout", "0.5", "--demote-after", "3")
-    u.wait_for("step 300 ")
-    pid = u.pids()["slave2"]
-    os.kill(pid, signal.SIGSTOP)
-    try:
-        u.wait_for("step 1000 ")                 # past the lease: going on without slave 2
-    finally:
-        os.kill(pid, signal.SIGCONT)
+    u = up(*PAUSABLE, "--steps", "3000")
+    pause_slave(u, 2, "step 300 ", "step 1000 ")    # past the lease: going on without slave 2
     rc, data = u.finish()
     assert data["distributed"]["error"] is None, u.dump()
     run = data["runs"][0]
