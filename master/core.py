@@ -33,7 +33,6 @@ class MasterCore:
         self._return = 0.0
         self.steps = 0
         self.chosen: Proposal | None = None   # the last decision's proposal
-        self.last_command: Command | None = None
 
     def feedback(self, obs: Observation) -> Feedback:
         """Line 9: give all slaves a_n, r_{n+1} and s_{n+1}."""
@@ -54,5 +53,4 @@ class MasterCore:
         self.record.predicted_delay.append(best.k)
         self._last_action = best.action
         self.steps += 1
-        self.last_command = command = Command(episode, step, best.action)
-        return command
+        return Command(episode, step, best.action)

@@ -24,7 +24,7 @@ from dsarsa.common.compose import (RunOutput, build_loop, build_master, build_wo
 from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import require
 from dsarsa.common.link import DelayedIntake, Latency
-from dsarsa.common.messages import Command, Observation, Proposal
+from dsarsa.common.messages import Observation, Proposal
 from dsarsa.common.seeding import generator, run_seed
 from dsarsa.common.transport import (DropLog, Inbox, Link, Outbox, Receiver, declare_token,
                                      open_session, role_logger)
@@ -359,7 +359,7 @@ class MasterService:
                 self.event(f"slave {k} missed the {self.step_timeout:g} s deadline of step {step}")
         back.clear()
 
-    def run_episodes(self, core: MasterCore, participants: list, decision: list) -> None:
+    def run_episodes(self, core: MasterCore, participants: list, decision: deque) -> None:
         """Algorithm 2's loop (MasterLoop), its requests answered with messages."""
         def track(fb, proposals, chosen) -> None:
             if chosen is None:
@@ -374,6 +374,7 @@ class MasterService:
 
         loop = build_loop(self.cfg, core, [track])
         sent = self.sent
+        t_obs = 0.0                          # when the observation the command answers came
         request = loop.start()
         while not isinstance(request, Finished):
             if isinstance(request, EpisodeStart):
