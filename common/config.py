@@ -193,7 +193,9 @@ class RunConfig:
         schedule = DelaySchedule.parse(self.delay)
         parse_prefill(self.prefill)
         require(self.runs >= 1, f"--runs must be >= 1, got {self.runs}")
-        require(self.seed >= 0, f"--seed must be >= 0, got {self.seed}")
+        require(0 <= self.seed <= MAX_SEED - self.runs,
+                f"--seed must be in [0, 2**63 - 1 - runs] (run seeds cross the wire as 64-bit ints), "
+                f"got {self.seed}")
         require(self.h >= 2, f"--h must be >= 2, got {self.h}")
         require(self.rmax_t >= 1, f"--rmax-t must be >= 1, got {self.rmax_t}")
         require(self.rmax_t <= MAX_RMAX_T, f"--rmax-t must be <= {MAX_RMAX_T}, got {self.rmax_t}")
@@ -295,6 +297,7 @@ _ALLOWED = {"str": {str}, "str | int": {str, int}, "int": {int}, "int | None": {
             "float | None": {float, type(None)}, "bool": {bool}, "str | None": {str, type(None)}}
 
 #: Bounds that keep a config from the wire from asking for unbounded work.
+MAX_SEED = 2**63 - 1
 MAX_KMAX = 1024
 MAX_RMAX_T = 10_000
 MAX_WINDOW = 1_000_000

@@ -45,6 +45,9 @@ def _ms(values) -> str:
 def summary(payload: dict, elapsed: float) -> str:
     """The one-screen summary of a results payload."""
     cfg, runs = payload["config"], payload["runs"]
+    if not runs:
+        return (f"dsarsa {cfg['algo']} on {cfg['world']}: no run finished"
+                f" ({elapsed:.1f} s); a partial run, if any, is in the results file")
     lines = [f"dsarsa {cfg['algo']} on {cfg['world']} (slip {cfg['slip']}), true delay {cfg['delay']}, "
              f"prefill {cfg['prefill']}, {len(runs)} run(s), seed {cfg['seed']}"]
     learner = (f"γ={cfg['gamma']} policy={cfg['policy']}" if cfg["algo"] == "mbs-rmax" else

@@ -69,8 +69,15 @@ def check_out_path(path: str, suffix: str = ".json") -> Path:
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
         raise ConfigError(f"--out folder {str(parent)!r} does not exist")
-    if not os.access(parent, os.W_OK):
-        raise ConfigError(f"--out folder {str(parent)!r} is not writable")
+    if p.is_dir():
+        raise ConfigError(f"--out {path!r} is a folder")
+    try:                     # the atomic write's temporary file, made and removed now
+        tmp = p.with_name(p.name + ".tmp")
+        with open(tmp, "x"):
+            pass
+        tmp.unlink()
+    except OSError as exc:
+        raise ConfigError(f"--out {path!r} cannot be written ({exc.strerror or exc})") from None
     return p
 
 

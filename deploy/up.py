@@ -60,7 +60,8 @@ def parse_cpus(text: str | None) -> list[int]:
     cpus: list[int] = []
     for part in text.split(","):
         lo, _, hi = part.partition("-")
-        require(lo.isdigit() and (not hi or hi.isdigit()), f"--cpus must be like 0,1 or 0-3, got {text!r}")
+        require(lo.isdigit() and (not hi or hi.isdigit()) and int(lo) <= int(hi or lo) < 4096,
+                f"--cpus must be like 0,1 or 0-3 (ranges low to high), got {text!r}")
         cpus.extend(range(int(lo), int(hi or lo) + 1))
     bad = sorted(set(cpus) - set(allowed))
     require(not bad, f"--cpus {bad} not available here (allowed {allowed})")
@@ -204,7 +205,10 @@ def main(args: argparse.Namespace) -> int:
     endpoint = args.listen or free_endpoint(scheme)
     require(endpoint.startswith(f"{scheme}/"), f"--listen must be {scheme}/HOST:PORT"
             + (" (plain tcp/ needs --insecure)" if scheme == "tls" else "") + f", got {endpoint!r}")
+    require(not endpoint.endswith(":0"), f"--listen {endpoint!r}: port 0 makes the router pick one "
+            "the roles cannot know; name a port, or leave --listen out for a free one")
     run_dir = Path(args.run_dir) if args.run_dir else out.with_suffix(".run")
+    require(not run_dir.exists() or run_dir.is_dir(), f"--run-dir {str(run_dir)!r} exists and is not a folder")
     run_dir.mkdir(parents=True, exist_ok=True)
     if args.insecure:
         print("dsarsa up: INSECURE: plain TCP, no authentication, no access control", flush=True)

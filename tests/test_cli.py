@@ -157,3 +157,36 @@ def test_up_checks_the_masters_flags_before_starting_anything(flag, value, fragm
                           "--out", str(out)], capsys)
     assert rc == 2 and err.count("\n") == 1 and fragment in err, err
     assert not out.with_suffix(".run").exists()         # no process was started
+
+
+@pytest.mark.parametrize("flags, fragment", [
+    (["--cpus", "1-0"], "--cpus must be like 0,1 or 0-3 (ranges low to high), got '1-0'"),
+    (["--listen", "tls/127.0.0.1:0"], "port 0 makes the router pick one the roles cannot know"),
+    (["--seed", "1180591620717411303424"], "--seed must be in [0, 2**63 - 1 - runs]"),
+])
+def test_up_refuses_flags_that_would_fail_after_the_start(flags, fragment, tmp_path, capsys):
+    out = tmp_path / "r.json"
+    rc, _, err = run_cli(["up", "--world", "cliff", "--kmax", "1", "--steps", "10", *flags,
+                          "--out", str(out)], capsys)
+    assert rc == 2 and err.count("\n") == 1 and fragment in err, err
+    assert not out.with_suffix(".run").exists()
+
+
+def test_out_and_run_dir_are_checked_before_any_work(tmp_path, capsys):
+    folder = tmp_path / "x.json"
+    folder.mkdir()
+    rc, _, err = run_cli(["run", "--world", "cliff", "--steps", "10", "--out", str(folder)], capsys)
+    assert rc == 2 and "is a folder" in err, err
+    rc, _, err = run_cli(["run", "--world", "cliff", "--steps", "10", "--out", "/proc/r.json"], capsys)
+    assert rc == 2 and "'/proc/r.json' cannot be written" in err, err
+    afile = tmp_path / "taken"
+    afile.write_text("")
+    rc, _, err = run_cli(["up", "--world", "cliff", "--steps", "10", "--run-dir", str(afile),
+                          "--out", str(tmp_path / "r.json")], capsys)
+    assert rc == 2 and "exists and is not a folder" in err, err
+
+
+def test_the_summary_of_no_finished_run_says_so():
+    from dsarsa.deploy.report import summary
+    text = summary({"config": {"algo": "dsarsa-x", "world": "cliff"}, "runs": []}, 1.0)
+    assert text.startswith("dsarsa dsarsa-x on cliff: no run finished") and "-1" not in text
