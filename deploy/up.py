@@ -9,6 +9,7 @@ SIGTERM stops everything, and no process is left behind.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import os
 import re
@@ -80,6 +81,16 @@ def parse_external(text: str, slave_ks: list[int]) -> list[int]:
     return ks
 
 
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    """In a child before exec: SIGTERM it when `dsarsa up` dies, even by SIGKILL (Linux)."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0) != 0:
+        raise OSError(ctypes.get_errno(), "prctl(PR_SET_PDEATHSIG)")
+
+
 def free_endpoint(scheme: str = "tcp") -> str:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -132,7 +143,11 @@ class Fleet:
         log = open(self.run_dir / f"{name}.log", "wb")
         self.logs.append(log)
         cmd = [sys.executable, "-m", "dsarsa.deploy.cli", *argv]
-        preexec = (lambda: os.sched_setaffinity(0, cpus)) if cpus else None
+        def preexec() -> None:
+            _die_with_parent()
+            if cpus:
+                os.sched_setaffinity(0, cpus)
+
         proc = subprocess.Popen(cmd, stdout=stdout, stderr=log, stdin=subprocess.DEVNULL, bufsize=0,
                                 start_new_session=True, preexec_fn=preexec, env=CHILD_ENV)
         self.procs[name] = proc

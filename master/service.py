@@ -120,6 +120,7 @@ class MasterService:
         self.ready_timeout = opts.ready_timeout
         self.latency = opts.link_latency
         self.progress_every = opts.progress_every
+        self.progress_out = True             # progress lines on stdout (a pipe to dsarsa up)
         self.demote_after = opts.demote_after
         self.drop = DropLog(log)
         world = build_world(cfg)
@@ -399,8 +400,16 @@ class MasterService:
         rate = core.steps / max(time.perf_counter() - self.run_t0, 1e-9)
         slow = len(self.demoted)
         demoted = f" ({slow} not waited for)" if slow else ""
-        print(f"run {self.run} step {core.steps} episode {len(core.record.episode_lengths)} "
-              f"estimated delay {est} slaves {len(self.members)}{demoted} {rate:,.0f} steps/s", flush=True)
+        line = (f"run {self.run} step {core.steps} episode {len(core.record.episode_lengths)} "
+                f"estimated delay {est} slaves {len(self.members)}{demoted} {rate:,.0f} steps/s")
+        if self.progress_out:
+            try:
+                print(line, flush=True)
+            except (BrokenPipeError, OSError):       # the reader (dsarsa up) is gone: log only
+                self.progress_out = False
+                log.warning("stdout is closed: progress goes to this log only")
+        if not self.progress_out:
+            log.info("%s", line)
 
     def env_report(self, steps: int) -> EnvReport:
         self.send(self.keys.end, End(steps))

@@ -14,6 +14,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -459,3 +460,22 @@ def test_a_slave_paused_past_its_lease_is_lost_and_the_run_goes_on(up):
     assert "steps behind: waited for again" in events, events
     assert "slave 2 lost (token gone)" in events, events
     assert run["participants"][-1][2] == [0, 1, 3]
+
+
+def test_sigkill_of_up_takes_every_role_with_it_and_the_master_writes_what_it_has(up):
+    """dsarsa up killed with SIGKILL: each role gets SIGTERM from the kernel (parent-death
+    signal) and ends; the master does not die of its closed stdout but writes its results."""
+    u = up("--world", "cliff", "--kmax", "3", "--steps", "200000", "--runs", "1", "--progress-every", "200")
+    u.wait_for("step 400 ")
+    pids = u.pids()
+    os.kill(u.proc.pid, signal.SIGKILL)           # up alone, not its process group
+    u.proc.wait(10)
+    deadline = time.monotonic() + 30
+    while any(alive(p) for p in pids.values()) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    left = {n: p for n, p in pids.items() if alive(p)}
+    assert not left, f"roles outlived dsarsa up: {left}\n{u.dump()}"
+    data = json.loads(u.out.read_text())
+    assert data["distributed"]["error"] == "interrupted (SIGINT/SIGTERM)", data["distributed"]
+    assert len(data["partial_run"]["predicted_delay"]) >= 400
+    assert "BrokenPipeError" not in (u.run_dir / "master.log").read_text()
