@@ -91,6 +91,17 @@ def _die_with_parent() -> None:
         raise OSError(ctypes.get_errno(), "prctl(PR_SET_PDEATHSIG)")
 
 
+def read_own_results(out: Path, run_id: str) -> dict | None:
+    """The results file if this run wrote it (its run id), else None: an older file at
+    the same path is never shown as this run's."""
+    try:
+        data = json.loads(out.read_text())
+    except (OSError, ValueError):
+        return None
+    own = isinstance(data, dict) and data.get("distributed", {}).get("run_id") == run_id
+    return data if own else None
+
+
 def free_endpoint(scheme: str = "tcp") -> str:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -287,8 +298,12 @@ def main(args: argparse.Namespace) -> int:
         return 130
     finally:
         fleet.close()
-    if out.exists():
-        data = json.loads(out.read_text())
+    data = read_own_results(out, run_id)
+    if data is None:
+        print(f"dsarsa up: the master wrote no results for run {run_id} (see {run_dir}/master.log)",
+              file=sys.stderr)
+        failed.setdefault("master", -1)
+    else:
         print(summary(data, time.perf_counter() - t0))
         dist = data.get("distributed", {})
         drops = {r: d for r, d in dist.get("drops", {}).items() if d}

@@ -479,3 +479,18 @@ def test_sigkill_of_up_takes_every_role_with_it_and_the_master_writes_what_it_ha
     assert data["distributed"]["error"] == "interrupted (SIGINT/SIGTERM)", data["distributed"]
     assert len(data["partial_run"]["predicted_delay"]) >= 400
     assert "BrokenPipeError" not in (u.run_dir / "master.log").read_text()
+
+
+def test_up_never_shows_an_older_results_file_as_this_runs(up):
+    """--out names a results file of another run; the master is killed before it writes:
+    up says that this run wrote nothing, and does not print the old file's summary."""
+    u = up("--world", "cliff", "--kmax", "1", "--steps", "200000", "--runs", "1", "--progress-every", "200")
+    old = {"config": {"algo": "sarsa", "world": "wmaze"}, "runs": [],
+           "distributed": {"run_id": "an-older-run"}}
+    u.wait_for("step 200 ")
+    u.out.write_text(json.dumps(old))
+    os.kill(u.pids()["master"], signal.SIGKILL)
+    rc, data = u.finish()
+    text = "".join(u.lines)
+    assert rc == 1 and "the master wrote no results for run" in text, text
+    assert "sarsa on wmaze" not in text and data == old, text
