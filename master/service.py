@@ -109,6 +109,10 @@ class SlaveFaults:
                 "older_spans": self.older_spans}
 
 
+ENV = ("env", 0)
+"""The env service's entry in the master's presence set."""
+
+
 class Abort(Exception):
     """The run cannot go on; the message says why."""
 
@@ -204,7 +208,7 @@ class MasterService:
 
     # -- readiness (liveliness, then the Start/Ready hello) ------------------------------
     def wait_present(self) -> None:
-        need = {("env", 0)} | {("slave", k) for k in self.ks}
+        need = {ENV} | {("slave", k) for k in self.ks}
         deadline = time.monotonic() + self.ready_timeout
         while not need <= self.present:
             if self.next_message(deadline) is None:
@@ -215,7 +219,7 @@ class MasterService:
     def start_run(self, run: int, seed: int) -> None:
         self.run = run
         start = Start(seed, self.cfg.to_dict())
-        want = {("env", 0)} | {("slave", k) for k in self.ks if ("slave", k) in self.present}
+        want = {ENV} | {("slave", k) for k in self.ks if ("slave", k) in self.present}
         ready: set[tuple[str, int]] = set()
         deadline = time.monotonic() + self.ready_timeout
         while not want <= ready:
@@ -231,10 +235,10 @@ class MasterService:
                         self.drop(Drop("range", f"Ready from {body.role} {body.k} on {key}"), key)
                     else:
                         ready.add((body.role, body.k if body.role == "slave" else 0))
-                want &= self.present | {("env", 0)}
+                want &= self.present | {ENV}
             if time.monotonic() >= deadline:
                 break
-        if ("env", 0) not in ready:
+        if ENV not in ready:
             raise Abort(f"the env service did not answer Start within {self.ready_timeout:g} s")
         self.members = {k for r, k in ready if r == "slave"}
         if not self.members:
@@ -253,6 +257,9 @@ class MasterService:
                                     f"expected {episode}/{step}"), self.keys.obs)
         deadline = time.monotonic() + self.env_timeout
         while True:
+            if ENV not in self.present:
+                raise Abort(f"the env service is gone (its liveliness token vanished; waiting for "
+                            f"episode {episode} step {step})")
             got = self.next_message(deadline)
             if got is None:
                 raise Abort(f"env service silent for {self.env_timeout:g} s "

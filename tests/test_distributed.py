@@ -239,14 +239,17 @@ def test_hostile_publisher_leaves_results_identical_and_counts_drops(up, tmp_pat
 
 def test_env_lost_writes_results_and_fails_clearly(up):
     u = up("--world", "cliff", "--kmax", "3", "--steps", "5000", "--runs", "1",
-           "--progress-every", "200", "--env-timeout", "2")
+           "--progress-every", "200", "--env-timeout", "60")
     u.wait_for("step 200 ")
     os.killpg(u.pids()["env"], signal.SIGKILL)
+    t0 = time.monotonic()
     rc, data = u.finish()
     assert rc == 1
-    assert "env service silent for 2 s" in data["distributed"]["error"]
+    # Its token vanishes with its link, so the master need not wait out --env-timeout.
+    assert "the env service is gone" in data["distributed"]["error"]
     assert data["incomplete"] is True and len(data["partial_run"]["predicted_delay"]) >= 200
-    assert "env service silent" in "".join(u.lines)
+    assert "the env service is gone" in "".join(u.lines)
+    assert time.monotonic() - t0 < 30, "the master waited out --env-timeout"
 
 
 class Hosts:
