@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+from dsarsa.common.errors import require
 from dsarsa.common.wire import Keys
 
 
@@ -61,3 +62,15 @@ def endpoint_host(endpoint: str) -> str:
     rest = endpoint.split("/", 1)[-1].split("#")[0]
     host = rest.rsplit(":", 1)[0]
     return host[1:-1] if host.startswith("[") else host
+
+
+def check_endpoint(e: str, secure: bool) -> None:
+    """An endpoint a role may use: tls/HOST:PORT with credentials, tcp/HOST:PORT without;
+    no #options or ?metadata (the link's settings are the role's, not the endpoint's)."""
+    require("#" not in e and "?" not in e, f"endpoint {e!r}: no #options or ?metadata: "
+            "the link's settings are the role's, not the endpoint's")
+    require(not secure or ":" not in endpoint_host(e), f"endpoint {e!r}: TLS over an IPv6 "
+            "literal does not connect with zenoh 1.10; use an IPv4 address or a name")
+    require(e.startswith("tls/" if secure else "tcp/"), f"endpoint {e!r}: with "
+            + ("--credentials the bus is tls/HOST:PORT (plain tcp/ needs --insecure)" if secure else
+               "--insecure the bus is tcp/HOST:PORT (tls needs --credentials)"))

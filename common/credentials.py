@@ -14,6 +14,8 @@ import datetime as dt
 import ipaddress
 import json
 import os
+import stat
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,7 +41,7 @@ def role_name(role: str, k: int | None = None) -> str:
             f"slave, got {role!r}")
     require((role == "slave") == (k is not None), f"--k goes with --role slave (and only with it), "
             f"got role {role!r} and k {k}")
-    require(k is None or k >= 0, f"--k must be >= 0, got {k}")
+    require(k is None or 0 <= k <= 1024, f"--k must be in [0, 1024], got {k}")
     return f"slave-{k}" if role == "slave" else role
 
 
@@ -57,13 +59,40 @@ def _key_pem(key) -> bytes:
 
 
 def _write_private(path: Path, data: bytes) -> None:
-    """Write a file that holds a private key: mode 0600 from its creation on."""
-    tmp = path.with_name(path.name + ".tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-    os.chmod(tmp, 0o600)
-    os.replace(tmp, path)
+    """Write a file that holds a private key: a new file of ours, mode 0600 from its
+    creation on (mkstemp: O_EXCL, so no planted file or symlink is followed), then
+    renamed over `path`."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            os.fchmod(f.fileno(), 0o600)
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def _read_regular(path: Path, limit: int, what: str) -> bytes:
+    """At most `limit` bytes of a regular file (never a FIFO, device or folder)."""
+    try:
+        if not stat.S_ISREG(path.stat().st_mode):
+            raise ConfigError(f"{what} {str(path)!r}: not a regular file")
+        with path.open("rb") as f:
+            data = f.read(limit + 1)
+    except OSError as exc:
+        raise ConfigError(f"{what} {str(path)!r}: cannot read ({exc.strerror or exc})") from None
+    require(len(data) <= limit, f"{what} {path}: larger than {limit} bytes")
+    return data
+
+
+def _private_folder(folder: Path) -> None:
+    """Refuse a credentials folder another user could have planted or can read."""
+    st = folder.lstat()
+    require(stat.S_ISDIR(st.st_mode), f"credentials folder {str(folder)!r} is not a folder")
+    require(st.st_uid == os.getuid() and not st.st_mode & 0o077,
+            f"credentials folder {str(folder)!r} must be ours and mode 0700 (it is "
+            f"{oct(st.st_mode & 0o777)}, owner uid {st.st_uid}): another user could have planted its CA")
 
 
 def _usage(ca: bool) -> x509.KeyUsage:
@@ -95,15 +124,11 @@ class Bundle:
 
     @classmethod
     def load(cls, path: str | Path) -> "Bundle":
-        p = Path(path)
+        data = _read_regular(Path(path), MAX_BUNDLE, "--credentials")
         try:
-            with p.open("rb") as f:
-                data = f.read(MAX_BUNDLE + 1)
-            require(len(data) <= MAX_BUNDLE, f"--credentials {path}: larger than {MAX_BUNDLE} bytes")
             doc = json.loads(data)
-        except (OSError, ValueError) as exc:
-            raise ConfigError(f"--credentials {str(path)!r}: cannot read a bundle "
-                              f"({type(exc).__name__}: {exc})") from None
+        except (ValueError, RecursionError) as exc:
+            raise ConfigError(f"--credentials {str(path)!r}: not a bundle ({type(exc).__name__})") from None
         require(isinstance(doc, dict) and doc.get("format") == FORMAT,
                 f"--credentials {path}: not a {FORMAT} bundle")
         fields = ("role", "ca", "cert", "key")
@@ -162,12 +187,17 @@ class Authority:
     def open(cls, run_dir: str | Path, now: dt.datetime | None = None) -> "Authority":
         """The run folder's CA; a new one if it has none (a run folder is one trust domain)."""
         folder = Path(run_dir) / FOLDER
-        folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+        try:
+            folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"credentials folder {str(folder)!r}: cannot make it ({exc.strerror})") from None
+        _private_folder(folder)
         cert_path, key_path = folder / "ca.pem", folder / "ca.key"
         if cert_path.exists() or key_path.exists():
             try:
-                cert = x509.load_pem_x509_certificate(cert_path.read_bytes())
-                key = serialization.load_pem_private_key(key_path.read_bytes(), password=None)
+                cert = x509.load_pem_x509_certificate(_read_regular(cert_path, MAX_BUNDLE, "CA"))
+                key = serialization.load_pem_private_key(_read_regular(key_path, MAX_BUNDLE, "CA key"),
+                                                         password=None)
             except (OSError, ValueError, TypeError) as exc:
                 raise ConfigError(f"credentials in {folder}: the CA cannot be read "
                                   f"({type(exc).__name__}: {exc}); move the folder away to start anew") from None

@@ -27,11 +27,11 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 
 
-from dsarsa.common.access import endpoint_host
+from dsarsa.common.access import check_endpoint, endpoint_host
 from dsarsa.common.credentials import Bundle
 from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.link import DelayedIntake
-from dsarsa.common.wire import Drop
+from dsarsa.common.wire import MAX_MESSAGE, Drop
 
 RUNTIME = ("(acc: (handover: app), net: (handover: app), rx: (handover: app), tx: (handover: app), "
            "app: (worker_threads: 1, max_blocking_threads: 2))")
@@ -39,6 +39,9 @@ USER_RUNTIME = "ZENOH_RUNTIME" in os.environ
 os.environ.setdefault("ZENOH_RUNTIME", RUNTIME)
 
 import zenoh  # noqa: E402  (after ZENOH_RUNTIME)
+
+CONNECT_S = 60
+"""Seconds a role keeps trying to reach its router before it gives up with the reason."""
 
 WAKE = 0.5
 """Longest single blocking wait of a receive loop, in seconds."""
@@ -83,11 +86,8 @@ class Link:
         require(self.mode in ("client", "peer", "router"),
                 f"--mode must be client, peer or router, got {self.mode!r}")
         require(self.mode != "client" or self.connect, "--mode client needs at least one --connect ENDPOINT")
-        scheme = "tls" if self.credentials is not None else "tcp"
         for e in (*self.connect, *self.listen):
-            require(e.startswith(f"{scheme}/"), f"endpoint {e!r}: with "
-                    + ("--credentials the bus is tls/HOST:PORT" if self.credentials is not None else
-                       "--insecure the bus is tcp/HOST:PORT (tls needs --credentials)"))
+            check_endpoint(e, secure=self.credentials is not None)
 
     @classmethod
     def from_args(cls, args: argparse.Namespace, role: str, access: dict | None = None) -> "Link":
@@ -120,9 +120,11 @@ def session_config(link: Link) -> "zenoh.Config":
     conf.insert_json5("transport/unicast/lowlatency", "true")
     conf.insert_json5("transport/unicast/qos/enabled", "false")
     conf.insert_json5("transport/link/tx/lease", str(LEASE_MS))
+    # A message larger than the codec accepts is refused by zenoh before it is assembled.
+    conf.insert_json5("transport/link/rx/max_message_size", str(2 * MAX_MESSAGE))
     if link.mode != "router":
-        # A client that starts before its router retries instead of failing.
-        conf.insert_json5("connect/timeout_ms", "-1")
+        # A client that starts before its router retries, for CONNECT_S at most.
+        conf.insert_json5("connect/timeout_ms", str(CONNECT_S * 1000))
     b = link.credentials
     if b is not None:
         side = "listen" if link.mode == "router" else "connect"
@@ -135,6 +137,8 @@ def session_config(link: Link) -> "zenoh.Config":
         # close_link_on_expiration stays off: with the low-latency transport zenoh 1.10.2
         # panics ("handle should be set") in its expiration task whenever a link closes.
     if link.access is not None:
+        # Sessions: one a role, and slack for a restart; one certificate cannot open hundreds.
+        conf.insert_json5("transport/unicast/max_sessions", str(len(link.access["subjects"]) + 8))
         try:
             conf.insert_json5("access_control", json.dumps(link.access))
         except zenoh.ZError as exc:
@@ -144,7 +148,14 @@ def session_config(link: Link) -> "zenoh.Config":
 
 @contextmanager
 def open_session(link: Link):
-    with zenoh.open(session_config(link)) as session:
+    try:
+        session = zenoh.open(session_config(link))
+    except zenoh.ZError as exc:
+        where = ", ".join(link.connect or link.listen)
+        raise ConfigError(f"cannot join the bus at {where} within {CONNECT_S} s: no router there, "
+                          "or it refused this role's credentials (another run's CA?) "
+                          f"[{str(exc)[:80]}]") from None
+    with session:
         yield session
 
 

@@ -34,7 +34,11 @@ def main(args: argparse.Namespace) -> int:
     out = Path(args.out)
     require(out.parent.is_dir() if str(out.parent) else True,
             f"--out folder {str(out.parent)!r} does not exist")
-    require(not out.is_dir(), f"--out {args.out!r} is a folder")
+    require(not out.exists() and not out.is_symlink() or out.is_file() and not out.is_symlink(),
+            f"--out {args.out!r} exists and is not a regular file")
+    for host in args.host:
+        require(host not in ("", "0.0.0.0", "::") and all(c.isalnum() or c in ".-:" for c in host),
+                f"--host must be an address or a name the roles dial, got {host!r}")
     bundle = Authority.open(run).issue(name, tuple(args.host))
     bundle.check(name)
     bundle.save(out)

@@ -9,7 +9,9 @@ import argparse
 import json
 import os
 import signal
+import stat
 import threading
+from pathlib import Path
 
 from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.transport import (USER_RUNTIME, WAKE, Link, add_session_arguments, open_session,
@@ -32,15 +34,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def load_policy(path: str) -> dict:
+    p = Path(path)
     try:
-        with open(path, "rb") as f:
+        require(stat.S_ISREG(p.stat().st_mode), f"--acl {path!r}: not a regular file")
+        with p.open("rb") as f:
             data = f.read(MAX_POLICY + 1)
         require(len(data) <= MAX_POLICY, f"--acl {path}: larger than {MAX_POLICY} bytes")
         policy = json.loads(data)
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"--acl {path!r}: cannot read a policy ({type(exc).__name__}: {exc})") from None
-    require(isinstance(policy, dict) and policy.get("default_permission") == "deny",
-            f"--acl {path}: a policy must be a JSON object whose default_permission is deny")
+    except (OSError, ValueError, RecursionError) as exc:
+        raise ConfigError(f"--acl {path!r}: cannot read a policy ({type(exc).__name__})") from None
+    require(isinstance(policy, dict) and policy.get("enabled") is True
+            and policy.get("default_permission") == "deny" and policy.get("subjects"),
+            f"--acl {path}: a policy must be a JSON object with enabled true, default_permission "
+            "deny and its subjects")
     return policy
 
 

@@ -22,7 +22,7 @@ import time
 from dataclasses import fields
 from pathlib import Path
 
-from dsarsa.common.access import access_control, endpoint_host
+from dsarsa.common.access import access_control, check_endpoint, endpoint_host
 from dsarsa.common.config import RunConfig
 from dsarsa.common.credentials import Authority
 from dsarsa.common.errors import ConfigError, require
@@ -116,8 +116,6 @@ def run_credentials(run_dir: Path, run_id: str, slave_ks: list[int], external: l
                     host: str) -> dict[str, list[str]]:
     """Each role's flags for a secure run: the run folder's CA (made once, then reused),
     a bundle per role started here, and the router's access-control policy."""
-    require(host not in ("0.0.0.0", "::", ""), f"--listen {host!r}: name the address the roles "
-            "dial (it goes into the router's certificate), not a wildcard")
     authority = Authority.open(run_dir)
     policy = authority.folder / "acl.json"
     policy.write_text(json.dumps(access_control(Keys(run_id), slave_ks), indent=1))
@@ -229,13 +227,15 @@ def main(args: argparse.Namespace) -> int:
             f"--run-id must be letters, digits, _ or -, got {run_id!r}")
     scheme = "tcp" if args.insecure else "tls"
     endpoint = args.listen or free_endpoint(scheme)
-    require(endpoint.startswith(f"{scheme}/"), f"--listen must be {scheme}/HOST:PORT"
-            + (" (plain tcp/ needs --insecure)" if scheme == "tls" else "") + f", got {endpoint!r}")
+    check_endpoint(endpoint, secure=not args.insecure)
     require(not endpoint.endswith(":0"), f"--listen {endpoint!r}: port 0 makes the router pick one "
             "the roles cannot know; name a port, or leave --listen out for a free one")
+    require(args.insecure or endpoint_host(endpoint) not in ("0.0.0.0", "::", ""),
+            f"--listen {endpoint!r}: name the address the roles dial (it goes into the router's "
+            "certificate), not a wildcard")
     run_dir = Path(args.run_dir) if args.run_dir else out.with_suffix(".run")
     require(not run_dir.exists() or run_dir.is_dir(), f"--run-dir {str(run_dir)!r} exists and is not a folder")
-    run_dir.mkdir(parents=True, exist_ok=True)
+    run_dir.mkdir(mode=0o700, parents=True, exist_ok=True)     # logs name the run id and port
     if args.insecure:
         print("dsarsa up: INSECURE: plain TCP, no authentication, no access control", flush=True)
         creds = {name: ["--insecure"] for name in ("router", "env", "master", *map(slave_name, cfg.slave_ks))}

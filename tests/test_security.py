@@ -65,20 +65,46 @@ def test_a_bundle_is_refused_with_its_reason(tmp_path):
 
 
 def test_a_bundle_file_that_is_not_one_is_a_one_line_error(tmp_path):
-    for text, reason in (("{", "cannot read a bundle"), ('{"format": "x"}', "not a dsarsa-credentials/1"),
+    for text, reason in (("{", "not a bundle"), ("[" * 30000 + "]" * 30000, "not a bundle"),
+                         ('{"format": "x"}', "not a dsarsa-credentials/1"),
                          ('{"format": "dsarsa-credentials/1", "role": 1}', "needs the strings")):
         p = tmp_path / "b.json"
         p.write_text(text)
         with pytest.raises(ConfigError, match=reason):
             Bundle.load(p)
-    with pytest.raises(ConfigError, match="cannot read a bundle"):
+    with pytest.raises(ConfigError, match="cannot read"):
         Bundle.load(tmp_path / "missing.json")
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    for odd in (fifo, tmp_path, Path("/dev/zero")):     # never opened, so nothing hangs
+        with pytest.raises(ConfigError, match="not a regular file"):
+            Bundle.load(odd)
+
+
+def test_a_planted_or_readable_credentials_folder_is_refused(tmp_path):
+    """Another user's folder (or one others can read) could hold a CA that is not ours."""
+    folder = tmp_path / "run" / "credentials"
+    folder.mkdir(parents=True)
+    folder.chmod(0o755)
+    with pytest.raises(ConfigError, match="must be ours and mode 0700"):
+        Authority.open(tmp_path / "run")
+    folder.chmod(0o700)
+    Authority.open(tmp_path / "run")
+
+
+def test_a_private_key_is_never_written_through_a_planted_file(tmp_path):
+    loot = tmp_path / "loot"
+    loot.write_text("")
+    (tmp_path / "b.json.tmp").symlink_to(loot)          # the old fixed temporary name
+    Authority.open(tmp_path / "run").issue("slave-1").save(tmp_path / "b.json")
+    assert loot.read_text() == "" and not (tmp_path / "b.json").is_symlink()
+    assert oct((tmp_path / "b.json").stat().st_mode & 0o777) == "0o600"
 
 
 def test_role_names_follow_the_rules():
     assert role_name("slave", 3) == "slave-3" and role_name("env") == "env"
     for role, k, reason in (("slave", None, "--k goes with --role slave"), ("env", 2, "--k goes with"),
-                            ("slave", -1, "--k must be >= 0"), ("spy", None, "--role must be")):
+                            ("slave", -1, "--k must be in \\[0, 1024\\]"), ("slave", 10**20, "--k must be in"), ("spy", None, "--role must be")):
         with pytest.raises(ConfigError, match=reason):
             role_name(role, k)
 
@@ -245,11 +271,44 @@ def test_an_expired_or_not_yet_valid_certificate_is_a_clear_one_line_error(tmp_p
     (["up", "--world", "cliff", "--steps", "5", "--listen", "tcp/127.0.0.1:9"], "plain tcp/ needs --insecure"),
     (["credentials", "issue", "--run", "nowhere", "--role", "slave", "--k", "1", "--out", "b.json"],
      "holds no credentials"),
+    (["slave", "--k", "1", "--run-id", "r", "--connect", "tcp/127.0.0.1:9#x=1", "--insecure"],
+     "no #options or ?metadata"),
+    (["up", "--world", "cliff", "--steps", "5", "--listen", "tls/[::1]:9"], "IPv6 literal"),
+    (["up", "--world", "cliff", "--steps", "5", "--listen", "tls/0.0.0.0:9"], "not a wildcard"),
 ])
 def test_insecure_use_must_be_asked_for_and_is_checked(argv, fragment, tmp_path, capsys):
     rc = main([*argv, *(["--out", str(tmp_path / "o.json")] if argv[0] == "up" else [])])
     err = capsys.readouterr().err
     assert rc == 2 and err.count("\n") == 1 and fragment in err, err
+    assert not (tmp_path / "o.run").exists()
+
+
+def test_the_router_refuses_a_policy_that_would_not_enforce(tmp_path):
+    from dsarsa.deploy.router import load_policy
+    for doc in ({"default_permission": "deny"}, {"enabled": False, "default_permission": "deny"},
+                {"enabled": True, "default_permission": "allow", "subjects": [{}]}):
+        p = tmp_path / "acl.json"
+        p.write_text(json.dumps(doc))
+        with pytest.raises(ConfigError, match="enabled true, default_permission deny"):
+            load_policy(str(p))
+    assert load_policy_ok(tmp_path)
+
+
+def load_policy_ok(tmp_path) -> bool:
+    from dsarsa.deploy.router import load_policy
+    p = tmp_path / "good.json"
+    p.write_text(json.dumps(access_control(Keys("r"), [0])))
+    return load_policy(str(p))["enabled"] is True
+
+
+def test_credentials_issue_never_replaces_a_device_or_fifo(tmp_path, capsys):
+    Authority.open(tmp_path / "run")
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    rc = main(["credentials", "issue", "--run", str(tmp_path / "run"), "--role", "slave", "--k", "1",
+               "--out", str(fifo)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "exists and is not a regular file" in err and fifo.exists()
 
 
 @pytest.mark.distributed
