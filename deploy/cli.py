@@ -19,6 +19,7 @@ COMMANDS = {
     "credentials": ("dsarsa.deploy.credcmd", "credentials for a role that joins from another host"),
     "figures": ("dsarsa.deploy.figures", "regenerate the paper's Figures 1-14 and the ablations, "
                 "with CSVs, summary.json and the reproduction report"),
+    "plot": ("dsarsa.deploy.plotcmd", "draw results files of run/up as FIG.png, with FIG.csv beside it"),
 }
 
 
