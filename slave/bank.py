@@ -10,6 +10,17 @@ Only the history Algorithm 1 still reads is kept (s_{n-2..n}, r_{n-1..n} and
 a_{n-kmax-2..n-1}, cut back every TRIM_EVERY steps), so one endless episode (the cliff)
 runs in bounded memory.
 
+The model is sparse: Memorize keeps only the successors seen, with their counts (one dict
+over the flat (slave, s, a, s') index), and the arg-max successor ml incrementally, so
+Memorize costs O(K) and Predict O(k) look-ups per slave, whatever S is. The traces are a
+K x S x A array in a small bank (K·S·A <= SPARSE_TRACES): every step decays all of it and
+adds αδe to all of Q, which numpy does in a few calls. A larger bank keeps only its live
+traces: the (slave, s, a) set since the episode's start, with their values (every other
+trace is 0.0), and drops the ones that reached exactly 0.0 (cleared, or underflowed) when
+the list fills up. That is exact, bit for bit: the same products on the same entries, and
+where the dense form adds αδ·0.0 = ±0.0 to Q, Q keeps its bits (Q is never -0.0 and αδ is
+finite). A step then costs O(K·A + live traces), the episode's reset O(live traces).
+
 Variants, all on the same code:
   * dSARSA(λ)k        predict=True,  clear_traces=True
   * Sarsa(λ)          dSARSA(λ)k with k = 0 (the paper, section 5 (1))
@@ -93,6 +104,12 @@ class DSarsaBank(Algorithm1Step):
 
     #: how often the history lists are cut back to what Algorithm 1 still reads.
     TRIM_EVERY = 64
+    #: K·S·A above which the bank touches only its live traces (see the module docstring).
+    #: Measured (tests/bench/bench_scale.py --crossover): dense and sparse cross near
+    #: K·S·A = 40,000 at kmax 15 and 20,000 at kmax 5 on open mazes.
+    SPARSE_TRACES = 32768
+    #: the live list's first size, per slave (it grows as needed).
+    LIVE_START = 64
 
     def __init__(self, n_states: int, n_actions: int, ks: list[int], options: LearnerOptions,
                  rngs: list[np.random.Generator]):
@@ -107,12 +124,29 @@ class DSarsaBank(Algorithm1Step):
         self._k = np.array(ks, dtype=np.int64)
         self._rows = np.arange(K)
         self.Q = np.zeros((K, S, A))                     # lines 1-3
-        self.e = np.zeros((K, S, A))
-        self.counts = np.zeros((K, S, A, S), dtype=np.int64)   # Memorize's tallies
+        # The traces: dense, or (a large bank) only the live ones (see the module docstring).
+        self.sparse_traces = K * S * A > self.SPARSE_TRACES
+        if self.sparse_traces:
+            cap = self.LIVE_START * K
+            self._live = np.empty(cap, dtype=np.int64)   # flat (slave, s, a) of each live trace
+            self._lv = np.empty(cap)                     # its value
+            self._lrow = np.empty(cap, dtype=np.int64)   # its slave
+            self._nlive = 0
+            self._pos = np.full(K * S * A, -1, dtype=np.int64)   # where a pair is live, or -1
+            self._arange_a = np.arange(A)
+            self._traces, self._add_q, self._reset_traces = (
+                self._traces_sparse, self._add_q_sparse, self._reset_traces_sparse)
+        else:
+            self._e = np.zeros((K, S, A))
+            self._ef = self._e.reshape(-1)
+        # Memorize's tallies of the successors seen, at the flat (slave, s, a, s') index;
+        # an absent key is a zero count (sparse: no K x S x A x S table).
+        self._counts: dict[int, int] = {}
         # Most likely successor of (s, a). Unseen pairs predict s itself (our choice, the
         # paper is silent); ties in P̂ go to the lowest state index (our choice).
         self.ml = np.broadcast_to(np.arange(S)[None, :, None], (K, S, A)).copy()
-        self._ml_list = self.ml.tolist()                 # Python mirror for fast rollouts
+        states = list(range(S))                          # one int object per state, shared
+        self._ml_list = [[[s] * A for s in states] for _ in range(K)]   # mirror for rollouts
         self.hits = np.zeros(K, dtype=np.int64)          # t
         self.tries = np.zeros(K, dtype=np.int64)         # T
         self._window = (np.zeros((K, options.confidence_window), dtype=bool)
@@ -131,8 +165,7 @@ class DSarsaBank(Algorithm1Step):
         self._off = 0
         self.episode = -1
         # Flat views and per-slave offsets: one `take` beats three-array fancy indexing.
-        self._Qf, self._ef, self._mlf = self.Q.reshape(-1), self.e.reshape(-1), self.ml.reshape(-1)
-        self._cf = self.counts.reshape(-1)
+        self._Qf, self._mlf = self.Q.reshape(-1), self.ml.reshape(-1)
         self._base = self._rows * (S * A)
         self._minus_k = -self._k
         self._conf = np.zeros(K)
@@ -140,6 +173,26 @@ class DSarsaBank(Algorithm1Step):
             self._learn = self._learn_greedy_warmup
 
     # -- public ----------------------------------------------------------------------
+    @property
+    def counts(self) -> np.ndarray:
+        """Memorize's tallies as a dense (K, S, A, S) array, made on demand: for tests and
+        diagnostics only (it is K·S²·A·8 bytes; the bank itself never holds it)."""
+        K, S, A = len(self.ks), self.n_states, self.n_actions
+        flat = np.zeros(K * S * A * S, dtype=np.int64)
+        for i, c in self._counts.items():
+            flat[i] = c
+        return flat.reshape(K, S, A, S)
+
+    @property
+    def e(self) -> np.ndarray:
+        """The eligibility traces, (K, S, A): the array itself, or (sparse) made on demand."""
+        if not self.sparse_traces:
+            return self._e
+        flat = np.zeros(self.Q.size)
+        n = self._nlive
+        flat[self._live[:n]] = self._lv[:n]
+        return flat.reshape(self.Q.shape)
+
     @property
     def confidence(self) -> np.ndarray:
         """conf_n = t / T for every slave (0 before its first prediction)."""
@@ -162,7 +215,7 @@ class DSarsaBank(Algorithm1Step):
         n = fb.step
         if n == 0:                                        # lines 4-7 (and the slave's t, T)
             self.episode = fb.episode
-            self.e.fill(0.0)
+            self._reset_traces()
             self._states, self._actions, self._rewards = [fb.state], [], [0.0]
             self._n, self._trim_at, self._off = 0, self.TRIM_EVERY, 0
             if self.opt.confidence_scope == "episode":
@@ -203,7 +256,7 @@ class DSarsaBank(Algorithm1Step):
         if m == 0:
             return
         o = self.opt
-        S, A = self.n_states, self.n_actions
+        A = self.n_actions
         whole = m == len(self.ks)
         base = self._base if whole else self._base[:m]
         states = self._states
@@ -213,14 +266,10 @@ class DSarsaBank(Algorithm1Step):
         c = self._acts.take(at + 1)                       # a_{n-k-1}
         at2 = base + s2 * A + b                           # flat index of (s_{n-2}, a_{n-k-2})
         at1 = base + s1 * A + c                           # flat index of (s_{n-1}, a_{n-k-1})
-        e = self.e[:m]
-        e *= self._gl                                     # line 17 (s != s_{n-2})
-        if o.clear_traces:
-            e[:, s2, :] = 0.0                             # lines 14-15
-        self._ef[at2] = 1.0                               # lines 12-13
+        self._traces(m, s2, at2)                          # lines 12-17
         Qf = self._Qf
         delta = self._rewards[-2] + o.gamma * Qf.take(at1) - Qf.take(at2)     # line 18
-        self.Q[:m] += (o.alpha * delta)[:, None, None] * e                    # lines 19-20
+        self._add_q(m, o.alpha * delta)                   # lines 19-20
         if not o.predict:
             return
         guess = self._mlf.take(at1)                       # ŝ_n = Predict(s_{n-1}, {a_{n-k-1}})
@@ -231,7 +280,7 @@ class DSarsaBank(Algorithm1Step):
             self._window[:m] = np.roll(self._window[:m], -1, axis=1)
             self._window[:m, -1] = hit
         self._update_confidence(m)                        # conf_n <- t / T
-        self._memorize(at1, at1 * S, guess, s0)           # line 21
+        self._memorize(at1, guess, s0)                    # line 21
 
     def _learn_greedy_warmup(self, n: int) -> None:
         """_learn with warmup_bootstrap="greedy" (a diagnostic, not the paper's): for the
@@ -249,17 +298,17 @@ class DSarsaBank(Algorithm1Step):
         DSarsaBank._learn(self, n)
         self.Q[rows, s1, c] += held - best               # keep the update's own change
 
-    def _memorize(self, at: np.ndarray, row: np.ndarray, old: np.ndarray, s_next: int) -> None:
-        """Memorize(s, a, s') for each slave's (s, a) at flat index `at` (count row `row`),
-        keeping the arg-max successor `ml` current; `old` is its value before."""
-        cf = self._cf
-        cf[row + s_next] += 1
-        c_new = cf.take(row + s_next)
-        c_old = cf.take(row + old)
-        take = (c_new > c_old) | ((c_new == c_old) & (s_next < old))
-        if take.any():
-            S, A = self.n_states, self.n_actions
-            for flat in at[take].tolist():
+    def _memorize(self, at: np.ndarray, old: np.ndarray, s_next: int) -> None:
+        """Memorize(s, a, s') for each slave's (s, a) at flat index `at`, keeping the
+        arg-max successor `ml` current (ties to the lowest state); `old` is its value
+        before. Two dict look-ups per slave, whatever S is."""
+        counts, S, A = self._counts, self.n_states, self.n_actions
+        for flat, o in zip(at.tolist(), old.tolist()):
+            row = flat * S
+            c_new = counts.get(row + s_next, 0) + 1
+            counts[row + s_next] = c_new
+            c_old = counts.get(row + o, 0)               # c_new itself if o is s_next
+            if c_new > c_old or (c_new == c_old and s_next < o):
                 self._mlf[flat] = s_next
                 i, rest = divmod(flat, S * A)
                 self._ml_list[i][rest // A][rest % A] = s_next
@@ -269,16 +318,79 @@ class DSarsaBank(Algorithm1Step):
         m = bisect_right(self.ks, n - 1)                  # n >= k + 1
         if m == 0:
             return
-        rows, k = self._rows[:m], self._k[:m]
+        k = self._k[:m]
         s1 = self._states[-2]
         c = self._acts[n - k - 1 - self._off]             # a_{n-k-1}
-        e = self.e[:m]
+        at = self._base[:m] + s1 * self.n_actions + c     # flat index of (s_{n-1}, a_{n-k-1})
+        self._traces(m, s1, at)
+        delta = self._rewards[-1] - self._Qf.take(at)
+        self._add_q(m, self.opt.alpha * delta)
+
+    # -- the traces: lines 12-17 and 19-20, dense or on the live entries only ---------------
+    def _traces(self, m: int, s: int, at: np.ndarray) -> None:
+        """Decay the first m slaves' traces (line 17), clear the other actions of s (lines
+        14-15) and set each slave's (s, a) at flat index `at` to 1 (lines 12-13)."""
+        e = self._e[:m]
         e *= self._gl
         if self.opt.clear_traces:
-            e[:, s1, :] = 0.0
-        e[rows, s1, c] = 1.0
-        delta = self._rewards[-1] - self.Q[rows, s1, c]
-        self.Q[:m] += (self.opt.alpha * delta)[:, None, None] * e
+            e[:, s, :] = 0.0
+        self._ef[at] = 1.0
+
+    def _add_q(self, m: int, ad: np.ndarray) -> None:
+        """Q += αδe for the first m slaves (lines 19-20); `ad` is each one's αδ."""
+        self.Q[:m] += ad[:, None, None] * self._e[:m]
+
+    def _reset_traces(self) -> None:
+        self._e.fill(0.0)
+
+    # Sparse: the live traces are the first _nlive entries of _live (where), _lv (value)
+    # and _lrow (whose); _pos maps a flat index to its entry. Only slaves that learned this
+    # episode have live traces, and they are a prefix within m, so the others' traces are
+    # 0.0 as in the dense form.
+    def _traces_sparse(self, m: int, s: int, at: np.ndarray) -> None:
+        n, lv, pos = self._nlive, self._lv, self._pos
+        lv[:n] *= self._gl                                # line 17, on the live traces
+        if self.opt.clear_traces:                         # lines 14-15
+            where = pos.take((self._base[:m] + s * self.n_actions)[:, None] + self._arange_a)
+            lv[where[where >= 0]] = 0.0
+        where = pos.take(at)                              # lines 12-13
+        lv[where[where >= 0]] = 1.0
+        new = at[where < 0]
+        if new.size:
+            self._admit(new)
+
+    def _admit(self, new: np.ndarray) -> None:
+        """Make the flat indices `new` live with the value 1.0: first, when the list is
+        full, drop the entries that are 0.0, and grow it if it is still half full."""
+        n, k = self._nlive, new.size
+        if n + k > self._live.size:
+            keep = self._lv[:n] != 0.0
+            self._pos[self._live[:n][~keep]] = -1
+            live, lv, lrow = self._live[:n][keep], self._lv[:n][keep], self._lrow[:n][keep]
+            n = live.size
+            if 2 * (n + k) > self._live.size:
+                cap = 2 * (n + k)
+                self._live, self._lv = np.empty(cap, dtype=np.int64), np.empty(cap)
+                self._lrow = np.empty(cap, dtype=np.int64)
+            self._live[:n], self._lv[:n], self._lrow[:n] = live, lv, lrow
+            self._pos[live] = np.arange(n)
+        self._live[n:n + k] = new
+        self._lv[n:n + k] = 1.0
+        self._lrow[n:n + k] = new // self.Q[0].size
+        self._pos[new] = np.arange(n, n + k)
+        self._nlive = n + k
+
+    def _add_q_sparse(self, m: int, ad: np.ndarray) -> None:
+        n = self._nlive
+        if n:
+            if m < len(self.ks):              # the others have no live trace: αδ = 0 adds 0
+                ad = np.concatenate((ad, np.zeros(len(self.ks) - m)))
+            live, Qf = self._live[:n], self._Qf
+            Qf.put(live, Qf.take(live) + ad.take(self._lrow[:n]) * self._lv[:n])
+
+    def _reset_traces_sparse(self) -> None:
+        self._pos[self._live[:self._nlive]] = -1
+        self._nlive = 0
 
     def predicted_states(self, n: int) -> np.ndarray:
         """ŝ_{n+k} = Predict(s_n, {a_{n-k}, ..., a_{n-1}}) per slave (line 22), or s_n where

@@ -7,7 +7,17 @@ numpy calls on arrays of a few dozen numbers a step; here the tables are Python 
 the eligibility traces a dict of their non-zero entries, which is several times cheaper,
 above all with 16 processes taking turns on 2 cores and each starting from a cold cache.
 
-Skipping the zero traces is exact: Q + αδ·0 is Q (Q is never -0.0 and αδ is finite).
+Skipping the zero traces is exact: Q + αδ·0 is Q (Q is never -0.0 and αδ is finite). A
+trace that decays to exactly 0.0 (at once when γλ = 0, else by underflow some 745/ln(1/γλ)
+steps after it was set: 933 steps at γλ = 0.45) is dropped too, every TRIM_EVERY steps, so
+the live traces are those set within that window and the last TRIM_EVERY steps, not every
+pair the episode met (γλ = 1 never drops one).
+
+The model is sparse: Memorize keeps, per (s, a), only the successors seen, with their
+counts (one dict over the flat (s, a, s') index), so its size grows with what was seen,
+not with S². ml, the arg-max successor of each pair, is kept incrementally as before, so
+Predict (k look-ups in ml) and Memorize (two dict look-ups) cost O(1) per pending action,
+whatever S is. A step costs O(k + live traces), with no O(S) term.
 
 Memory is bounded: Algorithm 1 at step n reads only s_{n-2..n}, r_{n-1..n} and
 a_{n-k-2..n-1}, so the history lists end at step n (index -1 is s_n, r_n and a_{n-1}) and
@@ -40,7 +50,9 @@ class Slave(Algorithm1Step):
         self.n_states, self.n_actions, self.k, self.ks, self.opt = S, A, k, [k], options
         self._Q = [0.0] * (S * A)                          # lines 1-3, flat (s, a)
         self._e: dict[int, float] = {}                     # the non-zero traces
-        self._counts = [0] * (S * A * S)                   # Memorize's tallies, flat (s, a, s')
+        # Memorize's tallies of the successors seen, at the flat (s, a, s') index; an
+        # absent key is a zero count (sparse: no S x A x S table, see the module docstring).
+        self._counts: dict[int, int] = {}
         # Unseen pairs predict s itself; ties in P̂ go to the lowest index (as in DSarsaBank).
         self._ml = [s for s in range(S) for _ in range(A)]
         self._t = self._T = 0
@@ -73,8 +85,13 @@ class Slave(Algorithm1Step):
 
     @property
     def counts(self) -> np.ndarray:
+        """Memorize's tallies as a dense (1, S, A, S) array, made on demand: for tests and
+        diagnostics only (it is S²·A·8 bytes; the learner itself never holds it)."""
         S, A = self.n_states, self.n_actions
-        return np.array(self._counts, dtype=np.int64).reshape(1, S, A, S)
+        flat = np.zeros(S * A * S, dtype=np.int64)
+        for i, c in self._counts.items():
+            flat[i] = c
+        return flat.reshape(1, S, A, S)
 
     @property
     def ml(self) -> np.ndarray:
@@ -121,10 +138,14 @@ class Slave(Algorithm1Step):
         return n
 
     def _trim(self, n: int) -> None:
-        """Cut the history back to what steps n and n+1 read (see the module docstring)."""
+        """Cut the history back to what steps n and n+1 read (see the module docstring),
+        and drop the traces that decayed to exactly 0.0: each would add αδ·0.0 = ±0.0 to
+        Q, which leaves Q's bits as they are (Q is never -0.0), and stays 0.0 until lines
+        12-13 set it again (the e property reads an absent trace as 0.0)."""
         del self._states[:-3]
         del self._rewards[:-2]
         del self._actions[:-self._keep]
+        self._e = {i: x for i, x in self._e.items() if x}
         self._trim_at = n + self.TRIM_EVERY
 
     def _trace_update(self, s: int, at: int, delta: float) -> None:
@@ -165,8 +186,9 @@ class Slave(Algorithm1Step):
         else:
             self._conf = self._t / self._T                  # conf_n <- t / T
         counts, row = self._counts, at1 * self.n_states     # line 21: Memorize
-        counts[row + s0] += 1
-        c_new, c_old = counts[row + s0], counts[row + guess]
+        c_new = counts.get(row + s0, 0) + 1
+        counts[row + s0] = c_new
+        c_old = counts.get(row + guess, 0)                  # c_new itself if guess is s0
         if c_new > c_old or (c_new == c_old and s0 < guess):
             self._ml[at1] = s0
 
