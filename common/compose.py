@@ -16,12 +16,14 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-from dsarsa.common.config import DEFAULT_SLIP, MODEL_LIMIT, WORLD_NAMES, RunConfig, parse_prefill
+from dsarsa.common.config import (DEFAULT_SLIP, GYM_PREFIX, MODEL_LIMIT, WORLD_NAMES, RunConfig,
+                                  parse_prefill)
 from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.seeding import generator, run_seed
 from dsarsa.common.wire import EpisodeStart
 from dsarsa.envsvc.core import EnvCore
 from dsarsa.envsvc.delayline import DelaySchedule
+from dsarsa.envsvc.gymworld import GymWorld, make_gym_env
 from dsarsa.envsvc.worlds import Cliff, Maze, Slippery, parse_maze
 from dsarsa.master.core import MasterCore, RunRecord
 from dsarsa.master.loop import Finished, MasterLoop, Observer
@@ -59,15 +61,19 @@ def wmaze() -> Maze:
 
 
 def make_world(spec: str, slip: float | None = None, h: int = 10):
-    """Build a world from its CLI name: wmaze, wmaze-noisy, cliff, cliff-noisy or maze:PATH."""
-    if spec.startswith("maze:"):
+    """Build a world from its CLI name: wmaze, wmaze-noisy, cliff, cliff-noisy, maze:PATH
+    or gym:ID[:KEY=VALUE,...]."""
+    if spec.startswith(GYM_PREFIX):
+        base, default_slip = GymWorld(make_gym_env(spec), spec), 0.0
+    elif spec.startswith("maze:"):
         base, default_slip = load_maze(spec[len("maze:"):]), 0.0
     elif spec in ("wmaze", "wmaze-noisy"):
         base, default_slip = wmaze(), DEFAULT_SLIP[spec]
     elif spec in ("cliff", "cliff-noisy"):
         base, default_slip = Cliff(h=h), DEFAULT_SLIP[spec]
     else:
-        raise ConfigError(f"--world must be one of {', '.join(WORLD_NAMES)} or maze:PATH, got {spec!r}")
+        raise ConfigError(f"--world must be one of {', '.join(WORLD_NAMES)}, maze:PATH or gym:ID, "
+                          f"got {spec[:80]!r}")
     p = default_slip if slip is None else slip
     return Slippery(base, p, name=spec) if p > 0 else base
 
@@ -78,6 +84,9 @@ def build_world(cfg: RunConfig):
     the slaves' count model fits. The CLI and every role given a Start run these."""
     world = make_world(cfg.world, cfg.slip, cfg.h)
     parse_prefill(cfg.prefill, world.n_actions)
+    if cfg.algo == "mbs-rmax":
+        require(rmax_reward(cfg, world) is not None,
+                f"--algo mbs-rmax needs R_max, and {cfg.world} declares no reward range: give --rmax-r R")
     S, A = world.n_states, world.n_actions
     # MBS+R-max plans on float S x A x S arrays besides its counts: about three tables.
     need = cfg.n_slaves * S * A * S * 8 * (3 if cfg.algo == "mbs-rmax" else 1)
@@ -86,6 +95,11 @@ def build_world(cfg: RunConfig):
             f"needs {need / 2**30:.1f} GiB, limit {MODEL_LIMIT / 2**30:.0f} GiB "
             "(lower --h, --kmax or the maze size)")
     return world
+
+
+def rmax_reward(cfg: RunConfig, world) -> float | None:
+    """MBS+R-max's optimistic reward: --rmax-r, else the world's own (None: unknown)."""
+    return cfg.rmax_r if cfg.rmax_r is not None else world.r_max
 
 
 # -- the roles' cores -------------------------------------------------------------------
@@ -118,7 +132,7 @@ def build_learner(cfg: RunConfig, world, seed: int, ks: Sequence[int] | None = N
     if cfg.algo == "mbs-rmax":
         (k,) = ks
         return MbsRmax(world.n_states, world.n_actions, k, cfg.gamma, cfg.rmax_t,
-                       cfg.rmax_k1, world.r_max, generator(seed, "slave", k),
+                       cfg.rmax_k1, rmax_reward(cfg, world), generator(seed, "slave", k),
                        early_predict=cfg.early_predict, terminal_update=cfg.terminal_update)
     options = options or learner_options(cfg)
     if len(ks) == 1:                       # one slave: the scalar form, bitwise the same

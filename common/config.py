@@ -28,6 +28,13 @@ _PAPER = {
 }
 
 
+# Gymnasium worlds: the paper's values were tuned for its two worlds and do not carry over.
+# These generic defaults (our choice) are the same for every gym:ID world and are named as
+# defaults in the run's summary; the Gymnasium prefill is `random` (no env has a stay action).
+GYM_DEFAULTS = dict(alpha=0.5, gamma=0.95, lam=0.5, policy="egreedy:0.05",
+                    dsarsa_policy="egreedy:0.05", rmax_k1=1, kmax=7)
+GYM_PREFIX = "gym:"
+
 WORLD_NAMES = ("wmaze", "wmaze-noisy", "cliff", "cliff-noisy")
 #: The paper's noise levels (section 5.1.2 and 5.2.2).
 DEFAULT_SLIP = {"wmaze": 0.0, "wmaze-noisy": 0.3, "cliff": 0.0, "cliff-noisy": 0.1}
@@ -134,15 +141,16 @@ class RunConfig:
     """Everything that decides a run. `None` means "the paper's value for this world"."""
 
     world: str = "wmaze"
-    """wmaze, wmaze-noisy, cliff, cliff-noisy, or maze:PATH."""
+    """wmaze, wmaze-noisy, cliff, cliff-noisy, maze:PATH, or gym:ID[:KEY=VALUE,...]."""
     slip: float | None = None
     """Probability that an action is replaced by a random other one (0.3 noisy maze, 0.1 noisy cliff)."""
     h: int = 10
     """Number of cliff states s_1..s_h (our reconstruction; the paper does not give it)."""
     delay: str = "5"
     """True control delay k of the env's delay line: K, or a schedule K@STEP,K@STEP."""
-    prefill: str = "hold"
-    """What the world applies before the first command arrives: hold, random or an action index."""
+    prefill: str | int | None = None
+    """What the world applies before the first command arrives: hold, random or an action
+    index (default hold; random on gym:ID worlds, which have no stay action)."""
     algo: str = "dsarsa-x"
     """sarsa, dsarsa (Schuitema), dsarsa-k, dsarsa-x or mbs-rmax."""
     k: int | None = None
@@ -169,6 +177,8 @@ class RunConfig:
     """MBS+R-max: planning horizon T of value iteration."""
     rmax_k1: int | None = None
     """MBS+R-max: visits after which a pair is known (paper: 1 noiseless, 10 noisy)."""
+    rmax_r: float | None = None
+    """MBS+R-max: the optimistic reward R_max (default: the world's; a gym env's reward_range)."""
     episodes: int | None = None
     """Episodes per run (the maze's default: 100). Exclusive with --steps."""
     max_steps: int | None = None
@@ -182,16 +192,30 @@ class RunConfig:
 
     @property
     def family(self) -> str:
+        if self.world.startswith(GYM_PREFIX):
+            return "gym"
         return "cliff" if self.world.startswith("cliff") else "maze"
+
+    def defaulted(self) -> list[str]:
+        """The meta-parameters an unresolved config leaves to resolve()'s defaults."""
+        return [n for n in ("alpha", "gamma", "lam", "policy") if getattr(self, n) is None]
 
     def resolve(self) -> "RunConfig":
         """Fill every unset field from the paper and check every rule."""
         require(self.algo in ALGOS, f"--algo must be one of {', '.join(ALGOS)}, got {self.algo!r}")
         slip = self.slip if self.slip is not None else DEFAULT_SLIP.get(self.world, 0.0)
         require(0.0 <= slip <= 1.0, f"--slip must be in [0, 1], got {slip}")
-        paper = _PAPER[(self.family, slip > 0)]
+        gym = self.family == "gym"
+        paper = GYM_DEFAULTS if gym else _PAPER[(self.family, slip > 0)]
         schedule = DelaySchedule.parse(self.delay)
-        parse_prefill(self.prefill)
+        prefill = parse_prefill(("random" if gym else "hold") if self.prefill is None else self.prefill)
+        require(not (gym and prefill == "hold"),
+                f"--prefill hold needs a stay action, and a Gymnasium env has none: use random "
+                f"(the default on {self.world}) or an action index")
+        require(self.rmax_r is None or math.isfinite(self.rmax_r),
+                f"--rmax-r must be a finite number, got {self.rmax_r}")
+        require(self.rmax_r is None or self.algo == "mbs-rmax",
+                f"--rmax-r applies only to --algo mbs-rmax, got {self.rmax_r}")
         require(self.runs >= 1, f"--runs must be >= 1, got {self.runs}")
         require(0 <= self.seed <= MAX_SEED - self.runs,
                 f"--seed must be in [0, 2**63 - 1 - runs] (run seeds cross the wire as 64-bit ints), "
@@ -201,7 +225,7 @@ class RunConfig:
         require(self.rmax_t <= MAX_RMAX_T, f"--rmax-t must be <= {MAX_RMAX_T}, got {self.rmax_t}")
         require(not (self.episodes is not None and self.steps is not None),
                 "--episodes and --steps are exclusive, got both")
-        episodic = self.family == "maze"
+        episodic = self.family != "cliff"
         episodes, steps = self.episodes, self.steps
         if episodes is None and steps is None:
             episodes, steps = (100, None) if episodic else (None, 3000)
@@ -247,8 +271,8 @@ class RunConfig:
         rmax_k1 = paper["rmax_k1"] if self.rmax_k1 is None else self.rmax_k1
         require(rmax_k1 >= 1, f"--rmax-k1 must be >= 1, got {rmax_k1}")
         # The early rollout treats the steps before the first command as holds.
-        require(not self.early_predict or self.prefill == "hold",
-                f"--early-predict needs --prefill hold, got {self.prefill!r}")
+        require(not self.early_predict or prefill == "hold",
+                f"--early-predict needs --prefill hold, got {prefill!r}")
         require(self.confidence_scope in ("episode", "run"),
                 f"--confidence-scope must be episode or run, got {self.confidence_scope!r}")
         require(self.confidence_window >= 0,
@@ -256,7 +280,7 @@ class RunConfig:
         require(self.confidence_window <= MAX_WINDOW,
                 f"--confidence-window must be <= {MAX_WINDOW}, got {self.confidence_window}")
         out = replace(
-            self, slip=slip, delay=str(schedule), k=k, kmax=kmax, policy=policy,
+            self, slip=slip, delay=str(schedule), prefill=prefill, k=k, kmax=kmax, policy=policy,
             alpha=None if mbs else paper["alpha"] if self.alpha is None else self.alpha,
             gamma=paper["gamma"] if self.gamma is None else self.gamma,
             lam=None if mbs else paper["lam"] if self.lam is None else self.lam,
@@ -293,7 +317,7 @@ class RunConfig:
 
 
 #: Value types a config field of each annotation takes (an int is also a float).
-_ALLOWED = {"str": {str}, "str | int": {str, int}, "int": {int}, "int | None": {int, type(None)},
+_ALLOWED = {"str": {str}, "str | int": {str, int}, "str | int | None": {str, int, type(None)}, "int": {int}, "int | None": {int, type(None)},
             "float | None": {float, type(None)}, "bool": {bool}, "str | None": {str, type(None)}}
 
 #: Bounds that keep a config from the wire from asking for unbounded work.

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -42,8 +43,12 @@ def _ms(values) -> str:
     return f"{a.mean():.1f} ± {a.std():.1f}" if a.size else "-"
 
 
-def summary(payload: dict, elapsed: float) -> str:
-    """The one-screen summary of a results payload."""
+_SYMBOL = {"alpha": "α", "gamma": "γ", "lam": "λ", "policy": "policy"}
+
+
+def summary(payload: dict, elapsed: float, defaulted: Sequence[str] = ()) -> str:
+    """The one-screen summary of a results payload; `defaulted` names the meta-parameters
+    the user left to the defaults (said when they are not the paper's)."""
     cfg, runs = payload["config"], payload["runs"]
     if not runs:
         return (f"dsarsa {cfg['algo']} on {cfg['world']}: no run finished"
@@ -59,6 +64,13 @@ def summary(payload: dict, elapsed: float) -> str:
     if cfg["algo"] == "mbs-rmax":
         learner += f" T={cfg['rmax_t']} K1={cfg['rmax_k1']}"
     lines.append("  " + learner)
+    if cfg["world"].startswith("gym:"):
+        given = [n for n in defaulted if not (n in ("alpha", "lam") and cfg["algo"] == "mbs-rmax")]
+        if given:
+            lines.append("  " + ", ".join(f"{_SYMBOL[n]}={cfg[n]}" for n in given)
+                         + ": dsarsa's generic defaults for Gymnasium worlds, not the paper's")
+        if cfg["prefill"] == "random":
+            lines.append("  prefill random: a Gymnasium env has no stay action (--prefill A for a fixed one)")
     steps = sum(sum(r["episode_lengths"]) for r in runs)
     if cfg["steps"] is None:
         first = [r["episode_lengths"][0] for r in runs if r["episode_lengths"]]

@@ -23,11 +23,14 @@ class ArgumentParser(argparse.ArgumentParser):
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
     d = RunConfig()
     g = p.add_argument_group("world")
-    g.add_argument("--world", default=d.world, help="wmaze, wmaze-noisy, cliff, cliff-noisy or maze:PATH")
+    g.add_argument("--world", default=d.world,
+                   help="wmaze, wmaze-noisy, cliff, cliff-noisy, maze:PATH or gym:ID[:KEY=VALUE,...] "
+                        "(a registered Gymnasium env with Discrete spaces; needs the [gym] extra)")
     g.add_argument("--slip", type=float, help="action noise: P(replaced by a random other action)")
     g.add_argument("--h", type=int, default=d.h, help="cliff states s_1..s_h (default %(default)s)")
     g.add_argument("--delay", default=d.delay, help="true control delay K, or K@STEP,K@STEP,... (default %(default)s)")
-    g.add_argument("--prefill", default=d.prefill, help="hold, random or an action index (default %(default)s)")
+    g.add_argument("--prefill", default=d.prefill,
+                   help="hold, random or an action index (default hold; random on gym:ID worlds)")
     g = p.add_argument_group("learner")
     g.add_argument("--algo", default=d.algo, help=f"{', '.join(ALGOS)} (default %(default)s)")
     g.add_argument("--k", type=int, help="delay a known-delay learner assumes (default: the true initial delay)")
@@ -44,6 +47,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="do not learn an episode's last transitions (Algorithm 1 as written)")
     g.add_argument("--rmax-t", type=int, default=d.rmax_t, help="MBS+R-max planning horizon T")
     g.add_argument("--rmax-k1", type=int, help="MBS+R-max visits to know a pair (paper: 1, noisy 10)")
+    g.add_argument("--rmax-r", type=float,
+                   help="MBS+R-max optimistic reward R_max (default: the world's; on gym:ID the env's reward_range)")
     g = p.add_argument_group("budget")
     g.add_argument("--episodes", type=int, help="episodes per run (maze default 100)")
     g.add_argument("--max-steps", type=int, help="truncate an episode after M steps (default 10000)")
@@ -51,6 +56,12 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--runs", type=int, default=d.runs, help="independent runs (default %(default)s)")
     g.add_argument("--seed", type=int, default=d.seed, help="root seed; run r uses seed+r")
     g.add_argument("--out", required=True, help="results file, FILE.json")
+
+
+def defaulted(args: argparse.Namespace) -> list[str]:
+    """The meta-parameters the flags leave to the defaults."""
+    names = RunConfig.__dataclass_fields__
+    return RunConfig(**{k: v for k, v in vars(args).items() if k in names}).defaulted()
 
 
 def config_from_args(args: argparse.Namespace) -> RunConfig:

@@ -15,7 +15,7 @@ from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.compose import write_json
 from dsarsa.deploy.report import Progress, summary
-from dsarsa.deploy.runargs import add_run_arguments, check_out_path, config_from_args
+from dsarsa.deploy.runargs import add_run_arguments, check_out_path, config_from_args, defaulted
 from dsarsa.common.compose import RunOutput, results as results_payload, run_once
 
 _progress_queue = None
@@ -109,6 +109,6 @@ def main(args: argparse.Namespace) -> int:
     bar.close()
     data = results_payload(cfg, outputs)
     write_json(out, data)
-    print(summary(data, time.perf_counter() - t0))
+    print(summary(data, time.perf_counter() - t0, defaulted(args)))
     print(f"  results: {out}")
     return 0

@@ -30,7 +30,7 @@ from dsarsa.common.link import MAX_TICK_MS
 from dsarsa.common.wire import Keys
 from dsarsa.deploy.report import summary
 from dsarsa.deploy.runargs import (add_master_arguments, add_run_arguments, check_out_path,
-                                   config_from_args, master_flags, master_options)
+                                   config_from_args, defaulted, master_flags, master_options)
 
 STOP_GRACE = 5.0
 #: one BLAS thread per role: kmax+1 processes already share the CPUs.
@@ -304,7 +304,7 @@ def main(args: argparse.Namespace) -> int:
               file=sys.stderr)
         failed.setdefault("master", -1)
     else:
-        print(summary(data, time.perf_counter() - t0))
+        print(summary(data, time.perf_counter() - t0, defaulted(args)))
         dist = data.get("distributed", {})
         drops = {r: d for r, d in dist.get("drops", {}).items() if d}
         print(f"  drops: {drops or 'none'}")

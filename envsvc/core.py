@@ -66,11 +66,8 @@ class EnvCore:
             raise ValueError(f"action must be in [0, {self.world.n_actions}), got {command.action!r}")
         applied, sent = self.line.send(command.action, self.step_index, self.global_step)
         self.lags.append(-1 if sent is None else self.step_index - sent)
-        before = self.state
-        self.state = self.world.transition(before, applied, self.rng)
-        reward = self.world.reward(before, applied, self.state)
+        self.state, reward, done, truncated = self.world.step(self.state, applied, self.rng)
         self.step_index += 1
         self.global_step += 1
-        done = self.world.terminal(self.state)
         return Observation(self.episode, self.step_index, self.state, reward, done,
-                           (not done) and self._truncated())
+                           (not done) and (truncated or self._truncated()))

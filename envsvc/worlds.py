@@ -1,7 +1,9 @@
 """The paper's worlds as small pure objects: state is an int, randomness is passed in.
 
 A world has `initial(rng)`, `transition(state, action, rng)`, `reward(state, action,
-next_state)` and `terminal(state)`, in the manner of Gymnasium's FuncEnv. `action` is an
+next_state)` and `terminal(state)`, in the manner of Gymnasium's FuncEnv, and `step(state,
+action, rng)` -> (next state, reward, terminated, truncated), which is what the env core
+calls (a Gymnasium env, envsvc/gymworld.py, has only that). `action` is an
 index, or None for "no command has arrived yet" (the delay line's `hold` prefill): the
 world stays put, and time and reward still run.
 """
@@ -22,8 +24,16 @@ MAZE_ACTIONS = ("UP", "DOWN", "RIGHT", "LEFT")
 CLIFF_ACTIONS = ("LEFT", "STAY", "RIGHT")
 
 
+class FuncWorld:
+    """`step` from the four functions; a paper world never truncates by itself."""
+
+    def step(self, state: int, action: int | None, rng: np.random.Generator):
+        after = self.transition(state, action, rng)
+        return after, self.reward(state, action, after), self.terminal(after), False
+
+
 @dataclass(frozen=True)
-class Maze:
+class Maze(FuncWorld):
     """A grid maze: `#` wall, `.` free, `G` goal, `S` start. Reward -1 a step; ends on G.
 
     With no `S` cell the start is uniform over free non-goal cells. A move into a wall
@@ -133,7 +143,7 @@ def parse_maze(text: str, source: str = "<string>", name: str = "maze") -> Maze:
 
 
 @dataclass(frozen=True)
-class Cliff:
+class Cliff(FuncWorld):
     """The cliff edge: states s_1..s_h, actions LEFT, STAY, RIGHT, start s_1.
 
     Reward is +i on arriving in (or holding at) s_i: the paper says "a reward of +i when
@@ -181,9 +191,9 @@ class Cliff:
 @dataclass(frozen=True)
 class Slippery:
     """Noise: with probability `slip` the chosen action is replaced by a uniformly random
-    *other* action. A hold (no command yet) never slips."""
+    *other* action. A hold (no command yet) never slips. Any world can be its base."""
 
-    base: Maze | Cliff
+    base: object
     slip: float
     name: str = field(default="")
 
@@ -199,11 +209,17 @@ class Slippery:
     def initial(self, rng: np.random.Generator) -> int:
         return self.base.initial(rng)
 
-    def transition(self, state: int, action: int | None, rng: np.random.Generator) -> int:
+    def _slip(self, action: int | None, rng: np.random.Generator) -> int | None:
         if action is not None and self.slip > 0.0 and rng.random() < self.slip:
             other = int(rng.integers(self.base.n_actions - 1))
             action = other if other < action else other + 1
-        return self.base.transition(state, action, rng)
+        return action
+
+    def transition(self, state: int, action: int | None, rng: np.random.Generator) -> int:
+        return self.base.transition(state, self._slip(action, rng), rng)
+
+    def step(self, state: int, action: int | None, rng: np.random.Generator):
+        return self.base.step(state, self._slip(action, rng), rng)
 
     def reward(self, state: int, action: int | None, next_state: int) -> float:
         return self.base.reward(state, action, next_state)

@@ -24,8 +24,9 @@ ROOT = Path(__file__).resolve().parents[1]
 FOLDERS = ("common", "envsvc", "slave", "master", "deploy")
 ROLES = ("envsvc", "slave", "master")
 #: The shell: everything else is the pure core.
+#: (agents builds through the composition root, as the CLI does.)
 SHELL = {"dsarsa.common.transport", "dsarsa.common.compose", "dsarsa.common.control",
-         "dsarsa.common.credentials"}
+         "dsarsa.common.credentials", "dsarsa.common.agents"}
 ZENOH_ALLOWED = {"dsarsa.common.transport"}
 IO_MODULES = {"os", "sys", "io", "socket", "subprocess", "threading", "time", "pathlib", "shutil",
               "select", "selectors", "signal", "multiprocessing", "asyncio", "logging", "tempfile",

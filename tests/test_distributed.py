@@ -151,6 +151,13 @@ def test_dsarsa_x_kmax15_cliff_noisy_equals_run_and_identifies_delay_5(up):
     assert collections.Counter(data["runs"][0]["env_lags"][150:]).most_common(1)[0][0] == 5
 
 
+def test_a_gymnasium_world_behind_the_env_service_equals_run(up):
+    pytest.importorskip("gymnasium")
+    data = run_equal(up, "--world", "gym:FrozenLake-v1:map_name=8x8,is_slippery=false",
+                     "--delay", "2", "--kmax", "4", "--episodes", "15", "--runs", "1")
+    assert collections.Counter(data["runs"][0]["env_lags"][100:]).most_common(1)[0][0] == 2
+
+
 def test_single_learner_two_runs_equals_run(up):
     run_equal(up, "--world", "wmaze", "--algo", "sarsa", "--episodes", "5", "--runs", "2")
 

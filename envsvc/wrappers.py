@@ -1,0 +1,73 @@
+"""ActionDelay: a Gymnasium wrapper that delays the actions of any env with Discrete spaces.
+
+Gymnasium has DelayObservation (a constant observation delay that fills the first steps
+with state 0) but no action delay. This wrapper is the env side of `dsarsa run
+--world gym:ID` itself: the same EnvCore, delay line and world, so a loop over
+`ActionDelay(gym.make(ID), delay)` with seed s meets exactly the world that run s of
+`dsarsa run --world gym:ID --delay ...` meets.
+
+Seeding, as in that run: `reset(seed=s)` derives the world's Generator and the delay
+line's from s, and every reset (seeded or not) resets the wrapped env with the next seed
+drawn from the world's Generator. A first reset without a seed takes fresh OS entropy.
+This module needs Gymnasium (the [gym] extra).
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+from dsarsa.common.config import DelaySchedule, parse_prefill
+from dsarsa.common.errors import require
+from dsarsa.common.messages import Command
+from dsarsa.common.seeding import generator
+from dsarsa.envsvc.core import EnvCore
+from dsarsa.envsvc.gymworld import GymWorld
+
+
+class ActionDelay(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """An action sent at step n is applied at step n + k, k from `delay`: an int, or a
+    schedule over the wrapper's global step such as "5@0,2@1500" (as `--delay`).
+
+    Before an episode's first action arrives, the env applies the prefill: "random" (the
+    default, seeded) or an action index. There is no "hold", since a Gymnasium env has no
+    action that stands still. A step's `info` carries "lag", the delay the applied action
+    met (-1 for a prefill): the true delay is the user's to see, not the agent's, which
+    takes only observations and rewards.
+    """
+
+    def __init__(self, env: gym.Env, delay: int | str, prefill: str | int = "random"):
+        gym.utils.RecordConstructorArgs.__init__(self, delay=delay, prefill=prefill)
+        gym.Wrapper.__init__(self, env)
+        spec = getattr(env, "spec", None)
+        self._world = GymWorld(env, f"gym:{spec.id}" if spec is not None else type(env.unwrapped).__name__)
+        self._schedule = DelaySchedule.parse(delay)
+        self._prefill = parse_prefill(prefill, self._world.n_actions)
+        require(self._prefill != "hold", "ActionDelay: prefill hold needs a stay action, and a "
+                "Gymnasium env has none: use random or an action index")
+        self._core: EnvCore | None = None
+
+    @property
+    def delay(self) -> DelaySchedule:
+        return self._schedule
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        require(not options, f"ActionDelay.reset: options are not passed on, got {options!r}")
+        if seed is not None or self._core is None:
+            root = int(np.random.SeedSequence().entropy) if seed is None else int(seed)
+            self._core = EnvCore(self._world, self._schedule, self._prefill,
+                                 generator(root, "world"), generator(root, "delay"))
+        core = self._core
+        obs = core.reset(core.episode + 1)
+        return obs.state + self._world.obs_start, {}
+
+    def step(self, action):
+        core = self._core
+        require(core is not None, "ActionDelay.step before reset")
+        a = int(action) - self._world.act_start
+        if action != a + self._world.act_start or not core.valid_action(a):
+            raise ValueError(f"ActionDelay.step: action {action!r} is not in {self.action_space}")
+        obs = core.step(Command(core.episode, core.step_index, a))
+        lag = core.lags.pop()                      # the wrapper keeps no history of its own
+        return (obs.state + self._world.obs_start, obs.reward, obs.done, obs.truncated,
+                {"lag": lag})
