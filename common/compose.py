@@ -88,12 +88,15 @@ def build_world(cfg: RunConfig):
         require(rmax_reward(cfg, world) is not None,
                 f"--algo mbs-rmax needs R_max, and {cfg.world} declares no reward range: give --rmax-r R")
     S, A = world.n_states, world.n_actions
-    # MBS+R-max plans on float S x A x S arrays besides its counts: about three tables.
-    need = cfg.n_slaves * S * A * S * 8 * (3 if cfg.algo == "mbs-rmax" else 1)
+    # What a learner allocates up front, per slave: Q, the traces and ml, S x A entries of
+    # 8 bytes each; MBS+R-max also plans on float S x A x S arrays (about three). The sparse
+    # count model grows with the transitions seen, not with S², and is not counted here.
+    dense = cfg.algo == "mbs-rmax"
+    need = cfg.n_slaves * S * A * 8 * (3 + (3 * S if dense else 0))
     require(need <= MODEL_LIMIT,
-            f"model too large: {cfg.n_slaves} slave(s) x {S} states x {A} actions x {S} states "
-            f"needs {need / 2**30:.1f} GiB, limit {MODEL_LIMIT / 2**30:.0f} GiB "
-            "(lower --h, --kmax or the maze size)")
+            f"model too large: {cfg.n_slaves} slave(s) x {S} states x {A} actions"
+            f"{f' x {S} states' if dense else ''} needs {need / 2**20:,.0f} MiB up front, "
+            f"limit {MODEL_LIMIT / 2**20:,.0f} MiB (lower --h, --kmax or the maze size)")
     return world
 
 

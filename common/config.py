@@ -326,5 +326,11 @@ MAX_KMAX = 1024
 MAX_RMAX_T = 10_000
 MAX_WINDOW = 1_000_000
 
-#: The largest model (Memorize's counts, one S x A x S table per slave) we agree to build.
-MODEL_LIMIT = 2 << 30
+#: The most a run's learners may allocate up front, in bytes, as build_world counts it: per
+#: slave Q, the traces and ml, S x A entries of 8 bytes each (MBS+R-max: also its dense
+#: S x A x S planning arrays). Memorize's counts are sparse and grow with the transitions
+#: seen, so they are not counted. Resident memory runs some 2-3 times the count (Python's
+#: list mirror of ml, the live-trace map, the counts as they grow): 64 MiB counted is
+#: kmax 15 on a maze of 43,000 cells (193 MB peak RSS over 3,000 steps), or one slave on
+#: 700,000 cells. (Cliff --h 100000 at kmax 15, 110 MiB, is refused.)
+MODEL_LIMIT = 64 << 20
