@@ -330,7 +330,7 @@ MAX_WINDOW = 1_000_000
 #: slave Q, the traces and ml, S x A entries of 8 bytes each (MBS+R-max: also its dense
 #: S x A x S planning arrays). Memorize's counts are sparse and grow with the transitions
 #: seen, so they are not counted. Resident memory runs some 2-3 times the count (Python's
-#: list mirror of ml, the live-trace map, the counts as they grow): 64 MiB counted is
-#: kmax 15 on a maze of 43,000 cells (193 MB peak RSS over 3,000 steps), or one slave on
-#: 700,000 cells. (Cliff --h 100000 at kmax 15, 110 MiB, is refused.)
-MODEL_LIMIT = 64 << 20
+#: list mirror of ml, the live-trace map, the counts as they grow; 64 MiB counted was
+#: kmax 15 on 43,000 cells, 193 MB peak RSS over 3,000 steps), so 1 GiB counted stays
+#: within a few GiB: kmax 15 on some 700,000 cells, or MBS+R-max on some 3,300 states x 4.
+MODEL_LIMIT = 1 << 30

@@ -115,8 +115,8 @@ def test_cliff_episodes_without_a_step_cap_is_refused(tmp_path, capsys):
 
 
 def test_a_model_too_large_to_allocate_is_refused_before_running(tmp_path, capsys):
-    rc, _, err = run_cli(["run", "--world", "cliff", "--h", "200000", "--out", str(tmp_path / "r.json")], capsys)
-    assert rc == 2 and "model too large" in err and "200000 states" in err
+    rc, _, err = run_cli(["run", "--world", "cliff", "--h", "20000000", "--out", str(tmp_path / "r.json")], capsys)
+    assert rc == 2 and "model too large" in err and "20000000 states" in err
 
 
 def test_interrupt_keeps_the_finished_runs(tmp_path, capsys, monkeypatch):

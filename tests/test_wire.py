@@ -278,7 +278,7 @@ def test_a_start_naming_an_unreadable_maze_is_dropped_without_reading_it(world):
 
 @pytest.mark.parametrize("config, rule", [
     ({"world": "cliff", "algo": "dsarsa-x", "kmax": 10**12}, "--kmax must be <="),
-    ({"world": "cliff", "algo": "dsarsa-x", "h": 100_000}, "model too large"),
+    ({"world": "cliff", "algo": "dsarsa-x", "h": 10_000_000}, "model too large"),
     ({"world": "cliff", "algo": "dsarsa-k", "k": 2, "prefill": "7"}, "prefill"),
     ({"world": "nowhere", "algo": "dsarsa-x"}, "--world"),
     ({"world": None, "algo": "dsarsa-x"}, "config world must be str"),
