@@ -48,7 +48,8 @@ class EnvService(ControlRole):
         self.applied_steps: list[int] = []
         self.newest: Command | None = None     # real-time: newest command of the episode
         self.next_tick: float | None = None
-        self._last_obs: Observation | None = None
+        self._last_obs: Observation | None = None   # the last answer, sent again to a resend
+        self._last_cmd: Command | None = None       # lock-step: the command it answered
 
     def on_start(self, run: int, start: Start) -> None:
         got = self.start_config(run, start, self.env is not None)
@@ -60,7 +61,7 @@ class EnvService(ControlRole):
         world = env.world
         self.limits = Limits(world.n_states, world.n_actions, max(cfg.slave_ks))
         self.command_steps, self.applied_steps = [], []
-        self.newest, self.next_tick = None, None
+        self.newest, self.next_tick, self._last_obs, self._last_cmd = None, None, None, None
         intake = (DelayedIntake(self.latency, generator(start.seed, "link", 0))
                   if self.latency.active else None)
         self.rx.set_link(intake, (self.keys.cmd, self.keys.episode))
@@ -70,16 +71,28 @@ class EnvService(ControlRole):
 
     def on_episode(self, ep: EpisodeStart) -> None:
         env = self.env
+        if ep.episode == env.episode and env.step_index == 0 and self._last_obs is not None:
+            self.send(self.keys.obs, self._last_obs)                # a resent start: answer again
+            return
         if ep.episode != env.episode + 1:
             self.drop(Drop("stale", f"episode {ep.episode} after {env.episode}"), self.keys.episode)
             return
-        self.newest, self.next_tick, self._last_obs = None, None, None
-        self.send(self.keys.obs, env.reset(ep.episode))              # Alg. 2 line 5
+        self.newest, self.next_tick, self._last_cmd = None, None, None
+        self._last_obs = obs = env.reset(ep.episode)
+        self.send(self.keys.obs, obs)                                # Alg. 2 line 5
 
     def on_command(self, cmd: Command) -> None:
         env = self.env
         if not env.valid_action(cmd.action):                        # refused, never applied
             self.drop(Drop("refused", f"action {cmd.action!r}"), self.keys.cmd)
+            return
+        last = self._last_cmd
+        if not self.tick and last is not None and (cmd.episode, cmd.step) == (last.episode, last.step):
+            if cmd.action != last.action:                           # the same step, another action
+                self.drop(Drop("stale", f"command for step {cmd.step} with action {cmd.action}, "
+                                        f"applied {last.action}"), self.keys.cmd)
+            else:                                                   # resent: answer, never apply twice
+                self.send(self.keys.obs, self._last_obs)
             return
         if cmd.episode != env.episode or self._episode_over():
             self.drop(Drop("stale", f"command for episode {cmd.episode} step {cmd.step}"), self.keys.cmd)
@@ -95,6 +108,7 @@ class EnvService(ControlRole):
         if cmd.step != env.step_index:
             self.drop(Drop("stale", f"command for step {cmd.step}, expected {env.step_index}"), self.keys.cmd)
             return
+        self._last_cmd = cmd
         self._apply(cmd)                                            # Alg. 2 line 8
 
     def _episode_over(self) -> bool:

@@ -36,6 +36,8 @@ class SlaveService(ControlRole):
         self.learner = None
         self.limits: Limits | None = None
         self.expect: tuple[int, int] | None = None   # (episode, step) of the next Feedback
+        self.last_fb: Feedback | None = None          # the last Feedback learned, and its answer
+        self.answer: list = []
 
     def on_start(self, run: int, start: Start) -> None:
         got = self.start_config(run, start, self.learner is not None)
@@ -48,7 +50,7 @@ class SlaveService(ControlRole):
         learner = build_learner(cfg, world, start.seed, [self.k])   # Alg. 2 line 3 (may refuse)
         self.run, self.learner = run, learner
         self.limits = Limits(world.n_states, world.n_actions, max(cfg.slave_ks))
-        self.expect = None
+        self.expect, self.last_fb, self.answer = None, None, []
         self.log.info("run %d: seed %d, %s k=%d", run, start.seed, cfg.algo, self.k)
         self.hello()
 
@@ -56,11 +58,16 @@ class SlaveService(ControlRole):
         ep, n = fb.episode, fb.step
         expected = (n == 0 and (self.expect is None or ep > self.expect[0])) or (ep, n) == self.expect
         if not expected:
+            if self.last_fb == fb:                  # resent by the master: answer again, learn once
+                for proposal in self.answer:
+                    self.send(self.proposal_key, proposal)
+                return
             self.drop(Drop("stale", f"feedback episode {ep} step {n}, expected {self.expect}"),
                       self.keys.feedback)
             return
         self.expect = (ep, n + 1)
-        for proposal in self.learner.observe(fb):                  # line 9 in, line 7 out
+        self.last_fb, self.answer = fb, self.learner.observe(fb)    # line 9 in, line 7 out
+        for proposal in self.answer:
             self.send(self.proposal_key, proposal)
 
     def handle(self, key: str, payload: bytes) -> str | None:

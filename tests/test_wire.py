@@ -372,3 +372,45 @@ def test_the_master_keeps_drop_reports_only_from_its_roles_on_their_keys():
         good = svc.next_message(0.0)
     assert good == ("report", None) and svc.reports == {"slave2": {"stale": 4}}
     assert svc.drop.counts == {"range": 2}
+
+
+def _started(name: str):
+    from dsarsa.common.config import RunConfig
+    keys, roles = _roles()
+    role, out, member, _ = next(r for r in roles if r[3][0] == name)
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=5, steps=10).to_dict()
+    role.handle(keys.start, encode(RID, 0, Start(7, cfg)))
+    out.sent.clear()
+    return keys, role, out
+
+
+def test_the_env_answers_a_resent_step_again_and_never_applies_it_twice():
+    """A resend (the master heard nothing within --resend-ms) gets the cached answer."""
+    keys, env, out = _started("env")
+    start = encode(RID, 0, EpisodeStart(0))
+    env.handle(keys.episode, start)
+    env.handle(keys.episode, start)                                 # resent start
+    assert [m.body for _, m in out.sent] == [out.sent[0][1].body] * 2 and env.env.step_index == 0
+    out.sent.clear()
+    cmd = encode(RID, 0, Command(0, 0, 2))
+    env.handle(keys.cmd, cmd)
+    before = (env.env.global_step, list(env.command_steps), env.env.state)
+    env.handle(keys.cmd, cmd)                                       # resent command
+    assert (env.env.global_step, env.command_steps, env.env.state) == before
+    assert len(out.sent) == 2 and out.sent[0][1].body == out.sent[1][1].body
+    assert out.sent[1][1].body.step == 1 and env.drop.counts == {}
+    env.handle(keys.cmd, encode(RID, 0, Command(0, 0, 0)))          # the same step, another action
+    assert env.drop.counts == {"stale": 1} and len(out.sent) == 2 and env.env.global_step == 1
+
+
+def test_a_slave_answers_a_resent_feedback_with_its_proposal_and_learns_it_once():
+    keys, slave, out = _started("slave")
+    fb0, fb1 = Feedback(0, 0, NO_ACTION, 0.0, 0), Feedback(0, 1, 2, 1.0, 1)
+    slave.handle(keys.feedback, encode(RID, 0, fb0))
+    slave.handle(keys.feedback, encode(RID, 0, fb1))
+    q, n = slave.learner.Q.copy(), slave.learner._n
+    slave.handle(keys.feedback, encode(RID, 0, fb1))                # resent
+    assert slave.learner._n == n and (slave.learner.Q == q).all()
+    assert [m.body for _, m in out.sent[1:]] == [out.sent[1][1].body] * 2
+    slave.handle(keys.feedback, encode(RID, 0, Feedback(0, 1, 0, 1.0, 1)))   # not the same step
+    assert slave.drop.counts == {"stale": 1} and len(out.sent) == 3
