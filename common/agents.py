@@ -21,28 +21,23 @@ With the same seed this loop gives the trajectory of `dsarsa run --world gym:ID 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
-from dsarsa.common.compose import build_learner, build_loop, build_master
+import numpy as np
+
+from dsarsa.common.compose import Spaces, build_learner, build_loop, build_master, check_learners
 from dsarsa.common.config import ALGOS, GYM_PREFIX, RunConfig
 from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.messages import Command, Observation
-from dsarsa.common.wire import EpisodeStart
+from dsarsa.common.wire import MAX_REWARD, EpisodeStart
+
+
+def _integer(x) -> bool:
+    return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
 
 #: The RunConfig fields an agent takes (the rest describe the world or the budget).
 SETTINGS = ("k", "kmax", "alpha", "gamma", "lam", "policy", "confidence_scope",
             "confidence_window", "early_predict", "terminal_update", "rmax_t", "rmax_k1", "rmax_r")
-
-
-@dataclass(frozen=True)
-class Spaces:
-    """What a learner is told of its world: the sizes of its Discrete spaces."""
-
-    n_states: int
-    n_actions: int
-    r_max: float | None = None
-    obs_start: int = 0
-    act_start: int = 0
 
 
 class Agent:
@@ -50,8 +45,7 @@ class Agent:
 
     def __init__(self, cfg: RunConfig, spaces: Spaces, seed: int):
         self.config, self.spaces, self.seed = cfg, spaces, seed
-        require(cfg.algo != "mbs-rmax" or cfg.rmax_r is not None or spaces.r_max is not None,
-                "mbs-rmax needs R_max, and the env declares no reward range: give rmax_r=R")
+        check_learners(cfg, spaces)             # R_max for mbs-rmax; the tables' size
         self.learner = build_learner(cfg, spaces, seed)
         self.master = build_master(cfg, seed)
         self._loop = build_loop(replace(cfg, episodes=None, steps=None), self.master)
@@ -73,13 +67,15 @@ class Agent:
         """Take step n's observation (and r_n, unread at step 0); return a_n, or None when
         the episode has ended (Algorithm 2, lines 7-9, with the learners' Algorithm 1)."""
         sp = self.spaces
-        s = int(observation) - sp.obs_start
-        if observation != s + sp.obs_start or not 0 <= s < sp.n_states:
+        s = int(observation) - sp.obs_start if _integer(observation) else -1
+        if not 0 <= s < sp.n_states:
             raise ValueError(f"observation {observation!r} is not a state of Discrete({sp.n_states}, "
                              f"start={sp.obs_start})")
+        if isinstance(reward, (bool, np.bool_)) or not isinstance(reward, (int, float, np.integer, np.floating)):
+            raise ValueError(f"reward must be a real number, got {reward!r}")
         r = float(reward) if self._step else 0.0
-        if not math.isfinite(r):
-            raise ValueError(f"reward must be finite, got {reward!r}")
+        if not (math.isfinite(r) and abs(r) <= MAX_REWARD):
+            raise ValueError(f"reward must be finite and within ±{MAX_REWARD:g}, got {reward!r}")
         done = bool(terminated) and self._step > 0
         cut = bool(truncated) and self._step > 0 and not done
         episode = self._request.episode
@@ -95,12 +91,17 @@ class Agent:
 
 def spaces_of(env) -> Spaces:
     """The Spaces of a Gymnasium env (or anything with Discrete-like spaces: .n, .start)."""
+    obs, act = getattr(env, "observation_space", None), getattr(env, "action_space", None)
     try:
-        obs, act = env.observation_space, env.action_space
-        n_s, n_a = int(obs.n), int(act.n)
-        s0, a0 = int(getattr(obs, "start", 0)), int(getattr(act, "start", 0))
-    except (AttributeError, TypeError, ValueError):
-        raise ConfigError("make_agent: the env's observation and action spaces must be Discrete") from None
+        n_s, n_a = obs.n, act.n
+        s0, a0 = getattr(obs, "start", 0), getattr(act, "start", 0)
+    except AttributeError:
+        n_s = n_a = s0 = a0 = None
+    if not all(_integer(x) for x in (n_s, n_a, s0, a0)) or getattr(obs, "shape", ()) != () \
+            or getattr(act, "shape", ()) != ():
+        raise ConfigError(f"make_agent: the env's observation and action spaces must be Discrete, "
+                          f"got {obs} and {act}")
+    n_s, n_a, s0, a0 = int(n_s), int(n_a), int(s0), int(a0)
     rr = getattr(getattr(env, "unwrapped", env), "reward_range", None)
     try:
         top = float(rr[1])
@@ -128,7 +129,8 @@ def make_agent(algo: str, env=None, *, n_states: int | None = None, n_actions: i
         name = f"{GYM_PREFIX}{spec.id}" if spec is not None else f"{GYM_PREFIX}custom"
     else:
         require(n_states is not None and n_actions is not None, "make_agent: give env, or n_states and n_actions")
-        require(n_states >= 1 and n_actions >= 1, f"make_agent: need n_states, n_actions >= 1, got {n_states}, {n_actions}")
+        require(_integer(n_states) and _integer(n_actions) and n_states >= 1 and n_actions >= 1,
+                f"make_agent: n_states and n_actions must be integers >= 1, got {n_states!r}, {n_actions!r}")
         spaces, name = Spaces(int(n_states), int(n_actions)), f"{GYM_PREFIX}custom"
     if algo in ("dsarsa", "dsarsa-k", "mbs-rmax"):
         require(settings.get("k") is not None, f"make_agent: {algo} needs k, the delay it assumes")

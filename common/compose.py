@@ -83,6 +83,35 @@ def build_world(cfg: RunConfig):
     world exists (a maze file reads and parses), the prefill is one of its actions, and
     the slaves' count model fits. The CLI and every role given a Start run these."""
     world = make_world(cfg.world, cfg.slip, cfg.h)
+    check_learners(cfg, world)
+    return world
+
+
+@dataclass(frozen=True)
+class Spaces:
+    """What a learner is told of its world: the sizes of its Discrete spaces, R_max."""
+
+    n_states: int
+    n_actions: int
+    r_max: float | None = None
+    obs_start: int = 0
+    act_start: int = 0
+
+
+def world_shape(cfg: RunConfig):
+    """What a role that does not step the world needs of it (the slaves, the master): its
+    spaces, after build_world's checks. A Gymnasium env is made, read and closed, so that
+    only the env service keeps one."""
+    world = build_world(cfg)
+    if not isinstance(world.base if isinstance(world, Slippery) else world, GymWorld):
+        return world
+    world.close() if isinstance(world, GymWorld) else world.base.close()
+    return Spaces(world.n_states, world.n_actions, world.r_max)
+
+
+def check_learners(cfg: RunConfig, world) -> None:
+    """The learners of cfg fit `world` (anything with n_states, n_actions, r_max): the
+    prefill is one of its actions, MBS+R-max has an R_max, and the tables fit."""
     parse_prefill(cfg.prefill, world.n_actions)
     if cfg.algo == "mbs-rmax":
         require(rmax_reward(cfg, world) is not None,
@@ -97,7 +126,6 @@ def build_world(cfg: RunConfig):
             f"model too large: {cfg.n_slaves} slave(s) x {S} states x {A} actions"
             f"{f' x {S} states' if dense else ''} needs {need / 2**20:,.0f} MiB up front, "
             f"limit {MODEL_LIMIT / 2**20:,.0f} MiB (lower --h, --kmax or the maze size)")
-    return world
 
 
 def rmax_reward(cfg: RunConfig, world) -> float | None:

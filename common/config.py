@@ -197,8 +197,16 @@ class RunConfig:
         return "cliff" if self.world.startswith("cliff") else "maze"
 
     def defaulted(self) -> list[str]:
-        """The meta-parameters an unresolved config leaves to resolve()'s defaults."""
-        return [n for n in ("alpha", "gamma", "lam", "policy") if getattr(self, n) is None]
+        """The settings an unresolved config leaves to resolve()'s defaults (those that
+        apply to its algorithm): meta-parameters, kmax, the budget."""
+        mbs = self.algo == "mbs-rmax"
+        names = [n for n in ("alpha", "gamma", "lam", "policy")
+                 if getattr(self, n) is None and not (mbs and n != "gamma")]
+        if self.algo == "dsarsa-x" and self.kmax is None:
+            names.append("kmax")
+        if self.episodes is None and self.steps is None:
+            names.append("budget")
+        return names
 
     def resolve(self) -> "RunConfig":
         """Fill every unset field from the paper and check every rule."""
@@ -212,8 +220,9 @@ class RunConfig:
         require(not (gym and prefill == "hold"),
                 f"--prefill hold needs a stay action, and a Gymnasium env has none: use random "
                 f"(the default on {self.world}) or an action index")
-        require(self.rmax_r is None or math.isfinite(self.rmax_r),
-                f"--rmax-r must be a finite number, got {self.rmax_r}")
+        require(self.rmax_r is None or (math.isfinite(self.rmax_r) and abs(self.rmax_r) <= MAX_REWARD),
+                f"--rmax-r must be a finite number within ±{MAX_REWARD:g} (the bound on a reward), "
+                f"got {self.rmax_r}")
         require(self.rmax_r is None or self.algo == "mbs-rmax",
                 f"--rmax-r applies only to --algo mbs-rmax, got {self.rmax_r}")
         require(self.runs >= 1, f"--runs must be >= 1, got {self.runs}")
@@ -321,6 +330,8 @@ _ALLOWED = {"str": {str}, "str | int": {str, int}, "str | int | None": {str, int
             "float | None": {float, type(None)}, "bool": {bool}, "str | None": {str, type(None)}}
 
 #: Bounds that keep a config from the wire from asking for unbounded work.
+MAX_REWARD = 1e9
+"""The largest reward magnitude anywhere (the wire's bound on a reward)."""
 MAX_SEED = 2**63 - 1
 MAX_KMAX = 1024
 MAX_RMAX_T = 10_000

@@ -95,8 +95,10 @@ def _numbers(name: str, values, where: str, integer: bool = False) -> None:
     if bad is not None:
         raise ConfigError(f"{where}: {name} must hold only {'integers' if integer else 'numbers'}, "
                           f"got {type(values[bad]).__name__} {values[bad]!r:.40} at index {bad}")
-    require(integer or all(-1e308 < v < 1e308 for v in values),    # no NaN, no infinity
-            f"{where}: {name} must hold only finite numbers")
+    # No NaN, no infinity, and nothing a run could not write (a reward is within ±1e9, so
+    # a return within ±1e18): the mean over runs then cannot overflow.
+    require(integer or all(-1e18 <= v <= 1e18 for v in values),
+            f"{where}: {name} must hold only finite numbers within ±1e18")
 
 
 def check_results(path: Path, data) -> Results:
@@ -178,10 +180,11 @@ def auto_label(cfg: RunConfig) -> str:
     """E.g. 'dsarsa-x kmax=15, wmaze, delay 5' or 'dsarsa-k k=5, cliff slip 0.02, delay 5'."""
     learner = (f"dsarsa-x kmax={cfg.kmax}" if cfg.algo == "dsarsa-x" else
                "sarsa" if cfg.algo == "sarsa" else f"{cfg.algo} k={cfg.k}")
-    world = cfg.world
+    world = cfg.world if len(cfg.world) <= 60 else cfg.world[:57] + "..."
     if cfg.slip != DEFAULT_SLIP.get(cfg.world, 0.0):
         world += f" slip {cfg.slip:g}"
-    return f"{learner}, {world}, delay {cfg.delay}"
+    delay = cfg.delay if len(cfg.delay) <= 30 else cfg.delay[:27] + "..."
+    return f"{learner}, {world}, delay {delay}"
 
 
 def assign_labels(files: Sequence[Results], given: Sequence[str] | None) -> None:
@@ -238,7 +241,7 @@ def summary_line(f: Results, window: int) -> str:
 def _rows(f: Results, quantity: str, unit: str, m: np.ndarray, stats) -> list[tuple]:
     x = np.arange(1, m.shape[1] + 1)
     n = np.sum(np.isfinite(m), axis=0)
-    return [(f.label, str(f.path), quantity, unit, int(xi), f"{a:.6g}", f"{b:.6g}", f"{c:.6g}", int(k))
+    return [(f.label, str(f.path), quantity, unit, int(xi), repr(float(a)), repr(float(b)), repr(float(c)), int(k))
             for xi, a, b, c, k in zip(x, *stats, n)]
 
 
@@ -263,6 +266,7 @@ def _true_delay(ax, files: Sequence[Results], colors: dict[str, str]) -> None:
 
 def draw(files: Sequence[Results], window: int, png: Path, csv_path: Path) -> None:
     plt = _plt()
+    plt.rcParams["text.parse_math"] = False        # a label or file name with $...$ is text
     predicting = [f for f in files if f.predicts]
     n_panels = 2 if predicting else 1
     fig, axes = plt.subplots(n_panels, 1, figsize=(11, 4.6 * n_panels), squeeze=False)

@@ -43,7 +43,7 @@ def _ms(values) -> str:
     return f"{a.mean():.1f} ± {a.std():.1f}" if a.size else "-"
 
 
-_SYMBOL = {"alpha": "α", "gamma": "γ", "lam": "λ", "policy": "policy"}
+_SYMBOL = {"alpha": "α", "gamma": "γ", "lam": "λ", "policy": "policy", "kmax": "kmax"}
 
 
 def summary(payload: dict, elapsed: float, defaulted: Sequence[str] = ()) -> str:
@@ -65,9 +65,12 @@ def summary(payload: dict, elapsed: float, defaulted: Sequence[str] = ()) -> str
         learner += f" T={cfg['rmax_t']} K1={cfg['rmax_k1']}"
     lines.append("  " + learner)
     if cfg["world"].startswith("gym:"):
-        given = [n for n in defaulted if not (n in ("alpha", "lam") and cfg["algo"] == "mbs-rmax")]
-        if given:
-            lines.append("  " + ", ".join(f"{_SYMBOL[n]}={cfg[n]}" for n in given)
+        def shown(n: str) -> str:
+            if n == "budget":
+                return f"{cfg['episodes']} episodes" if cfg["steps"] is None else f"{cfg['steps']} steps"
+            return f"{_SYMBOL[n]}={cfg[n]}"
+        if defaulted:
+            lines.append("  " + ", ".join(shown(n) for n in defaulted)
                          + ": dsarsa's generic defaults for Gymnasium worlds, not the paper's")
         if cfg["prefill"] == "random":
             lines.append("  prefill random: a Gymnasium env has no stay action (--prefill A for a fixed one)")

@@ -106,6 +106,11 @@ def main(args: argparse.Namespace) -> int:
         write_json(out, data)
         print(f"interrupted: wrote {len(data['runs'])} finished run(s) of {cfg.runs} to {out}", file=sys.stderr)
         return 130
+    except ConfigError as exc:           # a world that failed while it ran (a Gymnasium env)
+        bar.close()
+        data = results_payload(cfg, outputs)
+        write_json(out, data)
+        raise ConfigError(f"{exc}; wrote {len(data['runs'])} finished run(s) of {cfg.runs} to {out}") from None
     bar.close()
     data = results_payload(cfg, outputs)
     write_json(out, data)

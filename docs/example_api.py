@@ -10,7 +10,7 @@ import numpy as np
 from dsarsa.common.agents import make_agent
 from dsarsa.envsvc.wrappers import ActionDelay
 
-env = ActionDelay(gym.make("CliffWalking-v1"), delay=3)      # actions land 3 steps late
+env = ActionDelay(gym.make("CliffWalking-v1", max_episode_steps=10_000), delay=3)   # 3 steps late
 agent = make_agent("dsarsa-x", env, kmax=6, seed=0)         # slaves k = 0..6; it is not told 3
 
 obs, info = env.reset(seed=0)

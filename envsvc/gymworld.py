@@ -31,10 +31,17 @@ _LITERALS = {"true": True, "false": False, "null": None}
 MAX_SPEC = 1000
 
 
-def _value(text: str):
-    """A JSON scalar, or the text itself."""
+class WorldError(ConfigError):
+    """The Gymnasium env failed while it ran (reset or step): one line, the env named."""
+
+
+def _value(text: str, item: str):
+    """A JSON scalar, or the text itself; Python's spellings of the literals are refused
+    (the string 'False' is true)."""
     if text in _LITERALS:
         return _LITERALS[text]
+    require(text.lower() not in ("true", "false", "null", "none"),
+            f"keyword {item!r}: write true, false or null (JSON), not {text!r}, which would be a string")
     if _NUMBER.fullmatch(text):
         return int(text) if text.lstrip("-").isdigit() else float(text)
     if len(text) >= 2 and text[0] == text[-1] == '"' and '"' not in text[1:-1] and "\\" not in text:
@@ -57,7 +64,8 @@ def parse_spec(spec: str) -> tuple[str, dict]:
             require(bool(eq) and bool(_KEY.fullmatch(key)),
                     f"--world {spec!r}: keyword {item!r} must be KEY=VALUE with KEY an identifier")
             require(key not in kwargs, f"--world {spec!r}: keyword {key!r} given twice")
-            kwargs[key] = _value(text)
+            require(key != "render_mode", f"--world {spec!r}: render_mode is not taken, a run does not render")
+            kwargs[key] = _value(text, item)
     return env_id, kwargs
 
 
@@ -105,6 +113,7 @@ class GymWorld:
         self.n_states = int(env.observation_space.n)
         self.n_actions = int(env.action_space.n)
         self.action_names = tuple(str(a + self.act_start) for a in range(self.n_actions))
+        self.info: dict = {}                  # the env's last info (ActionDelay passes it on)
 
     @property
     def r_max(self) -> float | None:
@@ -122,22 +131,33 @@ class GymWorld:
         except (TypeError, ValueError):
             s = -1
         if not 0 <= s < self.n_states or obs != s + self.obs_start:
-            raise ValueError(f"{self.name} returned observation {obs!r}, outside its space")
+            raise WorldError(f"{self.name} returned observation {obs!r}, outside its space")
         return s
 
     def initial(self, rng: np.random.Generator) -> int:
         """Reset the env with a seed drawn from the world's Generator."""
-        obs, _ = self.env.reset(seed=int(rng.integers(2**63)))
+        seed = int(rng.integers(2**63))
+        try:
+            obs, self.info = self.env.reset(seed=seed)
+        except Exception as exc:
+            raise self._failed("reset", exc) from None
         return self._state(obs)
+
+    def _failed(self, what: str, exc: Exception) -> WorldError:
+        text = str(exc).splitlines()[0] if str(exc) else ""
+        return WorldError(f"{self.name}: env.{what} failed: {type(exc).__name__}: {text}"[:500])
 
     def step(self, state: int, action: int | None, rng: np.random.Generator):
         """(next state, reward, terminated, truncated) of one env.step."""
         if action is None:
-            raise ValueError(f"{self.name} has no stay action: the hold prefill cannot be applied")
-        obs, reward, terminated, truncated, _ = self.env.step(action + self.act_start)
-        r = float(reward)
+            raise WorldError(f"{self.name} has no stay action: the hold prefill cannot be applied")
+        try:
+            obs, reward, terminated, truncated, self.info = self.env.step(action + self.act_start)
+            r = float(reward)
+        except Exception as exc:
+            raise self._failed("step", exc) from None
         if not (math.isfinite(r) and abs(r) <= MAX_REWARD):
-            raise ValueError(f"{self.name} returned reward {reward!r}, not finite or beyond ±{MAX_REWARD:g}")
+            raise WorldError(f"{self.name} returned reward {reward!r}, not finite or beyond ±{MAX_REWARD:g}")
         return self._state(obs), r, bool(terminated), bool(truncated)
 
     def terminal(self, state: int) -> bool:

@@ -20,6 +20,7 @@ from dsarsa.common.seeding import generator
 from dsarsa.common.transport import (DropLog, Inbox, Link, Outbox, Receiver, add_role_arguments,
                                      declare_token, open_session, role_logger)
 from dsarsa.common.wire import Drop, End, EpisodeStart, Keys, Limits, Start, report_parts
+from dsarsa.envsvc.gymworld import WorldError
 
 log = role_logger("env")
 
@@ -133,6 +134,16 @@ class EnvService(ControlRole):
         for part in report_parts(self.env.lags, self.command_steps, self.applied_steps, self.drop.counts):
             self.send(self.keys.report("env"), part)
 
+    def _world(self, step, body) -> str | None:
+        """Run a step of the world; 'fail' when the world itself failed (a Gymnasium env's
+        reset or step raised): the service says why on one line and exits 1."""
+        try:
+            step(body)
+        except WorldError as exc:
+            log.error("the world failed, exiting: %s", exc)
+            return "fail"
+        return None
+
     def handle(self, key: str, payload: bytes) -> str | None:
         """One data message; 'stop' when the service should exit."""
         verdict, got = self.admit(key, payload)
@@ -142,9 +153,9 @@ class EnvService(ControlRole):
         if self.env is None or got.run != self.run:
             self.drop(Drop("stale", f"{type(body).__name__} for run {got.run}, at run {self.run}"), key)
         elif key == self.keys.episode and isinstance(body, EpisodeStart):
-            self.on_episode(body)
+            return self._world(self.on_episode, body)
         elif key == self.keys.cmd and isinstance(body, Command):
-            self.on_command(body)
+            return self._world(self.on_command, body)
         elif key == self.keys.end and isinstance(body, End):
             self.report()
         else:
@@ -173,7 +184,8 @@ def serve(args: argparse.Namespace) -> int:
                 now = time.monotonic()
                 if item is None:
                     if svc.next_tick is not None and now >= svc.next_tick:
-                        svc.on_tick(now)
+                        if svc._world(svc.on_tick, now) == "fail":
+                            return 1
                         continue
                     if master_gone is not None and now >= master_gone + args.master_timeout:
                         log.error("the master was absent for %.0f s: exiting", args.master_timeout)
@@ -182,8 +194,10 @@ def serve(args: argparse.Namespace) -> int:
                 if item.alive is not None:
                     master_gone = None if item.alive else now
                     log.info("master %s", "present" if item.alive else "gone")
-                elif svc.handle(item.key, item.payload) == "stop":
-                    return 0
+                else:
+                    verdict = svc.handle(item.key, item.payload)
+                    if verdict is not None:
+                        return 0 if verdict == "stop" else 1
         finally:
             token.undeclare()
             inbox.close()

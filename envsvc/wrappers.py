@@ -6,9 +6,12 @@ with state 0) but no action delay. This wrapper is the env side of `dsarsa run
 `ActionDelay(gym.make(ID), delay)` with seed s meets exactly the world that run s of
 `dsarsa run --world gym:ID --delay ...` meets.
 
-Seeding, as in that run: `reset(seed=s)` derives the world's Generator and the delay
-line's from s, and every reset (seeded or not) resets the wrapped env with the next seed
-drawn from the world's Generator. A first reset without a seed takes fresh OS entropy.
+Seeding, as in that run: `reset(seed=s)` starts afresh, as a run of `dsarsa run` does: it
+derives the world's Generator and the delay line's from s, and the delay schedule's clock
+(the global step of `--delay 5@0,2@1500`) starts again at 0. `reset()` without a seed
+goes on: every reset resets the wrapped env with the next seed drawn from the world's
+Generator. A first reset without a seed takes fresh OS entropy. So seed the first reset
+only, as Gymnasium intends, or a schedule never gets past one episode.
 This module needs Gymnasium (the [gym] extra).
 """
 
@@ -31,12 +34,16 @@ class ActionDelay(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     Before an episode's first action arrives, the env applies the prefill: "random" (the
     default, seeded) or an action index. There is no "hold", since a Gymnasium env has no
-    action that stands still. A step's `info` carries "lag", the delay the applied action
-    met (-1 for a prefill): the true delay is the user's to see, not the agent's, which
-    takes only observations and rewards.
+    action that stands still. `info` is the wrapped env's, and a step's also carries "lag",
+    the delay the applied action met (-1 for a prefill): the true delay is the user's to
+    see, not the agent's, which takes only observations and rewards. A step after the
+    episode ended raises until reset().
     """
 
     def __init__(self, env: gym.Env, delay: int | str, prefill: str | int = "random"):
+        require(not isinstance(delay, bool) and isinstance(delay, (int, str)),
+                f"ActionDelay: delay must be an int or a schedule such as '5@0,2@1500', got {delay!r}")
+        require(not isinstance(prefill, bool), f"ActionDelay: prefill must be random or an action index, got {prefill!r}")
         gym.utils.RecordConstructorArgs.__init__(self, delay=delay, prefill=prefill)
         gym.Wrapper.__init__(self, env)
         spec = getattr(env, "spec", None)
@@ -46,6 +53,7 @@ class ActionDelay(gym.Wrapper, gym.utils.RecordConstructorArgs):
         require(self._prefill != "hold", "ActionDelay: prefill hold needs a stay action, and a "
                 "Gymnasium env has none: use random or an action index")
         self._core: EnvCore | None = None
+        self._over = False
 
     @property
     def delay(self) -> DelaySchedule:
@@ -53,21 +61,26 @@ class ActionDelay(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         require(not options, f"ActionDelay.reset: options are not passed on, got {options!r}")
+        require(seed is None or (isinstance(seed, (int, np.integer)) and not isinstance(seed, bool)
+                                 and seed >= 0), f"ActionDelay.reset: seed must be an int >= 0, got {seed!r}")
         if seed is not None or self._core is None:
             root = int(np.random.SeedSequence().entropy) if seed is None else int(seed)
             self._core = EnvCore(self._world, self._schedule, self._prefill,
                                  generator(root, "world"), generator(root, "delay"))
         core = self._core
         obs = core.reset(core.episode + 1)
-        return obs.state + self._world.obs_start, {}
+        self._over = False
+        return obs.state + self._world.obs_start, dict(self._world.info)
 
     def step(self, action):
         core = self._core
         require(core is not None, "ActionDelay.step before reset")
-        a = int(action) - self._world.act_start
-        if action != a + self._world.act_start or not core.valid_action(a):
+        if self._over:
+            raise RuntimeError("ActionDelay.step after the episode ended: call reset() first")
+        if isinstance(action, (bool, np.bool_)) or not self.action_space.contains(action):
             raise ValueError(f"ActionDelay.step: action {action!r} is not in {self.action_space}")
-        obs = core.step(Command(core.episode, core.step_index, a))
+        obs = core.step(Command(core.episode, core.step_index, int(action) - self._world.act_start))
         lag = core.lags.pop()                      # the wrapper keeps no history of its own
+        self._over = obs.done or obs.truncated
         return (obs.state + self._world.obs_start, obs.reward, obs.done, obs.truncated,
-                {"lag": lag})
+                {**self._world.info, "lag": lag})

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dsarsa.common.compose import (RunOutput, build_loop, build_master, build_world, results,
+from dsarsa.common.compose import (RunOutput, build_loop, build_master, results, world_shape,
                                    write_json)
 from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import require
@@ -127,7 +127,7 @@ class MasterService:
         self.progress_out = True             # progress lines on stdout (a pipe to dsarsa up)
         self.demote_after = opts.demote_after
         self.drop = DropLog(log)
-        world = build_world(cfg)
+        world = world_shape(cfg)
         self.ks = cfg.slave_ks
         self.prop_keys = {k: keys.proposal(k) for k in self.ks}
         self.limits = Limits(world.n_states, world.n_actions, max(self.ks))

@@ -40,7 +40,7 @@ class SlaveService(ControlRole):
         self.answer: list = []
 
     def on_start(self, run: int, start: Start) -> None:
-        got = self.start_config(run, start, self.learner is not None)
+        got = self.start_config(run, start, self.learner is not None, shape_only=True)
         if got is None:
             return
         cfg, world = got

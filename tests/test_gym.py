@@ -119,6 +119,11 @@ def test_only_a_terminated_episode_learns_its_last_transition(terminated):
     (["--world", CLIFF, "--rmax-r", "1"], "--rmax-r applies only to --algo mbs-rmax"),
     (["--world", CLIFF, "--algo", "mbs-rmax", "--rmax-r", "inf"], "--rmax-r must be a finite number"),
     (["--world", CLIFF, "--early-predict"], "--early-predict needs --prefill hold"),
+    (["--world", "gym:FrozenLake-v1:is_slippery=False"], "write true, false or null (JSON), not 'False'"),
+    (["--world", "gym:FrozenLake-v1:is_slippery=None"], "not 'None'"),
+    (["--world", "gym:FrozenLake-v1:render_mode=human"], "render_mode is not taken"),
+    (["--world", CLIFF, "--algo", "mbs-rmax", "--rmax-r", "1e308"], "within ±1e+09"),
+    (["--world", CLIFF, "--algo", "mbs-rmax", "--rmax-r", "-1e10"], "within ±1e+09"),
 ])
 def test_bad_gym_world_is_one_line_and_exit_2(flags, fragment, tmp_path, capsys):
     rc, _, err = cli(["run", *flags, "--episodes", "1", "--out", str(tmp_path / "r.json")], capsys)
@@ -261,3 +266,109 @@ def test_the_docs_example_runs(capsys):
     runpy.run_path(str(ROOT / "docs" / "example_api.py"), run_name="__main__")
     out = capsys.readouterr().out
     assert "predicted delay 3 on" in out, out
+
+
+def test_a_negative_number_in_any_float_form_is_a_value(tmp_path, capsys):
+    data, _ = run_json(tmp_path, capsys, "--world", CLIFF, "--algo", "mbs-rmax", "--rmax-r", "-1e3",
+                       "--delay", "1", "--episodes", "1", "--max-steps", "50", "--runs", "1")
+    assert data["config"]["rmax_r"] == -1000.0
+
+
+def test_the_summary_names_every_default_it_used(tmp_path, capsys):
+    _, text = run_json(tmp_path, capsys, "--world", CLIFF, "--delay", "1", "--algo", "dsarsa-x",
+                       "--max-steps", "30", "--runs", "1")
+    assert ("α=0.5, γ=0.95, λ=0.5, policy=egreedy:0.05, kmax=7, 100 episodes: dsarsa's generic "
+            "defaults") in text
+    _, text = run_json(tmp_path, capsys, "--world", CLIFF, "--delay", "1", "--algo", "mbs-rmax",
+                       "--rmax-r", "0", "--gamma", "0.9", "--episodes", "1", "--max-steps", "30",
+                       "--runs", "1")
+    assert "generic defaults" not in text                  # γ given; α, λ, policy do not apply
+
+
+class _Breaks(gym.Env):
+    """A Discrete env whose step fails after `after` steps in all, over every instance (the
+    failure a run must report)."""
+
+    observation_space = gym.spaces.Discrete(3)
+    action_space = gym.spaces.Discrete(2)
+    steps = 0
+
+    def __init__(self, after: int = 30):
+        self.after = after
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return 0, {}
+
+    def step(self, action):
+        _Breaks.steps += 1
+        if _Breaks.steps > self.after:
+            raise RuntimeError("the simulator crashed")
+        return int(self.np_random.integers(3)), -1.0, False, False, {}
+
+
+gym.register("DsarsaTestBreaks-v0", entry_point=_Breaks, max_episode_steps=10)
+
+
+def test_an_env_failing_while_it_runs_is_one_line_and_the_finished_runs_are_kept(tmp_path, capsys):
+    out = tmp_path / "r.json"
+    _Breaks.steps = 0                         # a run is 2 episodes of 10 steps: run 1 fails
+    rc, _, err = cli(["run", "--world", "gym:DsarsaTestBreaks-v0:after=25", "--algo", "sarsa",
+                      "--episodes", "2", "--runs", "3", "--jobs", "1", "--out", str(out)], capsys)
+    assert rc == 2 and err.count("\n") == 1, err
+    assert "gym:DsarsaTestBreaks-v0:after=25: env.step failed: RuntimeError: the simulator crashed" in err
+    assert "wrote 1 finished run(s) of 3" in err
+    data = json.loads(out.read_text())
+    assert len(data["runs"]) == 1 and data["runs"][0]["episode_lengths"] == [10, 10]
+    assert data["incomplete"] is True
+
+
+def test_the_slaves_and_the_master_keep_no_gymnasium_env():
+    from dsarsa.common.compose import Spaces, world_shape
+    cfg = RunConfig(world="gym:Taxi-v4", delay="1", algo="dsarsa-x", kmax=2).resolve()
+    assert world_shape(cfg) == Spaces(500, 6, None)
+    cfg = RunConfig(world="gym:FrozenLake-v1", delay="1", algo="mbs-rmax", slip=0.1).resolve()
+    assert world_shape(cfg) == Spaces(16, 4, 1.0)
+    assert type(world_shape(RunConfig(world="cliff").resolve())).__name__ == "Cliff"
+
+
+def test_action_delay_is_strict_about_its_inputs_and_passes_the_envs_info():
+    env = ActionDelay(gym.make("FrozenLake-v1"), delay=1, prefill=0)
+    obs, info = env.reset(seed=0)
+    assert info == {"prob": 1}                                # FrozenLake's own info
+    for bad in (True, 1.0, 4, -1, np.array([1]), None, "1"):
+        with pytest.raises(ValueError, match="is not in Discrete"):
+            env.step(bad)
+    obs, reward, term, trunc, info = env.step(np.int64(1))
+    assert set(info) == {"prob", "lag"} and info["lag"] == -1
+    for bad in (1.5, True, -1):
+        with pytest.raises(ConfigError, match="seed must be an int >= 0"):
+            env.reset(seed=bad)
+    with pytest.raises(ConfigError, match="delay must be an int or a schedule"):
+        ActionDelay(gym.make("FrozenLake-v1"), delay=True)
+    env = ActionDelay(gym.make("FrozenLake-v1", is_slippery=False), delay=0)
+    env.reset(seed=0)
+    while not env.step(0)[2] and not env._over:                # LEFT until the time limit
+        pass
+    with pytest.raises(RuntimeError, match="after the episode ended: call reset"):
+        env.step(0)
+    env.reset()
+    env.step(0)
+
+
+def test_make_agent_checks_sizes_types_and_rewards_as_the_cli_does():
+    with pytest.raises(ConfigError, match="model too large"):
+        make_agent("dsarsa-x", n_states=10**9, n_actions=4, kmax=15)
+    with pytest.raises(ConfigError, match="model too large"):
+        make_agent("mbs-rmax", n_states=10**5, n_actions=4, k=1, rmax_r=0.0)
+    with pytest.raises(ConfigError, match="must be integers >= 1"):
+        make_agent("sarsa", n_states=2.5, n_actions=2)
+    agent = make_agent("sarsa", n_states=4, n_actions=2)
+    for bad in (True, 2.0, "1", np.float64(1)):
+        with pytest.raises(ValueError, match="not a state"):
+            agent.act(bad)
+    agent.act(np.int64(1))
+    for bad in (1e10, float("inf"), "3", True):
+        with pytest.raises(ValueError, match="reward must be"):
+            agent.act(2, bad)
+    assert agent.act(2, -1e9) in (0, 1)

@@ -249,3 +249,21 @@ def test_identical_settings_get_labels_told_apart(files, tmp_path, capsys):
     assert main(["plot", str(p), str(twin), "--out", str(tmp_path / "f.png")]) == 0
     curves = {r["curve"] for r in read_csv(tmp_path / "f.csv")}
     assert curves == {f"sarsa, cliff, delay 5 [{p.name}]", "sarsa, cliff, delay 5 [twin.json]"}
+
+
+def test_labels_and_names_with_mathtext_are_drawn_as_text(files, tmp_path, capsys):
+    odd = tmp_path / "$\\foo$.json"
+    odd.write_bytes(files["cliff_x"][0].read_bytes())
+    rc = main(["plot", str(odd), str(files["cliff_sarsa"][0]), "--label", "$\\frac{$",
+               "--label", "b", "--out", str(tmp_path / "m.png")])
+    assert rc == 0, capsys.readouterr().err
+    assert_png(tmp_path / "m.png")
+
+
+def test_the_csv_keeps_every_digit(tmp_path, capsys):
+    data = make_results(tmp_path / "a.json", world="wmaze", algo="sarsa", episodes=2, runs=1)
+    data["runs"][0]["episode_returns"] = [-1234567.125, -1.0]
+    write_json(tmp_path / "a.json", data)
+    assert main(["plot", str(tmp_path / "a.json"), "--out", str(tmp_path / "a.png")]) == 0
+    rows = read_csv(tmp_path / "a.csv")
+    assert float(rows[0]["mean"]) == -1234567.125 and rows[0]["mean"] == "-1234567.125"
