@@ -20,6 +20,8 @@ COMMANDS = {
     "figures": ("dsarsa.deploy.figures", "regenerate the paper's Figures 1-14 and the ablations, "
                 "with CSVs, summary.json and the reproduction report"),
     "plot": ("dsarsa.deploy.plotcmd", "draw results files of run/up as FIG.png, with FIG.csv beside it"),
+    "replay": ("dsarsa.deploy.replaycmd", "re-derive a run's results from its journal (RUNDIR/journal.dsj) "
+               "and check them against its results file"),
 }
 
 

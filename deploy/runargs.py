@@ -116,14 +116,25 @@ def add_master_arguments(p: argparse.ArgumentParser) -> None:
                    help="hold each message on the master<->env link D ms (± J, seeded)")
     g.add_argument("--progress-every", type=int, default=d.progress_every,
                    help="print progress every N steps (default %(default)s)")
+    g.add_argument("--journal", metavar="PATH",
+                   help="append every step to this run journal, for `dsarsa replay` (dsarsa up: "
+                        "RUN_DIR/journal.dsj unless --no-journal; a bare master: none)")
 
 
 def master_options(args: argparse.Namespace, out: Path) -> MasterOptions:
     """The master's options from its flags; ConfigError names the first broken rule."""
+    journal = Path(args.journal) if args.journal else None
+    if journal is not None:
+        parent = journal.parent if str(journal.parent) else Path(".")
+        if not parent.is_dir():
+            raise ConfigError(f"--journal folder {str(parent)!r} does not exist")
+        if journal.is_dir():
+            raise ConfigError(f"--journal {args.journal!r} is a folder")
     return MasterOptions(out=out, step_timeout=args.step_timeout, env_timeout=args.env_timeout,
                          ready_timeout=args.ready_timeout,
                          link_latency=Latency.parse(args.link_latency_ms),
-                         progress_every=args.progress_every, demote_after=args.demote_after)
+                         progress_every=args.progress_every, demote_after=args.demote_after,
+                         journal=journal)
 
 
 def master_flags(args: argparse.Namespace) -> list[str]:
@@ -131,4 +142,5 @@ def master_flags(args: argparse.Namespace) -> list[str]:
     out = ["--step-timeout", repr(args.step_timeout), "--demote-after", str(args.demote_after),
            "--env-timeout", repr(args.env_timeout), "--ready-timeout", repr(args.ready_timeout),
            "--progress-every", str(args.progress_every)]
+    out += ["--journal", args.journal] if args.journal else []
     return out + (["--link-latency-ms", args.link_latency_ms] if args.link_latency_ms else [])

@@ -26,6 +26,7 @@ from dsarsa.common.access import access_control, check_endpoint, endpoint_host
 from dsarsa.common.config import RunConfig
 from dsarsa.common.credentials import Authority
 from dsarsa.common.errors import ConfigError, require
+from dsarsa.common.journal import FILE_NAME as JOURNAL_FILE
 from dsarsa.common.link import MAX_TICK_MS
 from dsarsa.common.wire import Keys
 from dsarsa.deploy.report import summary
@@ -51,6 +52,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--run-id", help="key namespace dsarsa/RUN_ID (default: random)")
     g.add_argument("--run-dir", help="folder for the logs (default: OUT without .json, plus .run)")
     g.add_argument("--tick-ms", type=float, default=0.0, help="real-time env: advance every T ms")
+    g.add_argument("--no-journal", action="store_true",
+                   help=f"write no run journal (default: RUN_DIR/{JOURNAL_FILE}, for `dsarsa replay`)")
     add_master_arguments(p)
 
 
@@ -220,6 +223,7 @@ def main(args: argparse.Namespace) -> int:
     out = check_out_path(args.out)
     master_options(args, out)                 # the master's flags, checked before any process starts
     require(0 <= args.tick_ms <= MAX_TICK_MS, f"--tick-ms must be in [0, {MAX_TICK_MS:g}], got {args.tick_ms}")
+    require(not (args.no_journal and args.journal), "--journal and --no-journal are exclusive")
     cpus = parse_cpus(args.cpus)
     external = parse_external(args.external_slaves, cfg.slave_ks)
     run_id = args.run_id or os.urandom(4).hex()
@@ -236,6 +240,8 @@ def main(args: argparse.Namespace) -> int:
     run_dir = Path(args.run_dir) if args.run_dir else out.with_suffix(".run")
     require(not run_dir.exists() or run_dir.is_dir(), f"--run-dir {str(run_dir)!r} exists and is not a folder")
     run_dir.mkdir(mode=0o700, parents=True, exist_ok=True)     # logs name the run id and port
+    if args.journal is None and not args.no_journal:
+        args.journal = str(run_dir / JOURNAL_FILE)                 # master_flags passes it on
     if args.insecure:
         print("dsarsa up: INSECURE: plain TCP, no authentication, no access control", flush=True)
         creds = {name: ["--insecure"] for name in ("router", "env", "master", *map(slave_name, cfg.slave_ks))}
@@ -313,6 +319,9 @@ def main(args: argparse.Namespace) -> int:
         if dist.get("error"):
             print(f"  error: {dist['error']}")
         print(f"  results: {out}")
+        if args.journal:
+            where = run_dir if Path(args.journal) == run_dir / JOURNAL_FILE else args.journal
+            print(f"  journal: {args.journal} (check it: dsarsa replay {where})")
     if failed:
         print("dsarsa up: failed roles: " + ", ".join(f"{n} (status {rc})" for n, rc in failed.items()),
               file=sys.stderr)

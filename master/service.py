@@ -5,7 +5,8 @@ answering its requests with messages, so the same seed gives the same `runs`. Th
 never waits for ever: a slave that misses --step-timeout or whose token vanishes is left
 out of that step (and recorded); after --demote-after missed deadlines in a row it is not
 waited for at all until it answers in time again; an env silent for --env-timeout ends the
-run with every result gathered so far.
+run with every result gathered so far. With --journal it appends every step to the run
+journal (dsarsa.common.journal) before the step's command goes out.
 """
 
 from __future__ import annotations
@@ -22,7 +23,8 @@ import numpy as np
 from dsarsa.common.compose import (RunOutput, build_loop, build_master, results, world_shape,
                                    write_json)
 from dsarsa.common.config import RunConfig
-from dsarsa.common.errors import require
+from dsarsa.common.errors import ConfigError, require
+from dsarsa.common.journal import Header, JournalError, JournalWriter
 from dsarsa.common.link import DelayedIntake, Latency
 from dsarsa.common.messages import Observation, Proposal
 from dsarsa.common.seeding import generator, run_seed
@@ -66,6 +68,8 @@ class MasterOptions:
     """Print a progress line every N steps."""
     demote_after: int = 3
     """Missed deadlines in a row after which a slave is no longer waited for."""
+    journal: Path | None = None
+    """Run journal to write (dsarsa.common.journal); None: no journal."""
 
     def __post_init__(self) -> None:
         for name in ("step_timeout", "env_timeout", "ready_timeout"):
@@ -118,8 +122,10 @@ class Abort(Exception):
 
 
 class MasterService:
-    def __init__(self, cfg: RunConfig, keys: Keys, out: Outbox, rx: Receiver, opts: MasterOptions):
+    def __init__(self, cfg: RunConfig, keys: Keys, out: Outbox, rx: Receiver, opts: MasterOptions,
+                 journal: JournalWriter | None = None):
         self.cfg, self.keys, self.out, self.rx = cfg, keys, out, rx
+        self.journal = journal
         self.step_timeout, self.env_timeout = opts.step_timeout, opts.env_timeout
         self.ready_timeout = opts.ready_timeout
         self.latency = opts.link_latency
@@ -380,12 +386,15 @@ class MasterService:
             if core.steps % self.progress_every == 0:
                 self.progress(core)
 
-        loop = build_loop(self.cfg, core, [track])
+        journal = self.journal
+        loop = build_loop(self.cfg, core, [track] if journal is None else [journal.step, track])
         sent = self.sent
         t_obs = 0.0                          # when the observation the command answers came
         request = loop.start()
         while not isinstance(request, Finished):
             if isinstance(request, EpisodeStart):
+                if journal is not None:
+                    journal.episode(request.episode)
                 self.send(self.keys.episode, request)                     # line 5
                 obs = self.wait_obs(request.episode, 0)
             else:
@@ -445,6 +454,8 @@ class MasterService:
         self.partial = None
         self.core = core = build_master(self.cfg, seed)
         self.start_run(run, seed)
+        if self.journal is not None:
+            self.journal.run(run, seed)
         self.faults = {k: SlaveFaults() for k in self.ks}
         self.demoted, self.behind = set(), set()    # members not waited for; with misses
         self.back: set[int] = set()                 # demoted members that answered in time
@@ -503,11 +514,20 @@ def serve(cfg: RunConfig, opts: MasterOptions, run_id: str, link: Link) -> int:
     """Run the batch of `cfg` as the master of run `run_id`; write opts.out; exit status."""
     path = opts.out
     keys = Keys(run_id)
+    journal = None
+    if opts.journal is not None:
+        header = Header(run_id, cfg.to_dict(), cfg.seed, str(path.resolve()),
+                        time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+        try:
+            journal = JournalWriter.create(opts.journal, header)
+        except OSError as exc:
+            raise ConfigError(f"--journal {str(opts.journal)!r} cannot be written "
+                              f"({exc.strerror or exc})") from None
     signal.signal(signal.SIGTERM, _interrupt)
     with open_session(link) as session:
         inbox, out = Inbox(session, keys.to_master, keys.wake("master")), Outbox(session)
         inbox.watch(keys.alive_any)
-        svc = MasterService(cfg, keys, out, Receiver(inbox), opts)
+        svc = MasterService(cfg, keys, out, Receiver(inbox), opts, journal)
         token = declare_token(session, keys.alive_master)
         outputs, extras, error, partial = [], [], None, None
         try:
@@ -516,9 +536,11 @@ def serve(cfg: RunConfig, opts: MasterOptions, run_id: str, link: Link) -> int:
                 output, extra = svc.run_one(run)
                 outputs.append(output)
                 extras.append(extra)
+                if journal is not None:
+                    journal.end(run, svc.core.steps, len(output.record.episode_lengths))
                 write_results(cfg, path, outputs, extras, svc, None, None)
-        except (Abort, KeyboardInterrupt) as exc:
-            error = str(exc) if isinstance(exc, Abort) else "interrupted (SIGINT/SIGTERM)"
+        except (Abort, JournalError, KeyboardInterrupt) as exc:
+            error = "interrupted (SIGINT/SIGTERM)" if isinstance(exc, KeyboardInterrupt) else str(exc)
             if getattr(svc, "partial", None) is not None and len(outputs) < cfg.runs \
                     and svc.partial[0].steps > 0:
                 core, participants = svc.partial
@@ -526,6 +548,11 @@ def serve(cfg: RunConfig, opts: MasterOptions, run_id: str, link: Link) -> int:
         finally:
             svc.stop(error or "done")
             data = write_results(cfg, path, outputs, extras, svc, error, partial)
+            if journal is not None:
+                try:
+                    journal.close(error)
+                except JournalError as exc:
+                    log.error("%s", exc)
             token.undeclare()
             inbox.close()
             out.close()

@@ -1,14 +1,17 @@
 """Distributed steps/s and decision latency against the bare Zenoh floor of the same shape.
 
-    .venv/bin/python tests/bench/bench_distributed.py [--steps 2000] [--kmax 0,5,15,31] [--secure]
+    .venv/bin/python tests/bench/bench_distributed.py [--steps 2000] [--kmax 0,5,15,31] [--secure] [--journal]
 
 For each kmax: (1) the floor: a driver and one env echo plus kmax+1 slave echo processes,
 each step a 50-byte put to the env echo and its answer, then one put fanned out to the
 slave echoes and their kmax+1 answers (the master's step, with no learning or codec), on
 plain TCP; (2) `dsarsa up --insecure` (plain TCP too) on the cliff with dsarsa-x and that
 kmax, lock-step; (3) with --secure, the same `dsarsa up` on mutual TLS with its per-run
-credentials and access control. Decision latency is the master's time from an observation
-received to its command published. Ratios are medians of the per-repeat pair ratios.
+credentials and access control; (4) with --journal, the insecure `dsarsa up` with
+--no-journal, against (2), which writes its run journal as `dsarsa up` does by default
+(the two alternate their order from one repeat to the next). Decision latency is the
+master's time from an observation received to its command published. Ratios are medians
+of the per-repeat pair ratios.
 """
 
 from __future__ import annotations
@@ -105,11 +108,14 @@ def floor(n: int, endpoint: str, steps: int, callback: bool = False) -> tuple[fl
             p.wait()
 
 
-def distributed(kmax: int, steps: int, folder: Path, secure: bool) -> tuple[float, float, float]:
-    """One `dsarsa up`: secure (mutual TLS, credentials, access control) or --insecure (plain TCP)."""
-    mode = "secure" if secure else "insecure"
+def distributed(kmax: int, steps: int, folder: Path, secure: bool,
+                journal: bool = True) -> tuple[float, float, float]:
+    """One `dsarsa up`: secure (mutual TLS, credentials, access control) or --insecure (plain
+    TCP); with its run journal (the default) or --no-journal."""
+    mode = ("secure" if secure else "insecure") + ("" if journal else "-nojournal")
     out = Path(tempfile.mkdtemp(prefix=f"up-k{kmax}-{mode}-", dir=folder)) / "up.json"   # fresh: no stale result
     flags = ["--listen", free_endpoint("tls")] if secure else ["--insecure", "--listen", free_endpoint("tcp")]
+    flags += [] if journal else ["--no-journal"]
     up = subprocess.Popen([sys.executable, "-m", "dsarsa.deploy.cli", "up", "--world", "cliff", "--algo", "dsarsa-x",
                            "--kmax", str(kmax), "--steps", str(steps), "--runs", "1", *flags,
                            "--progress-every", str(10**9), "--out", str(out)],
@@ -163,6 +169,8 @@ def medians(runs: list[tuple[float, float, float]], width: int) -> str:
 def ratio(num: list[tuple[float, float, float]], den: list[tuple[float, float, float]]) -> str:
     """Median and range of the per-repeat steps/s ratios num/den."""
     pairs = sorted(a[0] / b[0] for a, b in zip(num, den))
+    if not pairs:
+        return "-"
     return f"{median(pairs):.2f} ({pairs[0]:.2f}-{pairs[-1]:.2f})"
 
 
@@ -174,8 +182,15 @@ def main() -> int:
                    help="repeats per kmax, each a floor run then each service run; medians are printed "
                         "(default 3)")
     p.add_argument("--floor-only", action="store_true", help="measure the floor only")
+    p.add_argument("--keep-going", action="store_true",
+                   help="drop a repeat in which a run fails (it is reported) instead of the kmax")
+    p.add_argument("--no-floor", action="store_true",
+                   help="skip the floor (e.g. for the journal's A/B pairs alone)")
     p.add_argument("--secure", action="store_true",
                    help="also a secure (mutual TLS) service run each repeat, against the insecure one")
+    p.add_argument("--journal", action="store_true",
+                   help="also an insecure service run with --no-journal each repeat, and the journal's "
+                        "cost: steps/s with the journal over steps/s without")
     p.add_argument("--echo", type=int, help=argparse.SUPPRESS)
     p.add_argument("--drive", type=int, help=argparse.SUPPRESS)
     p.add_argument("--callback", action="store_true", help="floor echoes receive through a queue callback")
@@ -190,6 +205,9 @@ def main() -> int:
     signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(143))
     modes = [] if args.floor_only else [False, True] if args.secure else [False]
     names = "/".join(["floor", "insecure", "secure"][:len(modes) + 1])
+    if args.journal and modes:
+        modes.append("nojournal")
+        names += "/no-journal"
     print(f"median of {args.repeat} alternated {names} runs of {args.steps} steps each "
           "(ratios: steps/s, median and range over repeats)", flush=True)
     head = f"{'kmax':>4} {'floor steps/s':>13} {'p50 ms':>7} {'p99 ms':>7}"
@@ -197,25 +215,45 @@ def main() -> int:
         head += f" | {'insecure steps/s':>16} {'p50 ms':>7} {'p99 ms':>7} | {'/floor':<16}"
     if True in modes:
         head += f" | {'secure steps/s':>14} {'p50 ms':>7} {'p99 ms':>7} | /insecure"
+    if "nojournal" in modes:
+        head += f" | {'no-journal steps/s':>18} {'p50 ms':>7} {'p99 ms':>7} | journal/no-journal"
     print(head.rstrip(), flush=True)
     failed = False
     with tempfile.TemporaryDirectory() as tmp:
         for kmax in [int(k) for k in args.kmax.split(",")]:
             fl, sv = [], {m: [] for m in modes}
+            dropped = 0
             try:
-                for _ in range(args.repeat):
-                    fl.append(floor_once(kmax, args.steps, args.callback))
-                    for secure in modes:
-                        sv[secure].append(distributed(kmax, args.steps, Path(tmp), secure))
+                for i in range(args.repeat):
+                    try:
+                        got = [] if args.no_floor else [floor_once(kmax, args.steps, args.callback)]
+                        order = modes if i % 2 == 0 or "nojournal" not in modes else \
+                            ["nojournal", *[m for m in modes if m != "nojournal"]]
+                        runs = {mode: distributed(kmax, args.steps, Path(tmp), mode is True,
+                                                  journal=mode != "nojournal") for mode in order}
+                    except Exception as exc:
+                        if not args.keep_going:
+                            raise
+                        dropped += 1          # the whole repeat, so that the pairs stay pairs
+                        print(f"{kmax:>4} repeat {i} dropped: {type(exc).__name__}: {exc}", flush=True)
+                        continue
+                    fl += got
+                    for mode, r in runs.items():
+                        sv[mode].append(r)
             except Exception as exc:      # report it and go on with the next kmax
                 print(f"{kmax:>4} failed: {type(exc).__name__}: {exc}", flush=True)
                 failed = True
                 continue
+            if dropped:
+                print(f"{kmax:>4} {dropped} of {args.repeat} repeats dropped; medians of the other "
+                      f"{args.repeat - dropped}", flush=True)
             line = f"{kmax:>4} {medians(fl, 13)}"
             if modes:
                 line += f" | {medians(sv[False], 16)} | {ratio(sv[False], fl):<16}"
             if True in sv:
                 line += f" | {medians(sv[True], 14)} | {ratio(sv[True], sv[False])}"
+            if "nojournal" in sv:
+                line += f" | {medians(sv['nojournal'], 18)} | {ratio(sv[False], sv['nojournal'])}"
             print(line.rstrip(), flush=True)
     return 1 if failed else 0
 
