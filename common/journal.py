@@ -28,13 +28,16 @@ What survives what (the writer's policy):
   the reader cuts back to the last whole record.
 
 Reading: a record that is not whole (too short for its header, a length out of range or
-beyond the end of the file, a bad checksum) is a *torn tail* if no whole record follows it
-anywhere in the file (a write cut short, or the unsynced end of a file after a power cut);
-`open_append` truncates the file back to the last whole record and reports what it cut,
-and `read` stops there and reports it. If a whole record follows, the file is damaged in
-its middle: both refuse it with a ConfigError naming the offset. A length is checked
-against MAX_RECORD and the file's size before anything is read, so a garbage length
-cannot make the reader allocate more than one record's worth.
+beyond the end of the file, a bad checksum) is a *torn tail* if no whole record starts
+after it and what follows it is at most one record's worth of bytes, then zeros (a write
+cut short, or the unsynced end of a file after a power cut); `open_append` truncates the
+file back to the last whole record and reports what it cut, and `read` stops there and
+reports it. Otherwise the file is damaged in its middle: both refuse it with a
+ConfigError naming the offset, and leave it as it is. The first record is never torn
+(`create` renames a journal into place once its header is whole and synced), so a bad one
+there means the file is not a journal. A length is checked against MAX_RECORD and the
+file's size before anything is read, so a garbage length cannot make the reader allocate
+more than one record's worth.
 """
 
 from __future__ import annotations
@@ -252,14 +255,17 @@ def _whole_record_at(mm, pos: int, size: int) -> bool:
         and zlib.crc32(mm[pos + _HEAD.size:pos + _HEAD.size + length]) == crc
 
 
-def _next_whole_record(fd: int, start: int, size: int) -> int | None:
-    """The offset of the first whole record (in range, in the file, its CRC right) that
-    starts at or after `start`, else None. Runs of zero bytes (length 0) are skipped fast."""
-    if start + _HEAD.size >= size:
+def _damage_after(fd: int, off: int, size: int) -> str | None:
+    """Why the bad record at `off` is not a torn tail, or None if it is one: a whole record
+    (in range, in the file, its CRC right) starts after it, or more than one record's
+    worth of bytes that are not zero follows it. Runs of zero bytes are skipped fast, and
+    the search for a record start is bounded by one record's length."""
+    if off + 1 + _HEAD.size >= size:
         return None
+    window = min(size, off + _HEAD.size + MAX_RECORD + 1)   # the next record starts before this
     with mmap.mmap(fd, size, access=mmap.ACCESS_READ) as mm:
-        pos = start
-        while pos + _HEAD.size < size:
+        pos = off + 1
+        while pos < window and pos + _HEAD.size < size:
             if mm[pos:pos + 4] == b"\0\0\0\0":
                 m = _NOT_ZERO.search(mm, pos)
                 if m is None:
@@ -267,8 +273,10 @@ def _next_whole_record(fd: int, start: int, size: int) -> int | None:
                 pos = max(pos + 1, m.start() - 3)
                 continue
             if _whole_record_at(mm, pos, size):
-                return pos
+                return f"with a whole record after it at offset {pos}"
             pos += 1
+        if window < size and _NOT_ZERO.search(mm, window) is not None:
+            return f"with more than one record's worth of data after it ({size - off} bytes)"
     return None
 
 
@@ -295,11 +303,13 @@ def _frames(f, scan: Scan) -> Iterator[tuple[int, bytes]]:
                 elif zlib.crc32(payload) != crc:
                     why = "bad checksum"
         if why:
-            after = _next_whole_record(f.fileno(), off + 1, size)
-            if after is not None:
+            if off == 0:                     # create() renames a journal only once its header is whole
+                raise ConfigError(f"journal {scan.path}: not a {FORMAT} journal (its first record "
+                                  f"is not whole: {why})")
+            damage = _damage_after(f.fileno(), off, size)
+            if damage is not None:
                 raise ConfigError(f"journal {scan.path}: corrupt record at offset {off} ({why}), "
-                                  f"with a whole record after it at offset {after}: the file is "
-                                  "damaged in the middle, refusing it")
+                                  f"{damage}: the file is damaged in the middle, refusing it")
             scan.why = why
             break
         yield off, payload

@@ -153,6 +153,22 @@ def test_a_bad_checksum_on_the_last_record_or_a_zero_filled_tail_is_a_torn_tail(
     assert rec.cut == 4096 and J.read_all(path)[0] == recs + [J.Close(None)]
 
 
+def test_more_than_a_record_of_data_after_a_bad_record_is_not_a_torn_tail(tmp_path):
+    path = tmp_path / "j.dsj"
+    small_journal(path)
+    data = path.read_bytes()
+    start = frames(data)[-1][0]
+    with open(path, "r+b") as f:                 # bad last checksum, then zeros, then a byte
+        f.seek(len(data) - 1)
+        f.write(bytes([data[-1] ^ 0xFF]))
+        f.truncate(start + 8 + J.MAX_RECORD + 64)
+        f.seek(0, os.SEEK_END)
+        f.write(b"x")
+    with pytest.raises(ConfigError, match=f"offset {start} .*more than one record's worth"):
+        J.JournalWriter.open_append(path)
+    assert path.stat().st_size == start + 8 + J.MAX_RECORD + 65
+
+
 def test_a_corrupt_middle_is_refused_with_its_offset_and_left_as_it_is(tmp_path, capsys):
     path = tmp_path / "j.dsj"
     small_journal(path)
