@@ -141,6 +141,17 @@ class EnvReport:
 
 
 @dataclass(frozen=True, slots=True)
+class Ack:
+    """Slave k has learned an episode's last Feedback, which asks for no proposal: the
+    master waits for it (resending that Feedback), or a lost last Feedback would go
+    unnoticed and the slave would miss the episode's terminal update."""
+
+    episode: int
+    step: int
+    k: int
+
+
+@dataclass(frozen=True, slots=True)
 class DropReport:
     """A role's drop counts per reason, sent on Stop."""
 
@@ -150,7 +161,7 @@ class DropReport:
 
 
 KINDS = (Observation, Feedback, Proposal, Command, Start, Ready, EpisodeStart, End, Stop,
-         EnvReport, DropReport)
+         EnvReport, DropReport, Ack)
 _CODE = {cls: i for i, cls in enumerate(KINDS)}
 
 
@@ -172,7 +183,7 @@ class Limits:
 
 
 DROP_REASONS = ("malformed", "schema", "run-id", "kind", "type", "range", "config", "stale",
-                "refused", "late")
+                "refused", "late", "duplicate")
 
 
 @dataclass(frozen=True, slots=True)
@@ -213,6 +224,8 @@ def encode(run_id: str, run: int, body) -> bytes:
         fields_ = [body.steps]
     elif isinstance(body, Stop):
         fields_ = [body.reason]
+    elif isinstance(body, Ack):
+        fields_ = [body.episode, body.step, body.k]
     elif isinstance(body, EnvReport):
         fields_ = [body.part, body.parts, list(body.lags), list(body.command_steps),
                    list(body.applied_steps), dict(body.drops)]
@@ -376,6 +389,9 @@ def _body(code: int, f: list, lim: Limits | None):
                          _ints(f[3], "command_steps", -1), _ints(f[4], "applied_steps", 0),
                          _drops(f[5]))
     arity(3)
+    if cls is Ack:
+        return Ack(_int(f[0], "episode", 0), _int(f[1], "step", 0),
+                   _int(f[2], "k", 0, lim.kmax + 1 if lim else None))
     return DropReport(_str(f[0], "role", 20), _int(f[1], "k", 0), _drops(f[2]))
 
 

@@ -108,6 +108,14 @@ def add_master_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--demote-after", type=int, default=d.demote_after,
                    help="missed deadlines in a row after which a slave is not waited for "
                         "until it answers in time again (default %(default)s)")
+    g.add_argument("--on-slave-loss", choices=("wait", "skip"), default=None,
+                   help="wait: a slave that is present is waited for however late, so lock-step "
+                        "results equal dsarsa run's; skip: after --step-timeout it is left out of "
+                        "the step (default: wait, but skip under dsarsa up --tick-ms)")
+    g.add_argument("--resend-ms", type=float, default=d.resend_ms,
+                   help="send a step message again when its answers have not all come within "
+                        "this many ms; the env and slaves answer a resend from their cache "
+                        "(default %(default)s)")
     g.add_argument("--env-timeout", type=float, default=d.env_timeout,
                    help="seconds of env silence after which the run stops (default %(default)s)")
     g.add_argument("--ready-timeout", type=float, default=d.ready_timeout,
@@ -134,13 +142,15 @@ def master_options(args: argparse.Namespace, out: Path) -> MasterOptions:
                          ready_timeout=args.ready_timeout,
                          link_latency=Latency.parse(args.link_latency_ms),
                          progress_every=args.progress_every, demote_after=args.demote_after,
-                         journal=journal)
+                         resend_ms=args.resend_ms, journal=journal,
+                         on_slave_loss=args.on_slave_loss or ("skip" if getattr(args, "tick_ms", 0) else "wait"))
 
 
 def master_flags(args: argparse.Namespace) -> list[str]:
     """The master's flags of args, to pass on to a `dsarsa master` process."""
     out = ["--step-timeout", repr(args.step_timeout), "--demote-after", str(args.demote_after),
            "--env-timeout", repr(args.env_timeout), "--ready-timeout", repr(args.ready_timeout),
-           "--progress-every", str(args.progress_every)]
+           "--progress-every", str(args.progress_every), "--resend-ms", repr(args.resend_ms),
+           "--on-slave-loss", args.on_slave_loss or ("skip" if getattr(args, "tick_ms", 0) else "wait")]
     out += ["--journal", args.journal] if args.journal else []
     return out + (["--link-latency-ms", args.link_latency_ms] if args.link_latency_ms else [])

@@ -99,6 +99,8 @@ class EnvService(ControlRole):
             self.drop(Drop("stale", f"command for episode {cmd.episode} step {cmd.step}"), self.keys.cmd)
             return
         if self.tick:
+            if cmd == self.newest:                                   # resent: already taken
+                return
             if cmd.step > env.step_index or (self.newest is not None and cmd.step <= self.newest.step):
                 self.drop(Drop("stale", f"command for step {cmd.step}"), self.keys.cmd)
                 return

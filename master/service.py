@@ -30,7 +30,7 @@ from dsarsa.common.messages import Observation, Proposal
 from dsarsa.common.seeding import generator, run_seed
 from dsarsa.common.transport import (DropLog, Inbox, Link, Outbox, Receiver, declare_token,
                                      open_session, role_logger)
-from dsarsa.common.wire import (Drop, DropReport, End, EnvReport, EpisodeStart, Keys, Limits,
+from dsarsa.common.wire import (Ack, Drop, DropReport, End, EnvReport, EpisodeStart, Keys, Limits,
                                 Ready, Start, Stop, decode, encode)
 from dsarsa.master.core import MasterCore
 from dsarsa.master.loop import Finished
@@ -68,6 +68,11 @@ class MasterOptions:
     """Print a progress line every N steps."""
     demote_after: int = 3
     """Missed deadlines in a row after which a slave is no longer waited for."""
+    resend_ms: float = 250.0
+    """A step message whose answers have not all come within this many ms is sent again."""
+    on_slave_loss: str = "wait"
+    """wait: a present slave is waited for, however late (lock-step: results exact);
+    skip: after --step-timeout it is left out of the step, and demoted (real time)."""
     journal: Path | None = None
     """Run journal to write (dsarsa.common.journal); None: no journal."""
 
@@ -77,6 +82,10 @@ class MasterOptions:
             require(v > 0 and v < float("inf"), f"--{name.replace('_', '-')} must be > 0 and finite, got {v}")
         require(self.progress_every >= 1, f"--progress-every must be >= 1, got {self.progress_every}")
         require(self.demote_after >= 1, f"--demote-after must be >= 1, got {self.demote_after}")
+        require(self.resend_ms > 0 and self.resend_ms < float("inf"),
+                f"--resend-ms must be > 0 and finite, got {self.resend_ms}")
+        require(self.on_slave_loss in ("wait", "skip"),
+                f"--on-slave-loss must be wait or skip, got {self.on_slave_loss!r}")
 
 
 class SlaveFaults:
@@ -126,6 +135,11 @@ class MasterService:
                  journal: JournalWriter | None = None):
         self.cfg, self.keys, self.out, self.rx = cfg, keys, out, rx
         self.journal = journal
+        self.clock = time.monotonic          # every deadline's clock (tests put a fake one)
+        self.resend = opts.resend_ms / 1000.0
+        self.waits = opts.on_slave_loss == "wait"
+        self.resent = 0                      # step messages sent again (answers missing)
+        self.resent_steps: deque[tuple[int, int]] = deque(maxlen=64)   # feedback resent
         self.step_timeout, self.env_timeout = opts.step_timeout, opts.env_timeout
         self.ready_timeout = opts.ready_timeout
         self.latency = opts.link_latency
@@ -215,7 +229,7 @@ class MasterService:
     # -- readiness (liveliness, then the Start/Ready hello) ------------------------------
     def wait_present(self) -> None:
         need = {ENV} | {("slave", k) for k in self.ks}
-        deadline = time.monotonic() + self.ready_timeout
+        deadline = self.clock() + self.ready_timeout
         while not need <= self.present:
             if self.next_message(deadline) is None:
                 missing = sorted(f"{r}{'' if r == 'env' else ' ' + str(k)}" for r, k in need - self.present)
@@ -227,10 +241,10 @@ class MasterService:
         start = Start(seed, self.cfg.to_dict())
         want = {ENV} | {("slave", k) for k in self.ks if ("slave", k) in self.present}
         ready: set[tuple[str, int]] = set()
-        deadline = time.monotonic() + self.ready_timeout
+        deadline = self.clock() + self.ready_timeout
         while not want <= ready:
             self.send(self.keys.start, start)
-            resend = min(deadline, time.monotonic() + 1.0)
+            resend = min(deadline, self.clock() + 1.0)
             while not want <= ready:
                 got = self.next_message(resend)
                 if got is None:
@@ -242,7 +256,7 @@ class MasterService:
                     else:
                         ready.add((body.role, body.k if body.role == "slave" else 0))
                 want &= self.present | {ENV}
-            if time.monotonic() >= deadline:
+            if self.clock() >= deadline:
                 break
         if ENV not in ready:
             raise Abort(f"the env service did not answer Start within {self.ready_timeout:g} s")
@@ -254,39 +268,60 @@ class MasterService:
             self.event(f"slaves {missing} not ready; run {run} goes on without them")
 
     # -- one run (master.engine.run_episodes, as messages) ---------------------------------
-    def wait_obs(self, episode: int, step: int) -> Observation:
+    def wait_obs(self, episode: int, step: int, request) -> Observation:
+        """The env's Observation of (episode, step), the answer to `request` (the episode's
+        start or the command of the step before), which is sent again every --resend-ms
+        until it comes (the env answers a resend from its cache), for --env-timeout."""
         while self.early:
             body = self.early.popleft()
             if (body.episode, body.step) == (episode, step):
                 return body
             self.drop(Drop("stale", f"observation {body.episode}/{body.step}, "
                                     f"expected {episode}/{step}"), self.keys.obs)
-        deadline = time.monotonic() + self.env_timeout
+        deadline = self.clock() + self.env_timeout
+        again = min(deadline, self.clock() + self.resend)
+        key_out = self.keys.episode if isinstance(request, EpisodeStart) else self.keys.cmd
         while True:
             if ENV not in self.present:
                 raise Abort(f"the env service is gone (its liveliness token vanished; waiting for "
                             f"episode {episode} step {step})")
-            got = self.next_message(deadline)
+            got = self.next_message(again)
             if got is None:
-                raise Abort(f"env service silent for {self.env_timeout:g} s "
-                            f"(waiting for episode {episode} step {step})")
+                if self.clock() >= deadline:
+                    raise Abort(f"env service silent for {self.env_timeout:g} s "
+                                f"(waiting for episode {episode} step {step})")
+                self.send(key_out, request)                               # resend
+                self.resent += 1
+                again = min(deadline, self.clock() + self.resend)
+                continue
             key, body = got
             if key == self.keys.obs and isinstance(body, Observation):
                 if (body.episode, body.step) == (episode, step):
                     return body
-                self.drop(Drop("stale", f"observation {body.episode}/{body.step}, "
-                                        f"expected {episode}/{step}"), key)
+                older = (body.episode, body.step) < (episode, step)
+                self.drop(Drop("duplicate" if older else "stale", f"observation {body.episode}/"
+                                        f"{body.step}, expected {episode}/{step}"), key)
             elif isinstance(body, Proposal):
                 if body.k in self.demoted:
                     self._heard(body)
-                self.drop(Drop("late", f"proposal of slave {body.k} for step {body.step}"), key)
+                self.drop(self._late(body), key)
 
-    def collect(self, episode: int, step: int) -> list[Proposal]:
+    def _late(self, p: Proposal) -> Drop:
+        """The drop of a proposal for another step: the echo of a resent feedback, or late."""
+        if (p.episode, p.step) in self.resent_steps:
+            return Drop("duplicate", f"proposal of slave {p.k} for {p.episode}/{p.step}, answered")
+        return Drop("late", f"proposal of slave {p.k} for {p.episode}/{p.step}")
+
+    def collect(self, fb) -> list[Proposal]:
         """Line 7: the proposals of the members for this step, until the deadline. Demoted
         slaves are not waited for; one that answers any step within the deadline of that
-        step's feedback is waited for again from the next step on."""
+        step's feedback is waited for again from the next step on. The feedback is sent
+        again every --resend-ms while answers are missing (a slave answers a resend from
+        its cache)."""
+        episode, step = fb.episode, fb.step
         got: dict[int, Proposal] = {}
-        deadline = time.monotonic() + self.step_timeout
+        deadline = self.clock() + self.step_timeout
+        again = min(deadline, self.clock() + self.resend)
         members, prop_keys, demoted = self.members, self.prop_keys, self.demoted
         size = -1
         while True:
@@ -296,14 +331,29 @@ class MasterService:
                 have = len(wait_for & got.keys())
             if have >= len(wait_for):
                 break
-            item = self.next_message(deadline)
+            item = self.next_message(again)
+            if item is None and self.clock() < deadline:
+                self.send(self.keys.feedback, fb)                         # resend
+                self.resent += 1
+                if not self.resent_steps or self.resent_steps[-1] != (episode, step):
+                    self.resent_steps.append((episode, step))
+                again = min(deadline, self.clock() + self.resend)
+                continue
             if item is None:
-                if got:
-                    break
                 if not self.members:
                     raise Abort("every slave is gone")
+                if got and self.waits:       # present but silent: wait on, resending
+                    silent = sorted(wait_for - got.keys())
+                    self.event(f"slaves {silent} silent for {self.step_timeout:g} s at step {step}; "
+                               "waiting (--on-slave-loss wait)")
+                    deadline = self.clock() + self.step_timeout
+                    again = min(deadline, self.clock() + self.resend)
+                    continue
+                if got:
+                    break
                 # Nothing at all: the run cannot choose without a proposal, so it waits on.
-                deadline = time.monotonic() + self.step_timeout
+                deadline = self.clock() + self.step_timeout
+                again = min(deadline, self.clock() + self.resend)
                 self.event(f"no proposal for step {step} within {self.step_timeout:g} s; waiting on")
                 continue
             key, body = item
@@ -316,9 +366,11 @@ class MasterService:
             elif (body.episode, body.step) != (episode, step):
                 if body.k in demoted:
                     self._heard(body)
-                self.drop(Drop("late", f"proposal of slave {body.k} for {body.episode}/{body.step}"), key)
+                self.drop(self._late(body), key)
+            elif body.k in got and got[body.k] == body:
+                self.drop(Drop("duplicate", f"proposal of slave {body.k}, answered again"), key)
             elif body.k in got or body.k not in members:
-                self.drop(Drop("stale", f"duplicate or non-member proposal of slave {body.k}"), key)
+                self.drop(Drop("stale", f"conflicting or non-member proposal of slave {body.k}"), key)
             else:
                 got[body.k] = body
                 have += body.k in wait_for
@@ -329,13 +381,42 @@ class MasterService:
         self._account(step, got.keys())
         return [got[k] for k in sorted(got)]
 
+    def confirm(self, fb) -> None:
+        """An episode's last Feedback asks for no proposal: wait for the members' Acks,
+        resending it every --resend-ms, until --step-timeout (as for a proposal)."""
+        acked: set[int] = set()
+        deadline = self.clock() + self.step_timeout
+        again = min(deadline, self.clock() + self.resend)
+        while True:
+            wait_for = self.members - self.demoted
+            if wait_for <= acked:
+                return
+            item = self.next_message(again)
+            if item is None:
+                if self.clock() >= deadline:
+                    missing = sorted(wait_for - acked)
+                    self.event(f"slaves {missing} did not acknowledge the last step {fb.step} of "
+                               f"episode {fb.episode} within {self.step_timeout:g} s"
+                               + ("; waiting (--on-slave-loss wait)" if self.waits else ""))
+                    if not self.waits:
+                        return
+                    deadline = self.clock() + self.step_timeout
+                self.send(self.keys.feedback, fb)                         # resend
+                self.resent += 1
+                again = min(deadline, self.clock() + self.resend)
+                continue
+            key, body = item
+            if isinstance(body, Ack) and key == self.prop_keys.get(body.k) \
+                    and (body.episode, body.step) == (fb.episode, fb.step):
+                acked.add(body.k)
+
     def _heard(self, p: Proposal) -> None:
         """A demoted slave's proposal, for any step: it is back if it came within the
         deadline of that step's feedback."""
         f = self.faults[p.k]
         f.heard = self.core.steps
         sent = self.sent.get((p.episode, p.step))
-        if sent is not None and time.monotonic() - sent <= self.step_timeout:
+        if sent is not None and self.clock() - sent <= self.step_timeout:
             self.back.add(p.k)
 
     def _account(self, step: int, answered) -> None:
@@ -396,19 +477,23 @@ class MasterService:
                 if journal is not None:
                     journal.episode(request.episode)
                 self.send(self.keys.episode, request)                     # line 5
-                obs = self.wait_obs(request.episode, 0)
+                obs = self.wait_obs(request.episode, 0, request)
             else:
                 self.send(self.keys.cmd, request)                         # line 8
                 decision.append(time.perf_counter() - t_obs)
-                obs = self.wait_obs(request.episode, request.step + 1)
+                obs = self.wait_obs(request.episode, request.step + 1, request)
             t_obs = time.perf_counter()
             fb = loop.on_observation(obs)
             self.send(self.keys.feedback, fb)                             # line 9
             if self.demoted:                 # when it went out, to judge a demoted slave's answer
-                sent[(fb.episode, fb.step)] = time.monotonic()
+                sent[(fb.episode, fb.step)] = self.clock()
                 if len(sent) > MAX_LEAD:
                     del sent[next(iter(sent))]
-            request = loop.on_proposals([] if fb.last else self.collect(fb.episode, fb.step))
+            if fb.last:
+                self.confirm(fb)
+                request = loop.on_proposals([])
+            else:
+                request = loop.on_proposals(self.collect(fb))
 
     def progress(self, core: MasterCore) -> None:
         recent = core.record.predicted_delay[-200:]
@@ -431,11 +516,17 @@ class MasterService:
         self.send(self.keys.end, End(steps))
         # Parts are grouped by the count they claim, so a stray part cannot spoil the real set.
         groups: dict[int, dict[int, EnvReport]] = {}
-        deadline = time.monotonic() + self.env_timeout
+        deadline = self.clock() + self.env_timeout
+        every = max(1.0, self.resend)        # a report may be many parts: resend End slowly
+        again = min(deadline, self.clock() + every)
         while True:
-            got = self.next_message(deadline)
+            got = self.next_message(again)
             if got is None:
-                raise Abort(f"no env report within {self.env_timeout:g} s")
+                if self.clock() >= deadline:
+                    raise Abort(f"no env report within {self.env_timeout:g} s")
+                self.send(self.keys.end, End(steps))
+                again = min(deadline, self.clock() + every)
+                continue
             key, body = got
             if key == self.keys.report("env") and isinstance(body, EnvReport):
                 if not len(body.lags) == len(body.command_steps) == len(body.applied_steps):
@@ -485,7 +576,7 @@ class MasterService:
         self.members, self.stopping = set(), True
         self.send(self.keys.stop, Stop(reason))
         want = {"env"} | {f"slave{k}" for r, k in self.present if r == "slave"}
-        deadline = time.monotonic() + 2.0
+        deadline = self.clock() + 2.0
         while not want <= self.reports.keys() and self.next_message(deadline) is not None:
             want &= {"env"} | {f"slave{k}" for r, k in self.present if r == "slave"}
 
@@ -498,6 +589,7 @@ def write_results(cfg: RunConfig, path, outputs, extras, svc: MasterService, err
     data["distributed"] = {
         "run_id": svc.keys.run_id, "slaves": svc.ks, "step_timeout": svc.step_timeout,
         "demote_after": svc.demote_after, "link_latency_ms": str(svc.latency),
+        "resend_ms": svc.resend * 1000.0, "resent": svc.resent,
         "events": svc.events + list(svc.last_events), "events_not_kept": svc.events_dropped,
         "drops": {"master": svc.drop.counts, **svc.reports}, "error": error}
     if partial is not None:

@@ -15,7 +15,7 @@ from dsarsa.common.transport import (DropLog, Inbox, Link, Outbox, Receiver, add
                                      declare_token, open_session, role_logger)
 from dsarsa.common.compose import build_learner
 from dsarsa.common.control import ControlRole
-from dsarsa.common.wire import Drop, Keys, Limits, Start
+from dsarsa.common.wire import Ack, Drop, Keys, Limits, Start
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -67,6 +67,8 @@ class SlaveService(ControlRole):
             return
         self.expect = (ep, n + 1)
         self.last_fb, self.answer = fb, self.learner.observe(fb)    # line 9 in, line 7 out
+        if fb.last:                                  # no proposal: say it was learned
+            self.answer = [Ack(ep, n, self.k)]
         for proposal in self.answer:
             self.send(self.proposal_key, proposal)
 

@@ -412,7 +412,25 @@ def test_external_slaves_must_be_slaves_of_the_run():
 
 
 PAUSABLE = ("--world", "cliff", "--kmax", "3", "--runs", "1", "--progress-every", "100",
-            "--step-timeout", "0.5", "--demote-after", "3")
+            "--step-timeout", "0.5", "--demote-after", "3", "--on-slave-loss", "skip")
+
+
+def test_under_wait_a_paused_slave_costs_time_and_the_runs_equal_run(up):
+    """The default in lock-step: a slave stopped for 3 s (less than its lease) is waited
+    for, its feedback resent; the run then equals dsarsa run's, value for value."""
+    flags = ("--world", "cliff-noisy", "--kmax", "3", "--steps", "1500", "--runs", "1")
+    u = up(*flags, "--progress-every", "100", "--step-timeout", "0.5")
+    u.wait_for("step 300 ")
+    pid = u.pids()["slave2"]
+    os.kill(pid, signal.SIGSTOP)
+    time.sleep(3.0)
+    os.kill(pid, signal.SIGCONT)
+    rc, data = u.finish()
+    assert rc == 0, u.dump()
+    assert standard(data) == standard(reference(*flags)), u.dump()
+    assert data["distributed"]["resent"] >= 5
+    assert any("slaves [2] silent for 0.5 s" in e for e in data["distributed"]["events"])
+    assert not data["runs"][0]["slave_faults"]
 
 
 def pause_slave(u: Up, k: int, at: str, until: str) -> str:

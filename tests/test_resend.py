@@ -1,0 +1,227 @@
+"""Lost messages are resent and lose nothing: the master, the env service and the slaves
+wired by an in-process bus that loses step messages at random (seeded), on a fake clock.
+
+The roles are the real service objects (MasterService, EnvService, SlaveService) with only
+zenoh replaced: the bus hands each message to the roles subscribed to its key, unless it
+is lost; the master's receive waits on a clock that jumps to the deadline when nothing is
+queued, so a resend interval of 250 ms costs no real time.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dsarsa.common.compose import run_once
+from dsarsa.common.config import RunConfig
+from dsarsa.common.link import Latency
+from dsarsa.common.transport import Received
+from dsarsa.common.wire import Keys
+from dsarsa.envsvc.service import EnvService
+from dsarsa.master.service import Abort, MasterOptions, MasterService
+from dsarsa.slave.service import SlaveService
+
+RID = "resend-1"
+log = logging.getLogger("test-resend")
+
+
+class Clock:
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+class MasterRx:
+    """The master's inbox: what the bus delivered, else the clock moves to the deadline."""
+
+    def __init__(self, clock: Clock):
+        self.items: deque[Received] = deque()
+        self.clock = clock
+
+    def get(self, deadline):
+        if self.items:
+            return self.items.popleft()
+        assert deadline is not None, "the master would wait for ever"
+        self.clock.now = max(self.clock.now, deadline)
+        return None
+
+    def set_link(self, *args):
+        pass
+
+
+class Bus:
+    """Delivers each put to the roles subscribed to its key; a step message (command,
+    episode start, observation, feedback, proposal) is lost with probability `loss`."""
+
+    def __init__(self, keys: Keys, loss: float, seed: int, lose=None):
+        self.keys, self.loss = keys, loss
+        self.rng = np.random.default_rng(seed)
+        self.lose = lose                              # or a predicate (key, n) -> bool
+        self.step_keys = {keys.cmd, keys.episode, keys.obs, keys.feedback}
+        self.to_master: MasterRx | None = None
+        self.env: EnvService | None = None
+        self.slaves: list[SlaveService] = []
+        self.lost = self.sent = 0
+
+    def _lost(self, key: str) -> bool:
+        if not (key in self.step_keys or key.startswith(self.keys.proposal(0)[:-1])):
+            return False
+        self.sent += 1
+        gone = self.lose(key, self.sent) if self.lose else self.rng.random() < self.loss
+        self.lost += gone
+        return gone
+
+    def outbox(self, to_master: bool):
+        bus = self
+
+        class Out:
+            def put(self, key: str, payload: bytes) -> None:
+                if bus._lost(key):
+                    return
+                if to_master:
+                    bus.to_master.items.append(Received(key, payload))
+                else:
+                    bus.deliver(key, payload)
+
+            def close(self):
+                pass
+        return Out()
+
+    def deliver(self, key: str, payload: bytes) -> None:
+        k = self.keys
+        if key in (k.cmd, k.episode, k.start, k.stop, k.end):
+            self.env.handle(key, payload)
+        if key in (k.feedback, k.start, k.stop, k.end):
+            for s in self.slaves:
+                s.handle(key, payload)
+
+
+def wire(cfg: RunConfig, loss: float, seed: int = 0, lose=None, resend_ms: float = 250.0,
+         on_slave_loss: str = "wait"):
+    keys = Keys(RID)
+    clock = Clock()
+    bus = Bus(keys, loss, seed, lose)
+    bus.to_master = rx = MasterRx(clock)
+
+    class EnvRx:
+        def set_link(self, *args):
+            pass
+    bus.env = EnvService(keys, bus.outbox(True), EnvRx(), 0.0, Latency())
+    bus.slaves = [SlaveService(k, keys, bus.outbox(True), log) for k in cfg.slave_ks]
+    opts = MasterOptions(out=Path("unused.json"), step_timeout=2.0, env_timeout=10.0,
+                         ready_timeout=10.0, progress_every=10**9, resend_ms=resend_ms,
+                         on_slave_loss=on_slave_loss)
+    svc = MasterService(cfg, keys, bus.outbox(False), rx, opts)
+    svc.clock = clock
+    svc.progress_out = False
+    for who in [keys.alive_env, *(keys.alive_slave(k) for k in cfg.slave_ks)]:
+        rx.items.append(Received(who, alive=True))
+    svc.wait_present()
+    return svc, bus, clock
+
+
+def standard(record) -> tuple:
+    return (record.episode_returns, record.episode_lengths, record.step_rewards,
+            record.predicted_delay)
+
+
+@pytest.mark.parametrize("world, flags", [
+    ("cliff", dict(algo="dsarsa-x", kmax=4, delay="2", steps=400)),
+    ("wmaze", dict(algo="dsarsa-x", kmax=3, delay="2", episodes=3)),
+    ("cliff-noisy", dict(algo="dsarsa-k", delay="3", steps=300)),
+])
+@pytest.mark.parametrize("loss", [0.02, 0.2])
+def test_a_lossy_bus_costs_time_never_results(world, flags, loss):
+    cfg = RunConfig(world=world, runs=1, **flags).resolve()
+    svc, bus, clock = wire(cfg, loss, seed=3)
+    output, extra = svc.run_one(0)
+    assert bus.lost > 0
+    assert standard(output.record) == standard(run_once(cfg, 0).record)
+    assert output.lags == run_once(cfg, 0).lags
+    assert svc.resent > 0 and not extra["slave_faults"]
+    assert clock.now > 0.25                       # it waited for the resends
+
+
+@pytest.mark.parametrize("what", ["cmd", "episode", "obs", "feedback", "proposal"])
+def test_each_kind_of_lost_step_message_is_resent(what):
+    """Lose the first message of one kind: the step is resent once and the run is exact."""
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=30, runs=1).resolve()
+    keys = Keys(RID)
+    target = {"cmd": keys.cmd, "episode": keys.episode, "obs": keys.obs,
+              "feedback": keys.feedback, "proposal": keys.proposal(1)}[what]
+    gone: list[int] = []
+
+    def lose(key: str, n: int) -> bool:
+        if key == target and not gone:
+            gone.append(n)
+            return True
+        return False
+    svc, bus, clock = wire(cfg, 0.0, lose=lose)
+    output, extra = svc.run_one(0)
+    assert bus.lost == 1 and svc.resent == 1
+    assert standard(output.record) == standard(run_once(cfg, 0).record)
+    assert clock.now == pytest.approx(0.25)
+
+
+def test_duplicates_of_a_resend_are_not_counted_as_hostile_drops():
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=3, delay="1", steps=200, runs=1).resolve()
+    svc, bus, _ = wire(cfg, 0.1, seed=5)
+    svc.run_one(0)
+    assert svc.resent > 0
+    assert set(svc.drop.counts) <= {"duplicate"}, svc.drop.counts
+
+
+def test_an_env_that_never_answers_still_ends_the_run_after_env_timeout():
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=1, delay="1", steps=50, runs=1).resolve()
+    svc, bus, clock = wire(cfg, 0.0, lose=lambda key, n: key == Keys(RID).obs and n > 20)
+    with pytest.raises(Abort, match="env service silent for 10 s"):
+        svc.run_one(0)
+    assert 9.9 <= clock.now - 0.0 and svc.resent >= 39     # every 250 ms for 10 s
+
+
+def _silent_slave(keys: Keys, k: int, first: int, count: int):
+    """Lose `count` proposals of slave k from its `first`: a slave silent for a while."""
+    seen = []
+
+    def lose(key: str, n: int) -> bool:
+        if key != keys.proposal(k):
+            return False
+        seen.append(n)
+        return first <= len(seen) < first + count
+    return lose
+
+
+def test_under_wait_a_silent_slave_is_waited_for_and_the_run_is_exact():
+    cfg = RunConfig(world="cliff-noisy", algo="dsarsa-x", kmax=3, delay="2", steps=300, runs=1).resolve()
+    keys = Keys(RID)
+    svc, bus, clock = wire(cfg, 0.0, lose=_silent_slave(keys, 2, 100, 30))   # 30 x 250 ms: 7.5 s
+    output, extra = svc.run_one(0)
+    assert bus.lost == 30 and clock.now >= 7.5
+    assert standard(output.record) == standard(run_once(cfg, 0).record)
+    assert not extra["slave_faults"]
+    assert any("slaves [2] silent for 2 s" in e and "waiting" in e for e in svc.events)
+
+
+def test_under_skip_a_silent_slave_is_left_out_and_demoted():
+    cfg = RunConfig(world="cliff-noisy", algo="dsarsa-x", kmax=3, delay="2", steps=300, runs=1).resolve()
+    keys = Keys(RID)
+    svc, bus, clock = wire(cfg, 0.0, lose=_silent_slave(keys, 2, 100, 30), on_slave_loss="skip")
+    output, extra = svc.run_one(0)
+    faults = extra["slave_faults"]["2"]
+    assert faults["missed"] >= 3 and faults["demoted_spans"]
+    assert any("slave 2 missed 3 deadlines in a row" in e for e in svc.events)
+
+
+def test_resend_ms_is_checked():
+    with pytest.raises(Exception, match="--resend-ms must be > 0"):
+        MasterOptions(out=Path("x.json"), resend_ms=0)
+    with pytest.raises(Exception, match="--resend-ms must be > 0"):
+        MasterOptions(out=Path("x.json"), resend_ms=float("nan"))
+    with pytest.raises(Exception, match="--on-slave-loss must be wait or skip"):
+        MasterOptions(out=Path("x.json"), on_slave_loss="pray")
