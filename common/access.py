@@ -23,7 +23,8 @@ def role_grants(keys: Keys, name: str) -> dict[str, list[str]]:
                 "publish_into": [keys.to_master], "subscribe": [keys.to_env, keys.to_all],
                 "token": [keys.alive_env], "watch": [keys.alive_master]}
     if name == "master":
-        return {"put": [keys.cmd, keys.episode, keys.feedback, keys.start, keys.end, keys.stop],
+        return {"put": [keys.cmd, keys.episode, keys.feedback, keys.replays, keys.start, keys.end,
+                        keys.stop],
                 "publish_into": [keys.to_env, keys.to_slaves, keys.to_all],
                 "subscribe": [keys.to_master], "token": [keys.alive_master], "watch": [keys.alive_any]}
     k = int(name.removeprefix("slave-"))

@@ -64,6 +64,14 @@ class Keys:
     def proposal(self, k: int) -> str:
         return f"{self.root}/master/proposal/{k}"
 
+    def replay(self, k: int) -> str:
+        """Where the master sends a rejoining slave k the run's Feedback so far."""
+        return f"{self.root}/slaves/replay/{k}"
+
+    @property
+    def replays(self) -> str:
+        return f"{self.root}/slaves/replay/*"
+
     def ready(self, role: str) -> str:
         return f"{self.root}/master/ready/{role}"
 
@@ -152,6 +160,22 @@ class Ack:
 
 
 @dataclass(frozen=True, slots=True)
+class Replay:
+    """Part of the run's Feedback stream for slave k, which (re)joined mid-run: entries
+    `first`, first+1, ... of the stream, each [episode, step, action, reward, state, done,
+    truncated]; `last` marks the part that ends with the Feedback now awaiting answers."""
+
+    k: int
+    first: int
+    last: bool
+    feedback: list = field(default_factory=list)
+
+
+REPLAY_PART = 2000
+"""Feedback entries per Replay message (about 60 kB)."""
+
+
+@dataclass(frozen=True, slots=True)
 class DropReport:
     """A role's drop counts per reason, sent on Stop."""
 
@@ -161,7 +185,7 @@ class DropReport:
 
 
 KINDS = (Observation, Feedback, Proposal, Command, Start, Ready, EpisodeStart, End, Stop,
-         EnvReport, DropReport, Ack)
+         EnvReport, DropReport, Ack, Replay)
 _CODE = {cls: i for i, cls in enumerate(KINDS)}
 
 
@@ -226,6 +250,10 @@ def encode(run_id: str, run: int, body) -> bytes:
         fields_ = [body.reason]
     elif isinstance(body, Ack):
         fields_ = [body.episode, body.step, body.k]
+    elif isinstance(body, Replay):
+        fields_ = [body.k, body.first, body.last,
+                   [[f.episode, f.step, f.action, float(f.reward), f.state, f.done, f.truncated]
+                    for f in body.feedback]]
     elif isinstance(body, EnvReport):
         fields_ = [body.part, body.parts, list(body.lags), list(body.command_steps),
                    list(body.applied_steps), dict(body.drops)]
@@ -388,6 +416,19 @@ def _body(code: int, f: list, lim: Limits | None):
         return EnvReport(_int(f[0], "part", 0, parts), parts, _ints(f[2], "lags", -1),
                          _ints(f[3], "command_steps", -1), _ints(f[4], "applied_steps", 0),
                          _drops(f[5]))
+    if cls is Replay:
+        arity(4)
+        entries = f[3]
+        if not isinstance(entries, list) or len(entries) > REPLAY_PART:
+            raise _Invalid("malformed", f"replay entries must be a list of at most {REPLAY_PART}")
+        fbs = []
+        for e in entries:
+            if not isinstance(e, list):
+                raise _Invalid("malformed", "a replay entry must be a list")
+            fb = _step_body(_FB, e, lim) if lim else None
+            fbs.append(fb if fb is not None else _body(_FB, e, lim))
+        return Replay(_int(f[0], "k", 0, lim.kmax + 1 if lim else None), _int(f[1], "first", 0),
+                      _bool(f[2], "last"), fbs)
     arity(3)
     if cls is Ack:
         return Ack(_int(f[0], "episode", 0), _int(f[1], "step", 0),

@@ -112,6 +112,9 @@ def add_master_arguments(p: argparse.ArgumentParser) -> None:
                    help="wait: a slave that is present is waited for however late, so lock-step "
                         "results equal dsarsa run's; skip: after --step-timeout it is left out of "
                         "the step (default: wait, but skip under dsarsa up --tick-ms)")
+    g.add_argument("--rejoin-timeout", type=float, default=d.rejoin_timeout,
+                   help="seconds a lost slave is waited for to rejoin from the journal, under "
+                        "--on-slave-loss wait, before the run goes on without it (default %(default)s)")
     g.add_argument("--resend-ms", type=float, default=d.resend_ms,
                    help="send a step message again when its answers have not all come within "
                         "this many ms; the env and slaves answer a resend from their cache "
@@ -142,7 +145,7 @@ def master_options(args: argparse.Namespace, out: Path) -> MasterOptions:
                          ready_timeout=args.ready_timeout,
                          link_latency=Latency.parse(args.link_latency_ms),
                          progress_every=args.progress_every, demote_after=args.demote_after,
-                         resend_ms=args.resend_ms, journal=journal,
+                         resend_ms=args.resend_ms, journal=journal, rejoin_timeout=args.rejoin_timeout,
                          on_slave_loss=args.on_slave_loss or ("skip" if getattr(args, "tick_ms", 0) else "wait"))
 
 
@@ -151,6 +154,7 @@ def master_flags(args: argparse.Namespace) -> list[str]:
     out = ["--step-timeout", repr(args.step_timeout), "--demote-after", str(args.demote_after),
            "--env-timeout", repr(args.env_timeout), "--ready-timeout", repr(args.ready_timeout),
            "--progress-every", str(args.progress_every), "--resend-ms", repr(args.resend_ms),
+           "--rejoin-timeout", repr(args.rejoin_timeout),
            "--on-slave-loss", args.on_slave_loss or ("skip" if getattr(args, "tick_ms", 0) else "wait")]
     out += ["--journal", args.journal] if args.journal else []
     return out + (["--link-latency-ms", args.link_latency_ms] if args.link_latency_ms else [])

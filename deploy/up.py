@@ -53,7 +53,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--run-dir", help="folder for the logs (default: OUT without .json, plus .run)")
     g.add_argument("--tick-ms", type=float, default=0.0, help="real-time env: advance every T ms")
     g.add_argument("--no-journal", action="store_true",
-                   help=f"write no run journal (default: RUN_DIR/{JOURNAL_FILE}, for `dsarsa replay`)")
+                   help=f"write no run journal (default: RUN_DIR/{JOURNAL_FILE}, for `dsarsa replay` "
+                        "and for a restarted slave to rejoin from)")
+    g.add_argument("--max-restarts", type=int, default=3,
+                   help="restarts of a slave that dies mid-run; it rejoins from the journal "
+                        "(default %(default)s; 0: none)")
+    g.add_argument("--restart-backoff", type=float, default=0.5,
+                   help="seconds before a dead slave's first restart, doubling each time "
+                        "(default %(default)s)")
     add_master_arguments(p)
 
 
@@ -148,12 +155,15 @@ class Fleet:
     def __init__(self, run_dir: Path):
         self.run_dir = run_dir
         self.procs: dict[str, subprocess.Popen] = {}
+        self.argv: dict[str, list[str]] = {}
+        self.cpus: dict[str, list[int] | None] = {}
         self.logs = []
 
     def start(self, name: str, argv: list[str], cpus: list[int] | None = None,
               stdout=subprocess.DEVNULL) -> subprocess.Popen:
-        log = open(self.run_dir / f"{name}.log", "wb")
+        log = open(self.run_dir / f"{name}.log", "ab" if name in self.procs else "wb")
         self.logs.append(log)
+        self.argv[name], self.cpus[name] = argv, cpus
         cmd = [sys.executable, "-m", "dsarsa.deploy.cli", *argv]
         def preexec() -> None:
             _die_with_parent()
@@ -224,6 +234,8 @@ def main(args: argparse.Namespace) -> int:
     master_options(args, out)                 # the master's flags, checked before any process starts
     require(0 <= args.tick_ms <= MAX_TICK_MS, f"--tick-ms must be in [0, {MAX_TICK_MS:g}], got {args.tick_ms}")
     require(not (args.no_journal and args.journal), "--journal and --no-journal are exclusive")
+    require(0 <= args.max_restarts <= 1000, f"--max-restarts must be in [0, 1000], got {args.max_restarts}")
+    require(0 <= args.restart_backoff <= 600, f"--restart-backoff must be in [0, 600] s, got {args.restart_backoff}")
     cpus = parse_cpus(args.cpus)
     external = parse_external(args.external_slaves, cfg.slave_ks)
     run_id = args.run_id or os.urandom(4).hex()
@@ -276,15 +288,31 @@ def main(args: argparse.Namespace) -> int:
                                         *creds["master"], "--out", str(out)], cpus,
                              stdout=subprocess.PIPE)
         others = [n for n in fleet.procs if n not in ("master", "router")]
+        argv = {n: fleet.argv[n] for n in others}
+        restarts: dict[str, int] = {}
+        due: dict[str, float] = {}               # a dead slave's restart time (backoff)
         while True:
-            line = _read_line(master, 0.5)
+            line = _read_line(master, 0.1 if due else 0.5)
             if line:
                 print(f"  {line.rstrip()}", flush=True)
             for n in others:
                 rc = fleet.procs[n].poll()
-                if rc not in (None, 0) and n not in failed:
+                if rc in (None, 0) or n in failed or n in due:
+                    continue
+                used = restarts.get(n, 0)
+                if n.startswith("slave") and used < args.max_restarts:
+                    wait = args.restart_backoff * 2 ** used
+                    due[n] = time.monotonic() + wait
+                    print(f"  {n} exited with status {rc}; restarting it in {wait:g} s "
+                          f"({used + 1} of {args.max_restarts}; log: {run_dir}/{n}.log)", flush=True)
+                else:
                     failed[n] = rc
                     print(f"  {n} exited with status {rc} (log: {run_dir}/{n}.log)", flush=True)
+            for n, t in list(due.items()):
+                if time.monotonic() >= t and master.poll() is None:
+                    del due[n]
+                    restarts[n] = restarts.get(n, 0) + 1
+                    fleet.start(n, argv[n], fleet.cpus[n])   # it rejoins from the journal
             if line == "" or (line is None and master.poll() is not None):
                 break
         master.wait()

@@ -24,14 +24,15 @@ from dsarsa.common.compose import (RunOutput, build_loop, build_master, results,
                                    write_json)
 from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import ConfigError, require
-from dsarsa.common.journal import Header, JournalError, JournalWriter
+from dsarsa.common.journal import Header, JournalError, JournalWriter, RunBegin, Step
+from dsarsa.common.journal import read as read_journal
 from dsarsa.common.link import DelayedIntake, Latency
 from dsarsa.common.messages import Observation, Proposal
 from dsarsa.common.seeding import generator, run_seed
 from dsarsa.common.transport import (DropLog, Inbox, Link, Outbox, Receiver, declare_token,
                                      open_session, role_logger)
-from dsarsa.common.wire import (Ack, Drop, DropReport, End, EnvReport, EpisodeStart, Keys, Limits,
-                                Ready, Start, Stop, decode, encode)
+from dsarsa.common.wire import (REPLAY_PART, Ack, Drop, DropReport, End, EnvReport, EpisodeStart,
+                                Keys, Limits, Ready, Replay, Start, Stop, decode, encode)
 from dsarsa.master.core import MasterCore
 from dsarsa.master.loop import Finished
 
@@ -70,6 +71,8 @@ class MasterOptions:
     """Missed deadlines in a row after which a slave is no longer waited for."""
     resend_ms: float = 250.0
     """A step message whose answers have not all come within this many ms is sent again."""
+    rejoin_timeout: float = 60.0
+    """Seconds a lost slave is waited for to rejoin (under wait) before the run goes on."""
     on_slave_loss: str = "wait"
     """wait: a present slave is waited for, however late (lock-step: results exact);
     skip: after --step-timeout it is left out of the step, and demoted (real time)."""
@@ -84,6 +87,8 @@ class MasterOptions:
         require(self.demote_after >= 1, f"--demote-after must be >= 1, got {self.demote_after}")
         require(self.resend_ms > 0 and self.resend_ms < float("inf"),
                 f"--resend-ms must be > 0 and finite, got {self.resend_ms}")
+        require(self.rejoin_timeout > 0 and self.rejoin_timeout < float("inf"),
+                f"--rejoin-timeout must be > 0 and finite, got {self.rejoin_timeout}")
         require(self.on_slave_loss in ("wait", "skip"),
                 f"--on-slave-loss must be wait or skip, got {self.on_slave_loss!r}")
 
@@ -138,6 +143,12 @@ class MasterService:
         self.clock = time.monotonic          # every deadline's clock (tests put a fake one)
         self.resend = opts.resend_ms / 1000.0
         self.waits = opts.on_slave_loss == "wait"
+        self.journal_path = opts.journal     # where a rejoining slave's stream comes from
+        self.rejoin_timeout = opts.rejoin_timeout
+        self.lost: dict[int, float] = {}     # members lost mid-run, awaited to rejoin: since when
+        self.rejoining: set[int] = set()     # sent Start mid-run, awaiting their Ready
+        self.pending_fb = None               # the Feedback awaiting answers (not yet journaled)
+        self.in_run = False
         self.resent = 0                      # step messages sent again (answers missing)
         self.resent_steps: deque[tuple[int, int]] = deque(maxlen=64)   # feedback resent
         self.step_timeout, self.env_timeout = opts.step_timeout, opts.env_timeout
@@ -195,6 +206,11 @@ class MasterService:
         if got.run != self.run:
             self.drop(Drop("stale", f"{type(got.body).__name__} of run {got.run}"), item.key)
             return "drop", None
+        body = got.body
+        if type(body) is Ready and body.role == "slave" and body.k in self.rejoining \
+                and item.key == self.keys.ready(f"slave/{body.k}"):
+            self.replay_to(body.k)
+            return "rejoin", None
         return item.key, got.body
 
     def on_alive(self, key: str, alive: bool) -> None:
@@ -213,7 +229,18 @@ class MasterService:
                 faults.restore(self.core.steps - 1)
             self.demoted.discard(who[1])
             self.behind.discard(who[1])
-            self.event(f"{name} lost (token gone); going on with {len(self.members)} slave(s)")
+            if self.journal_path is not None and self.waits:
+                self.lost[who[1]] = self.clock()
+                self.event(f"{name} lost (token gone); waiting up to {self.rejoin_timeout:g} s "
+                           "for it to rejoin (--on-slave-loss wait)")
+            else:
+                self.event(f"{name} lost (token gone); going on with {len(self.members)} slave(s)"
+                           + ("" if self.journal_path is None else "; it may rejoin"))
+        elif who[0] == "slave" and alive and self.in_run and not self.stopping \
+                and self.journal_path is not None and who[1] not in self.members:
+            self.rejoining.add(who[1])                 # a restarted (or late) slave: Start it
+            self.send(self.keys.start, Start(self.run_seed, self.cfg.to_dict()))
+            self.event(f"{name} present mid-run: sent Start, to rejoin from the journal")
         elif self.run >= 0 and who[0] != "master" and not self.stopping:
             self.event(f"{name} {'present' if alive else 'gone'}")
 
@@ -323,15 +350,19 @@ class MasterService:
         deadline = self.clock() + self.step_timeout
         again = min(deadline, self.clock() + self.resend)
         members, prop_keys, demoted = self.members, self.prop_keys, self.demoted
+        self.pending_fb = fb
         size = -1
         while True:
             if len(members) != size:           # a member may leave while we wait
                 size = len(members)
                 wait_for = (members - demoted) or members
                 have = len(wait_for & got.keys())
-            if have >= len(wait_for):
+            if have >= len(wait_for) and not self.awaiting_rejoin():
                 break
             item = self.next_message(again)
+            if item is None and have >= len(wait_for):       # only a lost slave is awaited
+                deadline = again = self.clock() + self.resend
+                continue
             if item is None and self.clock() < deadline:
                 self.send(self.keys.feedback, fb)                         # resend
                 self.resent += 1
@@ -376,10 +407,52 @@ class MasterService:
                 have += body.k in wait_for
                 if body.k in demoted:
                     self._heard(body)
+        self.pending_fb = None
         if not got:
             raise Abort("every slave is gone")
         self._account(step, got.keys())
         return [got[k] for k in sorted(got)]
+
+    def replay_to(self, k: int) -> None:
+        """Slave k built its learner for this run: send it the run's Feedback so far (the
+        journal's, then the one awaiting answers), and take it back among the members."""
+        self.rejoining.discard(k)
+        stream, current = [], None
+        try:
+            for rec in read_journal(self.journal_path):
+                if isinstance(rec, RunBegin):
+                    current = rec.run
+                elif isinstance(rec, Step) and current == self.run:
+                    stream.append(rec.feedback)
+        except ConfigError as exc:
+            self.event(f"slave {k} cannot rejoin: {exc}")
+            return
+        if self.pending_fb is not None:
+            stream.append(self.pending_fb)
+        else:                                       # between steps: its answer is an echo
+            self.resent_steps.append((stream[-1].episode, stream[-1].step) if stream else (0, 0))
+        if not stream:
+            return
+        for i in range(0, len(stream), REPLAY_PART):
+            part = stream[i:i + REPLAY_PART]
+            self.send(self.keys.replay(k), Replay(k, i, i + len(part) == len(stream), part))
+        self.lost.pop(k, None)
+        self.members.add(k)
+        self.faults.setdefault(k, SlaveFaults())
+        self.event(f"slave {k} rejoined: replayed {len(stream)} feedback(s) from the journal")
+
+    def awaiting_rejoin(self) -> bool:
+        """Under wait, lost slaves hold the step until they rejoin or --rejoin-timeout ends."""
+        if not (self.waits and (self.lost or self.rejoining)):
+            return False
+        now = self.clock()
+        for k, since in sorted(self.lost.items()):
+            if now - since >= self.rejoin_timeout:
+                del self.lost[k]
+                self.rejoining.discard(k)
+                self.event(f"slave {k} did not rejoin within {self.rejoin_timeout:g} s; going on "
+                           f"with {len(self.members)} slave(s)")
+        return bool(self.lost)
 
     def confirm(self, fb) -> None:
         """An episode's last Feedback asks for no proposal: wait for the members' Acks,
@@ -387,9 +460,11 @@ class MasterService:
         acked: set[int] = set()
         deadline = self.clock() + self.step_timeout
         again = min(deadline, self.clock() + self.resend)
+        self.pending_fb = fb
         while True:
             wait_for = self.members - self.demoted
-            if wait_for <= acked:
+            if wait_for <= acked and not self.awaiting_rejoin():
+                self.pending_fb = None
                 return
             item = self.next_message(again)
             if item is None:
@@ -399,6 +474,7 @@ class MasterService:
                                f"episode {fb.episode} within {self.step_timeout:g} s"
                                + ("; waiting (--on-slave-loss wait)" if self.waits else ""))
                     if not self.waits:
+                        self.pending_fb = None
                         return
                     deadline = self.clock() + self.step_timeout
                 self.send(self.keys.feedback, fb)                         # resend
@@ -469,6 +545,7 @@ class MasterService:
 
         journal = self.journal
         loop = build_loop(self.cfg, core, [track] if journal is None else [journal.step, track])
+        self.in_run = True
         sent = self.sent
         t_obs = 0.0                          # when the observation the command answers came
         request = loop.start()
@@ -494,6 +571,7 @@ class MasterService:
                 request = loop.on_proposals([])
             else:
                 request = loop.on_proposals(self.collect(fb))
+        self.in_run = False
 
     def progress(self, core: MasterCore) -> None:
         recent = core.record.predicted_delay[-200:]
@@ -541,7 +619,7 @@ class MasterService:
                                      [x for p in ordered for x in p.applied_steps], ordered[0].drops)
 
     def run_one(self, run: int) -> tuple[RunOutput, dict]:
-        seed = run_seed(self.cfg.seed, run)
+        seed = self.run_seed = run_seed(self.cfg.seed, run)
         self.partial = None
         self.core = core = build_master(self.cfg, seed)
         self.start_run(run, seed)

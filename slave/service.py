@@ -15,7 +15,7 @@ from dsarsa.common.transport import (DropLog, Inbox, Link, Outbox, Receiver, add
                                      declare_token, open_session, role_logger)
 from dsarsa.common.compose import build_learner
 from dsarsa.common.control import ControlRole
-from dsarsa.common.wire import Ack, Drop, Keys, Limits, Start
+from dsarsa.common.wire import Ack, Drop, Keys, Limits, Replay, Start
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -38,6 +38,7 @@ class SlaveService(ControlRole):
         self.expect: tuple[int, int] | None = None   # (episode, step) of the next Feedback
         self.last_fb: Feedback | None = None          # the last Feedback learned, and its answer
         self.answer: list = []
+        self.replayed = 0                             # Replay entries learned
 
     def on_start(self, run: int, start: Start) -> None:
         got = self.start_config(run, start, self.learner is not None, shape_only=True)
@@ -49,28 +50,62 @@ class SlaveService(ControlRole):
             return
         learner = build_learner(cfg, world, start.seed, [self.k])   # Alg. 2 line 3 (may refuse)
         self.run, self.learner = run, learner
+        self.built = (cfg, world, start.seed)                    # to start over for a replay
         self.limits = Limits(world.n_states, world.n_actions, max(cfg.slave_ks))
-        self.expect, self.last_fb, self.answer = None, None, []
+        self.expect, self.last_fb, self.answer, self.replayed = (0, 0), None, [], 0
         self.log.info("run %d: seed %d, %s k=%d", run, start.seed, cfg.algo, self.k)
         self.hello()
 
+    def _expected(self, fb: Feedback) -> bool:
+        """The next Feedback of the stream: step 0 of episode 0 for a new learner (one that
+        joins a run under way is sent the stream so far, a Replay), then the next step, or
+        a later episode's start."""
+        if self.last_fb is None:
+            return (fb.episode, fb.step) == (0, 0)
+        return (fb.episode, fb.step) == self.expect or (fb.step == 0 and fb.episode > self.last_fb.episode)
+
+    def _take(self, fb: Feedback) -> None:
+        self.expect = (fb.episode, fb.step + 1)
+        self.last_fb, self.answer = fb, self.learner.observe(fb)    # line 9 in, line 7 out
+        if fb.last:                                  # no proposal: say it was learned
+            self.answer = [Ack(fb.episode, fb.step, self.k)]
+
     def on_feedback(self, fb: Feedback) -> None:
-        ep, n = fb.episode, fb.step
-        expected = (n == 0 and (self.expect is None or ep > self.expect[0])) or (ep, n) == self.expect
-        if not expected:
+        if not self._expected(fb):
             if self.last_fb == fb:                  # resent by the master: answer again, learn once
                 for proposal in self.answer:
                     self.send(self.proposal_key, proposal)
                 return
-            self.drop(Drop("stale", f"feedback episode {ep} step {n}, expected {self.expect}"),
-                      self.keys.feedback)
+            self.drop(Drop("stale", f"feedback episode {fb.episode} step {fb.step}, expected "
+                                    f"{self.expect}"), self.keys.feedback)
             return
-        self.expect = (ep, n + 1)
-        self.last_fb, self.answer = fb, self.learner.observe(fb)    # line 9 in, line 7 out
-        if fb.last:                                  # no proposal: say it was learned
-            self.answer = [Ack(ep, n, self.k)]
+        self._take(fb)
         for proposal in self.answer:
             self.send(self.proposal_key, proposal)
+
+    def on_replay(self, rep: Replay) -> None:
+        """The run's Feedback so far, for a slave that (re)joined mid-run (a new process, or
+        one that was lost and came back): learned in order by a fresh learner, exactly as
+        if it had been there, and answered only at its last entry."""
+        if rep.first == 0:               # the stream from its start: a fresh learner takes it
+            cfg, world, seed = self.built
+            self.learner = build_learner(cfg, world, seed, [self.k])
+            self.expect, self.last_fb, self.answer, self.replayed = (0, 0), None, [], 0
+        if rep.first != self.replayed:
+            self.drop(Drop("stale", f"replay from entry {rep.first}, expected {self.replayed}"),
+                      self.keys.replay(self.k))
+            return
+        for fb in rep.feedback:
+            if not self._expected(fb):
+                self.drop(Drop("stale", f"replay entry episode {fb.episode} step {fb.step}, "
+                                        f"expected {self.expect}"), self.keys.replay(self.k))
+                return
+            self._take(fb)
+        self.replayed += len(rep.feedback)
+        if rep.last:
+            self.log.info("rejoined run %d after %d replayed steps", self.run, self.replayed)
+            for proposal in self.answer:
+                self.send(self.proposal_key, proposal)
 
     def handle(self, key: str, payload: bytes) -> str | None:
         verdict, got = self.admit(key, payload)
@@ -80,6 +115,9 @@ class SlaveService(ControlRole):
         if key == self.keys.feedback and type(body) is Feedback and got.run == self.run \
                 and self.learner is not None:
             self.on_feedback(body)                                   # the step's message
+        elif type(body) is Replay and key == self.keys.replay(body.k):
+            if body.k == self.k and got.run == self.run and self.learner is not None:
+                self.on_replay(body)                                 # others' replays: not ours
         elif key == self.keys.end:
             pass
         elif self.learner is None or got.run != self.run:

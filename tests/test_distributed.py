@@ -174,19 +174,38 @@ def test_realtime_dsarsa_x_settles_on_the_measured_delay(up):
     assert chosen == measured, (measured, collections.Counter(run["predicted_delay"][300:]))
 
 
-def test_sigkill_of_one_slave_mid_run_completes_and_says_so(up):
-    u = up("--world", "cliff", "--kmax", "5", "--steps", "1200", "--runs", "1", "--progress-every", "200")
+def test_sigkill_of_one_slave_mid_run_restarts_it_and_the_runs_equal_run(up):
+    """up restarts the killed slave; under wait the master holds the step until it has
+    rejoined from the journal, so the runs equal dsarsa run's, participants included."""
+    flags = ("--world", "cliff", "--kmax", "5", "--steps", "1200", "--runs", "1")
+    u = up(*flags, "--progress-every", "200")
+    u.wait_for("step 200 ")
+    os.kill(u.pids()["slave3"], signal.SIGKILL)
+    rc, data = u.finish()
+    assert rc == 0, u.dump()
+    text = "".join(u.lines)
+    assert "slave3 exited with status -9; restarting it in 0.5 s (1 of 3" in text, text
+    assert standard(data) == standard(reference(*flags)), u.dump()
+    run = data["runs"][0]
+    assert run["participants"] == [[0, 1200, [0, 1, 2, 3, 4, 5]]]
+    events = data["distributed"]["events"]
+    assert any("slave 3 rejoined: replayed" in e for e in events), events
+
+
+def test_with_no_restarts_a_killed_slave_is_left_out_and_up_says_so(up):
+    u = up("--world", "cliff", "--kmax", "5", "--steps", "1200", "--runs", "1", "--progress-every",
+           "200", "--max-restarts", "0", "--rejoin-timeout", "2")
     u.wait_for("step 200 ")
     os.kill(u.pids()["slave3"], signal.SIGKILL)
     rc, data = u.finish()
     assert rc == 1, u.dump()                  # a role failed, and up says so
-    assert "slave3" in "".join(u.lines)
+    assert "slave3 exited with status -9 (log:" in "".join(u.lines)
     run = data["runs"][0]
     assert len(run["predicted_delay"]) == 1200 and data["distributed"]["error"] is None
     parts = run["participants"]
     assert parts[0][2] == [0, 1, 2, 3, 4, 5] and parts[-1][2] == [0, 1, 2, 4, 5]
     assert sum(n for _, n, _ in parts) == 1200
-    assert any("slave 3" in e for e in data["distributed"]["events"])
+    assert any("slave 3 did not rejoin within 2 s" in e for e in data["distributed"]["events"])
 
 
 HOSTILE = r"""
@@ -473,10 +492,12 @@ def test_a_paused_slave_is_demoted_then_taken_back_and_costs_only_its_deadlines(
     assert len(events) < 10, events
 
 
-def test_a_slave_paused_past_its_lease_is_lost_and_the_run_goes_on(up):
-    """A slave stopped for longer than zenoh's lease: demoted, then waited for again once
-    it is MAX_LEAD steps behind (its backlog on the bus stays bounded, so the router never
-    blocks the others), then lost when its lease ends; the run finishes without it."""
+def test_a_slave_paused_past_its_lease_is_lost_then_rejoins_from_the_journal(up):
+    """A slave stopped for longer than zenoh's lease (under skip): demoted, then waited for
+    again once it is MAX_LEAD steps behind (its backlog on the bus stays bounded, so the
+    router never blocks the others), then lost when its lease ends. Resumed, its session
+    comes back: the master sends it Start and the run's feedback from the journal, its
+    learner starts over on it, and it takes part again."""
     u = up(*PAUSABLE, "--steps", "3000")
     pause_slave(u, 2, "step 300 ", "step 1000 ")    # past the lease: going on without slave 2
     rc, data = u.finish()
@@ -487,7 +508,9 @@ def test_a_slave_paused_past_its_lease_is_lost_and_the_run_goes_on(up):
     assert "slave 2 missed 3 deadlines in a row" in events, events
     assert "steps behind: waited for again" in events, events
     assert "slave 2 lost (token gone)" in events, events
-    assert run["participants"][-1][2] == [0, 1, 3]
+    assert "slave 2 rejoined: replayed" in events, events
+    assert [0, 1, 3] in [ks for _, _, ks in run["participants"]]
+    assert run["participants"][-1][2] == [0, 1, 2, 3]
 
 
 def test_sigkill_of_up_takes_every_role_with_it_and_the_master_writes_what_it_has(up):

@@ -18,6 +18,7 @@ import pytest
 
 from dsarsa.common.compose import run_once
 from dsarsa.common.config import RunConfig
+from dsarsa.common.journal import Header, JournalWriter
 from dsarsa.common.link import Latency
 from dsarsa.common.transport import Received
 from dsarsa.common.wire import Keys
@@ -97,13 +98,13 @@ class Bus:
         k = self.keys
         if key in (k.cmd, k.episode, k.start, k.stop, k.end):
             self.env.handle(key, payload)
-        if key in (k.feedback, k.start, k.stop, k.end):
+        if key in (k.feedback, k.start, k.stop, k.end) or key.startswith(k.replay(0)[:-1]):
             for s in self.slaves:
                 s.handle(key, payload)
 
 
 def wire(cfg: RunConfig, loss: float, seed: int = 0, lose=None, resend_ms: float = 250.0,
-         on_slave_loss: str = "wait"):
+         on_slave_loss: str = "wait", journal: Path | None = None):
     keys = Keys(RID)
     clock = Clock()
     bus = Bus(keys, loss, seed, lose)
@@ -116,8 +117,9 @@ def wire(cfg: RunConfig, loss: float, seed: int = 0, lose=None, resend_ms: float
     bus.slaves = [SlaveService(k, keys, bus.outbox(True), log) for k in cfg.slave_ks]
     opts = MasterOptions(out=Path("unused.json"), step_timeout=2.0, env_timeout=10.0,
                          ready_timeout=10.0, progress_every=10**9, resend_ms=resend_ms,
-                         on_slave_loss=on_slave_loss)
-    svc = MasterService(cfg, keys, bus.outbox(False), rx, opts)
+                         on_slave_loss=on_slave_loss, journal=journal)
+    writer = None if journal is None else JournalWriter.create(journal, Header(RID, cfg.to_dict(), cfg.seed))
+    svc = MasterService(cfg, keys, bus.outbox(False), rx, opts, writer)
     svc.clock = clock
     svc.progress_out = False
     for who in [keys.alive_env, *(keys.alive_slave(k) for k in cfg.slave_ks)]:
@@ -225,3 +227,86 @@ def test_resend_ms_is_checked():
         MasterOptions(out=Path("x.json"), resend_ms=float("nan"))
     with pytest.raises(Exception, match="--on-slave-loss must be wait or skip"):
         MasterOptions(out=Path("x.json"), on_slave_loss="pray")
+
+
+def _learner_state(slave: SlaveService) -> tuple:
+    L = slave.learner
+    return (L.Q.tolist(), L.e.tolist(), L.counts.tolist(), L.ml.tolist(), L.hits.tolist(),
+            L.tries.tolist(), L.confidence.tolist(), L.episode, L._n)
+
+
+@pytest.mark.parametrize("world, flags, kill_at, fresh", [
+    ("cliff-noisy", dict(algo="dsarsa-x", kmax=3, delay="2", steps=600), 250, True),
+    ("wmaze", dict(algo="dsarsa-x", kmax=3, delay="2", episodes=4), 40, True),
+    ("cliff", dict(algo="dsarsa-x", kmax=3, delay="2", steps=2600), 2500, True),  # past REPLAY_PART
+    ("wmaze", dict(algo="dsarsa-x", kmax=3, delay="2", episodes=4), 40, False),   # came back stale
+])
+def test_a_restarted_slave_rejoins_from_the_journal_with_its_exact_state(world, flags, kill_at, fresh,
+                                                                          tmp_path):
+    """Slave 2's process dies at the kill_at-th feedback (its token vanishes) and a new one
+    starts (its token appears): under wait the master holds the step, Starts the new slave,
+    replays the run's feedback from the journal, and takes it back. The runs equal dsarsa
+    run's, and the rejoined slave's Q, traces, model, t and T equal its uninterrupted twin's."""
+    cfg = RunConfig(world=world, runs=1, **flags).resolve()
+    keys = Keys(RID)
+    svc, bus, _ = wire(cfg, 0.0, journal=tmp_path / "j.dsj")
+    n_fb = [0]
+    original = bus.deliver
+
+    def deliver(key, payload):
+        if key == keys.feedback:
+            n_fb[0] += 1
+            if n_fb[0] == kill_at:                        # kill slave 2, start a new one
+                bus.to_master.items.append(Received(keys.alive_slave(2), alive=False))
+                if fresh:                                 # (or the old one is back, stale)
+                    bus.slaves = [s for s in bus.slaves if s.k != 2]
+                    bus.slaves.append(SlaveService(2, keys, bus.outbox(True), log))
+                bus.to_master.items.append(Received(keys.alive_slave(2), alive=True))
+                return                                    # this feedback reached no one
+        original(key, payload)
+    bus.deliver = deliver
+    output, _ = svc.run_one(0)
+    assert n_fb[0] > kill_at
+    assert standard(output.record) == standard(run_once(cfg, 0).record)
+    assert any("slave 2 rejoined: replayed" in e for e in svc.events), svc.events
+    twin_svc, twin_bus, _ = wire(cfg, 0.0, journal=tmp_path / "twin.dsj")
+    twin_svc.run_one(0)
+    new = next(s for s in bus.slaves if s.k == 2)
+    twin = next(s for s in twin_bus.slaves if s.k == 2)
+    assert new.replayed >= kill_at - 1 and (new is twin) is False
+    assert _learner_state(new) == _learner_state(twin)
+
+
+def _kill(bus: Bus, keys: Keys, k: int, at: int) -> None:
+    """Slave k's process dies at the at-th feedback, never to return."""
+    n_fb, original = [0], bus.deliver
+
+    def deliver(key, payload):
+        if key == keys.feedback:
+            n_fb[0] += 1
+            if n_fb[0] == at:
+                bus.slaves = [s for s in bus.slaves if s.k != k]
+                bus.to_master.items.append(Received(keys.alive_slave(k), alive=False))
+        original(key, payload)
+    bus.deliver = deliver
+
+
+def test_without_a_journal_a_lost_slave_is_left_out():
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=100, runs=1).resolve()
+    keys = Keys(RID)
+    svc, bus, _ = wire(cfg, 0.0)
+    _kill(bus, keys, 1, 30)
+    output, extra = svc.run_one(0)
+    assert extra["participants"][-1][2] == [0, 2]
+    assert any("slave 1 lost (token gone); going on with 2 slave(s)" in e for e in svc.events)
+
+
+def test_a_lost_slave_that_never_returns_holds_the_run_only_for_rejoin_timeout(tmp_path):
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=100, runs=1).resolve()
+    keys = Keys(RID)
+    svc, bus, clock = wire(cfg, 0.0, journal=tmp_path / "j.dsj")
+    _kill(bus, keys, 1, 30)
+    output, extra = svc.run_one(0)
+    assert 60.0 <= clock.now < 62.0
+    assert any("slave 1 did not rejoin within 60 s" in e for e in svc.events), svc.events
+    assert len(output.record.predicted_delay) == 100 and extra["participants"][-1][2] == [0, 2]

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.messages import NO_ACTION, Command, Feedback, Observation, Proposal
-from dsarsa.common.wire import (Ack, KINDS, MAX_MESSAGE, MAX_REWARD, REPORT_PART, SCHEMA, Drop,
+from dsarsa.common.wire import (Ack, Replay, KINDS, MAX_MESSAGE, MAX_REWARD, REPORT_PART, SCHEMA, Drop,
                          DropReport, End, EnvReport, EpisodeStart, Keys, Limits, Message, Ready, Start, Stop,
                          decode, encode, report_parts)
 
@@ -49,6 +49,10 @@ bodies = st.one_of(
               st.integers(1, 5), ints, drops),
     st.builds(DropReport, st.sampled_from(["env", "slave"]), st.integers(0, 64), drops),
     st.builds(Ack, nat, nat, st.integers(0, LIM.kmax)),
+    st.builds(Replay, st.integers(0, LIM.kmax), nat, st.booleans(),
+              st.lists(st.builds(Feedback, nat, st.just(0), st.just(NO_ACTION), st.floats(-1e3, 1e3),
+                                 st.integers(0, LIM.n_states - 1), st.booleans(), st.booleans()),
+                       max_size=5)),
 )
 
 
@@ -60,7 +64,8 @@ def test_round_trip_every_kind(run, body):
 ONE_OF_EACH = [Observation(0, 1, 2, -1.0), Feedback(0, 1, 2, -1.0, 3), Proposal(0, 1, 2, 3, 0.5),
                Command(0, 1, 2), Start(1, {"world": "wmaze"}), Ready("slave", 3), EpisodeStart(2),
                End(10), Stop("done"), EnvReport(0, 1, [-1, 5], [0, 1], [0, 1], {"stale": 1}),
-               DropReport("env", 0, {}), Ack(0, 7, 2)]
+               DropReport("env", 0, {}), Ack(0, 7, 2),
+               Replay(2, 0, True, [Feedback(0, 0, NO_ACTION, 0.0, 3), Feedback(0, 1, 1, -1.0, 4)])]
 
 
 def test_one_of_each_kind_round_trips():
