@@ -21,7 +21,8 @@ from dsarsa.common.config import RunConfig
 from dsarsa.common.journal import Header, JournalWriter
 from dsarsa.common.link import Latency
 from dsarsa.common.transport import Received
-from dsarsa.common.wire import Keys
+from dsarsa.common.journal import read as read_journal
+from dsarsa.common.wire import Keys, Replay, Start, encode
 from dsarsa.envsvc.service import EnvService
 from dsarsa.master.service import Abort, MasterOptions, MasterService
 from dsarsa.slave.service import SlaveService
@@ -310,3 +311,48 @@ def test_a_lost_slave_that_never_returns_holds_the_run_only_for_rejoin_timeout(t
     assert 60.0 <= clock.now < 62.0
     assert any("slave 1 did not rejoin within 60 s" in e for e in svc.events), svc.events
     assert len(output.record.predicted_delay) == 100 and extra["participants"][-1][2] == [0, 2]
+
+
+def test_a_slave_started_after_the_run_began_joins_it_from_the_journal(tmp_path):
+    """As `dsarsa slave --k K` started by hand mid-run: not there at Start (the run goes on
+    without it), its token appears at the 60th feedback, and it is caught up and taken in."""
+    cfg = RunConfig(world="cliff-noisy", algo="dsarsa-x", kmax=3, delay="2", steps=300, runs=1).resolve()
+    keys = Keys(RID)
+    clock = Clock()
+    bus = Bus(keys, 0.0, 0)
+    bus.to_master = rx = MasterRx(clock)
+
+    class EnvRx:
+        def set_link(self, *args):
+            pass
+    bus.env = EnvService(keys, bus.outbox(True), EnvRx(), 0.0, Latency())
+    bus.slaves = [SlaveService(k, keys, bus.outbox(True), log) for k in (0, 1, 3)]
+    opts = MasterOptions(out=Path("unused.json"), ready_timeout=1.0, progress_every=10**9,
+                         journal=tmp_path / "j.dsj")
+    svc = MasterService(cfg, keys, bus.outbox(False), rx, opts,
+                        JournalWriter.create(tmp_path / "j.dsj", Header(RID, cfg.to_dict(), cfg.seed)))
+    svc.clock, svc.progress_out = clock, False
+    for who in [keys.alive_env, *(keys.alive_slave(k) for k in (0, 1, 3))]:
+        rx.items.append(Received(who, alive=True))
+    while rx.items:                                   # the tokens (wait_present would wait for 2)
+        svc.next_message(0.0)
+    n_fb, original = [0], bus.deliver
+
+    def deliver(key, payload):
+        original(key, payload)
+        if key == keys.feedback:
+            n_fb[0] += 1
+            if n_fb[0] == 60:
+                bus.slaves.append(SlaveService(2, keys, bus.outbox(True), log))
+                rx.items.append(Received(keys.alive_slave(2), alive=True))
+    bus.deliver = deliver
+    output, extra = svc.run_one(0)
+    parts = extra["participants"]
+    assert parts[0][2] == [0, 1, 3] and parts[-1][2] == [0, 1, 2, 3], parts
+    assert any("slave 2 rejoined: replayed 6" in e for e in svc.events), svc.events
+    joined, twin = next(s for s in bus.slaves if s.k == 2), SlaveService(2, keys, bus.outbox(True), log)
+    assert 60 <= joined.replayed <= 62
+    twin.handle(keys.start, encode(RID, 0, Start(svc.run_seed, cfg.to_dict())))
+    twin.on_replay(Replay(2, 0, False, [r.feedback for r in read_journal(tmp_path / "j.dsj")
+                                        if type(r).__name__ == "Step"]))
+    assert _learner_state(joined) == _learner_state(twin)     # as if it had been there
