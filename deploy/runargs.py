@@ -112,6 +112,10 @@ def add_master_arguments(p: argparse.ArgumentParser) -> None:
                    help="wait: a slave that is present is waited for however late, so lock-step "
                         "results equal dsarsa run's; skip: after --step-timeout it is left out of "
                         "the step (default: wait, but skip under dsarsa up --tick-ms)")
+    g.add_argument("--slave-timeout", type=float, default=d.slave_timeout,
+                   help="under wait: seconds a present slave may be silent on one step before it "
+                        "is taken out as lost; dsarsa up then kills and restarts it, and it "
+                        "rejoins from the journal (default %(default)s)")
     g.add_argument("--rejoin-timeout", type=float, default=d.rejoin_timeout,
                    help="seconds a lost slave is waited for to rejoin from the journal, under "
                         "--on-slave-loss wait, before the run goes on without it (default %(default)s)")
@@ -146,6 +150,7 @@ def master_options(args: argparse.Namespace, out: Path) -> MasterOptions:
                          link_latency=Latency.parse(args.link_latency_ms),
                          progress_every=args.progress_every, demote_after=args.demote_after,
                          resend_ms=args.resend_ms, journal=journal, rejoin_timeout=args.rejoin_timeout,
+                         slave_timeout=args.slave_timeout,
                          on_slave_loss=args.on_slave_loss or ("skip" if getattr(args, "tick_ms", 0) else "wait"))
 
 
@@ -154,7 +159,7 @@ def master_flags(args: argparse.Namespace) -> list[str]:
     out = ["--step-timeout", repr(args.step_timeout), "--demote-after", str(args.demote_after),
            "--env-timeout", repr(args.env_timeout), "--ready-timeout", repr(args.ready_timeout),
            "--progress-every", str(args.progress_every), "--resend-ms", repr(args.resend_ms),
-           "--rejoin-timeout", repr(args.rejoin_timeout),
+           "--rejoin-timeout", repr(args.rejoin_timeout), "--slave-timeout", repr(args.slave_timeout),
            "--on-slave-loss", args.on_slave_loss or ("skip" if getattr(args, "tick_ms", 0) else "wait")]
     out += ["--journal", args.journal] if args.journal else []
     return out + (["--link-latency-ms", args.link_latency_ms] if args.link_latency_ms else [])

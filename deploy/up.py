@@ -295,6 +295,9 @@ def main(args: argparse.Namespace) -> int:
             line = _read_line(master, 0.1 if due else 0.5)
             if line:
                 print(f"  {line.rstrip()}", flush=True)
+                asked = re.fullmatch(r"restart slave (\d+)", line.strip())
+                if asked and f"slave{asked[1]}" in fleet.procs:   # silent past --slave-timeout
+                    fleet.signal([f"slave{asked[1]}"], signal.SIGKILL)
             for n in others:
                 rc = fleet.procs[n].poll()
                 if rc in (None, 0) or n in failed or n in due:

@@ -71,6 +71,9 @@ class MasterOptions:
     """Missed deadlines in a row after which a slave is no longer waited for."""
     resend_ms: float = 250.0
     """A step message whose answers have not all come within this many ms is sent again."""
+    slave_timeout: float = 30.0
+    """Under wait: seconds a present slave may be silent on one step before it is taken out
+    as lost (dsarsa up then kills and restarts it, and it rejoins)."""
     rejoin_timeout: float = 60.0
     """Seconds a lost slave is waited for to rejoin (under wait) before the run goes on."""
     on_slave_loss: str = "wait"
@@ -87,6 +90,8 @@ class MasterOptions:
         require(self.demote_after >= 1, f"--demote-after must be >= 1, got {self.demote_after}")
         require(self.resend_ms > 0 and self.resend_ms < float("inf"),
                 f"--resend-ms must be > 0 and finite, got {self.resend_ms}")
+        require(self.slave_timeout > 0 and self.slave_timeout < float("inf"),
+                f"--slave-timeout must be > 0 and finite, got {self.slave_timeout}")
         require(self.rejoin_timeout > 0 and self.rejoin_timeout < float("inf"),
                 f"--rejoin-timeout must be > 0 and finite, got {self.rejoin_timeout}")
         require(self.on_slave_loss in ("wait", "skip"),
@@ -145,6 +150,7 @@ class MasterService:
         self.waits = opts.on_slave_loss == "wait"
         self.journal_path = opts.journal     # where a rejoining slave's stream comes from
         self.rejoin_timeout = opts.rejoin_timeout
+        self.slave_timeout = opts.slave_timeout
         self.lost: dict[int, float] = {}     # members lost mid-run, awaited to rejoin: since when
         self.rejoining: set[int] = set()     # sent Start mid-run, awaiting their Ready
         self.pending_fb = None               # the Feedback awaiting answers (not yet journaled)
@@ -347,7 +353,8 @@ class MasterService:
         its cache)."""
         episode, step = fb.episode, fb.step
         got: dict[int, Proposal] = {}
-        deadline = self.clock() + self.step_timeout
+        began = self.clock()
+        deadline = began + self.step_timeout
         again = min(deadline, self.clock() + self.resend)
         members, prop_keys, demoted = self.members, self.prop_keys, self.demoted
         self.pending_fb = fb
@@ -375,6 +382,10 @@ class MasterService:
                     raise Abort("every slave is gone")
                 if got and self.waits:       # present but silent: wait on, resending
                     silent = sorted(wait_for - got.keys())
+                    waited = self.clock() - began
+                    if waited >= self.slave_timeout:
+                        self.give_up(silent, waited)
+                        continue
                     self.event(f"slaves {silent} silent for {self.step_timeout:g} s at step {step}; "
                                "waiting (--on-slave-loss wait)")
                     deadline = self.clock() + self.step_timeout
@@ -441,6 +452,28 @@ class MasterService:
         self.faults.setdefault(k, SlaveFaults())
         self.event(f"slave {k} rejoined: replayed {len(stream)} feedback(s) from the journal")
 
+    def give_up(self, ks, waited: float) -> None:
+        """Under wait, present slaves silent for --slave-timeout (stopped, or not reading):
+        taken out of the step as lost, and named on stdout for dsarsa up, which kills and
+        restarts them, so that they rejoin from the journal."""
+        for k in ks:
+            self.members.discard(k)
+            if self.journal_path is not None:
+                self.lost[k] = self.clock()
+            self.event(f"slave {k} silent for {waited:.0f} s (--slave-timeout): taken out; "
+                       + ("waiting for it to rejoin" if self.journal_path is not None else
+                          "going on without it"))
+            self.say(f"restart slave {k}")
+
+    def say(self, line: str) -> None:
+        """A line on stdout, where dsarsa up reads the master (never fatal)."""
+        if self.progress_out:
+            try:
+                print(line, flush=True)
+            except (BrokenPipeError, OSError):
+                self.progress_out = False
+        log.info("%s", line)
+
     def awaiting_rejoin(self) -> bool:
         """Under wait, lost slaves hold the step until they rejoin or --rejoin-timeout ends."""
         if not (self.waits and (self.lost or self.rejoining)):
@@ -458,7 +491,8 @@ class MasterService:
         """An episode's last Feedback asks for no proposal: wait for the members' Acks,
         resending it every --resend-ms, until --step-timeout (as for a proposal)."""
         acked: set[int] = set()
-        deadline = self.clock() + self.step_timeout
+        began = self.clock()
+        deadline = began + self.step_timeout
         again = min(deadline, self.clock() + self.resend)
         self.pending_fb = fb
         while True:
@@ -476,6 +510,8 @@ class MasterService:
                     if not self.waits:
                         self.pending_fb = None
                         return
+                    if self.clock() - began >= self.slave_timeout:
+                        self.give_up(missing, self.clock() - began)
                     deadline = self.clock() + self.step_timeout
                 self.send(self.keys.feedback, fb)                         # resend
                 self.resent += 1

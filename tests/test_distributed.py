@@ -192,6 +192,24 @@ def test_sigkill_of_one_slave_mid_run_restarts_it_and_the_runs_equal_run(up):
     assert any("slave 3 rejoined: replayed" in e for e in events), events
 
 
+def test_a_stopped_slave_is_killed_after_slave_timeout_restarted_and_the_runs_equal_run(up):
+    """SIGSTOP a slave (its process lives, its lease too for a while): under wait the master
+    waits --slave-timeout, then names it; up kills and restarts it; it rejoins from the
+    journal. The runs equal dsarsa run's."""
+    flags = ("--world", "cliff-noisy", "--kmax", "3", "--steps", "1500", "--runs", "1")
+    u = up(*flags, "--progress-every", "100", "--step-timeout", "0.5", "--slave-timeout", "2")
+    u.wait_for("step 300 ")
+    os.kill(u.pids()["slave1"], signal.SIGSTOP)
+    rc, data = u.finish()
+    assert rc == 0, u.dump()
+    text = "".join(u.lines)
+    assert "restart slave 1" in text and "slave1 exited with status -9; restarting it" in text, text
+    assert standard(data) == standard(reference(*flags)), u.dump()
+    events = " | ".join(data["distributed"]["events"])
+    assert "slave 1 silent for 2 s (--slave-timeout): taken out" in events, events
+    assert "slave 1 rejoined: replayed" in events, events
+
+
 def test_with_no_restarts_a_killed_slave_is_left_out_and_up_says_so(up):
     u = up("--world", "cliff", "--kmax", "5", "--steps", "1200", "--runs", "1", "--progress-every",
            "200", "--max-restarts", "0", "--rejoin-timeout", "2")

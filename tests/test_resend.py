@@ -356,3 +356,18 @@ def test_a_slave_started_after_the_run_began_joins_it_from_the_journal(tmp_path)
     twin.on_replay(Replay(2, 0, False, [r.feedback for r in read_journal(tmp_path / "j.dsj")
                                         if type(r).__name__ == "Step"]))
     assert _learner_state(joined) == _learner_state(twin)     # as if it had been there
+
+
+def test_under_wait_a_slave_silent_past_slave_timeout_is_taken_out_and_named(tmp_path, capsys):
+    """A slave that lives but answers nothing (not reading, or stopped): after
+    --slave-timeout it is taken out as lost, and the master names it on stdout for dsarsa
+    up to restart; without a rejoin within --rejoin-timeout the run goes on without it."""
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=100, runs=1).resolve()
+    keys = Keys(RID)
+    svc, bus, clock = wire(cfg, 0.0, lose=_silent_slave(keys, 1, 40, 10**9), journal=tmp_path / "j.dsj")
+    svc.progress_out = True
+    output, extra = svc.run_one(0)
+    assert "restart slave 1" in capsys.readouterr().out
+    assert any("slave 1 silent for 30 s (--slave-timeout): taken out" in e for e in svc.events), svc.events
+    assert any("slave 1 did not rejoin within 60 s" in e for e in svc.events)
+    assert 90.0 <= clock.now < 95.0 and extra["participants"][-1][2] == [0, 2]
