@@ -2,9 +2,13 @@
 the link-latency intake.
 
 Settings follow the issue's measurements on 2 cores: multicast scouting and gossip off,
-`transport/unicast/lowlatency` on with QoS off, and a single-threaded runtime with
-handover (ZENOH_RUNTIME, set here before zenoh is imported; the router overrides it).
-Publishers block on congestion, since lock-step cannot lose a message. Each role's step
+zenoh's queued transport (lowlatency off, QoS on: zenoh's defaults), and a single-threaded
+runtime with handover (ZENOH_RUNTIME, set here before zenoh is imported; the router
+overrides it). Publishers drop on congestion and are not express, so messages batch: the
+master resends a step message whose answers are missing, so a drop costs --resend-ms.
+The low-latency transport writes to the socket in the router's forwarding path whatever
+the congestion control, and wedged the router for a whole lease in 10 of 30 runs at
+kmax 31 (tests/bench/bench_stall.py; README, Performance). Each role's step
 messages arrive on one subscription whose FifoChannel the role's loop reads itself; control
 and liveliness come through pump threads that wake that loop (see Inbox). No callback runs
 Python code.
@@ -117,8 +121,7 @@ def session_config(link: Link) -> "zenoh.Config":
     conf.insert_json5("listen/endpoints", json.dumps(list(link.listen)))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
-    conf.insert_json5("transport/unicast/lowlatency", "true")
-    conf.insert_json5("transport/unicast/qos/enabled", "false")
+    # transport/unicast/lowlatency stays off (and QoS on): zenoh's queued transport.
     conf.insert_json5("transport/link/tx/lease", str(LEASE_MS))
     # A message larger than the codec accepts is refused by zenoh before it is assembled.
     conf.insert_json5("transport/link/rx/max_message_size", str(2 * MAX_MESSAGE))
@@ -135,7 +138,8 @@ def session_config(link: Link) -> "zenoh.Config":
         conf.insert_json5("transport/link/tls/enable_mtls", "true")
         conf.insert_json5("transport/link/tls/verify_name_on_connect", "true")
         # close_link_on_expiration stays off: with the low-latency transport zenoh 1.10.2
-        # panics ("handle should be set") in its expiration task whenever a link closes.
+        # panics ("handle should be set") in its expiration task whenever a link closes
+        # (not measured with the queued transport).
     if link.access is not None:
         # Sessions: one a role, and slack for a restart; one certificate cannot open hundreds.
         conf.insert_json5("transport/unicast/max_sessions", str(len(link.access["subjects"]) + 8))
@@ -329,9 +333,13 @@ class Outbox:
     def put(self, key: str, payload: bytes) -> None:
         pub = self._pubs.get(key)
         if pub is None:
-            # Lock-step needs every message: block on congestion (zenoh's default drops).
+            # Drop on congestion (after wait_before_drop, 1 ms): the master resends a step
+            # whose answers are missing. Not express: an express message is a batch of its
+            # own and a link's queue holds 2 batches; measured at kmax 31, express with DROP
+            # made 56 steps in 5 minutes, and with BLOCK the master's link was closed every
+            # 6 s (block/wait_before_close, 5 s).
             pub = self._pubs[key] = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+                key, congestion_control=zenoh.CongestionControl.DROP)
         pub.put(payload)
 
     def close(self) -> None:

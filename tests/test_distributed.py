@@ -499,9 +499,11 @@ def test_a_paused_slave_is_demoted_then_taken_back_and_costs_only_its_deadlines(
     assert set(run["slave_faults"]) == {"2"}
     parts = run["participants"]
     assert parts[0][2] == [0, 1, 2, 3] and parts[-1][2] == [0, 1, 2, 3], parts
-    # The steps without slave 2 are the three missed deadlines and the span not waited for.
+    # The steps without slave 2 are the three missed deadlines and the span not waited for,
+    # but for its last step when its answer to that very step came in time (it is then
+    # taken back from the next step on, having taken part in that one unasked).
     without = [(s, n) for s, n, ks in parts if ks == [0, 1, 3]]
-    assert sum(n for _, n in without) == 3 + last - first + 1, (parts, faults)
+    assert sum(n for _, n in without) in (3 + last - first, 3 + last - first + 1), (parts, faults)
     assert sum(n for _, n, _ in parts) == 4000
     events = data["distributed"]["events"]
     assert any(f"slave 2 missed 3 deadlines in a row: not waited for from step {first}" in e
