@@ -25,7 +25,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from dsarsa.common.compose import Spaces, build_learner, build_loop, build_master, check_learners
+from dsarsa.common.compose import (Spaces, build_learner, build_loop, build_master, check_learners,
+                                   declared_r_max)
 from dsarsa.common.config import ALGOS, GYM_PREFIX, RunConfig
 from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.messages import Command, Observation
@@ -102,12 +103,7 @@ def spaces_of(env) -> Spaces:
         raise ConfigError(f"make_agent: the env's observation and action spaces must be Discrete, "
                           f"got {obs} and {act}")
     n_s, n_a, s0, a0 = int(n_s), int(n_a), int(s0), int(a0)
-    rr = getattr(getattr(env, "unwrapped", env), "reward_range", None)
-    try:
-        top = float(rr[1])
-    except (TypeError, ValueError, IndexError):
-        top = None
-    return Spaces(n_s, n_a, top if top is not None and math.isfinite(top) else None, s0, a0)
+    return Spaces(n_s, n_a, declared_r_max(env), s0, a0)
 
 
 def make_agent(algo: str, env=None, *, n_states: int | None = None, n_actions: int | None = None,

@@ -23,7 +23,7 @@ from dsarsa.common.seeding import generator, run_seed
 from dsarsa.common.wire import EpisodeStart
 from dsarsa.envsvc.core import EnvCore
 from dsarsa.envsvc.delayline import DelaySchedule
-from dsarsa.envsvc.gymworld import GymWorld, make_gym_env
+from dsarsa.envsvc.gymworld import GymWorld, declared_r_max, make_gym_env
 from dsarsa.envsvc.worlds import Cliff, Maze, Slippery, parse_maze
 from dsarsa.master.core import MasterCore, RunRecord
 from dsarsa.master.loop import Finished, MasterLoop, Observer
@@ -103,9 +103,10 @@ def world_shape(cfg: RunConfig):
     spaces, after build_world's checks. A Gymnasium env is made, read and closed, so that
     only the env service keeps one."""
     world = build_world(cfg)
-    if not isinstance(world.base if isinstance(world, Slippery) else world, GymWorld):
+    gym = world.base if isinstance(world, Slippery) else world
+    if not isinstance(gym, GymWorld):
         return world
-    world.close() if isinstance(world, GymWorld) else world.base.close()
+    gym.close()
     return Spaces(world.n_states, world.n_actions, world.r_max)
 
 

@@ -136,6 +136,11 @@ def add_master_arguments(p: argparse.ArgumentParser) -> None:
                         "RUN_DIR/journal.dsj unless --no-journal; a bare master: none)")
 
 
+def on_slave_loss(args: argparse.Namespace) -> str:
+    """--on-slave-loss, or its default: skip under --tick-ms (time does not stop), else wait."""
+    return args.on_slave_loss or ("skip" if getattr(args, "tick_ms", 0) else "wait")
+
+
 def master_options(args: argparse.Namespace, out: Path) -> MasterOptions:
     """The master's options from its flags; ConfigError names the first broken rule."""
     journal = Path(args.journal) if args.journal else None
@@ -151,7 +156,7 @@ def master_options(args: argparse.Namespace, out: Path) -> MasterOptions:
                          progress_every=args.progress_every, demote_after=args.demote_after,
                          resend_ms=args.resend_ms, journal=journal, rejoin_timeout=args.rejoin_timeout,
                          slave_timeout=args.slave_timeout,
-                         on_slave_loss=args.on_slave_loss or ("skip" if getattr(args, "tick_ms", 0) else "wait"))
+                         on_slave_loss=on_slave_loss(args))
 
 
 def master_flags(args: argparse.Namespace) -> list[str]:
@@ -160,6 +165,6 @@ def master_flags(args: argparse.Namespace) -> list[str]:
            "--env-timeout", repr(args.env_timeout), "--ready-timeout", repr(args.ready_timeout),
            "--progress-every", str(args.progress_every), "--resend-ms", repr(args.resend_ms),
            "--rejoin-timeout", repr(args.rejoin_timeout), "--slave-timeout", repr(args.slave_timeout),
-           "--on-slave-loss", args.on_slave_loss or ("skip" if getattr(args, "tick_ms", 0) else "wait")]
+           "--on-slave-loss", on_slave_loss(args)]
     out += ["--journal", args.journal] if args.journal else []
     return out + (["--link-latency-ms", args.link_latency_ms] if args.link_latency_ms else [])

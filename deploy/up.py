@@ -288,7 +288,6 @@ def main(args: argparse.Namespace) -> int:
                                         *creds["master"], "--out", str(out)], cpus,
                              stdout=subprocess.PIPE)
         others = [n for n in fleet.procs if n not in ("master", "router")]
-        argv = {n: fleet.argv[n] for n in others}
         restarts: dict[str, int] = {}
         due: dict[str, float] = {}               # a dead slave's restart time (backoff)
         while True:
@@ -315,7 +314,7 @@ def main(args: argparse.Namespace) -> int:
                 if time.monotonic() >= t and master.poll() is None:
                     del due[n]
                     restarts[n] = restarts.get(n, 0) + 1
-                    fleet.start(n, argv[n], fleet.cpus[n])   # it rejoins from the journal
+                    fleet.start(n, fleet.argv[n], fleet.cpus[n])   # it rejoins from the journal
             if line == "" or (line is None and master.poll() is not None):
                 break
         master.wait()

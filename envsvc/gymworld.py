@@ -92,6 +92,17 @@ def make_gym_env(spec: str):
         raise ConfigError(f"--world {spec!r}: gymnasium.make failed: {type(exc).__name__}: {text}") from None
 
 
+def declared_r_max(env) -> float | None:
+    """An env's declared largest reward (`reward_range` of the unwrapped env), or None
+    where it declares none or an infinite one."""
+    rr = getattr(getattr(env, "unwrapped", env), "reward_range", None)
+    try:
+        top = float(rr[1])
+    except (TypeError, ValueError, IndexError):
+        return None
+    return top if math.isfinite(top) else None
+
+
 class GymWorld:
     """A Gymnasium env whose observation and action spaces are both Discrete.
 
@@ -117,13 +128,7 @@ class GymWorld:
 
     @property
     def r_max(self) -> float | None:
-        """The env's declared largest reward (`reward_range`), or None where it declares none."""
-        rr = getattr(self.env.unwrapped, "reward_range", None)
-        try:
-            top = float(rr[1])
-        except (TypeError, ValueError, IndexError):
-            return None
-        return top if math.isfinite(top) else None
+        return declared_r_max(self.env)
 
     def _state(self, obs) -> int:
         try:

@@ -312,7 +312,7 @@ class MasterService:
             self.drop(Drop("stale", f"observation {body.episode}/{body.step}, "
                                     f"expected {episode}/{step}"), self.keys.obs)
         deadline = self.clock() + self.env_timeout
-        again = min(deadline, self.clock() + self.resend)
+        again = self._resend_at(deadline)
         key_out = self.keys.episode if isinstance(request, EpisodeStart) else self.keys.cmd
         while True:
             if ENV not in self.present:
@@ -325,7 +325,7 @@ class MasterService:
                                 f"(waiting for episode {episode} step {step})")
                 self.send(key_out, request)                               # resend
                 self.resent += 1
-                again = min(deadline, self.clock() + self.resend)
+                again = self._resend_at(deadline)
                 continue
             key, body = got
             if key == self.keys.obs and isinstance(body, Observation):
@@ -338,6 +338,11 @@ class MasterService:
                 if body.k in self.demoted:
                     self._heard(body)
                 self.drop(self._late(body), key)
+
+    def _resend_at(self, deadline: float) -> float:
+        """When to send the awaited step message again: --resend-ms from now, not past
+        the deadline."""
+        return min(deadline, self.clock() + self.resend)
 
     def _late(self, p: Proposal) -> Drop:
         """The drop of a proposal for another step: the echo of a resent feedback, or late."""
@@ -355,7 +360,7 @@ class MasterService:
         got: dict[int, Proposal] = {}
         began = self.clock()
         deadline = began + self.step_timeout
-        again = min(deadline, self.clock() + self.resend)
+        again = self._resend_at(deadline)
         members, prop_keys, demoted = self.members, self.prop_keys, self.demoted
         self.pending_fb = fb
         size = -1
@@ -375,7 +380,7 @@ class MasterService:
                 self.resent += 1
                 if not self.resent_steps or self.resent_steps[-1] != (episode, step):
                     self.resent_steps.append((episode, step))
-                again = min(deadline, self.clock() + self.resend)
+                again = self._resend_at(deadline)
                 continue
             if item is None:
                 if not self.members:
@@ -389,13 +394,13 @@ class MasterService:
                     self.event(f"slaves {silent} silent for {self.step_timeout:g} s at step {step}; "
                                "waiting (--on-slave-loss wait)")
                     deadline = self.clock() + self.step_timeout
-                    again = min(deadline, self.clock() + self.resend)
+                    again = self._resend_at(deadline)
                     continue
                 if got:
                     break
                 # Nothing at all: the run cannot choose without a proposal, so it waits on.
                 deadline = self.clock() + self.step_timeout
-                again = min(deadline, self.clock() + self.resend)
+                again = self._resend_at(deadline)
                 self.event(f"no proposal for step {step} within {self.step_timeout:g} s; waiting on")
                 continue
             key, body = item
@@ -440,10 +445,10 @@ class MasterService:
             return
         if self.pending_fb is not None:
             stream.append(self.pending_fb)
-        else:                                       # between steps: its answer is an echo
-            self.resent_steps.append((stream[-1].episode, stream[-1].step) if stream else (0, 0))
         if not stream:
             return
+        if self.pending_fb is None:                 # between steps: its answer is an echo
+            self.resent_steps.append((stream[-1].episode, stream[-1].step))
         for i in range(0, len(stream), REPLAY_PART):
             part = stream[i:i + REPLAY_PART]
             self.send(self.keys.replay(k), Replay(k, i, i + len(part) == len(stream), part))
@@ -493,7 +498,7 @@ class MasterService:
         acked: set[int] = set()
         began = self.clock()
         deadline = began + self.step_timeout
-        again = min(deadline, self.clock() + self.resend)
+        again = self._resend_at(deadline)
         self.pending_fb = fb
         while True:
             wait_for = self.members - self.demoted
@@ -515,7 +520,7 @@ class MasterService:
                     deadline = self.clock() + self.step_timeout
                 self.send(self.keys.feedback, fb)                         # resend
                 self.resent += 1
-                again = min(deadline, self.clock() + self.resend)
+                again = self._resend_at(deadline)
                 continue
             key, body = item
             if isinstance(body, Ack) and key == self.prop_keys.get(body.k) \
