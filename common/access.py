@@ -23,7 +23,7 @@ def role_grants(keys: Keys, name: str) -> dict[str, list[str]]:
                 "publish_into": [keys.to_master], "subscribe": [keys.to_env, keys.to_all],
                 "token": [keys.alive_env], "watch": [keys.alive_master]}
     if name == "master":
-        return {"put": [keys.cmd, keys.episode, keys.feedback, keys.replays, keys.start, keys.end,
+        return {"put": [keys.cmd, keys.episode, keys.env_replay, keys.feedback, keys.replays, keys.start, keys.end,
                         keys.stop],
                 "publish_into": [keys.to_env, keys.to_slaves, keys.to_all],
                 "subscribe": [keys.to_master], "token": [keys.alive_master], "watch": [keys.alive_any]}

@@ -19,6 +19,7 @@ from pathlib import Path
 from dsarsa.common.config import (DEFAULT_SLIP, GYM_PREFIX, MODEL_LIMIT, WORLD_NAMES, RunConfig,
                                   parse_prefill)
 from dsarsa.common.errors import ConfigError, require
+from dsarsa.common.messages import Command, Observation
 from dsarsa.common.seeding import generator, run_seed
 from dsarsa.common.wire import EpisodeStart
 from dsarsa.envsvc.core import EnvCore
@@ -141,6 +142,18 @@ def build_env(cfg: RunConfig, seed: int, world=None) -> EnvCore:
     return EnvCore(world, DelaySchedule.parse(cfg.delay), cfg.prefill,
                    generator(seed, "world"), generator(seed, "delay"),
                    max_steps=cfg.max_steps, budget=cfg.steps)
+
+
+def apply_request(env: EnvCore, request, command_steps: list, applied_steps: list) -> Observation:
+    """One lock-step request to the env: an EpisodeStart resets it (Alg. 2 line 5), a
+    Command is applied at the env's current step (line 8), and which command step was
+    applied at which step is recorded. The env service applies live requests with it, and
+    a replay of the journal the same way."""
+    if type(request) is EpisodeStart:
+        return env.reset(request.episode)
+    command_steps.append(request.step)
+    applied_steps.append(env.step_index)
+    return env.step(Command(request.episode, env.step_index, request.action))
 
 
 def learner_options(cfg: RunConfig) -> LearnerOptions:

@@ -477,6 +477,12 @@ class JournalWriter:
     def end(self, run: int, steps: int, episodes: int) -> None:
         self.write(RunEnd(run, steps, episodes))
 
+    def abandon(self) -> None:
+        """The file closed with no close record (a writer that will not be used)."""
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
+
     def close(self, error: str | None = None) -> None:
         """The close record, then the file (closed even if the record cannot be written;
         the JournalError is raised then)."""

@@ -4,6 +4,8 @@ Keys live under one run namespace `dsarsa/<run-id>/`, grouped by who receives th
 each role subscribes to its own folder plus `all/`:
 
     env/cmd, env/episode          master -> env     Command, EpisodeStart
+    env/replay                    master -> env     EnvReplay (a rejoining env's commands)
+    slaves/replay/<k>             master -> slave k Replay (a rejoining slave's Feedback)
     slaves/feedback               master -> slaves  Feedback          (Alg. 2 line 9)
     master/obs                    env -> master     Observation
     master/proposal/<k>           slave -> master   Proposal          (Alg. 2 line 7)
@@ -44,6 +46,7 @@ class Keys:
         root = self.root = f"dsarsa/{run_id}"
         self.cmd = f"{root}/env/cmd"
         self.episode = f"{root}/env/episode"
+        self.env_replay = f"{root}/env/replay"
         self.to_env = f"{root}/env/**"
         self.feedback = f"{root}/slaves/feedback"
         self.to_slaves = f"{root}/slaves/**"
@@ -176,6 +179,18 @@ REPLAY_PART = 2000
 
 
 @dataclass(frozen=True, slots=True)
+class EnvReplay:
+    """Part of the run's requests to the env, for an env service that (re)joined mid-run:
+    entries `first`, first+1, ... each an EpisodeStart or a Command, in the order the
+    master sent them. The env applies them without answering, and answers the last entry
+    of the `last` part as if it were live."""
+
+    first: int
+    last: bool
+    requests: list = field(default_factory=list)
+
+
+@dataclass(frozen=True, slots=True)
 class DropReport:
     """A role's drop counts per reason, sent on Stop."""
 
@@ -185,7 +200,7 @@ class DropReport:
 
 
 KINDS = (Observation, Feedback, Proposal, Command, Start, Ready, EpisodeStart, End, Stop,
-         EnvReport, DropReport, Ack, Replay)
+         EnvReport, DropReport, Ack, Replay, EnvReplay)
 _CODE = {cls: i for i, cls in enumerate(KINDS)}
 
 
@@ -254,6 +269,10 @@ def encode(run_id: str, run: int, body) -> bytes:
         fields_ = [body.k, body.first, body.last,
                    [[f.episode, f.step, f.action, float(f.reward), f.state, f.done, f.truncated]
                     for f in body.feedback]]
+    elif isinstance(body, EnvReplay):
+        fields_ = [body.first, body.last,
+                   [[r.episode] if isinstance(r, EpisodeStart) else [r.episode, r.step, r.action]
+                    for r in body.requests]]
     elif isinstance(body, EnvReport):
         fields_ = [body.part, body.parts, list(body.lags), list(body.command_steps),
                    list(body.applied_steps), dict(body.drops)]
@@ -429,6 +448,17 @@ def _body(code: int, f: list, lim: Limits | None):
             fbs.append(fb if fb is not None else _body(_FB, e, lim))
         return Replay(_int(f[0], "k", 0, lim.kmax + 1 if lim else None), _int(f[1], "first", 0),
                       _bool(f[2], "last"), fbs)
+    if cls is EnvReplay:
+        arity(3)
+        entries = f[2]
+        if not isinstance(entries, list) or len(entries) > REPLAY_PART:
+            raise _Invalid("malformed", f"replay entries must be a list of at most {REPLAY_PART}")
+        reqs = []
+        for e in entries:
+            if not isinstance(e, list) or len(e) not in (1, 3):
+                raise _Invalid("malformed", "an env replay entry must be [episode] or [episode, step, action]")
+            reqs.append(EpisodeStart(_int(e[0], "episode", 0)) if len(e) == 1 else _body(_CMD, e, lim))
+        return EnvReplay(_int(f[0], "first", 0), _bool(f[1], "last"), reqs)
     arity(3)
     if cls is Ack:
         return Ack(_int(f[0], "episode", 0), _int(f[1], "step", 0),

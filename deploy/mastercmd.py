@@ -14,9 +14,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_run_arguments(p)
     add_role_arguments(p)
     add_master_arguments(p)
+    p.add_argument("--resume", action="store_true",
+                   help="continue the batch of the existing --journal: rebuild this master from it, "
+                        "and the env and slaves by replaying it to them (dsarsa up restarts a "
+                        "killed master so)")
 
 
 def main(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    opts = master_options(args, check_out_path(args.out))
+    opts = master_options(args, check_out_path(args.out), resume=args.resume)
     return serve(cfg, opts, args.run_id, Link.from_args(args, "master"))

@@ -141,7 +141,7 @@ def on_slave_loss(args: argparse.Namespace) -> str:
     return args.on_slave_loss or ("skip" if getattr(args, "tick_ms", 0) else "wait")
 
 
-def master_options(args: argparse.Namespace, out: Path) -> MasterOptions:
+def master_options(args: argparse.Namespace, out: Path, resume: bool = False) -> MasterOptions:
     """The master's options from its flags; ConfigError names the first broken rule."""
     journal = Path(args.journal) if args.journal else None
     if journal is not None:
@@ -156,7 +156,7 @@ def master_options(args: argparse.Namespace, out: Path) -> MasterOptions:
                          progress_every=args.progress_every, demote_after=args.demote_after,
                          resend_ms=args.resend_ms, journal=journal, rejoin_timeout=args.rejoin_timeout,
                          slave_timeout=args.slave_timeout,
-                         on_slave_loss=on_slave_loss(args))
+                         on_slave_loss=on_slave_loss(args), resume=resume)
 
 
 def master_flags(args: argparse.Namespace) -> list[str]:

@@ -13,16 +13,19 @@ import time
 
 from dsarsa.common.errors import require
 from dsarsa.common.messages import Command, Observation
-from dsarsa.common.compose import build_env
+from dsarsa.common.compose import apply_request, build_env
 from dsarsa.common.control import ControlRole
 from dsarsa.common.link import MAX_TICK_MS, DelayedIntake, Latency
 from dsarsa.common.seeding import generator
 from dsarsa.common.transport import (DropLog, Inbox, Link, Outbox, Receiver, add_role_arguments,
                                      declare_token, open_session, role_logger)
-from dsarsa.common.wire import Drop, End, EpisodeStart, Keys, Limits, Start, report_parts
+from dsarsa.common.wire import Drop, End, EnvReplay, EpisodeStart, Keys, Limits, Start, report_parts
 from dsarsa.envsvc.gymworld import WorldError
 
 log = role_logger("env")
+
+EXIT_WORLD = 3
+"""Exit status when the world itself failed: restarting would fail the same way."""
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_role_arguments(p)
@@ -51,6 +54,8 @@ class EnvService(ControlRole):
         self.next_tick: float | None = None
         self._last_obs: Observation | None = None   # the last answer, sent again to a resend
         self._last_cmd: Command | None = None       # lock-step: the command it answered
+        self.quiet = False                          # replaying: apply, do not answer
+        self.replayed = 0                           # EnvReplay entries applied
 
     def on_start(self, run: int, start: Start) -> None:
         got = self.start_config(run, start, self.env is not None)
@@ -58,11 +63,9 @@ class EnvService(ControlRole):
             return
         cfg, world = got
         env = build_env(cfg, start.seed, world)   # may refuse the config: nothing changed yet
-        self.run, self.env = run, env
-        world = env.world
+        self.run, self.env, self.built = run, env, (cfg, start.seed, world)
         self.limits = Limits(world.n_states, world.n_actions, max(cfg.slave_ks))
-        self.command_steps, self.applied_steps = [], []
-        self.newest, self.next_tick, self._last_obs, self._last_cmd = None, None, None, None
+        self._fresh()
         intake = (DelayedIntake(self.latency, generator(start.seed, "link", 0))
                   if self.latency.active else None)
         self.rx.set_link(intake, (self.keys.cmd, self.keys.episode))
@@ -70,17 +73,52 @@ class EnvService(ControlRole):
                  f", tick {self.tick * 1000:g} ms" if self.tick else "")
         self.hello()
 
+    def _fresh(self) -> None:
+        self.command_steps, self.applied_steps = [], []
+        self.newest, self.next_tick, self._last_obs, self._last_cmd = None, None, None, None
+        self.replayed = 0
+
+    def _answer(self, obs: Observation) -> None:
+        if not self.quiet:
+            self.send(self.keys.obs, obs)
+
+    def on_replay(self, rep: EnvReplay) -> None:
+        """The run's requests so far, for an env service that (re)joined mid-run (a new
+        process, or one cut off by a router restart): a fresh env applies them in order,
+        exactly as it would have live, and answers only the last."""
+        if self.tick:                  # real time cannot be replayed: time did not stop
+            self.drop(Drop("refused", "an env replay in real-time mode"), self.keys.env_replay)
+            return
+        if rep.first == 0:             # the requests from the run's start: a fresh env takes them
+            cfg, seed, world = self.built
+            self.env = build_env(cfg, seed, world)
+            self._fresh()
+        if rep.first != self.replayed:
+            self.drop(Drop("stale", f"env replay from entry {rep.first}, expected {self.replayed}"),
+                      self.keys.env_replay)
+            return
+        self.quiet = True
+        try:
+            for req in rep.requests:
+                (self.on_episode if type(req) is EpisodeStart else self.on_command)(req)
+        finally:
+            self.quiet = False
+        self.replayed += len(rep.requests)
+        if rep.last and self._last_obs is not None:
+            log.info("rejoined run %d after %d replayed requests", self.run, self.replayed)
+            self.send(self.keys.obs, self._last_obs)
+
     def on_episode(self, ep: EpisodeStart) -> None:
         env = self.env
         if ep.episode == env.episode and env.step_index == 0 and self._last_obs is not None:
-            self.send(self.keys.obs, self._last_obs)                # a resent start: answer again
+            self._answer(self._last_obs)                            # a resent start: answer again
             return
         if ep.episode != env.episode + 1:
             self.drop(Drop("stale", f"episode {ep.episode} after {env.episode}"), self.keys.episode)
             return
         self.newest, self.next_tick, self._last_cmd = None, None, None
-        self._last_obs = obs = env.reset(ep.episode)
-        self.send(self.keys.obs, obs)                                # Alg. 2 line 5
+        self._last_obs = obs = apply_request(env, ep, self.command_steps, self.applied_steps)
+        self._answer(obs)                                            # Alg. 2 line 5
 
     def on_command(self, cmd: Command) -> None:
         env = self.env
@@ -93,7 +131,7 @@ class EnvService(ControlRole):
                 self.drop(Drop("stale", f"command for step {cmd.step} with action {cmd.action}, "
                                         f"applied {last.action}"), self.keys.cmd)
             else:                                                   # resent: answer, never apply twice
-                self.send(self.keys.obs, self._last_obs)
+                self._answer(self._last_obs)
             return
         if cmd.episode != env.episode or self._episode_over():
             self.drop(Drop("stale", f"command for episode {cmd.episode} step {cmd.step}"), self.keys.cmd)
@@ -118,12 +156,9 @@ class EnvService(ControlRole):
         return self._last_obs is not None and (self._last_obs.done or self._last_obs.truncated)
 
     def _apply(self, cmd: Command) -> None:
-        env = self.env
-        self.command_steps.append(cmd.step)
-        self.applied_steps.append(env.step_index)
-        obs = env.step(Command(cmd.episode, env.step_index, cmd.action))
+        obs = apply_request(self.env, cmd, self.command_steps, self.applied_steps)
         self._last_obs = obs
-        self.send(self.keys.obs, obs)
+        self._answer(obs)
         if obs.done or obs.truncated:
             self.next_tick = None
 
@@ -158,6 +193,8 @@ class EnvService(ControlRole):
             return self._world(self.on_episode, body)
         elif key == self.keys.cmd and isinstance(body, Command):
             return self._world(self.on_command, body)
+        elif key == self.keys.env_replay and isinstance(body, EnvReplay):
+            return self._world(self.on_replay, body)
         elif key == self.keys.end and isinstance(body, End):
             self.report()
         else:
@@ -187,7 +224,7 @@ def serve(args: argparse.Namespace) -> int:
                 if item is None:
                     if svc.next_tick is not None and now >= svc.next_tick:
                         if svc._world(svc.on_tick, now) == "fail":
-                            return 1
+                            return EXIT_WORLD
                         continue
                     if master_gone is not None and now >= master_gone + args.master_timeout:
                         log.error("the master was absent for %.0f s: exiting", args.master_timeout)
@@ -199,7 +236,7 @@ def serve(args: argparse.Namespace) -> int:
                 else:
                     verdict = svc.handle(item.key, item.payload)
                     if verdict is not None:
-                        return 0 if verdict == "stop" else 1
+                        return 0 if verdict == "stop" else EXIT_WORLD
         finally:
             token.undeclare()
             inbox.close()

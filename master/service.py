@@ -11,6 +11,7 @@ journal (dsarsa.common.journal) before the step's command goes out.
 
 from __future__ import annotations
 
+import json
 import signal
 import sys
 import time
@@ -24,17 +25,17 @@ from dsarsa.common.compose import (RunOutput, build_loop, build_master, results,
                                    write_json)
 from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import ConfigError, require
-from dsarsa.common.journal import Header, JournalError, JournalWriter, RunBegin, Step
-from dsarsa.common.journal import read as read_journal
+from dsarsa.common.journal import Header, JournalError, JournalWriter
 from dsarsa.common.link import DelayedIntake, Latency
 from dsarsa.common.messages import Observation, Proposal
 from dsarsa.common.seeding import generator, run_seed
 from dsarsa.common.transport import (DropLog, Inbox, Link, Outbox, Receiver, declare_token,
                                      open_session, role_logger)
-from dsarsa.common.wire import (REPLAY_PART, Ack, Drop, DropReport, End, EnvReport, EpisodeStart,
-                                Keys, Limits, Ready, Replay, Start, Stop, decode, encode)
+from dsarsa.common.wire import (REPLAY_PART, Ack, Drop, DropReport, End, EnvReplay, EnvReport,
+                                EpisodeStart, Keys, Limits, Ready, Replay, Start, Stop, decode, encode)
 from dsarsa.master.core import MasterCore
 from dsarsa.master.loop import Finished
+from dsarsa.master.replay import STANDARD, Replayer, experienced, run_streams
 
 log = role_logger("master")
 
@@ -81,6 +82,9 @@ class MasterOptions:
     skip: after --step-timeout it is left out of the step, and demoted (real time)."""
     journal: Path | None = None
     """Run journal to write (dsarsa.common.journal); None: no journal."""
+    resume: bool = False
+    """Continue the batch of the existing `journal`: rebuild from it, then have the env
+    and the slaves rebuilt by replaying it to them."""
 
     def __post_init__(self) -> None:
         for name in ("step_timeout", "env_timeout", "ready_timeout"):
@@ -148,7 +152,13 @@ class MasterService:
         self.clock = time.monotonic          # every deadline's clock (tests put a fake one)
         self.resend = opts.resend_ms / 1000.0
         self.waits = opts.on_slave_loss == "wait"
-        self.journal_path = opts.journal     # where a rejoining slave's stream comes from
+        self.journal_path = opts.journal     # where a rejoining role's stream comes from
+        self.rejoins = opts.journal is not None and self.waits   # a lost env is waited for
+        self.env_lost: float | None = None   # since when the env is gone or rejoining
+        self.env_rejoining = False           # sent Start mid-run, awaiting its Ready
+        self.env_unconfirmed = False         # sent an EnvReplay, its answer not yet in
+        self.unconfirmed: set[int] = set()   # slaves sent a Replay, their answer not yet in
+        self._streams = None                 # ((run, journal size), feedback, requests)
         self.rejoin_timeout = opts.rejoin_timeout
         self.slave_timeout = opts.slave_timeout
         self.lost: dict[int, float] = {}     # members lost mid-run, awaited to rejoin: since when
@@ -217,6 +227,10 @@ class MasterService:
                 and item.key == self.keys.ready(f"slave/{body.k}"):
             self.replay_to(body.k)
             return "rejoin", None
+        if type(body) is Ready and body.role == "env" and self.env_rejoining \
+                and item.key == self.keys.ready("env"):
+            self.replay_env()
+            return "rejoin", None
         return item.key, got.body
 
     def on_alive(self, key: str, alive: bool) -> None:
@@ -228,7 +242,17 @@ class MasterService:
         else:
             self.present.discard(who)
         name = who[0] if who[0] != "slave" else f"slave {who[1]}"
-        if who[0] == "slave" and not alive and who[1] in self.members:
+        if who == ENV and self.in_run and not self.stopping and self.rejoins:
+            if not alive:
+                self.env_lost, self.env_rejoining = self.clock(), False
+                self.event(f"env service lost (token gone); waiting up to {self.rejoin_timeout:g} s "
+                           "for it to rejoin")
+            else:                                       # restarted, or back after a router restart
+                self.env_lost = self.env_lost if self.env_lost is not None else self.clock()
+                self.env_rejoining = True
+                self.send(self.keys.start, Start(self.run_seed, self.cfg.to_dict()))
+                self.event("env service present mid-run: sent Start, to rejoin from the journal")
+        elif who[0] == "slave" and not alive and who[1] in self.members:
             self.members.discard(who[1])
             faults = self.faults.get(who[1])
             if faults is not None and faults.demoted:
@@ -315,21 +339,38 @@ class MasterService:
         again = self._resend_at(deadline)
         key_out = self.keys.episode if isinstance(request, EpisodeStart) else self.keys.cmd
         while True:
-            if ENV not in self.present:
-                raise Abort(f"the env service is gone (its liveliness token vanished; waiting for "
-                            f"episode {episode} step {step})")
-            got = self.next_message(again)
-            if got is None:
-                if self.clock() >= deadline:
-                    raise Abort(f"env service silent for {self.env_timeout:g} s "
-                                f"(waiting for episode {episode} step {step})")
-                self.send(key_out, request)                               # resend
-                self.resent += 1
+            if ENV not in self.present or self.env_rejoining:
+                if not self.rejoins or self.env_lost is None:
+                    raise Abort(f"the env service is gone (its liveliness token vanished; waiting for "
+                                f"episode {episode} step {step})")
+                give_up = self.env_lost + self.rejoin_timeout
+                if self.clock() >= give_up:
+                    raise Abort(f"the env service is gone and did not rejoin within "
+                                f"{self.rejoin_timeout:g} s (waiting for episode {episode} step {step})")
+                got = self.next_message(min(give_up, self.clock() + max(self.resend, 1.0)))
+                deadline = self.clock() + self.env_timeout     # its silence counts from its return
                 again = self._resend_at(deadline)
-                continue
+                if got is None:
+                    if self.env_rejoining and ENV in self.present:   # its Ready may be lost
+                        self.send(self.keys.start, Start(self.run_seed, self.cfg.to_dict()))
+                    continue
+            else:
+                got = self.next_message(again)
+                if got is None:
+                    if self.clock() >= deadline:
+                        raise Abort(f"env service silent for {self.env_timeout:g} s "
+                                    f"(waiting for episode {episode} step {step})")
+                    if self.env_unconfirmed:      # a rebuilt env's replay may be lost: all again
+                        self.replay_env(again=True)
+                    else:
+                        self.send(key_out, request)                       # resend
+                    self.resent += 1
+                    again = self._resend_at(deadline)
+                    continue
             key, body = got
             if key == self.keys.obs and isinstance(body, Observation):
                 if (body.episode, body.step) == (episode, step):
+                    self.env_unconfirmed = False
                     return body
                 older = (body.episode, body.step) < (episode, step)
                 self.drop(Drop("duplicate" if older else "stale", f"observation {body.episode}/"
@@ -377,6 +418,7 @@ class MasterService:
                 continue
             if item is None and self.clock() < deadline:
                 self.send(self.keys.feedback, fb)                         # resend
+                self.replay_again(got.keys())
                 self.resent += 1
                 if not self.resent_steps or self.resent_steps[-1] != (episode, step):
                     self.resent_steps.append((episode, step))
@@ -420,6 +462,7 @@ class MasterService:
                 self.drop(Drop("stale", f"conflicting or non-member proposal of slave {body.k}"), key)
             else:
                 got[body.k] = body
+                self.unconfirmed.discard(body.k)
                 have += body.k in wait_for
                 if body.k in demoted:
                     self._heard(body)
@@ -429,33 +472,60 @@ class MasterService:
         self._account(step, got.keys())
         return [got[k] for k in sorted(got)]
 
-    def replay_to(self, k: int) -> None:
+    def streams(self) -> tuple[list, list]:
+        """This run's journaled Feedback stream and requests to the env (read once per
+        journal size: a role's resends within one step reuse them)."""
+        at = (self.run, self.journal.size if self.journal is not None else None)
+        if self._streams is None or self._streams[0] != at:
+            self._streams = (at, *run_streams(self.journal_path, self.run))
+        return self._streams[1], self._streams[2]
+
+    def replay_to(self, k: int, again: bool = False) -> None:
         """Slave k built its learner for this run: send it the run's Feedback so far (the
         journal's, then the one awaiting answers), and take it back among the members."""
         self.rejoining.discard(k)
-        stream, current = [], None
         try:
-            for rec in read_journal(self.journal_path):
-                if isinstance(rec, RunBegin):
-                    current = rec.run
-                elif isinstance(rec, Step) and current == self.run:
-                    stream.append(rec.feedback)
+            stream = list(self.streams()[0])
         except ConfigError as exc:
             self.event(f"slave {k} cannot rejoin: {exc}")
             return
         if self.pending_fb is not None:
             stream.append(self.pending_fb)
-        if not stream:
-            return
-        if self.pending_fb is None:                 # between steps: its answer is an echo
+        if stream and self.pending_fb is None:      # between steps: its answer is an echo
             self.resent_steps.append((stream[-1].episode, stream[-1].step))
         for i in range(0, len(stream), REPLAY_PART):
             part = stream[i:i + REPLAY_PART]
             self.send(self.keys.replay(k), Replay(k, i, i + len(part) == len(stream), part))
+        if stream:
+            self.unconfirmed.add(k)
         self.lost.pop(k, None)
         self.members.add(k)
         self.faults.setdefault(k, SlaveFaults())
-        self.event(f"slave {k} rejoined: replayed {len(stream)} feedback(s) from the journal")
+        if not again:
+            self.event(f"slave {k} rejoined: replayed {len(stream)} feedback(s) from the journal")
+
+    def replay_again(self, answered) -> None:
+        """A resend tick: a rejoined slave that has not answered may have lost its Replay
+        (publishers drop under congestion), so it is sent again, whole (idempotent: a
+        Replay from entry 0 starts a fresh learner)."""
+        for k in sorted(self.unconfirmed - set(answered)):
+            if k in self.members:
+                self.replay_to(k, again=True)
+
+    def replay_env(self, again: bool = False) -> None:
+        """The env built its core for this run: send it the run's requests so far, which
+        it applies in order and answers at the last (the one now awaited, if any)."""
+        self.env_rejoining, self.env_lost = False, None
+        try:
+            requests = self.streams()[1]
+        except ConfigError as exc:
+            raise Abort(f"the env service cannot rejoin: {exc}") from None
+        for i in range(0, len(requests), REPLAY_PART):
+            part = requests[i:i + REPLAY_PART]
+            self.send(self.keys.env_replay, EnvReplay(i, i + len(part) == len(requests), part))
+        self.env_unconfirmed = bool(requests)
+        if not again:
+            self.event(f"env service rejoined: replayed {len(requests)} request(s) from the journal")
 
     def give_up(self, ks, waited: float) -> None:
         """Under wait, present slaves silent for --slave-timeout (stopped, or not reading):
@@ -519,6 +589,7 @@ class MasterService:
                         self.give_up(missing, self.clock() - began)
                     deadline = self.clock() + self.step_timeout
                 self.send(self.keys.feedback, fb)                         # resend
+                self.replay_again(acked)
                 self.resent += 1
                 again = self._resend_at(deadline)
                 continue
@@ -526,6 +597,7 @@ class MasterService:
             if isinstance(body, Ack) and key == self.prop_keys.get(body.k) \
                     and (body.episode, body.step) == (fb.episode, fb.step):
                 acked.add(body.k)
+                self.unconfirmed.discard(body.k)
 
     def _heard(self, p: Proposal) -> None:
         """A demoted slave's proposal, for any step: it is back if it came within the
@@ -571,8 +643,10 @@ class MasterService:
                 self.event(f"slave {k} missed the {self.step_timeout:g} s deadline of step {step}")
         back.clear()
 
-    def run_episodes(self, core: MasterCore, participants: list, decision: deque) -> None:
-        """Algorithm 2's loop (MasterLoop), its requests answered with messages."""
+    def run_episodes(self, core: MasterCore, participants: list, decision: deque,
+                     resumed: Replayer | None = None) -> None:
+        """Algorithm 2's loop (MasterLoop), its requests answered with messages; with
+        `resumed`, the loop rebuilt from the journal, from its next request on."""
         def track(fb, proposals, chosen) -> None:
             if chosen is None:
                 return
@@ -585,11 +659,16 @@ class MasterService:
                 self.progress(core)
 
         journal = self.journal
-        loop = build_loop(self.cfg, core, [track] if journal is None else [journal.step, track])
+        observers = [track] if journal is None else [journal.step, track]
+        if resumed is None:
+            loop = build_loop(self.cfg, core, observers)
+            request = loop.start()
+        else:                                # its journaled steps are decided: observe the rest
+            loop, request = resumed.loop, resumed.request
+            loop.observers = tuple(observers)
         self.in_run = True
         sent = self.sent
         t_obs = 0.0                          # when the observation the command answers came
-        request = loop.start()
         while not isinstance(request, Finished):
             if isinstance(request, EpisodeStart):
                 if journal is not None:
@@ -659,12 +738,13 @@ class MasterService:
                                      [x for p in ordered for x in p.command_steps],
                                      [x for p in ordered for x in p.applied_steps], ordered[0].drops)
 
-    def run_one(self, run: int) -> tuple[RunOutput, dict]:
+    def run_one(self, run: int, resumed: Replayer | None = None) -> tuple[RunOutput, dict]:
+        """Run `run` of the batch; with `resumed`, the run as its journal left it."""
         seed = self.run_seed = run_seed(self.cfg.seed, run)
         self.partial = None
-        self.core = core = build_master(self.cfg, seed)
+        self.core = core = build_master(self.cfg, seed) if resumed is None else resumed.core
         self.start_run(run, seed)
-        if self.journal is not None:
+        if self.journal is not None and resumed is None:
             self.journal.run(run, seed)
         self.faults = {k: SlaveFaults() for k in self.ks}
         self.demoted, self.behind = set(), set()    # members not waited for; with misses
@@ -673,17 +753,22 @@ class MasterService:
         self.rx.set_link(DelayedIntake(self.latency, generator(seed, "link", 1))
                          if self.latency.active else None, (self.keys.obs,))
         self.run_t0 = time.perf_counter()
-        participants: list = []
+        participants: list = [] if resumed is None else resumed.parts
         decision: deque[float] = deque(maxlen=DECISIONS)
         self.partial = (core, participants)
-        self.run_episodes(core, participants, decision)
+        if resumed is not None:              # every role rebuilt from the journal, then on
+            self.in_run = True
+            self.replay_env()
+            for k in sorted(self.members):
+                self.replay_to(k)
+            self.event(f"resumed from the journal at step {core.steps}")
+        self.run_episodes(core, participants, decision, resumed)
         elapsed = time.perf_counter() - self.run_t0
         self.progress(core)
         rep = self.env_report(core.steps)
-        experienced = [(a - c) + max(lag, 0) for lag, c, a in
-                       zip(rep.lags, rep.command_steps, rep.applied_steps)]
         extra = {"participants": participants, "env_lags": rep.lags,
-                 "experienced_delay": experienced, "command_steps": rep.command_steps,
+                 "experienced_delay": experienced(rep.lags, rep.command_steps, rep.applied_steps),
+                 "command_steps": rep.command_steps,
                  "applied_steps": rep.applied_steps, "env_drops": rep.drops,
                  "steps_per_s": core.steps / max(elapsed, 1e-9),
                  "decision_ms": {q: float(np.percentile(decision, int(q[1:]))) * 1000 if decision else None
@@ -717,6 +802,49 @@ def write_results(cfg: RunConfig, path, outputs, extras, svc: MasterService, err
     return data
 
 
+def resume(cfg: RunConfig, opts: MasterOptions, run_id: str):
+    """(journal writer, its fold, finished outputs, their extras) to continue the batch of
+    the journal at opts.journal. A torn tail is cut; a journal of another run or config is
+    refused. The finished runs are re-derived (the env's measurements by replaying its
+    requests); what was measured live and cannot be re-derived (timings, drop counts) is
+    taken from the results file when it holds that run."""
+    require(opts.journal is not None and opts.journal.is_file(),
+            f"--resume: no journal at {opts.journal} to resume from")
+    journal, recovery = JournalWriter.open_append(opts.journal)
+    if recovery.cut:
+        log.warning("%s: cut", recovery.note)
+    try:
+        folded = Replayer(opts.journal, check=False, derive_env=True)
+        folded.feed(recovery.records)
+        head = folded.out.header
+        require(head.run_id == run_id, f"--resume: the journal is of run {head.run_id}, not {run_id}")
+        require(head.config == cfg.to_dict(), "--resume: the journal's config is not this run's "
+                "(resume with the flags the run was started with)")
+    except BaseException:
+        journal.abandon()
+        raise
+    old = []
+    try:
+        data = json.loads(opts.out.read_text())
+        if data.get("distributed", {}).get("run_id") == run_id:
+            old = data.get("runs", [])
+    except (OSError, ValueError, AttributeError):
+        pass
+    extras = []
+    for i, (output, parts, (lags, cs, ap)) in enumerate(zip(folded.out.outputs, folded.out.participants,
+                                                             folded.out.env)):
+        live = old[i] if i < len(old) and isinstance(old[i], dict) \
+            and old[i].get("seed") == output.record.seed else {}
+        extra = {k: v for k, v in live.items() if k not in STANDARD}
+        extra.update({"participants": parts, "env_lags": lags, "experienced_delay": experienced(lags, cs, ap),
+                      "command_steps": cs, "applied_steps": ap})
+        extras.append(extra)
+    n = len(folded.out.outputs)
+    at = f", run {folded.run} at step {folded.core.steps}" if folded.loop is not None else ""
+    log.info("resuming: %d finished run(s)%s", n, at)
+    return journal, folded, list(folded.out.outputs), extras
+
+
 def _interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
 
@@ -725,8 +853,11 @@ def serve(cfg: RunConfig, opts: MasterOptions, run_id: str, link: Link) -> int:
     """Run the batch of `cfg` as the master of run `run_id`; write opts.out; exit status."""
     path = opts.out
     keys = Keys(run_id)
-    journal = None
-    if opts.journal is not None:
+    journal = resumed = None
+    outputs, extras = [], []
+    if opts.resume:
+        journal, resumed, outputs, extras = resume(cfg, opts, run_id)
+    elif opts.journal is not None:
         header = Header(run_id, cfg.to_dict(), cfg.seed, str(path.resolve()),
                         time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
         try:
@@ -740,11 +871,12 @@ def serve(cfg: RunConfig, opts: MasterOptions, run_id: str, link: Link) -> int:
         inbox.watch(keys.alive_any)
         svc = MasterService(cfg, keys, out, Receiver(inbox), opts, journal)
         token = declare_token(session, keys.alive_master)
-        outputs, extras, error, partial = [], [], None, None
+        error, partial = None, None
         try:
             svc.wait_present()
-            for run in range(cfg.runs):
-                output, extra = svc.run_one(run)
+            for run in range(len(outputs), cfg.runs):
+                output, extra = svc.run_one(run, resumed if resumed is not None
+                                            and resumed.loop is not None and resumed.run == run else None)
                 outputs.append(output)
                 extras.append(extra)
                 if journal is not None:

@@ -25,9 +25,10 @@ FOLDERS = ("common", "envsvc", "slave", "master", "deploy")
 ROLES = ("envsvc", "slave", "master")
 #: The shell: everything else is the pure core.
 #: (agents builds through the composition root, as the CLI does.)
-#: (journal writes and reads the run journal's file.)
+#: (journal writes and reads the run journal's file; master.replay folds one back.)
 SHELL = {"dsarsa.common.transport", "dsarsa.common.compose", "dsarsa.common.control",
-         "dsarsa.common.credentials", "dsarsa.common.agents", "dsarsa.common.journal"}
+         "dsarsa.common.credentials", "dsarsa.common.agents", "dsarsa.common.journal",
+         "dsarsa.master.replay"}
 ZENOH_ALLOWED = {"dsarsa.common.transport"}
 IO_MODULES = {"os", "sys", "io", "socket", "subprocess", "threading", "time", "pathlib", "shutil",
               "select", "selectors", "signal", "multiprocessing", "asyncio", "logging", "tempfile",

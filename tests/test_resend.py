@@ -18,6 +18,7 @@ import pytest
 
 from dsarsa.common.compose import run_once
 from dsarsa.common.config import RunConfig
+from dsarsa.common.errors import ConfigError
 from dsarsa.common.journal import Header, JournalWriter
 from dsarsa.common.link import Latency
 from dsarsa.common.transport import Received
@@ -25,6 +26,7 @@ from dsarsa.common.journal import read as read_journal
 from dsarsa.common.wire import Keys, Replay, Start, encode
 from dsarsa.envsvc.service import EnvService
 from dsarsa.master.service import Abort, MasterOptions, MasterService
+from dsarsa.master.service import resume as resume_journal
 from dsarsa.slave.service import SlaveService
 
 RID = "resend-1"
@@ -97,30 +99,45 @@ class Bus:
 
     def deliver(self, key: str, payload: bytes) -> None:
         k = self.keys
-        if key in (k.cmd, k.episode, k.start, k.stop, k.end):
+        if key in (k.cmd, k.episode, k.env_replay, k.start, k.stop, k.end):
             self.env.handle(key, payload)
         if key in (k.feedback, k.start, k.stop, k.end) or key.startswith(k.replay(0)[:-1]):
             for s in self.slaves:
                 s.handle(key, payload)
 
 
+class EnvRx:
+    def set_link(self, *args):
+        pass
+
+
+def new_env(bus: Bus) -> EnvService:
+    return EnvService(bus.keys, bus.outbox(True), EnvRx(), 0.0, Latency())
+
+
 def wire(cfg: RunConfig, loss: float, seed: int = 0, lose=None, resend_ms: float = 250.0,
-         on_slave_loss: str = "wait", journal: Path | None = None):
+         on_slave_loss: str = "wait", journal: Path | None = None, bus: Bus | None = None,
+         resume: bool = False):
+    """A master, and (unless `bus` is given: the roles that outlived a master) an env
+    service and the slaves, on a fresh bus; with `resume`, the master resumes `journal`."""
     keys = Keys(RID)
     clock = Clock()
-    bus = Bus(keys, loss, seed, lose)
+    if bus is None:
+        bus = Bus(keys, loss, seed, lose)
+        bus.env = new_env(bus)
+        bus.slaves = [SlaveService(k, keys, bus.outbox(True), log) for k in cfg.slave_ks]
     bus.to_master = rx = MasterRx(clock)
-
-    class EnvRx:
-        def set_link(self, *args):
-            pass
-    bus.env = EnvService(keys, bus.outbox(True), EnvRx(), 0.0, Latency())
-    bus.slaves = [SlaveService(k, keys, bus.outbox(True), log) for k in cfg.slave_ks]
-    opts = MasterOptions(out=Path("unused.json"), step_timeout=2.0, env_timeout=10.0,
+    opts = MasterOptions(out=journal.with_suffix(".json") if journal else Path("unused.json"),
+                         step_timeout=2.0, env_timeout=10.0,
                          ready_timeout=10.0, progress_every=10**9, resend_ms=resend_ms,
-                         on_slave_loss=on_slave_loss, journal=journal)
-    writer = None if journal is None else JournalWriter.create(journal, Header(RID, cfg.to_dict(), cfg.seed))
+                         on_slave_loss=on_slave_loss, journal=journal, resume=resume)
+    if resume:
+        writer, folded, outputs, extras = resume_journal(cfg, opts, RID)
+    else:
+        writer = None if journal is None else JournalWriter.create(journal, Header(RID, cfg.to_dict(), cfg.seed))
     svc = MasterService(cfg, keys, bus.outbox(False), rx, opts, writer)
+    if resume:
+        svc.resumed = (folded, outputs, extras)
     svc.clock = clock
     svc.progress_out = False
     for who in [keys.alive_env, *(keys.alive_slave(k) for k in cfg.slave_ks)]:
@@ -371,3 +388,154 @@ def test_under_wait_a_slave_silent_past_slave_timeout_is_taken_out_and_named(tmp
     assert any("slave 1 silent for 30 s (--slave-timeout): taken out" in e for e in svc.events), svc.events
     assert any("slave 1 did not rejoin within 60 s" in e for e in svc.events)
     assert 90.0 <= clock.now < 95.0 and extra["participants"][-1][2] == [0, 2]
+
+
+# -- the env service and the master recover too ------------------------------------------------
+
+def _replace_env_at(bus: Bus, keys: Keys, at: int, back: bool = True) -> list:
+    """The env service's process dies at the at-th command (its token vanishes, the
+    command reaches no one) and a new one starts (its token appears), unless not `back`."""
+    n, original, envs = [0], bus.deliver, [bus.env]
+
+    def deliver(key, payload):
+        if key == keys.cmd:
+            n[0] += 1
+            if n[0] == at:
+                bus.to_master.items.append(Received(keys.alive_env, alive=False))
+                if back:
+                    bus.env = new_env(bus)
+                    envs.append(bus.env)
+                    bus.to_master.items.append(Received(keys.alive_env, alive=True))
+                return
+        original(key, payload)
+    bus.deliver = deliver
+    return envs
+
+
+@pytest.mark.parametrize("world, flags, at", [
+    ("cliff-noisy", dict(algo="dsarsa-x", kmax=3, delay="3", steps=600), 250),
+    ("wmaze", dict(algo="dsarsa-x", kmax=2, delay="2", episodes=4), 40),
+    ("cliff", dict(algo="dsarsa-k", delay="2", steps=2600), 2300),     # past REPLAY_PART
+])
+def test_a_restarted_env_service_is_rebuilt_from_the_journal_and_the_run_is_exact(world, flags, at,
+                                                                                   tmp_path):
+    """The env service dies mid-run and a new one starts: under wait the master holds the
+    step, Starts it and replays the run's requests from the journal; the new env's world
+    and delay-line generators, queue and episode are the old one's, so the runs, and the
+    env's measured lags, equal dsarsa run's."""
+    cfg = RunConfig(world=world, runs=1, **flags).resolve()
+    keys = Keys(RID)
+    svc, bus, _ = wire(cfg, 0.0, journal=tmp_path / "j.dsj")
+    envs = _replace_env_at(bus, keys, at)
+    output, extra = svc.run_one(0)
+    twin = run_once(cfg, 0)
+    assert len(envs) == 2 and envs[1].replayed >= at - 1
+    assert standard(output.record) == standard(twin.record)
+    assert extra["env_lags"] == twin.lags
+    assert any("env service rejoined: replayed" in e for e in svc.events), svc.events
+
+
+def test_a_lost_env_replay_is_sent_again(tmp_path):
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="2", steps=300, runs=1).resolve()
+    keys = Keys(RID)
+    svc, bus, _ = wire(cfg, 0.0, journal=tmp_path / "j.dsj")
+    _replace_env_at(bus, keys, 100)
+    dropped, original = [0], bus.deliver
+
+    def deliver(key, payload):
+        if key == keys.env_replay and dropped[0] == 0:
+            dropped[0] += 1                                   # the first replay is lost
+            return
+        original(key, payload)
+    bus.deliver = deliver
+    output, _ = svc.run_one(0)
+    assert dropped[0] == 1
+    assert standard(output.record) == standard(run_once(cfg, 0).record)
+
+
+def test_an_env_that_never_returns_ends_the_run_after_rejoin_timeout(tmp_path):
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=300, runs=1).resolve()
+    svc, bus, clock = wire(cfg, 0.0, journal=tmp_path / "j.dsj")
+    _replace_env_at(bus, Keys(RID), 50, back=False)
+    with pytest.raises(Abort, match="env service is gone and did not rejoin within 60 s"):
+        svc.run_one(0)
+    assert 60 <= clock.now < 75
+
+
+def test_without_a_journal_a_lost_env_ends_the_run_at_once():
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=300, runs=1).resolve()
+    svc, bus, clock = wire(cfg, 0.0)
+    _replace_env_at(bus, Keys(RID), 50, back=False)
+    with pytest.raises(Abort, match="liveliness token vanished"):
+        svc.run_one(0)
+    assert clock.now < 5
+
+
+class Killed(Exception):
+    """The master's process dies here."""
+
+
+def _kill_master_at(bus: Bus, keys: Keys, at: int) -> None:
+    n, original = [0], bus.deliver
+
+    def deliver(key, payload):
+        if key == keys.cmd:
+            n[0] += 1
+            if n[0] == at:
+                raise Killed
+        original(key, payload)
+    bus.deliver = deliver
+
+
+def _batch(svc: MasterService, cfg: RunConfig, first: int = 0, outputs=None, resumed=None) -> list:
+    outputs = list(outputs or [])
+    for run in range(first, cfg.runs):
+        rebuilt = resumed if resumed is not None and resumed.loop is not None and resumed.run == run else None
+        out = svc.run_one(run, rebuilt)[0]
+        svc.journal.end(run, svc.core.steps, len(out.record.episode_lengths))   # as serve() does
+        outputs.append(out)
+    return outputs
+
+
+@pytest.mark.parametrize("survivors, torn", [(True, False), (False, False), (False, True)])
+def test_a_killed_master_resumes_from_the_journal_and_the_batch_is_exact(survivors, torn, tmp_path):
+    """The master dies at the 700th command of a 2-run batch (run 1, its 100th): a new
+    master resumes from the journal (cut back to its last whole record if its tail is
+    torn), with the env and slaves that outlived it or (the whole tree killed) new ones.
+    Every run, with the env's lags, equals dsarsa run's."""
+    cfg = RunConfig(world="cliff-noisy", algo="dsarsa-x", kmax=3, delay="3", steps=600, runs=2).resolve()
+    keys = Keys(RID)
+    journal = tmp_path / "j.dsj"
+    svc, bus, _ = wire(cfg, 0.0, journal=journal)
+    _kill_master_at(bus, keys, 700)
+    with pytest.raises(Killed):
+        _batch(svc, cfg)
+    svc.journal.abandon()
+    if torn:
+        with open(journal, "ab") as f:
+            f.write(b"\x40\x00\x00\x00garbage")           # a record cut short by the kill
+    bus.deliver = Bus.deliver.__get__(bus)
+    if not survivors:
+        bus.env = new_env(bus)
+        bus.slaves = [SlaveService(k, keys, bus.outbox(True), log) for k in cfg.slave_ks]
+    svc2, _, _ = wire(cfg, 0.0, journal=journal, bus=bus, resume=True)
+    folded, outputs, extras = svc2.resumed
+    assert len(outputs) == 1 and folded.run == 1 and folded.core.steps == 100
+    outputs = _batch(svc2, cfg, 1, outputs, folded)
+    for run, out in enumerate(outputs):
+        twin = run_once(cfg, run)
+        assert standard(out.record) == standard(twin.record)
+        assert out.lags == twin.lags
+    assert extras[0]["env_lags"] == run_once(cfg, 0).lags
+    assert any("resumed from the journal at step 100" in e for e in svc2.events), svc2.events
+
+
+def test_resume_refuses_a_journal_of_another_config(tmp_path):
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=100, runs=1).resolve()
+    journal = tmp_path / "j.dsj"
+    JournalWriter.create(journal, Header(RID, cfg.to_dict(), cfg.seed)).close()
+    other = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="2", steps=100, runs=1).resolve()
+    with pytest.raises(ConfigError, match="the journal's config is not this run's"):
+        resume_journal(other, MasterOptions(out=tmp_path / "x.json", journal=journal, resume=True), RID)
+    with pytest.raises(ConfigError, match="the journal is of run"):
+        resume_journal(cfg, MasterOptions(out=tmp_path / "x.json", journal=journal, resume=True), "other")

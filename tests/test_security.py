@@ -120,7 +120,7 @@ def test_the_policy_grants_each_role_exactly_its_own_keys():
             and r["flows"] == ["ingress"]}
     assert puts["slave-1-put"] == [keys.proposal(1), keys.ready("slave/1"), keys.report("slave/1")]
     assert puts["env-put"] == [keys.obs, keys.ready("env"), keys.report("env")]
-    assert set(puts["master-put"]) == {keys.cmd, keys.episode, keys.feedback, keys.replays, keys.start,
+    assert set(puts["master-put"]) == {keys.cmd, keys.episode, keys.env_replay, keys.feedback, keys.replays, keys.start,
                                       keys.end, keys.stop}
     assert role_grants(keys, "slave-1")["subscribe"] == [keys.to_slaves, keys.to_all]
     for p in acl["policies"]:       # a policy's rules are its own role's

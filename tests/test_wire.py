@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.messages import NO_ACTION, Command, Feedback, Observation, Proposal
-from dsarsa.common.wire import (Ack, Replay, KINDS, MAX_MESSAGE, MAX_REWARD, REPORT_PART, SCHEMA, Drop,
+from dsarsa.common.wire import (EnvReplay, Ack, Replay, KINDS, MAX_MESSAGE, MAX_REWARD, REPORT_PART, SCHEMA, Drop,
                          DropReport, End, EnvReport, EpisodeStart, Keys, Limits, Message, Ready, Start, Stop,
                          decode, encode, report_parts)
 
@@ -65,7 +65,8 @@ ONE_OF_EACH = [Observation(0, 1, 2, -1.0), Feedback(0, 1, 2, -1.0, 3), Proposal(
                Command(0, 1, 2), Start(1, {"world": "wmaze"}), Ready("slave", 3), EpisodeStart(2),
                End(10), Stop("done"), EnvReport(0, 1, [-1, 5], [0, 1], [0, 1], {"stale": 1}),
                DropReport("env", 0, {}), Ack(0, 7, 2),
-               Replay(2, 0, True, [Feedback(0, 0, NO_ACTION, 0.0, 3), Feedback(0, 1, 1, -1.0, 4)])]
+               Replay(2, 0, True, [Feedback(0, 0, NO_ACTION, 0.0, 3), Feedback(0, 1, 1, -1.0, 4)]),
+               EnvReplay(0, True, [EpisodeStart(0), Command(0, 0, 1), Command(0, 1, 2)])]
 
 
 def test_one_of_each_kind_round_trips():
