@@ -34,6 +34,10 @@ from dsarsa.deploy.runargs import (add_master_arguments, add_run_arguments, chec
                                    config_from_args, defaulted, master_flags, master_options)
 
 STOP_GRACE = 5.0
+UP_FILE = "up.json"
+"""The flags of a run, in its run folder, for --resume."""
+EXIT_WORLD = 3
+"""The env service's status when its world failed (dsarsa.envsvc.service): not restarted."""
 #: one BLAS thread per role: kmax+1 processes already share the CPUs.
 CHILD_ENV = {**os.environ, **{v: os.environ.get(v, "1") for v in
                               ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}}
@@ -56,11 +60,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"write no run journal (default: RUN_DIR/{JOURNAL_FILE}, for `dsarsa replay` "
                         "and for a restarted slave to rejoin from)")
     g.add_argument("--max-restarts", type=int, default=3,
-                   help="restarts of a slave that dies mid-run; it rejoins from the journal "
-                        "(default %(default)s; 0: none)")
+                   help="restarts of each process that dies mid-run (a slave, the env service, the "
+                        "master, the router); each rebuilds from the journal (default %(default)s; 0: none)")
     g.add_argument("--restart-backoff", type=float, default=0.5,
-                   help="seconds before a dead slave's first restart, doubling each time "
+                   help="seconds before a dead process's first restart, doubling each time "
                         "(default %(default)s)")
+    g.add_argument("--resume", metavar="RUNDIR",
+                   help="continue the run of RUNDIR, whose whole process tree was killed (dsarsa up "
+                        f"included), from its journal, with the flags it was started with ({UP_FILE})")
     add_master_arguments(p)
 
 
@@ -152,8 +159,8 @@ def run_flags(args: argparse.Namespace) -> list[str]:
 class Fleet:
     """The processes of one run, each in its own session (process group)."""
 
-    def __init__(self, run_dir: Path):
-        self.run_dir = run_dir
+    def __init__(self, run_dir: Path, append: bool = False):
+        self.run_dir, self.append = run_dir, append
         self.procs: dict[str, subprocess.Popen] = {}
         self.argv: dict[str, list[str]] = {}
         self.cpus: dict[str, list[int] | None] = {}
@@ -161,7 +168,7 @@ class Fleet:
 
     def start(self, name: str, argv: list[str], cpus: list[int] | None = None,
               stdout=subprocess.DEVNULL) -> subprocess.Popen:
-        log = open(self.run_dir / f"{name}.log", "ab" if name in self.procs else "wb")
+        log = open(self.run_dir / f"{name}.log", "ab" if name in self.procs or self.append else "wb")
         self.logs.append(log)
         self.argv[name], self.cpus[name] = argv, cpus
         cmd = [sys.executable, "-m", "dsarsa.deploy.cli", *argv]
@@ -228,7 +235,36 @@ def _terminate(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
+def save_flags(run_dir: Path, args: argparse.Namespace) -> None:
+    """The run's flags (JSON scalars of args), for --resume."""
+    flags = {k: v for k, v in sorted(vars(args).items())
+             if not k.startswith("_") and k != "resume" and (v is None or isinstance(v, (str, int, float, bool)))}
+    (run_dir / UP_FILE).write_text(json.dumps({"format": "dsarsa-up/1", "flags": flags}, indent=1))
+
+
+def load_flags(args: argparse.Namespace) -> None:
+    """--resume RUNDIR: the flags of that run replace the command line's."""
+    run_dir = Path(args.resume)
+    path = run_dir / UP_FILE
+    require(path.is_file(), f"--resume {args.resume!r}: no {UP_FILE} there (not a run folder of dsarsa up)")
+    try:
+        saved = json.loads(path.read_text())
+        flags = saved["flags"]
+        require(saved.get("format") == "dsarsa-up/1" and isinstance(flags, dict), "")
+    except (OSError, ValueError, KeyError, TypeError, ConfigError):
+        raise ConfigError(f"--resume {args.resume!r}: {path} is not a {UP_FILE} of dsarsa up") from None
+    require(flags.get("journal"), f"--resume {args.resume!r}: that run wrote no journal (--no-journal)")
+    require(Path(flags["journal"]).is_file(), f"--resume {args.resume!r}: its journal "
+            f"{flags['journal']} is gone")
+    for k, v in flags.items():
+        if hasattr(args, k):
+            setattr(args, k, v)
+    args.run_dir = str(run_dir)
+
+
 def main(args: argparse.Namespace) -> int:
+    if args.resume:
+        load_flags(args)
     cfg = config_from_args(args)
     out = check_out_path(args.out)
     master_options(args, out)                 # the master's flags, checked before any process starts
@@ -238,7 +274,7 @@ def main(args: argparse.Namespace) -> int:
     require(0 <= args.restart_backoff <= 600, f"--restart-backoff must be in [0, 600] s, got {args.restart_backoff}")
     cpus = parse_cpus(args.cpus)
     external = parse_external(args.external_slaves, cfg.slave_ks)
-    run_id = args.run_id or os.urandom(4).hex()
+    run_id = args.run_id = args.run_id or os.urandom(4).hex()
     require(re.match(r"^[A-Za-z0-9_-]{1,64}$", run_id) is not None,
             f"--run-id must be letters, digits, _ or -, got {run_id!r}")
     scheme = "tcp" if args.insecure else "tls"
@@ -254,6 +290,10 @@ def main(args: argparse.Namespace) -> int:
     run_dir.mkdir(mode=0o700, parents=True, exist_ok=True)     # logs name the run id and port
     if args.journal is None and not args.no_journal:
         args.journal = str(run_dir / JOURNAL_FILE)                 # master_flags passes it on
+    if args.resume:
+        print(f"dsarsa up: resuming run {run_id} from {args.journal}", flush=True)
+    else:
+        save_flags(run_dir, args)
     if args.insecure:
         print("dsarsa up: INSECURE: plain TCP, no authentication, no access control", flush=True)
         creds = {name: ["--insecure"] for name in ("router", "env", "master", *map(slave_name, cfg.slave_ks))}
@@ -261,7 +301,7 @@ def main(args: argparse.Namespace) -> int:
         creds = run_credentials(run_dir, run_id, cfg.slave_ks, external, endpoint_host(endpoint))
     print(f"dsarsa up: run {run_id}, router {endpoint}, logs in {run_dir}/", flush=True)
     signal.signal(signal.SIGTERM, _terminate)
-    fleet = Fleet(run_dir)
+    fleet = Fleet(run_dir, append=bool(args.resume))
     t0 = time.perf_counter()
     role = ["--run-id", run_id, "--connect", endpoint]
     failed: dict[str, int] = {}
@@ -284,14 +324,41 @@ def main(args: argparse.Namespace) -> int:
         for i, k in enumerate(k for k in cfg.slave_ks if k not in external):
             fleet.start(f"slave{k}", ["slave", "--k", str(k), *role, *creds[slave_name(k)]],
                         [cpus[i % len(cpus)]])
-        master = fleet.start("master", ["master", *run_flags(args), *role, *master_flags(args),
-                                        *creds["master"], "--out", str(out)], cpus,
-                             stdout=subprocess.PIPE)
-        others = [n for n in fleet.procs if n not in ("master", "router")]
+        master_argv = ["master", *run_flags(args), *role, *master_flags(args), *creds["master"],
+                       "--out", str(out), *(["--resume"] if args.resume else [])]
+        master = fleet.start("master", master_argv, cpus, stdout=subprocess.PIPE)
+        others = [n for n in fleet.procs if n != "master"]
         restarts: dict[str, int] = {}
-        due: dict[str, float] = {}               # a dead slave's restart time (backoff)
+        due: dict[str, float] = {}               # a dead process's restart time (backoff)
+
+        def recoverable(n: str, rc: int) -> bool:
+            """Whether a process that died mid-run is restarted: it rebuilds from the
+            journal (the router's clients reconnect to it by themselves)."""
+            if restarts.get(n, 0) >= args.max_restarts:
+                return False
+            if n == "master":                    # killed; an error of its own is its answer
+                return rc < 0 and bool(args.journal)
+            if n == "env":                       # real time cannot be replayed
+                return rc != EXIT_WORLD and bool(args.journal) and not args.tick_ms
+            return True
+
+        def died(n: str, rc: int) -> None:
+            if recoverable(n, rc):
+                used = restarts.get(n, 0)
+                wait = args.restart_backoff * 2 ** used
+                due[n] = time.monotonic() + wait
+                print(f"  {n} exited with status {rc}; restarting it in {wait:g} s "
+                      f"({used + 1} of {args.max_restarts}; log: {run_dir}/{n}.log)", flush=True)
+            else:
+                failed[n] = rc
+                print(f"  {n} exited with status {rc} (log: {run_dir}/{n}.log)", flush=True)
+
         while True:
-            line = _read_line(master, 0.1 if due else 0.5)
+            line = None
+            if "master" in due:
+                time.sleep(0.1)
+            else:
+                line = _read_line(master, 0.1 if due else 0.5)
             if line:
                 print(f"  {line.rstrip()}", flush=True)
                 asked = re.fullmatch(r"restart slave (\d+)", line.strip())
@@ -299,24 +366,25 @@ def main(args: argparse.Namespace) -> int:
                     fleet.signal([f"slave{asked[1]}"], signal.SIGKILL)
             for n in others:
                 rc = fleet.procs[n].poll()
-                if rc in (None, 0) or n in failed or n in due:
+                if rc in (None, 0) or n in failed or n in due or master.poll() is not None:
                     continue
-                used = restarts.get(n, 0)
-                if n.startswith("slave") and used < args.max_restarts:
-                    wait = args.restart_backoff * 2 ** used
-                    due[n] = time.monotonic() + wait
-                    print(f"  {n} exited with status {rc}; restarting it in {wait:g} s "
-                          f"({used + 1} of {args.max_restarts}; log: {run_dir}/{n}.log)", flush=True)
-                else:
-                    failed[n] = rc
-                    print(f"  {n} exited with status {rc} (log: {run_dir}/{n}.log)", flush=True)
+                died(n, rc)
             for n, t in list(due.items()):
-                if time.monotonic() >= t and master.poll() is None:
+                if time.monotonic() >= t:
                     del due[n]
                     restarts[n] = restarts.get(n, 0) + 1
-                    fleet.start(n, fleet.argv[n], fleet.cpus[n])   # it rejoins from the journal
-            if line == "" or (line is None and master.poll() is not None):
-                break
+                    if n == "master":            # it resumes from the journal
+                        argv = [*fleet.argv[n], *([] if "--resume" in fleet.argv[n] else ["--resume"])]
+                        master = fleet.start(n, argv, fleet.cpus[n], stdout=subprocess.PIPE)
+                    else:                        # it rejoins from the journal
+                        fleet.start(n, fleet.argv[n], fleet.cpus[n])
+            if "master" not in due and (line == "" or (line is None and master.poll() is not None)):
+                rc = master.wait()
+                if rc == 0 or "master" in failed:
+                    break
+                died("master", rc)
+                if "master" in failed:
+                    break
         master.wait()
         if master.returncode != 0:
             failed["master"] = master.returncode

@@ -281,8 +281,8 @@ def test_hostile_publisher_leaves_results_identical_and_counts_drops(up, tmp_pat
     assert sum(sum(d.values()) for r, d in drops.items() if r.startswith("slave")) == 0
 
 
-def test_env_lost_writes_results_and_fails_clearly(up):
-    u = up("--world", "cliff", "--kmax", "3", "--steps", "5000", "--runs", "1",
+def test_without_a_journal_a_lost_env_ends_the_run_at_once_and_fails_clearly(up):
+    u = up("--world", "cliff", "--kmax", "3", "--steps", "5000", "--runs", "1", "--no-journal",
            "--progress-every", "200", "--env-timeout", "60")
     u.wait_for("step 200 ")
     os.killpg(u.pids()["env"], signal.SIGKILL)
@@ -294,6 +294,72 @@ def test_env_lost_writes_results_and_fails_clearly(up):
     assert data["incomplete"] is True and len(data["partial_run"]["predicted_delay"]) >= 200
     assert "the env service is gone" in "".join(u.lines)
     assert time.monotonic() - t0 < 30, "the master waited out --env-timeout"
+
+
+FAULT = ("--world", "cliff", "--delay", "5", "--kmax", "5", "--steps", "1500", "--runs", "2")
+
+
+def killed_at(up, role: str, at: str, *flags: str) -> tuple[Up, dict]:
+    """A lock-step run of FAULT whose `role` gets SIGKILL when the master reports `at`:
+    up restarts it, it rebuilds from the journal, and the runs equal dsarsa run's."""
+    u = up(*FAULT, "--progress-every", "250", *flags)
+    u.wait_for(at)
+    os.kill(u.pids()[role], signal.SIGKILL)
+    rc, data = u.finish()
+    assert rc == 0, u.dump()
+    text = "".join(u.lines)
+    assert f"{role} exited with status -9; restarting it in 0.5 s (1 of 3" in text, text
+    assert standard(data) == standard(reference(*FAULT)), u.dump()
+    ref = reference(*FAULT)
+    cfg = config(*FAULT)
+    assert [r["env_lags"] for r in data["runs"]] == [run_once(cfg, r).lags for r in range(cfg.runs)]
+    assert data["config"] == ref["config"]
+    return u, data
+
+
+def test_sigkill_of_the_env_service_mid_run_restarts_it_and_the_runs_equal_run(up):
+    u, data = killed_at(up, "env", "run 1 step 500 ")
+    events = data["distributed"]["events"]
+    assert any("env service rejoined: replayed" in e for e in events), events
+
+
+def test_sigkill_of_the_master_mid_run_resumes_it_from_the_journal_and_the_runs_equal_run(up):
+    u, data = killed_at(up, "master", "run 1 step 500 ")
+    events = data["distributed"]["events"]
+    assert any("resumed from the journal at step" in e for e in events), events
+    assert len(data["runs"]) == 2 and "incomplete" not in data
+
+
+def test_sigkill_of_the_router_mid_run_restarts_it_every_role_rejoins_and_the_runs_equal_run(up):
+    u, data = killed_at(up, "router", "run 0 step 500 ")
+    events = data["distributed"]["events"]
+    assert any("env service rejoined" in e for e in events), events
+
+
+def test_a_whole_tree_killed_mid_run_is_resumed_and_the_runs_equal_run(up, tmp_path):
+    """SIGKILL of every process of the run at once (dsarsa up included), a torn journal
+    tail added as a kill in the middle of a write leaves one, then `dsarsa up --resume`."""
+    u = up(*FAULT, "--progress-every", "250")
+    u.wait_for("run 1 step 250 ")
+    pids = u.pids()
+    for p in [u.proc.pid, *pids.values()]:
+        os.kill(p, signal.SIGKILL)
+    u.proc.wait(10)
+    deadline = time.monotonic() + 10
+    while any(alive(p) for p in pids.values()) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    with open(u.run_dir / "journal.dsj", "ab") as f:
+        f.write(b"\x40\x00\x00\x00torn")
+    r = up("--resume", str(u.run_dir))
+    rc, data = r.finish()
+    assert rc == 0, r.dump()
+    text = "".join(r.lines)
+    assert "resuming run" in text, text
+    assert standard(data) == standard(reference(*FAULT)), r.dump()
+    assert "torn tail of 8 byte(s)" in (u.run_dir / "master.log").read_text()
+    check = subprocess.run([sys.executable, "-m", "dsarsa.deploy.cli", "replay", str(u.run_dir)],
+                           capture_output=True, text=True, cwd=ROOT)
+    assert check.returncode == 0, check.stdout + check.stderr
 
 
 class Hosts:
@@ -555,7 +621,8 @@ def test_sigkill_of_up_takes_every_role_with_it_and_the_master_writes_what_it_ha
 def test_up_never_shows_an_older_results_file_as_this_runs(up):
     """--out names a results file of another run; the master is killed before it writes:
     up says that this run wrote nothing, and does not print the old file's summary."""
-    u = up("--world", "cliff", "--kmax", "1", "--steps", "200000", "--runs", "1", "--progress-every", "200")
+    u = up("--world", "cliff", "--kmax", "1", "--steps", "200000", "--runs", "1", "--progress-every", "200",
+           "--max-restarts", "0")
     old = {"config": {"algo": "sarsa", "world": "wmaze"}, "runs": [],
            "distributed": {"run_id": "an-older-run"}}
     u.wait_for("step 200 ")
