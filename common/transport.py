@@ -128,6 +128,10 @@ def session_config(link: Link) -> "zenoh.Config":
     if link.mode != "router":
         # A client that starts before its router retries, for CONNECT_S at most.
         conf.insert_json5("connect/timeout_ms", str(CONNECT_S * 1000))
+        # A client whose router died redials every 0.1-0.5 s (zenoh's default backs off
+        # to 4 s), so it is back about as soon as a restarted router listens; its tokens,
+        # subscribers and publishers come back with it. One object: the keys alone are refused.
+        conf.insert_json5("connect/retry", "{period_init_ms: 100, period_max_ms: 500, period_increase_factor: 2}")
     b = link.credentials
     if b is not None:
         side = "listen" if link.mode == "router" else "connect"

@@ -7,7 +7,9 @@ bank, and answers each Feedback with its Proposal (Alg. 2 lines 7 and 9).
 from __future__ import annotations
 
 import argparse
+import os
 import time
+from pathlib import Path
 
 from dsarsa.common.errors import require
 from dsarsa.common.messages import Feedback
@@ -127,8 +129,36 @@ class SlaveService(ControlRole):
         return None
 
 
+FAULT_ENV = "DSARSA_FAULT_STOP_READING"
+"""Fault injection for the tests: K:N:MARKER makes slave K stop reading its subscriber
+(its process and token live on) after N live Feedback messages, once: it makes MARKER,
+and a slave that finds MARKER there does not stop."""
+
+
+def _stop_reading_after(k: int) -> tuple[int, Path] | None:
+    spec = os.environ.get(FAULT_ENV, "")
+    parts = spec.split(":", 2)
+    if len(parts) != 3 or parts[0] != str(k) or not parts[1].isdigit():
+        return None
+    marker = Path(parts[2])
+    if marker.exists():
+        return None
+    return int(parts[1]), marker
+
+
+def _stall(stall, log):
+    left, marker = stall
+    if left > 1:
+        return left - 1, marker
+    marker.touch()
+    log.warning("%s: no longer reading the subscriber (fault injection)", FAULT_ENV)
+    while True:                       # alive, its token declared, its queue filling up
+        time.sleep(3600)
+
+
 def main(args: argparse.Namespace) -> int:
     require(args.k >= 0, f"--k must be >= 0, got {args.k}")
+    stall = _stop_reading_after(args.k)
     log = role_logger(f"slave{args.k}")
     keys = Keys(args.run_id)
     with open_session(Link.from_args(args, f"slave-{args.k}")) as session:
@@ -150,6 +180,8 @@ def main(args: argparse.Namespace) -> int:
                     master_gone = None if item.alive else time.monotonic()
                 elif svc.handle(item.key, item.payload) == "stop":
                     return 0
+                elif stall is not None and item.key == keys.feedback:
+                    stall = _stall(stall, log)
         finally:
             token.undeclare()
             inbox.close()

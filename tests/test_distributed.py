@@ -15,8 +15,10 @@ import socket
 import subprocess
 import sys
 import time
+import zlib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from dsarsa.common.errors import ConfigError
@@ -57,13 +59,13 @@ def alive(pid: int) -> bool:
 class Up:
     """One `dsarsa up` in its own process group; logs dumped on failure."""
 
-    def __init__(self, tmp: Path, *flags: str):
+    def __init__(self, tmp: Path, *flags: str, env: dict | None = None):
         self.out = tmp / "out.json"
         self.run_dir = tmp / "out.run"
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "dsarsa.deploy.cli", "up", *flags, "--out", str(self.out)],
             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-            start_new_session=True)
+            start_new_session=True, env=None if env is None else {**os.environ, **env})
         self.lines: list[str] = []
 
     def readline(self) -> str:
@@ -112,8 +114,8 @@ class Up:
 def up(tmp_path):
     started: list[Up] = []
 
-    def start(*flags: str) -> Up:
-        u = Up(tmp_path, *flags)
+    def start(*flags: str, env: dict | None = None) -> Up:
+        u = Up(tmp_path, *flags, env=env)
         started.append(u)
         return u
 
@@ -210,6 +212,25 @@ def test_a_stopped_slave_is_killed_after_slave_timeout_restarted_and_the_runs_eq
     assert "slave 1 rejoined: replayed" in events, events
 
 
+def test_a_slave_that_stops_reading_its_subscriber_costs_time_and_the_runs_equal_run(up, tmp_path):
+    """Slave 2's process lives and keeps its token, but stops reading its subscriber
+    after 300 feedbacks (fault injection), so zenoh's queue toward it fills: the master
+    waits --slave-timeout, names it, up kills it (which frees the router of its link) and
+    restarts it, and it rejoins. The runs equal dsarsa run's."""
+    flags = ("--world", "cliff", "--kmax", "3", "--steps", "1500", "--runs", "1")
+    marker = tmp_path / "stalled"
+    u = up(*flags, "--progress-every", "100", "--step-timeout", "0.5", "--slave-timeout", "2",
+           env={"DSARSA_FAULT_STOP_READING": f"2:300:{marker}"})
+    rc, data = u.finish()
+    assert rc == 0, u.dump()
+    assert marker.exists(), "the fault was not injected"
+    text = "".join(u.lines)
+    assert "restart slave 2" in text and "slave2 exited with status -9; restarting it" in text, text
+    assert standard(data) == standard(reference(*flags)), u.dump()
+    events = " | ".join(data["distributed"]["events"])
+    assert "slave 2 rejoined: replayed" in events, events
+
+
 def test_with_no_restarts_a_killed_slave_is_left_out_and_up_says_so(up):
     u = up("--world", "cliff", "--kmax", "5", "--steps", "1200", "--runs", "1", "--progress-every",
            "200", "--max-restarts", "0", "--rejoin-timeout", "2")
@@ -299,11 +320,18 @@ def test_without_a_journal_a_lost_env_ends_the_run_at_once_and_fails_clearly(up)
 FAULT = ("--world", "cliff", "--delay", "5", "--kmax", "5", "--steps", "1500", "--runs", "2")
 
 
-def killed_at(up, role: str, at: str, *flags: str) -> tuple[Up, dict]:
-    """A lock-step run of FAULT whose `role` gets SIGKILL when the master reports `at`:
-    up restarts it, it rebuilds from the journal, and the runs equal dsarsa run's."""
+def seeded_step(role: str) -> str:
+    """The progress line at which `role` is killed: run and step drawn from a generator
+    seeded by the role's name (the same every time, different per role)."""
+    rng = np.random.default_rng(zlib.crc32(role.encode()))
+    return f"run {rng.integers(0, 2)} step {250 * rng.integers(1, 6)} "
+
+
+def killed_at(up, role: str, *flags: str) -> tuple[Up, dict]:
+    """A lock-step run of FAULT whose `role` gets SIGKILL at a seeded step: up restarts
+    it, it rebuilds from the journal, and the runs equal dsarsa run's."""
     u = up(*FAULT, "--progress-every", "250", *flags)
-    u.wait_for(at)
+    u.wait_for(seeded_step(role))
     os.kill(u.pids()[role], signal.SIGKILL)
     rc, data = u.finish()
     assert rc == 0, u.dump()
@@ -318,20 +346,20 @@ def killed_at(up, role: str, at: str, *flags: str) -> tuple[Up, dict]:
 
 
 def test_sigkill_of_the_env_service_mid_run_restarts_it_and_the_runs_equal_run(up):
-    u, data = killed_at(up, "env", "run 1 step 500 ")
+    u, data = killed_at(up, "env")
     events = data["distributed"]["events"]
     assert any("env service rejoined: replayed" in e for e in events), events
 
 
 def test_sigkill_of_the_master_mid_run_resumes_it_from_the_journal_and_the_runs_equal_run(up):
-    u, data = killed_at(up, "master", "run 1 step 500 ")
+    u, data = killed_at(up, "master")
     events = data["distributed"]["events"]
     assert any("resumed from the journal at step" in e for e in events), events
     assert len(data["runs"]) == 2 and "incomplete" not in data
 
 
 def test_sigkill_of_the_router_mid_run_restarts_it_every_role_rejoins_and_the_runs_equal_run(up):
-    u, data = killed_at(up, "router", "run 0 step 500 ")
+    u, data = killed_at(up, "router")
     events = data["distributed"]["events"]
     assert any("env service rejoined" in e for e in events), events
 
@@ -340,7 +368,7 @@ def test_a_whole_tree_killed_mid_run_is_resumed_and_the_runs_equal_run(up, tmp_p
     """SIGKILL of every process of the run at once (dsarsa up included), a torn journal
     tail added as a kill in the middle of a write leaves one, then `dsarsa up --resume`."""
     u = up(*FAULT, "--progress-every", "250")
-    u.wait_for("run 1 step 250 ")
+    u.wait_for(seeded_step("up"))
     pids = u.pids()
     for p in [u.proc.pid, *pids.values()]:
         os.kill(p, signal.SIGKILL)
