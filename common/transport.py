@@ -154,10 +154,30 @@ def session_config(link: Link) -> "zenoh.Config":
     return conf
 
 
+def _open(conf: "zenoh.Config"):
+    """zenoh.open in a helper thread, the main thread waiting in short joins: a role
+    still dialling its router (up to CONNECT_S) ends at once on SIGTERM or Ctrl-C, which
+    Python runs only between bytecodes of the main thread."""
+    got: dict = {}
+
+    def dial() -> None:
+        try:
+            got["session"] = zenoh.open(conf)
+        except BaseException as exc:          # handed to the main thread
+            got["error"] = exc
+    t = threading.Thread(target=dial, name="zenoh-open", daemon=True)
+    t.start()
+    while t.is_alive():
+        t.join(0.1)
+    if "error" in got:
+        raise got["error"]
+    return got["session"]
+
+
 @contextmanager
 def open_session(link: Link):
     try:
-        session = zenoh.open(session_config(link))
+        session = _open(session_config(link))
     except zenoh.ZError as exc:
         where = ", ".join(link.connect or link.listen)
         raise ConfigError(f"cannot join the bus at {where} within {CONNECT_S} s: no router there, "

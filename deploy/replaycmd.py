@@ -103,7 +103,7 @@ def compare_partial(got: dict, mine: dict) -> str | None:
     taken one more observation (its rewards and returns) before it stopped."""
     for name in (*STANDARD, "participants"):
         a, b = got.get(name), mine.get(name)
-        if name in ("seed", "predicted_delay", "participants") or not isinstance(a, list) \
+        if name in ("seed", "participants") or not isinstance(a, list) \
                 or not isinstance(b, list) or len(a) not in (len(b), len(b) + 1):
             diff = first_difference(f"partial run {name}", a, b)
         else:

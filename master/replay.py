@@ -177,8 +177,7 @@ class Replayer:
 
     def finish(self) -> Replay:
         if self.loop is not None and self.core.steps > 0:
-            self.out.partial = {**RunOutput(self.core.record, []).as_json(self.cfg),
-                                "participants": self.parts}
+            self.out.partial = partial_run(self.cfg, self.core, self.parts)
         return self.out
 
     def feed(self, records) -> Replay:
@@ -229,3 +228,13 @@ def experienced(lags: list, command_steps: list, applied_steps: list) -> list[in
     """The delay each applied command experienced: the steps it waited in the line and
     (real time) between its command step and the step it was applied at."""
     return [(a - c) + max(lag, 0) for lag, c, a in zip(lags, command_steps, applied_steps)]
+
+
+def partial_run(cfg: RunConfig, core, participants: list) -> dict:
+    """An unfinished run's results (`partial_run`): per step, as in a finished run. The
+    last decided step's reward may not have come yet; its predicted delay is then left
+    out, so that step_rewards and predicted_delay have one entry per step."""
+    out = {**RunOutput(core.record, []).as_json(cfg), "participants": participants}
+    if "step_rewards" in out and "predicted_delay" in out:
+        out["predicted_delay"] = out["predicted_delay"][:len(out["step_rewards"])]
+    return out

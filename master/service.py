@@ -35,7 +35,7 @@ from dsarsa.common.wire import (REPLAY_PART, Ack, Drop, DropReport, End, EnvRepl
                                 EpisodeStart, Keys, Limits, Ready, Replay, Start, Stop, decode, encode)
 from dsarsa.master.core import MasterCore
 from dsarsa.master.loop import Finished
-from dsarsa.master.replay import STANDARD, Replayer, experienced, run_streams
+from dsarsa.master.replay import STANDARD, Replayer, experienced, partial_run, run_streams
 
 log = role_logger("master")
 
@@ -886,8 +886,7 @@ def serve(cfg: RunConfig, opts: MasterOptions, run_id: str, link: Link) -> int:
             error = "interrupted (SIGINT/SIGTERM)" if isinstance(exc, KeyboardInterrupt) else str(exc)
             if getattr(svc, "partial", None) is not None and len(outputs) < cfg.runs \
                     and svc.partial[0].steps > 0:
-                core, participants = svc.partial
-                partial = {**RunOutput(core.record, []).as_json(cfg), "participants": participants}
+                partial = partial_run(cfg, *svc.partial)
         finally:
             svc.stop(error or "done")
             data = write_results(cfg, path, outputs, extras, svc, error, partial)

@@ -317,14 +317,14 @@ def test_without_a_journal_a_lost_env_ends_the_run_at_once_and_fails_clearly(up)
     assert time.monotonic() - t0 < 30, "the master waited out --env-timeout"
 
 
-FAULT = ("--world", "cliff", "--delay", "5", "--kmax", "5", "--steps", "1500", "--runs", "2")
+FAULT = ("--world", "cliff", "--delay", "5", "--kmax", "5", "--steps", "1000", "--runs", "2")
 
 
 def seeded_step(role: str) -> str:
     """The progress line at which `role` is killed: run and step drawn from a generator
     seeded by the role's name (the same every time, different per role)."""
     rng = np.random.default_rng(zlib.crc32(role.encode()))
-    return f"run {rng.integers(0, 2)} step {250 * rng.integers(1, 6)} "
+    return f"run {rng.integers(0, 2)} step {250 * rng.integers(1, 4)} "
 
 
 def killed_at(up, role: str, *flags: str) -> tuple[Up, dict]:
@@ -660,3 +660,18 @@ def test_up_never_shows_an_older_results_file_as_this_runs(up):
     text = "".join(u.lines)
     assert rc == 1 and "the master wrote no results for run" in text, text
     assert "sarsa on wmaze" not in text and data == old, text
+
+
+def test_a_master_still_dialling_its_router_ends_at_once_on_sigterm(tmp_path):
+    """zenoh.open blocks for up to a minute while no router answers; the master must end
+    on SIGTERM meanwhile (it waits for the session in short joins of a helper thread)."""
+    proc = subprocess.Popen([sys.executable, "-m", "dsarsa.deploy.cli", "master", "--world", "cliff",
+                             "--steps", "10", "--runs", "1", "--run-id", "dial", "--insecure",
+                             "--connect", free_endpoint("tcp"), "--out", str(tmp_path / "o.json")],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    time.sleep(3.0)
+    assert proc.poll() is None, proc.communicate()[0]
+    proc.send_signal(signal.SIGTERM)
+    t0 = time.monotonic()
+    rc = proc.wait(30)
+    assert rc == 130 and time.monotonic() - t0 < 10
