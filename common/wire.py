@@ -378,6 +378,16 @@ def _step_body(code: int, f: list, lim: Limits):
     return None
 
 
+def _entries(v, sizes: tuple[int, ...]) -> list:
+    """A replay's entries: a list of at most REPLAY_PART lists, each of one of `sizes`."""
+    if not isinstance(v, list) or len(v) > REPLAY_PART:
+        raise _Invalid("malformed", f"replay entries must be a list of at most {REPLAY_PART}")
+    for e in v:
+        if not isinstance(e, list) or len(e) not in sizes:
+            raise _Invalid("malformed", f"a replay entry must be a list of {' or '.join(map(str, sizes))}")
+    return v
+
+
 def _body(code: int, f: list, lim: Limits | None):
     def arity(n: int) -> None:
         if len(f) != n:
@@ -437,27 +447,16 @@ def _body(code: int, f: list, lim: Limits | None):
                          _drops(f[5]))
     if cls is Replay:
         arity(4)
-        entries = f[3]
-        if not isinstance(entries, list) or len(entries) > REPLAY_PART:
-            raise _Invalid("malformed", f"replay entries must be a list of at most {REPLAY_PART}")
         fbs = []
-        for e in entries:
-            if not isinstance(e, list):
-                raise _Invalid("malformed", "a replay entry must be a list")
+        for e in _entries(f[3], (7,)):
             fb = _step_body(_FB, e, lim) if lim else None
             fbs.append(fb if fb is not None else _body(_FB, e, lim))
         return Replay(_int(f[0], "k", 0, lim.kmax + 1 if lim else None), _int(f[1], "first", 0),
                       _bool(f[2], "last"), fbs)
     if cls is EnvReplay:
         arity(3)
-        entries = f[2]
-        if not isinstance(entries, list) or len(entries) > REPLAY_PART:
-            raise _Invalid("malformed", f"replay entries must be a list of at most {REPLAY_PART}")
-        reqs = []
-        for e in entries:
-            if not isinstance(e, list) or len(e) not in (1, 3):
-                raise _Invalid("malformed", "an env replay entry must be [episode] or [episode, step, action]")
-            reqs.append(EpisodeStart(_int(e[0], "episode", 0)) if len(e) == 1 else _body(_CMD, e, lim))
+        reqs = [EpisodeStart(_int(e[0], "episode", 0)) if len(e) == 1 else _body(_CMD, e, lim)
+                for e in _entries(f[2], (1, 3))]
         return EnvReplay(_int(f[0], "first", 0), _bool(f[1], "last"), reqs)
     arity(3)
     if cls is Ack:

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.messages import NO_ACTION, Command, Feedback, Observation, Proposal
-from dsarsa.common.wire import (EnvReplay, Ack, Replay, KINDS, MAX_MESSAGE, MAX_REWARD, REPORT_PART, SCHEMA, Drop,
+from dsarsa.common.wire import (REPLAY_PART, EnvReplay, Ack, Replay, KINDS, MAX_MESSAGE, MAX_REWARD, REPORT_PART, SCHEMA, Drop,
                          DropReport, End, EnvReport, EpisodeStart, Keys, Limits, Message, Ready, Start, Stop,
                          decode, encode, report_parts)
 
@@ -421,3 +421,16 @@ def test_a_slave_answers_a_resent_feedback_with_its_proposal_and_learns_it_once(
     assert [m.body for _, m in out.sent[1:]] == [out.sent[1][1].body] * 2
     slave.handle(keys.feedback, encode(RID, 0, Feedback(0, 1, 0, 1.0, 1)))   # not the same step
     assert slave.drop.counts == {"stale": 1} and len(out.sent) == 3
+
+
+@pytest.mark.parametrize("entries, reason", [
+    ([[0, 1]], "malformed"),                       # neither [episode] nor [episode, step, action]
+    ([[0, 1, 9]], "range"),                        # an action the world does not have
+    ([[-1]], "range"),
+    ("not a list", "malformed"),
+    ([[0]] * (REPLAY_PART + 1), "malformed"),
+])
+def test_an_env_replay_with_a_bad_entry_is_dropped_with_its_reason(entries, reason):
+    data = msgpack.packb([SCHEMA, "r", KINDS.index(EnvReplay), 0, 0, True, entries])
+    got = decode(data, "r", Limits(10, 4, 3))
+    assert isinstance(got, Drop) and got.reason == reason, got
