@@ -179,6 +179,7 @@ class MasterService:
         self.prop_keys = {k: keys.proposal(k) for k in self.ks}
         self.limits = Limits(world.n_states, world.n_actions, max(self.ks))
         self.present: set[tuple[str, int]] = set()
+        self.saw_self = False                # its own token seen: its loss means the router's
         self.members: set[int] = set()      # slaves taking part in the current run
         self.run = -1
         self.stopping = False
@@ -239,6 +240,7 @@ class MasterService:
             return
         if alive:
             self.present.add(who)
+            self.saw_self |= who[0] == "master"
         else:
             self.present.discard(who)
         name = who[0] if who[0] != "slave" else f"slave {who[1]}"
@@ -273,6 +275,12 @@ class MasterService:
             self.event(f"{name} present mid-run: sent Start, to rejoin from the journal")
         elif self.run >= 0 and who[0] != "master" and not self.stopping:
             self.event(f"{name} {'present' if alive else 'gone'}")
+
+    def gone(self, what: str) -> str:
+        """What vanished, or the router if this master's own token vanished with it."""
+        if ("master", 0) in self.present or not self.saw_self:
+            return what
+        return "the router is gone (this master's own liveliness token vanished with every other)"
 
     def event(self, text: str) -> None:
         log.warning("%s", text)
@@ -341,8 +349,8 @@ class MasterService:
         while True:
             if ENV not in self.present or self.env_rejoining:
                 if not self.rejoins or self.env_lost is None:
-                    raise Abort(f"the env service is gone (its liveliness token vanished; waiting for "
-                                f"episode {episode} step {step})")
+                    raise Abort(f"{self.gone('the env service is gone')} (its liveliness token vanished; "
+                                f"waiting for episode {episode} step {step})")
                 give_up = self.env_lost + self.rejoin_timeout
                 if self.clock() >= give_up:
                     raise Abort(f"the env service is gone and did not rejoin within "
@@ -426,7 +434,7 @@ class MasterService:
                 continue
             if item is None:
                 if not self.members:
-                    raise Abort("every slave is gone")
+                    raise Abort(self.gone("every slave is gone"))
                 if got and self.waits:       # present but silent: wait on, resending
                     silent = sorted(wait_for - got.keys())
                     waited = self.clock() - began
@@ -468,7 +476,7 @@ class MasterService:
                     self._heard(body)
         self.pending_fb = None
         if not got:
-            raise Abort("every slave is gone")
+            raise Abort(self.gone("every slave is gone"))
         self._account(step, got.keys())
         return [got[k] for k in sorted(got)]
 

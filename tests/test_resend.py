@@ -539,3 +539,25 @@ def test_resume_refuses_a_journal_of_another_config(tmp_path):
         resume_journal(other, MasterOptions(out=tmp_path / "x.json", journal=journal, resume=True), RID)
     with pytest.raises(ConfigError, match="the journal is of run"):
         resume_journal(cfg, MasterOptions(out=tmp_path / "x.json", journal=journal, resume=True), "other")
+
+
+def test_without_a_journal_the_routers_death_is_named_as_such():
+    """Every token vanishes at once, this master's own too: the router is gone, and the
+    run's error says so rather than "every slave is gone"."""
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=300, runs=1).resolve()
+    keys = Keys(RID)
+    svc, bus, _ = wire(cfg, 0.0)
+    bus.to_master.items.append(Received(keys.alive_master, alive=True))
+    n, original = [0], bus.deliver
+
+    def deliver(key, payload):
+        if key == keys.feedback:
+            n[0] += 1
+            if n[0] == 50:
+                for who in [keys.alive_master, keys.alive_env, *(keys.alive_slave(k) for k in cfg.slave_ks)]:
+                    bus.to_master.items.append(Received(who, alive=False))
+                return
+        original(key, payload)
+    bus.deliver = deliver
+    with pytest.raises(Abort, match="the router is gone"):
+        svc.run_one(0)
