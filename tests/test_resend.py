@@ -433,6 +433,18 @@ def test_a_restarted_env_service_is_rebuilt_from_the_journal_and_the_run_is_exac
     assert standard(output.record) == standard(twin.record)
     assert extra["env_lags"] == twin.lags
     assert any("env service rejoined: replayed" in e for e in svc.events), svc.events
+    twin_svc, twin_bus, _ = wire(cfg, 0.0, journal=tmp_path / "twin.dsj")   # no fault
+    twin_svc.run_one(0)
+    assert _env_state(envs[1]) == _env_state(twin_bus.env)
+
+
+def _env_state(svc: EnvService) -> tuple:
+    """The env service's state: its world's and delay line's generators, the line's
+    queue, the episode and step, and what it measured."""
+    e = svc.env
+    return (e.rng.bit_generator.state, e.line.rng.bit_generator.state, dict(e.line._pending),
+            e.episode, e.step_index, e.global_step, e.state, e.lags, svc.command_steps,
+            svc.applied_steps)
 
 
 def test_a_lost_env_replay_is_sent_again(tmp_path):
