@@ -785,12 +785,22 @@ class MasterService:
         return RunOutput(core.record, rep.lags), extra
 
     def stop(self, reason: str) -> None:
+        """Stop every role: Stop, sent again every --resend-ms (at least 0.5 s) while a
+        present role's DropReport is missing, for 2 s (dsarsa up's SIGTERM comes after)."""
         self.members, self.stopping = set(), True
-        self.send(self.keys.stop, Stop(reason))
-        want = {"env"} | {f"slave{k}" for r, k in self.present if r == "slave"}
         deadline = self.clock() + 2.0
-        while not want <= self.reports.keys() and self.next_message(deadline) is not None:
-            want &= {"env"} | {f"slave{k}" for r, k in self.present if r == "slave"}
+
+        def missing() -> set[str]:
+            want = ({"env"} if ENV in self.present else set()) | {
+                f"slave{k}" for r, k in self.present if r == "slave"}
+            return want - self.reports.keys()
+        while True:
+            self.send(self.keys.stop, Stop(reason))
+            again = min(deadline, self.clock() + max(self.resend, 0.5))
+            while missing() and self.next_message(again) is not None:
+                pass
+            if not missing() or self.clock() >= deadline:
+                return
 
 
 def write_results(cfg: RunConfig, path, outputs, extras, svc: MasterService, error: str | None,

@@ -573,3 +573,21 @@ def test_without_a_journal_the_routers_death_is_named_as_such():
     bus.deliver = deliver
     with pytest.raises(Abort, match="the router is gone"):
         svc.run_one(0)
+
+
+def test_a_lost_stop_is_sent_again_until_every_role_has_reported():
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=50, runs=1).resolve()
+    keys = Keys(RID)
+    svc, bus, _ = wire(cfg, 0.0)
+    svc.run_one(0)
+    lost, original = [0], bus.deliver
+
+    def deliver(key, payload):
+        if key == keys.stop and lost[0] == 0:
+            lost[0] += 1                                      # the first Stop reaches no one
+            return
+        original(key, payload)
+    bus.deliver = deliver
+    svc.stop("done")
+    assert lost[0] == 1
+    assert set(svc.reports) == {"env", "slave0", "slave1", "slave2"}
