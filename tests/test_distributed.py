@@ -312,7 +312,9 @@ def test_without_a_journal_a_lost_env_ends_the_run_at_once_and_fails_clearly(up)
     assert rc == 1
     # Its token vanishes with its link, so the master need not wait out --env-timeout.
     assert "the env service is gone" in data["distributed"]["error"]
-    assert data["incomplete"] is True and len(data["partial_run"]["predicted_delay"]) >= 200
+    part = data["partial_run"]     # one entry per step whose reward came (the 200th's may not have)
+    assert data["incomplete"] is True and len(part["predicted_delay"]) >= 199
+    assert len(part["predicted_delay"]) == len(part["step_rewards"])
     assert "the env service is gone" in "".join(u.lines)
     assert time.monotonic() - t0 < 30, "the master waited out --env-timeout"
 
@@ -642,7 +644,8 @@ def test_sigkill_of_up_takes_every_role_with_it_and_the_master_writes_what_it_ha
     assert not left, f"roles outlived dsarsa up: {left}\n{u.dump()}"
     data = json.loads(u.out.read_text())
     assert data["distributed"]["error"] == "interrupted (SIGINT/SIGTERM)", data["distributed"]
-    assert len(data["partial_run"]["predicted_delay"]) >= 400
+    part = data["partial_run"]     # one entry per step whose reward came (the 400th's may not have)
+    assert len(part["predicted_delay"]) >= 399 and len(part["predicted_delay"]) == len(part["step_rewards"])
     assert "BrokenPipeError" not in (u.run_dir / "master.log").read_text()
 
 
