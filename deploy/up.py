@@ -388,9 +388,10 @@ def main(args: argparse.Namespace) -> int:
         master.wait()
         if master.returncode != 0:
             failed["master"] = master.returncode
-        if not fleet.wait(others, STOP_GRACE):
+        roles = [n for n in others if n != "router"]      # the router is stopped by close()
+        if not fleet.wait(roles, STOP_GRACE):
             print("  some roles did not stop on Stop; stopping them", flush=True)
-        for n in others:
+        for n in roles:
             rc = fleet.procs[n].poll()
             if rc not in (None, 0) and n not in failed:
                 failed[n] = rc

@@ -678,3 +678,12 @@ def test_a_master_still_dialling_its_router_ends_at_once_on_sigterm(tmp_path):
     t0 = time.monotonic()
     rc = proc.wait(30)
     assert rc == 130 and time.monotonic() - t0 < 10
+
+
+def test_a_clean_run_stops_every_role_on_stop_without_signals(up):
+    """Every role exits on the master's Stop; up does not have to stop any (the router
+    it stops itself)."""
+    u = up("--world", "cliff", "--kmax", "2", "--steps", "300", "--runs", "1")
+    rc, data = u.finish()
+    assert rc == 0, u.dump()
+    assert "did not stop on Stop" not in "".join(u.lines), u.dump()
