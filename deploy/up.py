@@ -249,10 +249,10 @@ def load_flags(args: argparse.Namespace) -> None:
     require(path.is_file(), f"--resume {args.resume!r}: no {UP_FILE} there (not a run folder of dsarsa up)")
     try:
         saved = json.loads(path.read_text())
-        flags = saved["flags"]
-        require(saved.get("format") == "dsarsa-up/1" and isinstance(flags, dict), "")
-    except (OSError, ValueError, KeyError, TypeError, ConfigError):
-        raise ConfigError(f"--resume {args.resume!r}: {path} is not a {UP_FILE} of dsarsa up") from None
+    except (OSError, ValueError):
+        saved = None
+    flags = saved.get("flags") if isinstance(saved, dict) and saved.get("format") == "dsarsa-up/1" else None
+    require(isinstance(flags, dict), f"--resume {args.resume!r}: {path} is not a {UP_FILE} of dsarsa up")
     require(flags.get("journal"), f"--resume {args.resume!r}: that run wrote no journal (--no-journal)")
     require(Path(flags["journal"]).is_file(), f"--resume {args.resume!r}: its journal "
             f"{flags['journal']} is gone")

@@ -106,8 +106,7 @@ class Replayer:
             self.bad(f"episode {e.episode} outside a run")
         if not isinstance(self.request, EpisodeStart) or self.request.episode != e.episode:
             self.bad(f"run {self.run}: episode {e.episode} starts where the loop asks for {self.request}")
-        if not self.requests or self.requests[-1] != self.request:   # a resumed master's is a repeat
-            self.requests.append(self.request)
+        add_request(self.requests, self.request)
 
     def on_step(self, st: Step) -> None:
         fb, req, out = st.feedback, self.request, self.out
@@ -146,7 +145,7 @@ class Replayer:
                                   f"{q.action} with confidence {q.confidence!r}")
         out.checked += len(ks) if self.check else 0
         self.request = cmd = self.loop.on_proposals(st.proposals)
-        self.requests.append(cmd)
+        add_request(self.requests, cmd)
         if (cmd.action, self.core.chosen.k) != (st.command.action, st.chosen):
             out.differ(where, f"the journal's command is action {st.command.action} of slave "
                               f"{st.chosen}; the master chooses action {cmd.action} of slave "
@@ -202,6 +201,13 @@ def replay(path: Path) -> Replay:
 
 
 
+def add_request(requests: list, request) -> None:
+    """The env's next request, in order; an episode start journaled twice in a row (by a
+    master that died before that episode's first step, then resumed) is one request."""
+    if not (type(request) is EpisodeStart and requests and requests[-1] == request):
+        requests.append(request)
+
+
 def run_streams(path: Path, run: int) -> tuple[list, list]:
     """Run `run`'s journaled Feedback stream (what its slaves learned) and its requests to
     the env (EpisodeStart and Command, in the order sent), for a role that rejoins."""
@@ -216,11 +222,9 @@ def run_streams(path: Path, run: int) -> tuple[list, list]:
         elif isinstance(rec, Step):
             feedback.append(rec.feedback)
             if rec.command is not None:
-                requests.append(rec.command)
+                add_request(requests, rec.command)
         elif isinstance(rec, EpisodeBegin):
-            start = EpisodeStart(rec.episode)
-            if not requests or requests[-1] != start:    # a resumed master's is a repeat
-                requests.append(start)
+            add_request(requests, EpisodeStart(rec.episode))
     return feedback, requests
 
 

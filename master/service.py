@@ -250,9 +250,10 @@ class MasterService:
                 self.event(f"env service lost (token gone); waiting up to {self.rejoin_timeout:g} s "
                            "for it to rejoin")
             else:                                       # restarted, or back after a router restart
-                self.env_lost = self.env_lost if self.env_lost is not None else self.clock()
+                if self.env_lost is None:
+                    self.env_lost = self.clock()
                 self.env_rejoining = True
-                self.send(self.keys.start, Start(self.run_seed, self.cfg.to_dict()))
+                self.send_start()
                 self.event("env service present mid-run: sent Start, to rejoin from the journal")
         elif who[0] == "slave" and not alive and who[1] in self.members:
             self.members.discard(who[1])
@@ -271,10 +272,15 @@ class MasterService:
         elif who[0] == "slave" and alive and self.in_run and not self.stopping \
                 and self.journal_path is not None and who[1] not in self.members:
             self.rejoining.add(who[1])                 # a restarted (or late) slave: Start it
-            self.send(self.keys.start, Start(self.run_seed, self.cfg.to_dict()))
+            self.send_start()
             self.event(f"{name} present mid-run: sent Start, to rejoin from the journal")
         elif self.run >= 0 and who[0] != "master" and not self.stopping:
             self.event(f"{name} {'present' if alive else 'gone'}")
+
+    def send_start(self) -> None:
+        """Start for the current run, to a role that (re)joins it mid-run (the others
+        answer it again from their cache)."""
+        self.send(self.keys.start, Start(self.run_seed, self.cfg.to_dict()))
 
     def gone(self, what: str) -> str:
         """What vanished, or the router if this master's own token vanished with it."""
@@ -360,7 +366,7 @@ class MasterService:
                 again = self._resend_at(deadline)
                 if got is None:
                     if self.env_rejoining and ENV in self.present:   # its Ready may be lost
-                        self.send(self.keys.start, Start(self.run_seed, self.cfg.to_dict()))
+                        self.send_start()
                     continue
             else:
                 got = self.next_message(again)
@@ -470,7 +476,8 @@ class MasterService:
                 self.drop(Drop("stale", f"conflicting or non-member proposal of slave {body.k}"), key)
             else:
                 got[body.k] = body
-                self.unconfirmed.discard(body.k)
+                if self.unconfirmed:                 # only after a rejoin
+                    self.unconfirmed.discard(body.k)
                 have += body.k in wait_for
                 if body.k in demoted:
                     self._heard(body)

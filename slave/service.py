@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import time
 from pathlib import Path
 
@@ -152,8 +153,7 @@ def _stall(stall, log):
         return left - 1, marker
     marker.touch()
     log.warning("%s: no longer reading the subscriber (fault injection)", FAULT_ENV)
-    while True:                       # alive, its token declared, its queue filling up
-        time.sleep(3600)
+    signal.pause()                    # alive, its token declared, its queue filling up: until killed
 
 
 def main(args: argparse.Namespace) -> int:
