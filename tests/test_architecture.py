@@ -28,7 +28,7 @@ ROLES = ("envsvc", "slave", "master")
 #: (journal writes and reads the run journal's file; master.replay folds one back.)
 SHELL = {"dsarsa.common.transport", "dsarsa.common.compose", "dsarsa.common.control",
          "dsarsa.common.credentials", "dsarsa.common.agents", "dsarsa.common.journal",
-         "dsarsa.master.replay"}
+         "dsarsa.master.replay", "dsarsa.common.fileio", "dsarsa.common.provenance"}
 ZENOH_ALLOWED = {"dsarsa.common.transport"}
 IO_MODULES = {"os", "sys", "io", "socket", "subprocess", "threading", "time", "pathlib", "shutil",
               "select", "selectors", "signal", "multiprocessing", "asyncio", "logging", "tempfile",

@@ -1,0 +1,83 @@
+"""The project's two file primitives: an atomic write and a bounded read of a regular file.
+
+Every file dsarsa writes (results, journals' headers, credentials, CSVs, figures, reports)
+goes through `atomic_file`, so that a reader never sees half a file, a crash or a full
+disk never truncates an existing one, and nothing is left behind that blocks the next
+write. Every file it reads whose path may come from a user or a message goes through
+`read_bounded`, so that a FIFO, a device or a huge file is refused rather than read.
+"""
+
+from __future__ import annotations
+
+import os
+import stat
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import IO
+
+from dsarsa.common.errors import ConfigError
+
+
+def fsync_dir(path: Path) -> None:
+    """Make a rename or creation inside `path`'s folder durable."""
+    fd = os.open(path.parent if str(path.parent) else ".", os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+@contextmanager
+def atomic_file(path: str | Path, mode: int = 0o644, *, text: bool = True,
+                durable: bool = False) -> Iterator[IO]:
+    """A new file that replaces `path` only when the `with` block ends without error.
+
+    The data goes to a fresh temporary file beside `path` (mkstemp: created with O_EXCL,
+    so no planted file or link is followed), with permissions `mode` from its creation;
+    it is renamed over `path` at the end. On any error, ENOSPC included, the temporary
+    file is removed and `path` is left as it was. `durable` fsyncs the file and its folder.
+    """
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        os.fchmod(fd, mode)
+        with os.fdopen(fd, "w" if text else "wb", **({"encoding": "utf-8", "newline": ""} if text else {})) as f:
+            yield f
+            f.flush()
+            if durable:
+                os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    if durable:
+        fsync_dir(path)
+
+
+def atomic_write(path: str | Path, data: str | bytes, mode: int = 0o644, *,
+                 durable: bool = False) -> None:
+    """Write `data` (text as UTF-8) to `path` with `atomic_file`."""
+    with atomic_file(path, mode, text=isinstance(data, str), durable=durable) as f:
+        f.write(data)
+
+
+def read_bounded(path: str | Path, limit: int, what: str) -> bytes:
+    """At most `limit` bytes of a regular file (never a FIFO, device or folder); any
+    failure is one ConfigError naming `what` and the path."""
+    p = Path(path)
+    try:
+        if not stat.S_ISREG(p.stat().st_mode):
+            raise ConfigError(f"{what} {str(path)!r}: not a regular file")
+        with p.open("rb") as f:
+            data = f.read(limit + 1)
+    except (OSError, ValueError) as exc:        # ValueError: a NUL in the path
+        detail = getattr(exc, "strerror", None) or exc
+        raise ConfigError(f"{what} {str(path)!r}: cannot read ({detail})") from None
+    if len(data) > limit:
+        raise ConfigError(f"{what} {str(path)!r}: larger than {limit} bytes")
+    return data
