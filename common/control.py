@@ -3,7 +3,6 @@ of Start and Stop. No zenoh: a role passes its outbox, logger and drop log in.""
 
 from __future__ import annotations
 
-from dsarsa.common.compose import build_world, world_shape
 from dsarsa.common.config import RunConfig
 from dsarsa.common.wire import Drop, DropReport, Ready, Start, Stop, decode, encode
 
@@ -28,18 +27,15 @@ class ControlRole:
         """Ready: the answer to Start, sent again to a resent Start."""
         self.send(self.keys.ready(self.member), Ready(self.role, self.k))
 
-    def start_config(self, run: int, start: Start, built: bool, shape_only: bool = False):
-        """(resolved config, checked world) of a Start, or None when a resent Start of the
-        run already built (`built`) was answered again. A bad config raises, and admit() counts any
+    def start_config(self, run: int, start: Start, built: bool) -> RunConfig | None:
+        """The resolved config of a Start, or None when a resent Start of the run already
+        built (`built`) was answered again. A bad config raises, and admit() counts any
         exception of on_start as a "config" drop: on_start must change nothing before its
         core is built."""
         if built and run == self.run:
             self.hello()
             return None
-        cfg = RunConfig.from_dict(start.config).resolve()
-        # The CLI's checks (world, prefill, model size); a role that never steps the world
-        # gets only its spaces (no second Gymnasium env).
-        return cfg, (world_shape if shape_only else build_world)(cfg)
+        return RunConfig.from_dict(start.config).resolve()
 
     def admit(self, key: str, payload: bytes):
         """Decode one message and answer Start and Stop. Returns ("stop", None) when the

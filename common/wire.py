@@ -103,10 +103,13 @@ class Keys:
 # -- control messages -----------------------------------------------------------------
 @dataclass(frozen=True, slots=True)
 class Start:
-    """Hello from the master: run `run` of the batch starts with this seed and config."""
+    """Hello from the master: run `run` of the batch starts with this seed and config, in a
+    world of these sizes (n_states, n_actions, R_max or None), which a slave is told here
+    so that it never builds a world."""
 
     seed: int
     config: dict
+    spaces: tuple[int, int, float | None]
 
 
 @dataclass(frozen=True, slots=True)
@@ -254,7 +257,7 @@ def encode(run_id: str, run: int, body) -> bytes:
     if step_fields is not None:
         fields_ = step_fields(body)
     elif isinstance(body, Start):
-        fields_ = [body.seed, body.config]
+        fields_ = [body.seed, body.config, list(body.spaces)]
     elif isinstance(body, Ready):
         fields_ = [body.role, body.k]
     elif isinstance(body, EpisodeStart):
@@ -418,12 +421,15 @@ def _body(code: int, f: list, lim: Limits | None):
         arity(3)
         return Command(_int(f[0], "episode", 0), _int(f[1], "step", 0), _int(f[2], "action", 0, na))
     if cls is Start:
-        arity(2)
-        cfg = f[1]
+        arity(3)
+        cfg, sp = f[1], f[2]
         if not isinstance(cfg, dict) or not all(
                 isinstance(k, str) and isinstance(v, _SCALARS) for k, v in cfg.items()):
             raise _Invalid("type", "config must be a map of names to scalars")
-        return Start(_int(f[0], "seed", 0), cfg)
+        if not isinstance(sp, list) or len(sp) != 3:
+            raise _Invalid("type", "spaces must be [n_states, n_actions, r_max]")
+        r_max = None if sp[2] is None else _float(sp[2], "r_max", -MAX_REWARD, MAX_REWARD)
+        return Start(_int(f[0], "seed", 0), cfg, (_int(sp[0], "n_states", 1), _int(sp[1], "n_actions", 1), r_max))
     if cls is Ready:
         arity(2)
         role = _str(f[0], "role", 20)

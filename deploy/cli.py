@@ -6,7 +6,7 @@ import importlib
 import sys
 
 from dsarsa.common.errors import ConfigError
-from dsarsa.deploy.runargs import ArgumentParser
+from dsarsa.deploy.argparsing import ArgumentParser
 
 #: subcommand -> (module, one-line help). Only the invoked command's module is imported.
 COMMANDS = {

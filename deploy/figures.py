@@ -21,7 +21,7 @@ import warnings
 from dataclasses import replace
 from pathlib import Path
 
-from dsarsa.common.compose import RunOutput, write_json
+from dsarsa.master.results import RunOutput, write_json
 from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import ConfigError, require
 from dsarsa.deploy.repro import running

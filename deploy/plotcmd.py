@@ -2,7 +2,7 @@
 plotted numbers as a CSV beside it.
 
 A results file is read only if it is a regular file of at most MAX_RESULTS_BYTES, and
-only if it holds the results schema (`common/compose.results`): a resolved config and a
+only if it holds the results schema (`master/results.results`): a resolved config and a
 non-empty list of runs whose lists agree with it. Anything else is one ConfigError
 naming the file and the rule.
 """

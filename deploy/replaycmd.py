@@ -18,7 +18,8 @@ import argparse
 import json
 from pathlib import Path
 
-from dsarsa.common.compose import results, write_json
+from dsarsa.deploy.compose import replay_learner
+from dsarsa.master.results import results, write_json
 from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.journal import FILE_NAME, Header
 from dsarsa.deploy.runargs import check_out_path
@@ -116,7 +117,7 @@ def compare_partial(got: dict, mine: dict) -> str | None:
 def main(args: argparse.Namespace) -> int:
     out = check_out_path(args.out) if args.out else None
     path = journal_path(args.rundir)
-    rep = replay(path)
+    rep = replay(path, learners=replay_learner)
     cfg, head = rep.cfg, rep.header
     print(f"dsarsa replay: {path}: run {head.run_id}, {len(rep.outputs)} of {cfg.runs} run(s) "
           f"finished, {rep.steps:,} steps re-derived", flush=True)

@@ -4,27 +4,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
 from pathlib import Path
 
-from dsarsa.common.compose import build_world
 from dsarsa.common.config import ALGOS, RunConfig
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.link import Latency
-from dsarsa.master.service import MasterOptions
-
-
-class ArgumentParser(argparse.ArgumentParser):
-    """argparse, but every error is one line naming the value, with exit status 2, and a
-    negative number in any float form (-1e3, -inf) is a value, not an option."""
-
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-        # argparse's own pattern takes only -12 and -1.5 (a private attribute, 3.11-3.13).
-        self._negative_number_matcher = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$|^-inf$")
-
-    def error(self, message: str):  # noqa: D401 - argparse's hook
-        raise ConfigError(message)
+from dsarsa.deploy.argparsing import ArgumentParser as ArgumentParser   # the commands' parser
+from dsarsa.master.options import MasterOptions
 
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
@@ -72,11 +58,11 @@ def defaulted(args: argparse.Namespace) -> list[str]:
 
 
 def config_from_args(args: argparse.Namespace) -> RunConfig:
-    """The resolved RunConfig; ConfigError names the first broken rule."""
+    """The resolved RunConfig; ConfigError names the first broken rule. What needs the
+    world (a maze file, the prefill, the model size) each command checks with its role's
+    builder (deploy.compose.check_config for run and up)."""
     names = RunConfig.__dataclass_fields__
-    cfg = RunConfig(**{k: v for k, v in vars(args).items() if k in names}).resolve()
-    build_world(cfg)                                     # a bad maze file fails here, once
-    return cfg
+    return RunConfig(**{k: v for k, v in vars(args).items() if k in names}).resolve()
 
 
 def check_out_path(path: str, suffix: str = ".json") -> Path:

@@ -13,10 +13,10 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
 from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import ConfigError
-from dsarsa.common.compose import write_json
 from dsarsa.deploy.report import Progress, summary
 from dsarsa.deploy.runargs import add_run_arguments, check_out_path, config_from_args, defaulted
-from dsarsa.common.compose import RunOutput, results as results_payload, run_once
+from dsarsa.deploy.compose import check_config, run_once
+from dsarsa.master.results import RunOutput, results as results_payload, write_json
 
 _progress_queue = None
 
@@ -88,6 +88,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
+    check_config(cfg)                                    # a bad maze file fails here, once
     out = check_out_path(args.out)
     if args.jobs < 1:
         raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")

@@ -30,6 +30,7 @@ from dsarsa.common.journal import FILE_NAME as JOURNAL_FILE
 from dsarsa.common.link import MAX_TICK_MS
 from dsarsa.common.wire import Keys
 from dsarsa.deploy.report import summary
+from dsarsa.deploy.compose import check_config
 from dsarsa.deploy.runargs import (add_master_arguments, add_run_arguments, check_out_path,
                                    config_from_args, defaulted, master_flags, master_options)
 
@@ -266,6 +267,7 @@ def main(args: argparse.Namespace) -> int:
     if args.resume:
         load_flags(args)
     cfg = config_from_args(args)
+    check_config(cfg)                                    # a bad maze file fails here, once
     out = check_out_path(args.out)
     master_options(args, out)                 # the master's flags, checked before any process starts
     require(0 <= args.tick_ms <= MAX_TICK_MS, f"--tick-ms must be in [0, {MAX_TICK_MS:g}], got {args.tick_ms}")

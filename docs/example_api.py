@@ -7,7 +7,7 @@ suite runs it too (tests/test_gym.py).
 import gymnasium as gym
 import numpy as np
 
-from dsarsa.common.agents import make_agent
+from dsarsa.deploy.agents import make_agent
 from dsarsa.envsvc.wrappers import ActionDelay
 
 env = ActionDelay(gym.make("CliffWalking-v1", max_episode_steps=10_000), delay=3)   # 3 steps late

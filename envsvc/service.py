@@ -11,15 +11,18 @@ from __future__ import annotations
 import argparse
 import time
 
+from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import require
 from dsarsa.common.messages import Command, Observation
-from dsarsa.common.compose import apply_request, build_env
 from dsarsa.common.control import ControlRole
 from dsarsa.common.link import MAX_TICK_MS, DelayedIntake, Latency
+from dsarsa.common.protocols import World
 from dsarsa.common.seeding import generator
 from dsarsa.common.transport import (DropLog, Inbox, Link, Outbox, Receiver, add_role_arguments,
                                      declare_token, open_session, role_logger)
 from dsarsa.common.wire import Drop, End, EnvReplay, EpisodeStart, Keys, Limits, Start, report_parts
+from dsarsa.envsvc.build import apply_request, build_env, build_world
+from dsarsa.envsvc.core import EnvCore
 from dsarsa.envsvc.gymworld import WorldError
 
 log = role_logger("env")
@@ -46,7 +49,8 @@ class EnvService(ControlRole):
         self.latency = latency
         self.drop = DropLog(log)
         self.run = -1
-        self.env = None
+        self.env: EnvCore | None = None
+        self.built: tuple[RunConfig, int, World] | None = None   # to start over for a replay
         self.limits: Limits | None = None
         self.command_steps: list[int] = []
         self.applied_steps: list[int] = []
@@ -58,10 +62,10 @@ class EnvService(ControlRole):
         self.replayed = 0                           # EnvReplay entries applied
 
     def on_start(self, run: int, start: Start) -> None:
-        got = self.start_config(run, start, self.env is not None)
-        if got is None:
+        cfg = self.start_config(run, start, self.env is not None)
+        if cfg is None:
             return
-        cfg, world = got
+        world = build_world(cfg)                  # the world exists, the prefill is one of its actions
         env = build_env(cfg, start.seed, world)   # may refuse the config: nothing changed yet
         self.run, self.env, self.built = run, env, (cfg, start.seed, world)
         self.limits = Limits(world.n_states, world.n_actions, max(cfg.slave_ks))

@@ -9,7 +9,7 @@ answer back. Each step is one exchange of each kind:
         fb = loop.on_observation(obs)             # line 9: send fb to every slave
         request = loop.on_proposals(<their answers to fb>)    # lines 7-8 ([] on the last fb)
 
-The in-process runner (`dsarsa.common.compose.run_once`) answers with direct calls; the
+The in-process runner (`dsarsa.deploy.compose.run_once`) answers with direct calls; the
 master service answers with messages on the bus. Observers watch every step there.
 """
 

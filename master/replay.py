@@ -1,26 +1,37 @@
 """A journal folded back into its runs, in one process, with no I/O but the journal's read:
 the master's core and loop are fed the journaled observations and proposals, and every
-Feedback and command they make must equal the journaled one; with `check`, the learners
-are fed the journaled Feedback stream and every journaled proposal must equal what its
-slave's learner proposes. `dsarsa replay` checks a run with it, and a restarted master
-rebuilds itself with it (its loop, core and participants, and each finished run's env
-measurements, re-derived from the env's requests).
+Feedback and command they make must equal the journaled one; given a learner factory, the
+learners are fed the journaled Feedback stream and every journaled proposal must equal
+what its slave's learner proposes. `dsarsa replay` checks a run with it, and a restarted
+master rebuilds itself with it (its loop, core and participants, and, given an env
+replay, each finished run's env measurements re-derived from the env's requests).
+
+The learners and the env are the other roles' code: the caller (deploy/) passes in the
+functions that build them, so the master role never imports another role.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from dsarsa.common.compose import (RunOutput, apply_request, build_env, build_learner, build_loop,
-                                   build_master, build_world)
 from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.journal import Close, EpisodeBegin, Header, RunBegin, RunEnd, Scan, Step, read
 from dsarsa.common.messages import Command, Observation
+from dsarsa.common.protocols import Learner
 from dsarsa.common.seeding import run_seed
 from dsarsa.common.wire import EpisodeStart
-from dsarsa.master.loop import Finished
+from dsarsa.master.build import build_loop, build_master
+from dsarsa.master.core import MasterCore
+from dsarsa.master.loop import Finished, MasterLoop
+from dsarsa.master.results import RunOutput
+
+LearnerFactory = Callable[[RunConfig, int], Learner]
+"""(config, run seed) -> every slave of the run, in one learner object."""
+DeriveEnv = Callable[[RunConfig, int, Sequence["EpisodeStart | Command"]], tuple[list, list, list]]
+"""(config, run seed, the run's requests to the env) -> its lags, command and applied steps."""
 
 STANDARD = ("seed", "episode_returns", "episode_lengths", "step_rewards", "predicted_delay")
 """The results' standard fields of a run, as `dsarsa run` writes them."""
@@ -57,14 +68,21 @@ class Replay:
 
 
 class Replayer:
-    """Folds a journal's records into its runs (one MasterLoop per run; with `check`, one
-    learner of every slave too; with `derive_env`, each finished run's env replayed)."""
+    """Folds a journal's records into its runs (one MasterLoop per run; with a learner
+    factory, one learner of every slave too; with an env replay, each finished run's env
+    replayed)."""
 
-    def __init__(self, path: Path, check: bool = True, derive_env: bool = False):
+    def __init__(self, path: Path, learners: LearnerFactory | None = None,
+                 env_replay: DeriveEnv | None = None):
         self.out = Replay(path)
-        self.check, self.derive_env = check, derive_env
+        self.learners, self.env_replay = learners, env_replay
+        self.check = learners is not None
         self.run = -1
-        self.loop = self.core = self.learner = None
+        self.cfg: RunConfig | None = None
+        self.seed = 0
+        self.loop: MasterLoop | None = None
+        self.core: MasterCore | None = None
+        self.learner: Learner | None = None
         self.request = None
         self.parts: list = []
         self.requests: list = []          # the current run's requests to the env, in order
@@ -78,7 +96,6 @@ class Replayer:
         self.out.header = h
         try:
             cfg = RunConfig.from_dict(h.config).resolve()
-            self.world = build_world(cfg)
         except ConfigError as exc:
             self.bad(f"its config is refused: {exc}")
         require(cfg.seed == h.seed, f"journal {self.out.path}: its root seed {h.seed} is not its "
@@ -96,7 +113,10 @@ class Replayer:
         self.run = r.run
         self.core = build_master(self.cfg, r.seed)
         self.loop = build_loop(self.cfg, self.core)
-        self.learner = build_learner(self.cfg, self.world, r.seed) if self.check else None
+        try:
+            self.learner = self.learners(self.cfg, r.seed) if self.learners is not None else None
+        except ConfigError as exc:
+            self.bad(f"its config is refused: {exc}")
         self.parts, self.requests = [], []
         self.seed = r.seed
         self.request = self.loop.start()
@@ -163,11 +183,8 @@ class Replayer:
                             f"in the journal; the replay has {self.core.steps} and "
                             f"{len(self.core.record.episode_lengths)}")
         lags: list = []
-        if self.derive_env:                  # the env's measurements: its requests, replayed
-            env, cs, ap = build_env(self.cfg, self.seed, self.world), [], []
-            for req in self.requests:
-                apply_request(env, req, cs, ap)
-            lags = env.lags
+        if self.env_replay is not None:      # the env's measurements: its requests, replayed
+            lags, cs, ap = self.env_replay(self.cfg, self.seed, self.requests)
             self.out.env.append((lags, cs, ap))
         self.out.outputs.append(RunOutput(self.core.record, lags))
         self.out.participants.append(self.parts)
@@ -191,10 +208,12 @@ class Replayer:
         return self.finish()
 
 
-def replay(path: Path) -> Replay:
-    """Every run of the journal at `path`, re-derived (ConfigError: a bad journal)."""
+def replay(path: Path, learners: LearnerFactory | None = None,
+           env_replay: DeriveEnv | None = None) -> Replay:
+    """Every run of the journal at `path`, re-derived (ConfigError: a bad journal), the
+    proposals checked against `learners`' when it is given."""
     scan = Scan(path)
-    out = Replayer(path).feed(read(path, scan))
+    out = Replayer(path, learners, env_replay).feed(read(path, scan))
     out.scan = scan
     return out
 

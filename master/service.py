@@ -21,21 +21,23 @@ from pathlib import Path
 
 import numpy as np
 
-from dsarsa.common.compose import (RunOutput, build_loop, build_master, results, world_shape,
-                                   write_json)
 from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.journal import Header, JournalError, JournalWriter
 from dsarsa.common.link import DelayedIntake, Latency
 from dsarsa.common.messages import Observation, Proposal
+from dsarsa.common.protocols import Spaces
 from dsarsa.common.seeding import generator, run_seed
 from dsarsa.common.transport import (DropLog, Inbox, Link, Outbox, Receiver, declare_token,
                                      open_session, role_logger)
 from dsarsa.common.wire import (REPLAY_PART, Ack, Drop, DropReport, End, EnvReplay, EnvReport,
                                 EpisodeStart, Keys, Limits, Ready, Replay, Start, Stop, decode, encode)
+from dsarsa.master.build import build_loop, build_master
 from dsarsa.master.core import MasterCore
 from dsarsa.master.loop import Finished
-from dsarsa.master.replay import STANDARD, Replayer, experienced, partial_run, run_streams
+from dsarsa.master.options import MasterOptions
+from dsarsa.master.replay import STANDARD, DeriveEnv, Replayer, experienced, partial_run, run_streams
+from dsarsa.master.results import RunOutput, results, write_json
 
 log = role_logger("master")
 
@@ -50,56 +52,6 @@ the router for everyone; past this lead a stopped slave costs deadlines, as it d
 demotion, until its lease ends and it is lost."""
 DECISIONS = 10_000
 """Decision times kept for the p50/p99 of the results: the last DECISIONS steps."""
-
-
-@dataclass(frozen=True)
-class MasterOptions:
-    """The master's own settings (its run settings are the RunConfig)."""
-
-    out: Path
-    """Results file."""
-    step_timeout: float = 2.0
-    """Seconds to wait for the slaves' proposals of a step."""
-    env_timeout: float = 10.0
-    """Seconds of env silence after which the run stops."""
-    ready_timeout: float = 60.0
-    """Seconds to wait for the env and the slaves to be present."""
-    link_latency: Latency = field(default_factory=Latency)
-    """Hold each message on the master<->env link D ± J ms (seeded)."""
-    progress_every: int = 500
-    """Print a progress line every N steps."""
-    demote_after: int = 3
-    """Missed deadlines in a row after which a slave is no longer waited for."""
-    resend_ms: float = 250.0
-    """A step message whose answers have not all come within this many ms is sent again."""
-    slave_timeout: float = 30.0
-    """Under wait: seconds a present slave may be silent on one step before it is taken out
-    as lost (dsarsa up then kills and restarts it, and it rejoins)."""
-    rejoin_timeout: float = 60.0
-    """Seconds a lost slave is waited for to rejoin (under wait) before the run goes on."""
-    on_slave_loss: str = "wait"
-    """wait: a present slave is waited for, however late (lock-step: results exact);
-    skip: after --step-timeout it is left out of the step, and demoted (real time)."""
-    journal: Path | None = None
-    """Run journal to write (dsarsa.common.journal); None: no journal."""
-    resume: bool = False
-    """Continue the batch of the existing `journal`: rebuild from it, then have the env
-    and the slaves rebuilt by replaying it to them."""
-
-    def __post_init__(self) -> None:
-        for name in ("step_timeout", "env_timeout", "ready_timeout"):
-            v = getattr(self, name)
-            require(v > 0 and v < float("inf"), f"--{name.replace('_', '-')} must be > 0 and finite, got {v}")
-        require(self.progress_every >= 1, f"--progress-every must be >= 1, got {self.progress_every}")
-        require(self.demote_after >= 1, f"--demote-after must be >= 1, got {self.demote_after}")
-        require(self.resend_ms > 0 and self.resend_ms < float("inf"),
-                f"--resend-ms must be > 0 and finite, got {self.resend_ms}")
-        require(self.slave_timeout > 0 and self.slave_timeout < float("inf"),
-                f"--slave-timeout must be > 0 and finite, got {self.slave_timeout}")
-        require(self.rejoin_timeout > 0 and self.rejoin_timeout < float("inf"),
-                f"--rejoin-timeout must be > 0 and finite, got {self.rejoin_timeout}")
-        require(self.on_slave_loss in ("wait", "skip"),
-                f"--on-slave-loss must be wait or skip, got {self.on_slave_loss!r}")
 
 
 class SlaveFaults:
@@ -145,9 +97,9 @@ class Abort(Exception):
 
 
 class MasterService:
-    def __init__(self, cfg: RunConfig, keys: Keys, out: Outbox, rx: Receiver, opts: MasterOptions,
-                 journal: JournalWriter | None = None):
-        self.cfg, self.keys, self.out, self.rx = cfg, keys, out, rx
+    def __init__(self, cfg: RunConfig, spaces: Spaces, keys: Keys, out: Outbox, rx: Receiver,
+                 opts: MasterOptions, journal: JournalWriter | None = None):
+        self.cfg, self.spaces, self.keys, self.out, self.rx = cfg, spaces, keys, out, rx
         self.journal = journal
         self.clock = time.monotonic          # every deadline's clock (tests put a fake one)
         self.resend = opts.resend_ms / 1000.0
@@ -174,10 +126,9 @@ class MasterService:
         self.progress_out = True             # progress lines on stdout (a pipe to dsarsa up)
         self.demote_after = opts.demote_after
         self.drop = DropLog(log)
-        world = world_shape(cfg)
         self.ks = cfg.slave_ks
         self.prop_keys = {k: keys.proposal(k) for k in self.ks}
-        self.limits = Limits(world.n_states, world.n_actions, max(self.ks))
+        self.limits = Limits(spaces.n_states, spaces.n_actions, max(self.ks))
         self.present: set[tuple[str, int]] = set()
         self.saw_self = False                # its own token seen: its loss means the router's
         self.members: set[int] = set()      # slaves taking part in the current run
@@ -277,10 +228,15 @@ class MasterService:
         elif self.run >= 0 and who[0] != "master" and not self.stopping:
             self.event(f"{name} {'present' if alive else 'gone'}")
 
+    def start_message(self, seed: int) -> Start:
+        """Start for run seed `seed`: the config, and the world's sizes for the slaves."""
+        sp = self.spaces
+        return Start(seed, self.cfg.to_dict(), (sp.n_states, sp.n_actions, sp.r_max))
+
     def send_start(self) -> None:
         """Start for the current run, to a role that (re)joins it mid-run (the others
         answer it again from their cache)."""
-        self.send(self.keys.start, Start(self.run_seed, self.cfg.to_dict()))
+        self.send(self.keys.start, self.start_message(self.run_seed))
 
     def gone(self, what: str) -> str:
         """What vanished, or the router if this master's own token vanished with it."""
@@ -309,7 +265,7 @@ class MasterService:
 
     def start_run(self, run: int, seed: int) -> None:
         self.run = run
-        start = Start(seed, self.cfg.to_dict())
+        start = self.start_message(seed)
         want = {ENV} | {("slave", k) for k in self.ks if ("slave", k) in self.present}
         ready: set[tuple[str, int]] = set()
         deadline = self.clock() + self.ready_timeout
@@ -338,7 +294,7 @@ class MasterService:
         if missing:
             self.event(f"slaves {missing} not ready; run {run} goes on without them")
 
-    # -- one run (master.engine.run_episodes, as messages) ---------------------------------
+    # -- one run (MasterLoop, answered with messages) ---------------------------------------
     def wait_obs(self, episode: int, step: int, request) -> Observation:
         """The env's Observation of (episode, step), the answer to `request` (the episode's
         start or the command of the step before), which is sent again every --resend-ms
@@ -827,7 +783,7 @@ def write_results(cfg: RunConfig, path, outputs, extras, svc: MasterService, err
     return data
 
 
-def resume(cfg: RunConfig, opts: MasterOptions, run_id: str):
+def resume(cfg: RunConfig, opts: MasterOptions, run_id: str, env_replay: DeriveEnv):
     """(journal writer, its fold, finished outputs, their extras) to continue the batch of
     the journal at opts.journal. A torn tail is cut; a journal of another run or config is
     refused. The finished runs are re-derived (the env's measurements by replaying its
@@ -839,7 +795,7 @@ def resume(cfg: RunConfig, opts: MasterOptions, run_id: str):
     if recovery.cut:
         log.warning("%s: cut", recovery.note)
     try:
-        folded = Replayer(opts.journal, check=False, derive_env=True)
+        folded = Replayer(opts.journal, env_replay=env_replay)
         folded.feed(recovery.records)
         head = folded.out.header
         require(head.run_id == run_id, f"--resume: the journal is of run {head.run_id}, not {run_id}")
@@ -874,14 +830,18 @@ def _interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
-def serve(cfg: RunConfig, opts: MasterOptions, run_id: str, link: Link) -> int:
-    """Run the batch of `cfg` as the master of run `run_id`; write opts.out; exit status."""
+def serve(cfg: RunConfig, spaces: Spaces, opts: MasterOptions, run_id: str, link: Link,
+          env_replay: DeriveEnv | None = None) -> int:
+    """Run the batch of `cfg`, in a world of `spaces`, as the master of run `run_id`; write
+    opts.out; exit status. `env_replay` re-derives a finished run's env measurements when
+    the master resumes (opts.resume needs it)."""
     path = opts.out
     keys = Keys(run_id)
     journal = resumed = None
     outputs, extras = [], []
     if opts.resume:
-        journal, resumed, outputs, extras = resume(cfg, opts, run_id)
+        require(env_replay is not None, "--resume: the master needs the env's replay to resume")
+        journal, resumed, outputs, extras = resume(cfg, opts, run_id, env_replay)
     elif opts.journal is not None:
         header = Header(run_id, cfg.to_dict(), cfg.seed, str(path.resolve()),
                         time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
@@ -894,7 +854,7 @@ def serve(cfg: RunConfig, opts: MasterOptions, run_id: str, link: Link) -> int:
     with open_session(link) as session:
         inbox, out = Inbox(session, keys.to_master, keys.wake("master")), Outbox(session)
         inbox.watch(keys.alive_any)
-        svc = MasterService(cfg, keys, out, Receiver(inbox), opts, journal)
+        svc = MasterService(cfg, spaces, keys, out, Receiver(inbox), opts, journal)
         token = declare_token(session, keys.alive_master)
         error, partial = None, None
         try:

@@ -1,7 +1,8 @@
 """`dsarsa slave --k K`: one dSARSA(λ)k slave (or single learner) as a Zenoh service.
 
-It holds build_learner(cfg, world, seed, [k]), the same slave as inside the in-process
-bank, and answers each Feedback with its Proposal (Alg. 2 lines 7 and 9).
+It holds build_learner(cfg, spaces, seed, [k]), the same slave as inside the in-process
+bank, and answers each Feedback with its Proposal (Alg. 2 lines 7 and 9). It is told its
+world's sizes in the master's Start and never builds a world.
 """
 
 from __future__ import annotations
@@ -16,9 +17,11 @@ from dsarsa.common.errors import require
 from dsarsa.common.messages import Feedback
 from dsarsa.common.transport import (DropLog, Inbox, Link, Outbox, Receiver, add_role_arguments,
                                      declare_token, open_session, role_logger)
-from dsarsa.common.compose import build_learner
 from dsarsa.common.control import ControlRole
+from dsarsa.common.config import RunConfig
+from dsarsa.common.protocols import Learner, Spaces
 from dsarsa.common.wire import Ack, Drop, Keys, Limits, Replay, Start
+from dsarsa.slave.build import build_learner, check_learners
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -36,7 +39,8 @@ class SlaveService(ControlRole):
         self.proposal_key = keys.proposal(k)
         self.drop = DropLog(log)
         self.run = -1
-        self.learner = None
+        self.learner: Learner | None = None
+        self.built: tuple[RunConfig, Spaces, int] | None = None   # to start over for a replay
         self.limits: Limits | None = None
         self.expect: tuple[int, int] | None = None   # (episode, step) of the next Feedback
         self.last_fb: Feedback | None = None          # the last Feedback learned, and its answer
@@ -44,17 +48,18 @@ class SlaveService(ControlRole):
         self.replayed = 0                             # Replay entries learned
 
     def on_start(self, run: int, start: Start) -> None:
-        got = self.start_config(run, start, self.learner is not None, shape_only=True)
-        if got is None:
+        cfg = self.start_config(run, start, self.learner is not None)
+        if cfg is None:
             return
-        cfg, world = got
         if self.k not in cfg.slave_ks:
             self.log.error("run %d has slaves %s, not k=%d: sitting it out", run, cfg.slave_ks, self.k)
             return
-        learner = build_learner(cfg, world, start.seed, [self.k])   # Alg. 2 line 3 (may refuse)
+        spaces = Spaces(*start.spaces)                           # the world's sizes, from the master
+        check_learners(cfg, spaces)                              # the model-size rule (may refuse)
+        learner = build_learner(cfg, spaces, start.seed, [self.k])   # Alg. 2 line 3 (may refuse)
         self.run, self.learner = run, learner
-        self.built = (cfg, world, start.seed)                    # to start over for a replay
-        self.limits = Limits(world.n_states, world.n_actions, max(cfg.slave_ks))
+        self.built = (cfg, spaces, start.seed)
+        self.limits = Limits(spaces.n_states, spaces.n_actions, max(cfg.slave_ks))
         self.expect, self.last_fb, self.answer, self.replayed = (0, 0), None, [], 0
         self.log.info("run %d: seed %d, %s k=%d", run, start.seed, cfg.algo, self.k)
         self.hello()
@@ -91,8 +96,8 @@ class SlaveService(ControlRole):
         one that was lost and came back): learned in order by a fresh learner, exactly as
         if it had been there, and answered only at its last entry."""
         if rep.first == 0:               # the stream from its start: a fresh learner takes it
-            cfg, world, seed = self.built
-            self.learner = build_learner(cfg, world, seed, [self.k])
+            cfg, spaces, seed = self.built
+            self.learner = build_learner(cfg, spaces, seed, [self.k])
             self.expect, self.last_fb, self.answer, self.replayed = (0, 0), None, [], 0
         if rep.first != self.replayed:
             self.drop(Drop("stale", f"replay from entry {rep.first}, expected {self.replayed}"),

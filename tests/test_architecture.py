@@ -3,8 +3,12 @@
 * the pure core imports no zenoh and no I/O module, and calls no open/print/input;
 * only the role services and the one transport helper import zenoh;
 * a role (envsvc, slave, master) imports only itself and common, never another role or deploy;
-* in common, only the composition root imports roles;
+* common imports no role (deploy/ composes them);
 * no import of a dsarsa module is deferred into a function, and there is no import cycle.
+
+Each process's whole import closure, run in a subprocess: the env service loads no slave
+or master code, a slave no env or master code, the master no slave code, and the
+commands that never touch the bus (run, plot, figures, replay, --help) never import zenoh.
 
 And the installed layout: one `dsarsa` namespace, no generic top-level name.
 """
@@ -24,11 +28,12 @@ ROOT = Path(__file__).resolve().parents[1]
 FOLDERS = ("common", "envsvc", "slave", "master", "deploy")
 ROLES = ("envsvc", "slave", "master")
 #: The shell: everything else is the pure core.
-#: (agents builds through the composition root, as the CLI does.)
-#: (journal writes and reads the run journal's file; master.replay folds one back.)
-SHELL = {"dsarsa.common.transport", "dsarsa.common.compose", "dsarsa.common.control",
-         "dsarsa.common.credentials", "dsarsa.common.agents", "dsarsa.common.journal",
-         "dsarsa.master.replay", "dsarsa.common.fileio", "dsarsa.common.provenance"}
+#: (journal writes and reads the run journal's file; master.replay folds one back; the
+#: env's builder reads maze files; the results schema is written to a file; the master's
+#: options name its files.)
+SHELL = {"dsarsa.master.options", "dsarsa.common.transport", "dsarsa.common.control", "dsarsa.common.credentials",
+         "dsarsa.common.journal", "dsarsa.common.fileio", "dsarsa.common.provenance",
+         "dsarsa.master.replay", "dsarsa.master.results", "dsarsa.envsvc.build"}
 ZENOH_ALLOWED = {"dsarsa.common.transport"}
 IO_MODULES = {"os", "sys", "io", "socket", "subprocess", "threading", "time", "pathlib", "shutil",
               "select", "selectors", "signal", "multiprocessing", "asyncio", "logging", "tempfile",
@@ -122,8 +127,8 @@ def violations(mods: dict[str, Imports]) -> list[str]:
                     bad.append(f"{where} inside a function: no deferred imports of our modules")
                 if pkg in ROLES and other != pkg and other != "common":
                     bad.append(f"{where}: a role imports only itself and common")
-                if pkg == "common" and other in ROLES and name != "dsarsa.common.compose":
-                    bad.append(f"{where}: in common only the composition root imports roles")
+                if pkg == "common" and other in ROLES:
+                    bad.append(f"{where}: common imports no role")
                 if not is_shell(name) and target in mods and is_shell(target):
                     bad.append(f"{where}: the pure core imports no shell module")
         if not is_shell(name):
@@ -157,7 +162,7 @@ def cycles(mods: dict[str, Imports]) -> list[str]:
 
 def test_the_import_contract_holds():
     mods = scan()
-    assert "dsarsa.master.loop" in mods and "dsarsa.common.compose" in mods
+    assert "dsarsa.master.loop" in mods and "dsarsa.deploy.compose" in mods
     assert violations(mods) == []
 
 
@@ -166,12 +171,13 @@ def test_the_import_contract_holds():
     ("slave/bank.py", "import time", "the pure core does no I/O"),
     ("master/choice.py", "from dsarsa.slave.bank import DSarsaBank", "a role imports only itself"),
     ("slave/single.py", "from dsarsa.deploy.report import summary", "a role imports only itself"),
-    ("common/wire.py", "from dsarsa.envsvc.core import EnvCore", "only the composition root"),
+    ("common/wire.py", "from dsarsa.envsvc.core import EnvCore", "common imports no role"),
+    ("common/control.py", "from dsarsa.slave.build import build_learner", "common imports no role"),
     ("master/core.py", "def f():\n    from dsarsa.master.choice import Master", "no deferred imports"),
     ("common/errors.py", "from dsarsa.common.config import RunConfig", "import cycle"),
     ("envsvc/core.py", "def f():\n    print('hi')", "calls print()"),
     ("master/loop.py", "from dsarsa import slave", "a role imports only itself"),
-    ("common/wire.py", "from dsarsa.common import compose", "the pure core imports no shell module"),
+    ("common/wire.py", "from dsarsa.common import journal", "the pure core imports no shell module"),
     ("master/choice.py", "from dsarsa.common.transport import Inbox", "the pure core imports no shell"),
     ("slave/bank.py", "x = __import__('zenoh')", "calls __import__()"),
     ("master/core.py", "import importlib\nm = importlib.import_module('dsarsa.slave.bank')", "import_module"),
@@ -219,10 +225,65 @@ def test_the_wheel_installs_one_dsarsa_namespace(tmp_path):
 
 def test_installed_dsarsa_imports_and_common_does_not(tmp_path):
     """From outside the repository, dsarsa.master imports and a bare `common` does not."""
-    ok = subprocess.run([sys.executable, "-c", "import dsarsa.master, dsarsa.common.compose"],
+    ok = subprocess.run([sys.executable, "-c", "import dsarsa.master, dsarsa.deploy.compose"],
                         cwd=tmp_path, capture_output=True, text=True)
     assert ok.returncode == 0, ok.stderr
     for generic in ("common", "master", "slave", "envsvc", "deploy"):
         no = subprocess.run([sys.executable, "-c", f"import {generic}"], cwd=tmp_path,
                             capture_output=True, text=True)
         assert no.returncode != 0 and "ModuleNotFoundError" in no.stderr, generic
+
+
+# -- each process's import closure ---------------------------------------------------------
+
+_LOADED = """
+import sys
+from dsarsa.deploy import cli
+try:
+    cli.main(sys.argv[2:])
+except SystemExit:
+    pass
+open(sys.argv[1], "w").write("\\n".join(sorted(sys.modules)))
+"""
+
+
+def loaded(tmp_path: Path, *argv: str) -> set[str]:
+    """The modules a `dsarsa ARGV` process has loaded once its command's module is in
+    (with --help, before it does any work). Imports are never deferred into functions
+    (the contract above), so this is the process's whole closure."""
+    out = tmp_path / "modules.txt"
+    proc = subprocess.run([sys.executable, "-c", _LOADED, str(out), *argv], capture_output=True,
+                          text=True, cwd=tmp_path, timeout=120)
+    assert proc.returncode == 0 and out.is_file(), proc.stderr
+    return set(out.read_text().split())
+
+
+def ours(mods: set[str], *packages: str) -> list[str]:
+    return sorted(m for m in mods if any(m == p or m.startswith(p + ".") for p in packages))
+
+
+def test_the_env_service_loads_no_slave_and_no_master_code(tmp_path):
+    mods = loaded(tmp_path, "envsvc", "--help")
+    assert "dsarsa.envsvc.service" in mods and "zenoh" in mods
+    assert ours(mods, "dsarsa.slave", "dsarsa.master") == []
+
+
+def test_a_slave_loads_no_env_and_no_master_code(tmp_path):
+    mods = loaded(tmp_path, "slave", "--help")
+    assert "dsarsa.slave.service" in mods and "dsarsa.slave.bank" in mods
+    assert ours(mods, "dsarsa.envsvc", "dsarsa.master") == []
+
+
+def test_the_master_loads_no_slave_code(tmp_path):
+    mods = loaded(tmp_path, "master", "--help")
+    assert "dsarsa.master.service" in mods
+    assert ours(mods, "dsarsa.slave") == []
+
+
+@pytest.mark.parametrize("argv", [("--help",), ("run", "--help"), ("plot", "--help"),
+                                  ("figures", "--help"), ("replay", "--help"), ("--version",)])
+def test_the_commands_off_the_bus_never_import_zenoh(tmp_path, argv):
+    mods = loaded(tmp_path, *argv)
+    assert ours(mods, "zenoh", "dsarsa.common.transport") == []
+    if argv[0] != "--help" and argv[0] != "--version":
+        assert f"dsarsa.deploy.{dict(run='runcmd', plot='plotcmd', replay='replaycmd').get(argv[0], argv[0])}" in mods

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from dsarsa.common.compose import run_once
+from dsarsa.deploy.compose import run_once
 from dsarsa.common.config import RunConfig
 from dsarsa.deploy.cli import main as cli_main
 from dsarsa.deploy.repro.specs import FIGURES

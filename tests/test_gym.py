@@ -14,8 +14,9 @@ gym = pytest.importorskip("gymnasium")
 
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
-from dsarsa.common.agents import make_agent  # noqa: E402
-from dsarsa.common.compose import build_env, make_world, run_once  # noqa: E402
+from dsarsa.deploy.agents import make_agent  # noqa: E402
+from dsarsa.envsvc.build import build_env, make_world  # noqa: E402
+from dsarsa.deploy.compose import run_once  # noqa: E402
 from dsarsa.common.config import RunConfig  # noqa: E402
 from dsarsa.common.errors import ConfigError  # noqa: E402
 from dsarsa.common.messages import Command  # noqa: E402
@@ -323,13 +324,20 @@ def test_an_env_failing_while_it_runs_is_one_line_and_the_finished_runs_are_kept
     assert data["incomplete"] is True
 
 
-def test_the_slaves_and_the_master_keep_no_gymnasium_env():
-    from dsarsa.common.compose import Spaces, world_shape
+def test_the_master_is_told_the_spaces_and_keeps_no_gymnasium_env(monkeypatch):
+    from dsarsa.common.protocols import Spaces
+    from dsarsa.envsvc import build
+    from dsarsa.envsvc.gymworld import GymWorld
+    closed = []
+    monkeypatch.setattr(GymWorld, "close", lambda self: closed.append(self.name))
     cfg = RunConfig(world="gym:Taxi-v4", delay="1", algo="dsarsa-x", kmax=2).resolve()
-    assert world_shape(cfg) == Spaces(500, 6, None)
+    assert build.world_spaces(cfg) == Spaces(500, 6, None)
     cfg = RunConfig(world="gym:FrozenLake-v1", delay="1", algo="mbs-rmax", slip=0.1).resolve()
-    assert world_shape(cfg) == Spaces(16, 4, 1.0)
-    assert type(world_shape(RunConfig(world="cliff").resolve())).__name__ == "Cliff"
+    assert build.world_spaces(cfg) == Spaces(16, 4, 1.0)
+    assert closed == ["gym:Taxi-v4", "gym:FrozenLake-v1"]      # made, read and closed
+    cliff = build.make_world("cliff")
+    assert build.world_spaces(RunConfig(world="cliff").resolve()) == Spaces(
+        cliff.n_states, cliff.n_actions, cliff.r_max)
 
 
 def test_action_delay_is_strict_about_its_inputs_and_passes_the_envs_info():

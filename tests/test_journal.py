@@ -23,7 +23,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from dsarsa.common import journal as J
-from dsarsa.common.compose import results, run_once, write_json
+from dsarsa.master.results import results, write_json
+from dsarsa.deploy.compose import run_once
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.messages import NO_ACTION, Command, Feedback, Proposal
 from dsarsa.common.seeding import run_seed

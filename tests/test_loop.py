@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dsarsa.common.compose import build_learner, build_world, run_once
+from dsarsa.slave.build import build_learner
+from dsarsa.envsvc.build import build_world
+from dsarsa.deploy.compose import run_once
 from dsarsa.common.config import RunConfig
 from dsarsa.common.messages import Command, Observation, Proposal
 from dsarsa.common.wire import EpisodeStart
@@ -59,7 +61,8 @@ def test_misuse_of_the_loop_is_an_error_not_a_silent_step():
 def test_driving_the_loop_by_hand_equals_run_once():
     """A third driver, written here, gives run_once's record: the loop is the code path."""
     cfg = RunConfig(world="wmaze", algo="dsarsa-x", kmax=6, episodes=3, runs=1).resolve()
-    from dsarsa.common.compose import build_env, build_master
+    from dsarsa.envsvc.build import build_env
+    from dsarsa.master.build import build_master
     env, master = build_env(cfg, 0), build_master(cfg, 0)
     bank = build_learner(cfg, build_world(cfg), 0)
     slaves = [build_learner(cfg, env.world, 0, [k]) for k in cfg.slave_ks]   # one per k

@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dsarsa.common.compose import results, run_once, write_json
+from dsarsa.master.results import results, write_json
+from dsarsa.deploy.compose import run_once
 from dsarsa.common.config import RunConfig
 from dsarsa.deploy.cli import main
 

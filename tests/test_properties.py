@@ -29,7 +29,7 @@ from dsarsa.envsvc.core import EnvCore
 from dsarsa.envsvc.delayline import DelayLine, DelaySchedule
 from dsarsa.envsvc.worlds import Slippery, parse_maze
 from dsarsa.master.choice import Master
-from dsarsa.common.compose import run_once
+from dsarsa.deploy.compose import run_once
 from dsarsa.slave.bank import DSarsaBank, LearnerOptions
 from dsarsa.slave.policies import Policy, UniformStream
 from dsarsa.slave.single import Slave
@@ -143,7 +143,7 @@ def test_k0_is_sarsa_lambda(world, alpha, gamma, lam, policy, seed, episodes, ma
 
 def test_k0_is_sarsa_lambda_on_a_long_noisy_cliff_run():
     """One endless episode past the bank's initial history buffers (paper 5.2.2 settings)."""
-    from dsarsa.common.compose import make_world
+    from dsarsa.envsvc.build import make_world
     world = make_world("cliff-noisy")
     pol = Policy.parse("softmax:0.5")
     opt = LearnerOptions(alpha=0.05, gamma=0.2, lam=0.4, policy=pol)
@@ -425,7 +425,7 @@ def test_greedy_warmup_bootstrap_equals_the_diagnostic_subclass(k, seed):
     """wmaze, delay k (hold), 25 episodes of at most 120 steps, the reference's actions
     executed: Slave and DSarsaBank with warmup_bootstrap="greedy" give the reference's
     proposals and Q bit for bit, and differ from the paper's rule."""
-    from dsarsa.common.compose import make_world
+    from dsarsa.envsvc.build import make_world
     assert 2 * k + 3 <= DSarsaBank.TRIM_EVERY                # see _greedy_bootstrap_bank
     world = make_world("wmaze")
     S, A = world.n_states, world.n_actions

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from dsarsa.common.compose import run_once
+from dsarsa.deploy.compose import run_once
 from dsarsa.common.config import RunConfig
 from dsarsa.deploy.repro import metrics, running
 from dsarsa.master.core import RunRecord

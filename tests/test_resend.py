@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dsarsa.common.compose import run_once
+from dsarsa.deploy.compose import run_once
 from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.journal import Header, JournalWriter
@@ -25,7 +25,9 @@ from dsarsa.common.transport import Received
 from dsarsa.common.journal import read as read_journal
 from dsarsa.common.wire import Keys, Replay, Start, encode
 from dsarsa.envsvc.service import EnvService
-from dsarsa.master.service import Abort, MasterOptions, MasterService
+from dsarsa.envsvc.build import replay_env, world_spaces
+from dsarsa.master.options import MasterOptions
+from dsarsa.master.service import Abort, MasterService
 from dsarsa.master.service import resume as resume_journal
 from dsarsa.slave.service import SlaveService
 
@@ -132,10 +134,10 @@ def wire(cfg: RunConfig, loss: float, seed: int = 0, lose=None, resend_ms: float
                          ready_timeout=10.0, progress_every=10**9, resend_ms=resend_ms,
                          on_slave_loss=on_slave_loss, journal=journal, resume=resume)
     if resume:
-        writer, folded, outputs, extras = resume_journal(cfg, opts, RID)
+        writer, folded, outputs, extras = resume_journal(cfg, opts, RID, replay_env)
     else:
         writer = None if journal is None else JournalWriter.create(journal, Header(RID, cfg.to_dict(), cfg.seed))
-    svc = MasterService(cfg, keys, bus.outbox(False), rx, opts, writer)
+    svc = MasterService(cfg, world_spaces(cfg), keys, bus.outbox(False), rx, opts, writer)
     if resume:
         svc.resumed = (folded, outputs, extras)
     svc.clock = clock
@@ -346,7 +348,7 @@ def test_a_slave_started_after_the_run_began_joins_it_from_the_journal(tmp_path)
     bus.slaves = [SlaveService(k, keys, bus.outbox(True), log) for k in (0, 1, 3)]
     opts = MasterOptions(out=Path("unused.json"), ready_timeout=1.0, progress_every=10**9,
                          journal=tmp_path / "j.dsj")
-    svc = MasterService(cfg, keys, bus.outbox(False), rx, opts,
+    svc = MasterService(cfg, world_spaces(cfg), keys, bus.outbox(False), rx, opts,
                         JournalWriter.create(tmp_path / "j.dsj", Header(RID, cfg.to_dict(), cfg.seed)))
     svc.clock, svc.progress_out = clock, False
     for who in [keys.alive_env, *(keys.alive_slave(k) for k in (0, 1, 3))]:
@@ -369,7 +371,7 @@ def test_a_slave_started_after_the_run_began_joins_it_from_the_journal(tmp_path)
     assert any("slave 2 rejoined: replayed 6" in e for e in svc.events), svc.events
     joined, twin = next(s for s in bus.slaves if s.k == 2), SlaveService(2, keys, bus.outbox(True), log)
     assert 60 <= joined.replayed <= 62
-    twin.handle(keys.start, encode(RID, 0, Start(svc.run_seed, cfg.to_dict())))
+    twin.handle(keys.start, encode(RID, 0, svc.start_message(svc.run_seed)))
     twin.on_replay(Replay(2, 0, False, [r.feedback for r in read_journal(tmp_path / "j.dsj")
                                         if type(r).__name__ == "Step"]))
     assert _learner_state(joined) == _learner_state(twin)     # as if it had been there
@@ -548,9 +550,11 @@ def test_resume_refuses_a_journal_of_another_config(tmp_path):
     JournalWriter.create(journal, Header(RID, cfg.to_dict(), cfg.seed)).close()
     other = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="2", steps=100, runs=1).resolve()
     with pytest.raises(ConfigError, match="the journal's config is not this run's"):
-        resume_journal(other, MasterOptions(out=tmp_path / "x.json", journal=journal, resume=True), RID)
+        resume_journal(other, MasterOptions(out=tmp_path / "x.json", journal=journal, resume=True), RID,
+                       replay_env)
     with pytest.raises(ConfigError, match="the journal is of run"):
-        resume_journal(cfg, MasterOptions(out=tmp_path / "x.json", journal=journal, resume=True), "other")
+        resume_journal(cfg, MasterOptions(out=tmp_path / "x.json", journal=journal, resume=True), "other",
+                       replay_env)
 
 
 def test_without_a_journal_the_routers_death_is_named_as_such():

@@ -164,7 +164,7 @@ while time.monotonic() < end:
     if mode == "attack":     # speak for slave 3, command the env, reconfigure and stop the run
         s.put(keys.proposal(3), encode(run_id, 0, Proposal(0, n, 3, 2, 1.0)))
         s.put(keys.cmd, encode(run_id, 0, Command(0, n, 0)))
-        s.put(keys.start, encode(run_id, 0, Start(0, {"world": "cliff", "kmax": 9})))
+        s.put(keys.start, encode(run_id, 0, Start(0, {"world": "cliff", "kmax": 9}, (10, 3, 10.0))))
         s.put(keys.stop, encode(run_id, 0, Stop("forged")))
         n += 1
     time.sleep(0.005)

@@ -17,7 +17,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from dsarsa.common.compose import build_learner, build_world, run_once
+from dsarsa.slave.build import build_learner
+from dsarsa.envsvc.build import build_world
+from dsarsa.deploy.compose import check_config, run_once
 from dsarsa.common.config import MODEL_LIMIT, RunConfig
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.messages import NO_ACTION, Feedback
@@ -305,10 +307,10 @@ def test_the_size_check_counts_the_tables_built_up_front(tmp_path):
     path.write_text(open_maze(100), encoding="utf-8")
     cfg = RunConfig(world=f"maze:{path}", algo="dsarsa-x", kmax=15, steps=10, runs=1).resolve()
     assert 16 * 10_000 * 4 * 3 * 8 <= MODEL_LIMIT
-    build_world(cfg)
+    check_config(cfg)
     with pytest.raises(ConfigError, match=r"model too large: 1 slave\(s\) x 10000 states x 4 "
                                           r"actions x 10000 states needs .* MiB up front"):
-        build_world(RunConfig(world=cfg.world, algo="mbs-rmax", k=5, steps=10).resolve())
+        check_config(RunConfig(world=cfg.world, algo="mbs-rmax", k=5, steps=10).resolve())
     with pytest.raises(ConfigError, match=r"model too large: 16 slave\(s\) x 2000000 states x 3 "
                                           r"actions needs 2,197 MiB up front"):
-        build_world(RunConfig(world="cliff", algo="dsarsa-x", h=2_000_000).resolve())
+        check_config(RunConfig(world="cliff", algo="dsarsa-x", h=2_000_000).resolve())

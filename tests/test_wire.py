@@ -62,7 +62,7 @@ def test_round_trip_every_kind(run, body):
 
 
 ONE_OF_EACH = [Observation(0, 1, 2, -1.0), Feedback(0, 1, 2, -1.0, 3), Proposal(0, 1, 2, 3, 0.5),
-               Command(0, 1, 2), Start(1, {"world": "wmaze"}), Ready("slave", 3), EpisodeStart(2),
+               Command(0, 1, 2), Start(1, {"world": "wmaze"}, (14, 4, None)), Ready("slave", 3), EpisodeStart(2),
                End(10), Stop("done"), EnvReport(0, 1, [-1, 5], [0, 1], [0, 1], {"stale": 1}),
                DropReport("env", 0, {}), Ack(0, 7, 2),
                Replay(2, 0, True, [Feedback(0, 0, NO_ACTION, 0.0, 3), Feedback(0, 1, 1, -1.0, 4)]),
@@ -251,12 +251,16 @@ def _roles():
     return keys, roles
 
 
+CLIFF = (10, 3, 10.0)
+"""The Spaces of the default cliff, as the master tells them in Start."""
+
+
 def test_start_builds_once_and_a_resent_start_is_answered_again():
     from dsarsa.common.config import RunConfig
     keys, roles = _roles()
     cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=5, steps=10).to_dict()
     for role, out, member, (name, k) in roles:
-        start = encode(RID, 0, Start(7, cfg))
+        start = encode(RID, 0, Start(7, cfg, CLIFF))
         role.handle(keys.start, start)
         built = role.learner if name == "slave" else role.env
         role.handle(keys.start, start)                              # the master resent it
@@ -268,7 +272,7 @@ def test_start_builds_once_and_a_resent_start_is_answered_again():
 def test_a_start_with_a_bad_config_is_dropped_as_config_and_nothing_is_built():
     keys, roles = _roles()
     for role, out, _, _ in roles:
-        role.handle(keys.start, encode(RID, 0, Start(7, {"world": "nowhere", "algo": "dsarsa-x"})))
+        role.handle(keys.start, encode(RID, 0, Start(7, {"world": "cliff", "algo": "nowhere"}, CLIFF)))
         assert role.drop.counts == {"config": 1} and out.sent == []
         assert role.run == -1
 
@@ -276,37 +280,57 @@ def test_a_start_with_a_bad_config_is_dropped_as_config_and_nothing_is_built():
 @pytest.mark.parametrize("world", ["maze:/dev/zero", "maze:/nonexistent/maze.txt", "maze:/"])
 def test_a_start_naming_an_unreadable_maze_is_dropped_without_reading_it(world):
     """A Start's world path comes off the network: a device, a folder or a missing file is
-    a "config" drop, never a read of /dev/zero."""
+    a "config" drop at the env, never a read of /dev/zero."""
     keys, roles = _roles()
-    for role, out, _, _ in roles:
-        role.handle(keys.start, encode(RID, 0, Start(7, {"world": world, "algo": "dsarsa-x"})))
-        assert role.drop.counts == {"config": 1} and out.sent == [] and role.run == -1
+    role, out, _, _ = next(r for r in roles if r[3][0] == "env")
+    role.handle(keys.start, encode(RID, 0, Start(7, {"world": world, "algo": "dsarsa-x"}, CLIFF)))
+    assert role.drop.counts == {"config": 1} and out.sent == [] and role.run == -1
 
 
-@pytest.mark.parametrize("config, rule", [
-    ({"world": "cliff", "algo": "dsarsa-x", "kmax": 10**12}, "--kmax must be <="),
-    ({"world": "cliff", "algo": "dsarsa-x", "h": 10_000_000}, "model too large"),
-    ({"world": "cliff", "algo": "dsarsa-k", "k": 2, "prefill": "7"}, "prefill"),
-    ({"world": "nowhere", "algo": "dsarsa-x"}, "--world"),
-    ({"world": None, "algo": "dsarsa-x"}, "config world must be str"),
-    ({"world": "cliff", "algo": "dsarsa-x", "h": 10.5}, "config h must be int"),
-    ({"world": "cliff", "algo": "dsarsa-k", "k": True}, "config k must be int"),
-    ({"world": "cliff", "algo": "dsarsa-x", "prefill": "\u00b2"}, "--prefill must be"),
-    ({"world": "maze:a\x00b", "algo": "dsarsa-x"}, "cannot read"),
-    ({"world": "cliff", "algo": "dsarsa-x", "confidence_window": 2**63}, "--confidence-window must be <="),
-    ({"world": "cliff", "algo": "mbs-rmax", "k": 5, "rmax_t": 10**12}, "--rmax-t must be <="),
-    ({"world": "cliff", "algo": "dsarsa-x", "delay": "0," * 500_000 + "0"}, "at most 1000 entries"),
-    ({"world": "cliff", "algo": "dsarsa-x", "delay": "5@0,\u00b2@9"}, "--delay must be K"),
+@pytest.mark.parametrize("config, spaces, rule, who", [
+    ({"world": "cliff", "algo": "dsarsa-x", "kmax": 10**12}, CLIFF, "--kmax must be <=", "env slave"),
+    ({"world": "cliff", "algo": "dsarsa-x"}, (10**9, 3, 10.0), "model too large", "slave"),
+    ({"world": "cliff", "algo": "mbs-rmax", "k": 3}, (10, 3, None), "needs R_max", "slave"),
+    ({"world": "cliff", "algo": "dsarsa-k", "k": 3, "prefill": "7"}, CLIFF, "prefill", "env"),
+    ({"world": "nowhere", "algo": "dsarsa-x"}, CLIFF, "--world", "env"),
+    ({"world": None, "algo": "dsarsa-x"}, CLIFF, "config world must be str", "env slave"),
+    ({"world": "cliff", "algo": "dsarsa-x", "h": 10.5}, CLIFF, "config h must be int", "env slave"),
+    ({"world": "cliff", "algo": "dsarsa-k", "k": True}, CLIFF, "config k must be int", "env slave"),
+    ({"world": "cliff", "algo": "dsarsa-x", "prefill": "\u00b2"}, CLIFF, "--prefill must be", "env slave"),
+    ({"world": "maze:a\x00b", "algo": "dsarsa-x"}, CLIFF, "cannot read", "env"),
+    ({"world": "cliff", "algo": "dsarsa-x", "confidence_window": 2**63}, CLIFF,
+     "--confidence-window must be <=", "env slave"),
+    ({"world": "cliff", "algo": "mbs-rmax", "k": 5, "rmax_t": 10**12}, CLIFF, "--rmax-t must be <=", "env slave"),
+    ({"world": "cliff", "algo": "dsarsa-x", "delay": "0," * 500_000 + "0"}, CLIFF, "at most 1000 entries",
+     "env slave"),
+    ({"world": "cliff", "algo": "dsarsa-x", "delay": "5@0,\u00b2@9"}, CLIFF, "--delay must be K", "env slave"),
 ])
-def test_a_start_fails_the_same_checks_as_the_cli(config, rule, caplog):
-    """Env and slaves run the CLI's checks on a Start's config, before building anything
-    (kmax 10**12 must be refused without making a list of 10**12 slaves)."""
+def test_a_start_fails_the_checks_of_the_role_it_reaches(config, spaces, rule, who, caplog):
+    """Env and slaves check a Start's config before building anything (kmax 10**12 must be
+    refused without making a list of 10**12 slaves): both resolve it as the CLI does; the
+    env checks the world and the prefill, a slave the model-size rule on the spaces the
+    master told it (it never builds a world)."""
     keys, roles = _roles()
-    for role, out, _, _ in roles:
+    for role, out, _, (name, _) in roles:
         caplog.clear()
-        role.handle(keys.start, encode(RID, 0, Start(7, config)))
-        assert role.drop.counts == {"config": 1} and out.sent == [] and role.run == -1
-        assert rule in caplog.text
+        role.handle(keys.start, encode(RID, 0, Start(7, config, spaces)))
+        if name in who.split():
+            assert role.drop.counts == {"config": 1} and out.sent == [] and role.run == -1
+            assert rule in caplog.text
+        else:
+            assert role.drop.counts == {} and role.run == 0, name
+
+
+@pytest.mark.parametrize("spaces, reason", [
+    ([10, 3], "type"), ("10,3,1", "type"), ([0, 3, 1.0], "range"), ([10, 0, None], "range"),
+    ([10, 3, float("inf")], "range"), ([10, 3, 1e300], "range"), ([10.0, 3, None], "type"),
+    ([True, 3, None], "type"), ([10, 3, "1"], "type"),
+])
+def test_a_start_with_bad_spaces_is_dropped(spaces, reason):
+    import msgpack
+    payload = msgpack.packb([SCHEMA, RID, KINDS.index(Start), 0, 7, {"world": "cliff"}, spaces])
+    got = decode(payload, RID)
+    assert isinstance(got, Drop) and got.reason == reason, got
 
 
 def test_a_reward_beyond_the_bound_is_a_range_drop():
@@ -331,7 +355,9 @@ def _master(items):
     from pathlib import Path
 
     from dsarsa.common.config import RunConfig
-    from dsarsa.master.service import MasterOptions, MasterService
+    from dsarsa.envsvc.build import world_spaces
+    from dsarsa.master.options import MasterOptions
+    from dsarsa.master.service import MasterService
 
     class Rx:
         def __init__(self):
@@ -346,7 +372,7 @@ def _master(items):
     cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=3, steps=10, runs=1).resolve()
     opts = MasterOptions(out=Path("unused.json"), step_timeout=0.01, env_timeout=0.01,
                          ready_timeout=0.01, progress_every=10**9)
-    svc = MasterService(cfg, Keys(RID), _Out(), Rx(), opts)
+    svc = MasterService(cfg, world_spaces(cfg), Keys(RID), _Out(), Rx(), opts)
     svc.run = 0
     return svc
 
@@ -386,7 +412,7 @@ def _started(name: str):
     keys, roles = _roles()
     role, out, member, _ = next(r for r in roles if r[3][0] == name)
     cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=5, steps=10).to_dict()
-    role.handle(keys.start, encode(RID, 0, Start(7, cfg)))
+    role.handle(keys.start, encode(RID, 0, Start(7, cfg, CLIFF)))
     out.sent.clear()
     return keys, role, out
 

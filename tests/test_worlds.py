@@ -10,7 +10,7 @@ import pytest
 
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.seeding import generator
-from dsarsa.common.compose import make_world, wmaze
+from dsarsa.envsvc.build import make_world, wmaze
 from dsarsa.envsvc.worlds import Cliff, Slippery, parse_maze
 
 UP, DOWN, RIGHT, LEFT = 0, 1, 2, 3
@@ -181,7 +181,7 @@ def test_noiseless_worlds_are_not_slippery():
 
 
 def test_a_maze_file_over_the_size_limit_or_not_a_regular_file_is_refused(tmp_path):
-    from dsarsa.common.compose import MAX_MAZE_BYTES, load_maze
+    from dsarsa.envsvc.build import MAX_MAZE_BYTES, load_maze
     big = tmp_path / "big.txt"
     big.write_bytes(b"#" * (MAX_MAZE_BYTES + 1))
     with pytest.raises(ConfigError, match="larger than"):

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dsarsa.common.compose import wmaze
+from dsarsa.envsvc.build import wmaze
 from dsarsa.deploy.repro.metrics import matrix
 from dsarsa.deploy.repro.specs import Figure
 from dsarsa.envsvc.worlds import Cliff

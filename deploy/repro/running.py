@@ -13,7 +13,10 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import replace
 
-from dsarsa.common.compose import RunOutput, build_world, learner_options, run_once
+from dsarsa.deploy.compose import run_once
+from dsarsa.envsvc.build import build_world
+from dsarsa.master.results import RunOutput
+from dsarsa.slave.build import learner_options
 from dsarsa.common.config import RunConfig
 from dsarsa.common.messages import Feedback, Proposal
 from dsarsa.deploy.repro.metrics import tie_counts, warmup_summary

@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from dsarsa.common.compose import RunOutput
+from dsarsa.master.results import RunOutput
 from dsarsa.common.config import DelaySchedule, RunConfig
 from dsarsa.deploy.repro.metrics import curve_metrics, mean_curve_settle, switch_metrics
 from dsarsa.deploy.repro.plots import draw_curves, draw_delay, draw_switch, draw_world

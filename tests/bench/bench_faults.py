@@ -22,7 +22,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from dsarsa.common.compose import results, run_once
+from dsarsa.master.results import results
+from dsarsa.deploy.compose import run_once
 from dsarsa.deploy.runargs import ArgumentParser, add_run_arguments, config_from_args
 
 STANDARD = ("seed", "episode_returns", "episode_lengths", "step_rewards", "predicted_delay")

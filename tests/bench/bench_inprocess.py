@@ -12,7 +12,7 @@ import statistics
 import time
 
 from dsarsa.common.config import RunConfig
-from dsarsa.common.compose import run_once
+from dsarsa.deploy.compose import run_once
 
 
 def measure(cfg: RunConfig) -> float:

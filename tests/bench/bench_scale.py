@@ -65,7 +65,8 @@ def worker(case: str, steps: int, repeats: int, kmax: int, old: str | None, fold
         from common.config import RunConfig, checked_world as build_world     # noqa: E402
         from master.engine import run_once                                     # noqa: E402
     else:
-        from dsarsa.common.compose import build_world, run_once                # noqa: E402
+        from dsarsa.envsvc.build import build_world                # noqa: E402
+        from dsarsa.deploy.compose import run_once                # noqa: E402
         from dsarsa.common.config import RunConfig                             # noqa: E402
         if case.startswith("gym:"):
             try:
@@ -92,7 +93,8 @@ def worker(case: str, steps: int, repeats: int, kmax: int, old: str | None, fold
 
 def crossover(steps: int, repeats: int, kmax: int, folder: str) -> None:
     """The bank with dense and with sparse traces on each maze, in this process."""
-    from dsarsa.common.compose import build_world, run_once
+    from dsarsa.envsvc.build import build_world
+    from dsarsa.deploy.compose import run_once
     from dsarsa.common.config import RunConfig
     from dsarsa.slave.bank import DSarsaBank
     print(f"bank traces, dense vs sparse, dsarsa-x kmax {kmax}, {steps} steps, median of {repeats} "

@@ -1,5 +1,8 @@
 """dsarsa's algorithms for your own loop: `action = agent.act(obs, reward, terminated, truncated)`.
 
+The public import path is `dsarsa.deploy.agents` (`make_agent`, `Agent`, `spaces_of`); the
+delay wrapper for a Gymnasium env is `dsarsa.envsvc.wrappers.ActionDelay`.
+
 An Agent is the learner side of `dsarsa run` (the same learners, the same master and the
 same Algorithm 2 loop, dsarsa.master.loop) driven by your calls instead of the env core:
 
@@ -25,12 +28,14 @@ from dataclasses import replace
 
 import numpy as np
 
-from dsarsa.common.compose import (Spaces, build_learner, build_loop, build_master, check_learners,
-                                   declared_r_max)
 from dsarsa.common.config import ALGOS, GYM_PREFIX, RunConfig
 from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.messages import Command, Observation
+from dsarsa.common.protocols import Spaces
 from dsarsa.common.wire import MAX_REWARD, EpisodeStart
+from dsarsa.envsvc.gymworld import declared_r_max
+from dsarsa.master.build import build_loop, build_master
+from dsarsa.slave.build import build_learner, check_learners
 
 
 def _integer(x) -> bool:
