@@ -12,9 +12,9 @@ from dsarsa.deploy.argparsing import ArgumentParser
 COMMANDS = {
     "run": ("dsarsa.deploy.runcmd", "run a batch of experiments in one process tree, write FILE.json"),
     "up": ("dsarsa.deploy.up", "run a batch as router, env, master and slave processes on Zenoh"),
-    "envsvc": ("dsarsa.envsvc.service", "the env service role (Zenoh)"),
+    "envsvc": ("dsarsa.deploy.envcmd", "the env service role (Zenoh)"),
     "master": ("dsarsa.deploy.mastercmd", "the master role (Zenoh); writes FILE.json"),
-    "slave": ("dsarsa.slave.service", "one slave role (Zenoh), --k K"),
+    "slave": ("dsarsa.deploy.slavecmd", "one slave role (Zenoh), --k K"),
     "router": ("dsarsa.deploy.router", "a Zenoh router session (no zenohd needed)"),
     "credentials": ("dsarsa.deploy.credcmd", "credentials for a role that joins from another host"),
     "figures": ("dsarsa.deploy.figures", "regenerate the paper's Figures 1-14 and the ablations, "

@@ -1,4 +1,4 @@
-"""`dsarsa envsvc`: the environment as a Zenoh service around EnvCore.
+"""The env role as a Zenoh service around EnvCore (its command line is `dsarsa envsvc`).
 
 Lock-step (default): each Command for the expected step is applied at once and answered
 with the next Observation. Real-time (--tick-ms T): once an episode's first command is in,
@@ -8,7 +8,6 @@ service records which command step each applied step used.
 
 from __future__ import annotations
 
-import argparse
 import time
 
 from dsarsa.common.config import RunConfig
@@ -18,8 +17,7 @@ from dsarsa.common.control import ControlRole
 from dsarsa.common.link import MAX_TICK_MS, DelayedIntake, Latency
 from dsarsa.common.protocols import World
 from dsarsa.common.seeding import generator
-from dsarsa.common.transport import (DropLog, Inbox, Link, Outbox, Receiver, add_role_arguments,
-                                     declare_token, open_session, role_logger)
+from dsarsa.common.transport import (DropLog, Inbox, Link, Outbox, Receiver, declare_token, open_session, role_logger)
 from dsarsa.common.wire import Drop, End, EnvReplay, EpisodeStart, Keys, Limits, Start, report_parts
 from dsarsa.envsvc.build import apply_request, build_env, build_world
 from dsarsa.envsvc.core import EnvCore
@@ -29,16 +27,6 @@ log = role_logger("env")
 
 EXIT_WORLD = 3
 """Exit status when the world itself failed: restarting would fail the same way."""
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    add_role_arguments(p)
-    p.add_argument("--tick-ms", type=float, default=0.0,
-                   help="real-time mode: advance every T ms (default 0: lock-step)")
-    p.add_argument("--link-latency-ms", default=None, metavar="D[:J]",
-                   help="hold each message from the master D ms (± J, seeded)")
-    p.add_argument("--master-timeout", type=float, default=30.0,
-                   help="exit if the master is absent this many seconds (default %(default)s)")
-
 
 class EnvService(ControlRole):
     role = "env"
@@ -206,23 +194,24 @@ class EnvService(ControlRole):
         return None
 
 
-def serve(args: argparse.Namespace) -> int:
-    keys = Keys(args.run_id)
-    require(0 <= args.tick_ms <= MAX_TICK_MS, f"--tick-ms must be in [0, {MAX_TICK_MS:g}], got {args.tick_ms}")
-    require(args.master_timeout > 0, f"--master-timeout must be > 0, got {args.master_timeout}")
-    latency = Latency.parse(args.link_latency_ms)
-    with open_session(Link.from_args(args, "env")) as session:
+def serve(run_id: str, link: Link, tick_ms: float, latency: Latency, master_timeout: float) -> int:
+    """Serve run `run_id` as its env on `link` until Stop (0), the master's absence for
+    `master_timeout` s (1) or the world's failure (EXIT_WORLD)."""
+    keys = Keys(run_id)
+    require(0 <= tick_ms <= MAX_TICK_MS, f"--tick-ms must be in [0, {MAX_TICK_MS:g}], got {tick_ms}")
+    require(master_timeout > 0, f"--master-timeout must be > 0, got {master_timeout}")
+    with open_session(link) as session:
         inbox, out = Inbox(session, keys.to_env, keys.wake("env")), Outbox(session)
         inbox.side(keys.to_all)
         inbox.watch(keys.alive_master)
-        svc = EnvService(keys, out, Receiver(inbox), args.tick_ms, latency)
+        svc = EnvService(keys, out, Receiver(inbox), tick_ms, latency)
         token = declare_token(session, keys.alive_env)             # once subscribed
         log.info("ready on %s", keys.root)
         master_gone = time.monotonic()
         try:
             while True:
                 times = [t for t in (svc.next_tick, None if master_gone is None
-                                     else master_gone + args.master_timeout) if t is not None]
+                                     else master_gone + master_timeout) if t is not None]
                 item = svc.rx.get(min(times) if times else None)
                 now = time.monotonic()
                 if item is None:
@@ -230,8 +219,8 @@ def serve(args: argparse.Namespace) -> int:
                         if svc._world(svc.on_tick, now) == "fail":
                             return EXIT_WORLD
                         continue
-                    if master_gone is not None and now >= master_gone + args.master_timeout:
-                        log.error("the master was absent for %.0f s: exiting", args.master_timeout)
+                    if master_gone is not None and now >= master_gone + master_timeout:
+                        log.error("the master was absent for %.0f s: exiting", master_timeout)
                         return 1
                     continue
                 if item.alive is not None:
@@ -246,6 +235,3 @@ def serve(args: argparse.Namespace) -> int:
             inbox.close()
             out.close()
 
-
-def main(args: argparse.Namespace) -> int:
-    return serve(args)

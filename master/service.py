@@ -16,15 +16,13 @@ import signal
 import sys
 import time
 from collections import Counter, deque
-from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.journal import Header, JournalError, JournalWriter
-from dsarsa.common.link import DelayedIntake, Latency
+from dsarsa.common.link import DelayedIntake
 from dsarsa.common.messages import Observation, Proposal
 from dsarsa.common.protocols import Spaces
 from dsarsa.common.seeding import generator, run_seed

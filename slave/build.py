@@ -64,7 +64,7 @@ def build_learner(cfg: RunConfig, spaces: Spaces, seed: int, ks: Sequence[int] |
     if cfg.algo == "mbs-rmax":
         (k,) = ks
         r_max = rmax_reward(cfg, spaces)
-        require(r_max is not None, f"--algo mbs-rmax needs R_max: give --rmax-r R")
+        require(r_max is not None, "--algo mbs-rmax needs R_max: give --rmax-r R")
         return MbsRmax(spaces.n_states, spaces.n_actions, k, cfg.gamma, cfg.rmax_t,
                        cfg.rmax_k1, r_max, generator(seed, "slave", k),
                        early_predict=cfg.early_predict, terminal_update=cfg.terminal_update)

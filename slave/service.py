@@ -1,4 +1,4 @@
-"""`dsarsa slave --k K`: one dSARSA(λ)k slave (or single learner) as a Zenoh service.
+"""One dSARSA(λ)k slave (or single learner) as a Zenoh service (`dsarsa slave --k K`).
 
 It holds build_learner(cfg, spaces, seed, [k]), the same slave as inside the in-process
 bank, and answers each Feedback with its Proposal (Alg. 2 lines 7 and 9). It is told its
@@ -7,7 +7,6 @@ world's sizes in the master's Start and never builds a world.
 
 from __future__ import annotations
 
-import argparse
 import os
 import signal
 import time
@@ -15,20 +14,12 @@ from pathlib import Path
 
 from dsarsa.common.errors import require
 from dsarsa.common.messages import Feedback
-from dsarsa.common.transport import (DropLog, Inbox, Link, Outbox, Receiver, add_role_arguments,
-                                     declare_token, open_session, role_logger)
+from dsarsa.common.transport import (DropLog, Inbox, Link, Outbox, Receiver, declare_token, open_session, role_logger)
 from dsarsa.common.control import ControlRole
 from dsarsa.common.config import RunConfig
 from dsarsa.common.protocols import Learner, Spaces
 from dsarsa.common.wire import Ack, Drop, Keys, Limits, Replay, Start
 from dsarsa.slave.build import build_learner, check_learners
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--k", type=int, required=True, help="the delay this slave assumes")
-    add_role_arguments(p)
-    p.add_argument("--master-timeout", type=float, default=30.0,
-                   help="exit if the master is absent this many seconds (default %(default)s)")
 
 
 class SlaveService(ControlRole):
@@ -161,25 +152,28 @@ def _stall(stall, log):
     signal.pause()                    # alive, its token declared, its queue filling up: until killed
 
 
-def main(args: argparse.Namespace) -> int:
-    require(args.k >= 0, f"--k must be >= 0, got {args.k}")
-    stall = _stop_reading_after(args.k)
-    log = role_logger(f"slave{args.k}")
-    keys = Keys(args.run_id)
-    with open_session(Link.from_args(args, f"slave-{args.k}")) as session:
+def serve(k: int, run_id: str, link: Link, master_timeout: float) -> int:
+    """Serve run `run_id` as its slave `k` on `link` until Stop (0) or the master's absence
+    for `master_timeout` s (1)."""
+    require(k >= 0, f"--k must be >= 0, got {k}")
+    require(master_timeout > 0, f"--master-timeout must be > 0, got {master_timeout}")
+    stall = _stop_reading_after(k)
+    log = role_logger(f"slave{k}")
+    keys = Keys(run_id)
+    with open_session(link) as session:
         inbox, out = Inbox(session, keys.to_slaves, keys.wake("slaves")), Outbox(session)
         inbox.side(keys.to_all)
         inbox.watch(keys.alive_master)
         rx = Receiver(inbox)
-        svc = SlaveService(args.k, keys, out, log)
-        token = declare_token(session, keys.alive_slave(args.k))   # once subscribed
+        svc = SlaveService(k, keys, out, log)
+        token = declare_token(session, keys.alive_slave(k))   # once subscribed
         log.info("ready on %s", keys.root)
         master_gone: float | None = time.monotonic()
         try:
             while True:
-                item = rx.get(None if master_gone is None else master_gone + args.master_timeout)
+                item = rx.get(None if master_gone is None else master_gone + master_timeout)
                 if item is None:
-                    log.error("the master was absent for %.0f s: exiting", args.master_timeout)
+                    log.error("the master was absent for %.0f s: exiting", master_timeout)
                     return 1
                 if item.alive is not None:
                     master_gone = None if item.alive else time.monotonic()
