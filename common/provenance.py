@@ -73,6 +73,15 @@ def provenance() -> dict[str, str | None]:
             "zenoh": _dist_version("eclipse-zenoh")}
 
 
+def describe(recorded: dict | None = None) -> str:
+    """A provenance on one line, this process's by default:
+    "dsarsa 0.1.0 (commit 3c33e7d4a1b2, Python 3.11.7, numpy 2.4.6, zenoh 1.10.2)"."""
+    p = provenance() if recorded is None else recorded
+    commit = f"commit {p['commit'][:12]}, " if p.get("commit") else ""
+    return (f"dsarsa {p.get('dsarsa')} ({commit}Python {p.get('python')}, numpy {p.get('numpy')}, "
+            f"zenoh {p.get('zenoh')})")
+
+
 def differences(recorded: object, current: dict[str, str | None] | None = None) -> list[str]:
     """What differs between a recorded provenance and this process's, one phrase each
     ("numpy 2.4.6 recorded, 2.3.0 here"); a missing or malformed record is one phrase."""

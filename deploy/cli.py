@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import sys
 
 from dsarsa.common.errors import ConfigError
-from dsarsa.deploy.runargs import ArgumentParser
+from dsarsa.common.provenance import describe
+from dsarsa.deploy.argparser import ArgumentParser
 
 #: subcommand -> (module, one-line help). Only the invoked command's module is imported.
 COMMANDS = {
@@ -25,10 +27,24 @@ COMMANDS = {
 }
 
 
+class _Version(argparse.Action):
+    """--version: the code's version, commit and Python, numpy and zenoh versions on one
+    line, then exit 0 (read from metadata: no role and no zenoh is imported)."""
+
+    def __init__(self, option_strings, dest, **kwargs):
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS,
+                         help="print the version, git commit and Python, numpy and zenoh versions, and exit")
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(describe())
+        parser.exit(0)
+
+
 def build_parser(command: str | None = None) -> ArgumentParser:
     """The parser; only `command`'s module is imported (the others are listed by name)."""
     p = ArgumentParser(prog="dsarsa", description="Reinforcement learning under control delay "
                        "(Saito, Narisawa & Shinohara, ICAART 2012).")
+    p.add_argument("--version", action=_Version)
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=ArgumentParser)
     sub.required = True
     for name, (module, help_text) in COMMANDS.items():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -190,3 +191,23 @@ def test_the_summary_of_no_finished_run_says_so():
     from dsarsa.deploy.report import summary
     text = summary({"config": {"algo": "dsarsa-x", "world": "cliff"}, "runs": []}, 1.0)
     assert text.startswith("dsarsa dsarsa-x on cliff: no run finished") and "-1" not in text
+
+
+def test_version_is_one_line_of_the_code_and_its_versions_and_imports_no_zenoh():
+    from dsarsa.common.provenance import provenance
+    here = provenance()
+    code = ("import sys\nfrom dsarsa.deploy.cli import main\n"
+            "try:\n    main(['--version'])\nexcept SystemExit as exc:\n    status = exc.code\n"
+            "print('zenoh' in sys.modules, 'dsarsa.deploy.runargs' in sys.modules, status, file=sys.stderr)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env={**os.environ, "COLUMNS": "20"})     # argparse would wrap at 20
+    assert proc.stderr.split() == ["False", "False", "0"], proc.stderr
+    assert proc.stdout.count("\n") == 1, proc.stdout
+    line = proc.stdout.strip()
+    assert line.startswith(f"dsarsa {here['dsarsa']} (") and line.endswith(")"), line
+    for part in (f"Python {here['python']}", f"numpy {here['numpy']}", f"zenoh {here['zenoh']}"):
+        assert part in line, (part, line)
+    assert here["commit"] is None or f"commit {here['commit'][:12]}" in line, line
+    script = subprocess.run([sys.executable, "-m", "dsarsa.deploy.cli", "--version"],
+                            capture_output=True, text=True)
+    assert script.returncode == 0 and script.stdout == proc.stdout and script.stderr == ""
