@@ -7,7 +7,7 @@ A journal is a sequence of self-delimiting records. Each record is
     payload  `length` bytes: one msgpack map with a "type" key
 
 The first record is the header (format FORMAT, the run id, the resolved config, the root
-seed, the results file); then, per run of the batch, a "run" record (run index, run seed),
+seed, the results file, the code that wrote it); then, per run of the batch, a "run" record (run index, run seed),
 an "episode" record at each episode's start, one "step" record per Feedback the master
 sent (all the Feedback's fields, the proposals it took, the command it chose; the slaves
 that took part are the ks of those proposals) and an "end" record once the run is in the
@@ -55,7 +55,9 @@ from pathlib import Path
 import msgpack
 
 from dsarsa.common.errors import ConfigError
+from dsarsa.common.fileio import atomic_write
 from dsarsa.common.messages import Command, Feedback, Proposal
+from dsarsa.common.provenance import provenance
 
 FORMAT = "dsarsa-journal/1"
 """The format's name and version, the header's "format"."""
@@ -85,6 +87,9 @@ class Header:
     """The results file the master writes (absolute path), if any."""
     created: str = ""
     """When the journal was made (UTC, ISO 8601), for people."""
+    provenance: dict | None = field(default_factory=provenance)
+    """The code that wrote the journal (dsarsa.common.provenance: version, commit, Python,
+    numpy, zenoh); this process's by default, None when read from a journal without one."""
 
 
 @dataclass(frozen=True)
@@ -174,7 +179,12 @@ def _typed(d) -> Record | None:
         results = d.get("results")
         if results is not None and not isinstance(results, str):
             raise TypeError("results is not a string")
-        return Header(d["run_id"], d["config"], _int(d["seed"]), results, str(d.get("created", "")))
+        made_by = d.get("provenance")
+        if made_by is not None and not (isinstance(made_by, dict) and all(
+                isinstance(k, str) and (v is None or isinstance(v, str)) for k, v in made_by.items())):
+            raise TypeError("provenance is not a map of names to strings")
+        return Header(d["run_id"], d["config"], _int(d["seed"]), results, str(d.get("created", "")),
+                      made_by)
     if kind == "run":
         return RunBegin(_int(d["run"]), _int(d["seed"]))
     if kind == "episode":
@@ -191,7 +201,8 @@ def _payload(rec: Record) -> dict:
     """The msgpack map of a record (step records are written by JournalWriter.step)."""
     if isinstance(rec, Header):
         return {"type": "header", "format": FORMAT, "run_id": rec.run_id, "config": rec.config,
-                "seed": rec.seed, "results": rec.results, "created": rec.created}
+                "seed": rec.seed, "results": rec.results, "created": rec.created,
+                "provenance": rec.provenance}
     if isinstance(rec, RunBegin):
         return {"type": "run", "run": rec.run, "seed": rec.seed}
     if isinstance(rec, EpisodeBegin):
@@ -364,14 +375,6 @@ def read_all(path: str | Path) -> tuple[list[Record], Scan]:
 
 # -- writing --------------------------------------------------------------------------------
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path.parent if str(path.parent) else ".", os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 @dataclass
 class Recovery:
     """What open_append found in an existing journal."""
@@ -402,20 +405,12 @@ class JournalWriter:
 
     @classmethod
     def create(cls, path: str | Path, header: Header, sync_every: float = SYNC_EVERY) -> "JournalWriter":
-        """A new journal holding `header`, made whole under a temporary name and then
-        renamed over `path` (an older journal there is replaced)."""
+        """A new journal holding `header`, made whole and synced under a temporary name and
+        then renamed over `path` (an older journal there is replaced), open for appending."""
         path = Path(path)
-        tmp = path.with_name(path.name + ".tmp")
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND | os.O_CLOEXEC, 0o600)
-        try:
-            data = pack(header)
-            os.write(fd, data)
-            os.fsync(fd)
-            os.replace(tmp, path)
-            _fsync_dir(path)
-        except BaseException:
-            os.close(fd)
-            raise
+        data = pack(header)
+        atomic_write(path, data, 0o600, durable=True)
+        fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CLOEXEC)
         return cls(fd, path, len(data), sync_every)
 
     @classmethod

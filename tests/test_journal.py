@@ -26,6 +26,7 @@ from dsarsa.common import journal as J
 from dsarsa.common.compose import results, run_once, write_json
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.messages import NO_ACTION, Command, Feedback, Proposal
+from dsarsa.common.provenance import provenance
 from dsarsa.common.seeding import run_seed
 from dsarsa.deploy.cli import main
 from dsarsa.deploy.runargs import ArgumentParser, add_run_arguments, config_from_args
@@ -226,6 +227,25 @@ def test_a_failed_write_leaves_no_torn_record_behind(tmp_path, monkeypatch):
     w.write(J.EpisodeBegin(0))
     w.close()
     assert J.read_all(path)[0] == [header(), J.RunBegin(0, 0), J.EpisodeBegin(0), J.Close(None)]
+
+
+def test_the_header_records_the_code_and_a_journal_without_it_still_reads(tmp_path):
+    path = tmp_path / "j.dsj"
+    J.JournalWriter.create(path, J.Header("new", {}, 0)).close()
+    got = J.read_all(path)[0][0]
+    assert got.provenance == provenance() and set(got.provenance) >= {"dsarsa", "commit", "python",
+                                                                       "numpy", "zenoh"}
+    assert oct(path.stat().st_mode & 0o777) == "0o600"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["j.dsj"]        # no temporary file left
+    old = {"type": "header", "format": J.FORMAT, "run_id": "old", "config": {"world": "cliff"},
+           "seed": 7, "results": None, "created": "2025-01-01T00:00:00Z"}  # written before the key
+    path.write_bytes(J.frame(msgpack.packb(old)) + J.pack(J.RunBegin(0, 7)) + J.pack(J.Close(None)))
+    recs, scan = J.read_all(path)
+    assert recs == [J.Header("old", {"world": "cliff"}, 7, None, "2025-01-01T00:00:00Z", None),
+                    J.RunBegin(0, 7), J.Close(None)] and scan.torn == 0
+    path.write_bytes(J.frame(msgpack.packb({**old, "provenance": ["dsarsa", "0.1.0"]})))
+    with pytest.raises(ConfigError, match="offset 0 is whole but malformed .*provenance"):
+        J.read_all(path)
 
 
 def test_a_file_that_is_not_a_journal_is_one_line_and_exit_2(tmp_path, capsys):
