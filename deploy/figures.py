@@ -27,7 +27,7 @@ from dsarsa.common.errors import ConfigError, require
 from dsarsa.deploy.repro import running
 from dsarsa.deploy.repro.report import render
 from dsarsa.deploy.repro.specs import Budget, cost, figure_runs, parse_only
-from dsarsa.deploy.repro.summary import figure_entry, settings_rows
+from dsarsa.deploy.repro.summary import figure_entry, settings_rows, summary_head
 from dsarsa.deploy.report import Progress
 from dsarsa.deploy.runcmd import expected_steps
 
@@ -112,10 +112,7 @@ def _main(args: argparse.Namespace) -> int:
         by_cfg.setdefault(cfg, []).append(res)
     complete = {cfg for cfg, outs in by_cfg.items() if all(o is not None for o in outs)}
 
-    summary: dict = {"runs": budget.runs, "seed": budget.seed, "jobs": args.jobs,
-                     "budget": {"episodes": budget.episodes, "steps": budget.steps,
-                                "max_steps": budget.max_steps},
-                     "incomplete": False, "figures": {}, "settings": []}
+    summary = summary_head(budget, args.jobs)
     skipped = []
     for f in figs:
         runs = per_fig.get(f.key, {})

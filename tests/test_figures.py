@@ -9,6 +9,7 @@ import pytest
 
 from dsarsa.common.compose import run_once
 from dsarsa.common.config import RunConfig
+from dsarsa.common.provenance import provenance
 from dsarsa.deploy.cli import main as cli_main
 from dsarsa.deploy.repro.specs import FIGURES
 
@@ -49,6 +50,7 @@ def test_summary_and_report(smoke):
                 {c.id: c.label for c in f.curves}
     assert summary["elapsed_seconds"] > 0 and summary["runs"] == 1
     assert summary["incomplete"] is False
+    assert summary["provenance"] == provenance()
     assert summary["claims"] and all(c["verdict"] in ("reproduced", "partly", "not", "inconclusive")
                                      for c in summary["claims"])
     text = report.read_text(encoding="utf-8")
@@ -77,6 +79,31 @@ def test_only_and_bad_input(tmp_path, capsys):
     assert cli_main(["figures", "--out", str(tmp_path), "--only", "99"]) == 2
     assert "unknown figure '99'" in capsys.readouterr().err
     assert cli_main(["figures", "--out", str(tmp_path), "--runs", "0"]) == 2
+
+
+def test_summary_records_the_code_and_the_csvs_do_not_depend_on_it(tmp_path, monkeypatch):
+    """Two runs of the same figures by code of different versions: summary.json says which
+    code made each, and every CSV is byte for byte the same."""
+    from dsarsa.common import provenance as P
+    flags = ["--runs", "1", "--only", "1,3,8", "--episodes", "2", "--max-steps", "150", "--jobs", "1"]
+    assert cli_main(["figures", "--out", str(tmp_path / "a"), *flags]) == 0
+    monkeypatch.setattr(P, "_dist_version", lambda name: "9.9.9")
+    monkeypatch.setattr(P, "_git_commit", lambda start: "f" * 40)
+    P.provenance.cache_clear()
+    try:
+        assert cli_main(["figures", "--out", str(tmp_path / "b"), *flags]) == 0
+    finally:
+        monkeypatch.undo()
+        P.provenance.cache_clear()
+    a, b = (json.loads((tmp_path / x / "summary.json").read_text(encoding="utf-8")) for x in "ab")
+    assert a["provenance"] == P.provenance()
+    assert b["provenance"] == {**P.provenance(), "dsarsa": "9.9.9", "commit": "f" * 40,
+                               "numpy": "9.9.9", "zenoh": "9.9.9"}
+    csvs = sorted(p.name for p in (tmp_path / "a").glob("*.csv"))
+    assert csvs == ["fig1.csv", "fig3.csv", "fig8.csv"]
+    for name in csvs:
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
+    assert "commit ffffffffffff" in (tmp_path / "b" / "REPRODUCTION.md").read_text(encoding="utf-8")
 
 
 def test_delay_schedule_is_applied_at_the_steps_it_names():

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+from dsarsa.common.provenance import describe
 from dsarsa.deploy.repro import rules
 from dsarsa.deploy.repro.rules import PAPER_BAND, PAPER_FIRST_EPISODE, PAPER_SETTLE_STEPS, as_good
 from dsarsa.deploy.repro.specs import ALGO_NAMES, WORLD_NAMES, WORLD_SHORT, initial_delay, switch_id
@@ -718,6 +719,8 @@ def render(summary: dict, rel: str) -> str:
            f"Elapsed: {summary['elapsed_seconds']:.1f} s in all ({t.get('pool_seconds', 0):.1f} s for "
            f"{t.get('tasks', 0)} runs, {t.get('total_steps', 0):,} steps, on {summary['jobs']} processes); "
            "the machine was shared, so timings are noisy.", ""]
+    if isinstance(summary.get("provenance"), dict):
+        out += [f"Code: {describe(summary['provenance'])}.", ""]
     if "cells" in v.f.get("fig1", {}).get("world", {}):
         out += ["## Readings", "", _readings(v)]
     if rows:

@@ -1,4 +1,5 @@
-"""One figure's entry in summary.json: drawn from its finished runs and measured.
+"""summary.json: its top level (`summary_head`: the code that made it and the budget) and
+one entry per figure, drawn from its finished runs and measured.
 
 Curves are keyed by their id, each with its legend label; `settings_rows` lists every
 resolved config the figure ran, which is where the report reads its parameters.
@@ -11,9 +12,19 @@ from pathlib import Path
 
 from dsarsa.common.compose import RunOutput
 from dsarsa.common.config import DelaySchedule, RunConfig
+from dsarsa.common.provenance import provenance
 from dsarsa.deploy.repro.metrics import curve_metrics, mean_curve_settle, switch_metrics
 from dsarsa.deploy.repro.plots import draw_curves, draw_delay, draw_switch, draw_world
-from dsarsa.deploy.repro.specs import CurveRun, Figure, initial_delay, switch_id
+from dsarsa.deploy.repro.specs import Budget, CurveRun, Figure, initial_delay, switch_id
+
+
+def summary_head(budget: Budget, jobs: int) -> dict:
+    """summary.json before its figures: the code that made it (`provenance`: version,
+    commit, Python, numpy, zenoh), the runs per curve, the root seed and the budget. The
+    CSVs beside it hold only plotted data, so they do not depend on the code's version."""
+    return {"provenance": provenance(), "runs": budget.runs, "seed": budget.seed, "jobs": jobs,
+            "budget": {"episodes": budget.episodes, "steps": budget.steps, "max_steps": budget.max_steps},
+            "incomplete": False, "figures": {}, "settings": []}
 
 
 def figure_entry(f: Figure, runs: Mapping[str, CurveRun],
