@@ -24,6 +24,7 @@ from pathlib import Path
 from dsarsa.common.compose import RunOutput, write_json
 from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import ConfigError, require
+from dsarsa.common.fileio import atomic_write
 from dsarsa.deploy.repro import running
 from dsarsa.deploy.repro.report import render
 from dsarsa.deploy.repro.specs import Budget, cost, figure_runs, parse_only
@@ -48,17 +49,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max-steps", type=int, help="cap on a maze episode (default 10000)")
 
 
-def _check_out(path: str) -> Path:
-    out = Path(path)
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out {path!r} exists and is not a folder")
-    parent = out.parent if str(out.parent) else Path(".")
-    if not out.exists() and not parent.is_dir():
-        raise ConfigError(f"--out folder {str(parent)!r} does not exist")
-    out.mkdir(exist_ok=True)
-    if not os.access(out, os.W_OK):
-        raise ConfigError(f"--out folder {path!r} is not writable")
-    return out
+def _make_folder(folder: Path, flag: str) -> Path:
+    """`folder`, made if it is missing (the folder holding it must exist), and writable;
+    a ConfigError names `flag` and the folder."""
+    if folder.exists() and not folder.is_dir():
+        raise ConfigError(f"{flag} folder {str(folder)!r} exists and is not a folder")
+    parent = folder.parent if str(folder.parent) else Path(".")
+    if not folder.exists() and not parent.is_dir():
+        raise ConfigError(f"{flag} folder {str(folder)!r} cannot be made: {str(parent)!r} does not exist")
+    folder.mkdir(exist_ok=True)
+    if not os.access(folder, os.W_OK):
+        raise ConfigError(f"{flag} folder {str(folder)!r} is not writable")
+    return folder
 
 
 def main(args: argparse.Namespace) -> int:
@@ -77,9 +79,9 @@ def _main(args: argparse.Namespace) -> int:
         require(v is None or v >= 1, f"--{name.replace('_', '-')} must be >= 1, got {v}")
     figs = parse_only(args.only)
     report = Path(args.report) if args.report else Path(args.out) / "REPRODUCTION.md"
-    if args.report:
-        require(report.parent.is_dir(), f"--report folder {str(report.parent)!r} does not exist")
-    out = _check_out(args.out)
+    require(not report.is_dir(), f"--report {str(report)!r} is a folder")
+    out = _make_folder(Path(args.out), "--out")
+    _make_folder(report.parent, "--report")
     budget = Budget(runs=args.runs, seed=args.seed, episodes=args.episodes, steps=args.steps,
                     max_steps=args.max_steps)
     t_start = time.perf_counter()
@@ -152,10 +154,7 @@ def _main(args: argparse.Namespace) -> int:
               + (f", skipped {', '.join(skipped)}" if skipped else "") + "; no report", file=sys.stderr)
         return 130
 
-    text = render(summary, os.path.relpath(out, report.parent))
-    tmp = report.with_name(report.name + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, report)
+    atomic_write(report, render(summary, os.path.relpath(out, report.parent)))
     write_json(out / "summary.json", summary)
     print(f"figures: {len(figs)} figure(s) in {out}, report {report}; {len(tasks)} runs, "
           f"{timing['total_steps']:,} steps; pool {t_pool:.1f} s, elapsed "

@@ -81,6 +81,22 @@ def test_only_and_bad_input(tmp_path, capsys):
     assert cli_main(["figures", "--out", str(tmp_path), "--runs", "0"]) == 2
 
 
+def test_the_report_folder_is_made_as_the_out_folder_is(tmp_path, capsys):
+    fresh = tmp_path / "fresh"
+    rc = cli_main(["figures", "--out", str(fresh), "--report", str(fresh / "REPORT.md"), "--runs", "1",
+                   "--only", "1,8"])
+    assert rc == 0 and (fresh / "REPORT.md").is_file() and (fresh / "fig1.png").is_file()
+    rc = cli_main(["figures", "--out", str(tmp_path / "figs"), "--report", str(tmp_path / "doc" / "R.md"),
+                   "--runs", "1", "--only", "1"])
+    assert rc == 0 and "](../figs/fig1.png)" in (tmp_path / "doc" / "R.md").read_text(encoding="utf-8")
+    capsys.readouterr()
+    rc = cli_main(["figures", "--out", str(tmp_path / "o"), "--report", str(tmp_path / "no" / "such" / "R.md"),
+                   "--runs", "1", "--only", "1"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and f"{str(tmp_path / 'no')!r} does not exist" in err, err
+    assert not (tmp_path / "no").exists()
+
+
 def test_summary_records_the_code_and_the_csvs_do_not_depend_on_it(tmp_path, monkeypatch):
     """Two runs of the same figures by code of different versions: summary.json says which
     code made each, and every CSV is byte for byte the same."""
