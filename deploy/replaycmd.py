@@ -9,18 +9,23 @@ what its slave's learner proposes. The re-derived runs are then compared with th
 file, field by field: seed, episode_returns, episode_lengths, step_rewards,
 predicted_delay, and which slaves took part in each step.
 
-Exit status: 0 equal, 1 different (the first difference is printed), 2 bad input.
+Exit status: 0 equal, 1 different (the first difference is printed), 2 bad input. Code
+other than this process's (the provenance in the journal's header and in the results file)
+is a warning on stderr, one line per file naming each difference; it leaves the status as
+it is.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from dsarsa.common.compose import results, write_json
 from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.journal import FILE_NAME, Header
+from dsarsa.common.provenance import differences
 from dsarsa.deploy.runargs import check_out_path
 from dsarsa.master.replay import STANDARD, Replay, replay
 
@@ -113,6 +118,15 @@ def compare_partial(got: dict, mine: dict) -> str | None:
     return None
 
 
+def warn_code(what: str, path: Path, recorded: object) -> None:
+    """One `warning:` line on stderr if the code `recorded` for a file is not this one."""
+    diffs = differences(recorded)
+    if diffs:
+        detail = "; ".join(diffs) if isinstance(recorded, dict) else diffs[0]
+        print(f"warning: {what} {path}: other code than this replay's ({detail})", file=sys.stderr,
+              flush=True)
+
+
 def main(args: argparse.Namespace) -> int:
     out = check_out_path(args.out) if args.out else None
     path = journal_path(args.rundir)
@@ -120,6 +134,7 @@ def main(args: argparse.Namespace) -> int:
     cfg, head = rep.cfg, rep.header
     print(f"dsarsa replay: {path}: run {head.run_id}, {len(rep.outputs)} of {cfg.runs} run(s) "
           f"finished, {rep.steps:,} steps re-derived", flush=True)
+    warn_code("journal", path, head.provenance)
     if rep.scan.torn:
         print(f"  note: {rep.scan.describe()}; ignored")
     if rep.close is None:
@@ -146,6 +161,7 @@ def main(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as exc:
         raise ConfigError(f"results file {str(rpath)!r}: cannot read ({type(exc).__name__}: {exc})") from None
     require(isinstance(data, dict), f"results file {str(rpath)!r} is not a results file")
+    warn_code("results file", rpath, data.get("provenance"))
     own = data.get("distributed", {}).get("run_id") if isinstance(data.get("distributed"), dict) else None
     require(own in (None, head.run_id), f"results file {str(rpath)!r} is of run {own}, and the "
             f"journal of run {head.run_id}")

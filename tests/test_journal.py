@@ -331,6 +331,37 @@ def test_replay_finds_a_doctored_proposal_and_a_doctored_results_file(tmp_path, 
     assert "results: equal" in text                # the master took what the journal says it took
 
 
+def test_replay_warns_once_per_file_made_by_other_code_and_keeps_its_status(tmp_path, capsys):
+    cfg = config(*CLIFF)
+    out, _ = journal_in_process(cfg, tmp_path / "c.run")
+    journal = tmp_path / "c.run" / J.FILE_NAME
+    data = journal.read_bytes()
+    _, payload = frames(data)[0]
+    head = msgpack.unpackb(payload)
+    head["provenance"] = {**head["provenance"], "numpy": "0.0.1", "commit": "abc"}
+    journal.write_bytes(J.frame(msgpack.packb(head)) + data[8 + len(payload):])
+    here = provenance()
+    results_data = json.loads(out.read_text())
+    for recorded, want in [(here, None), (None, "(no code version recorded)"),
+                           ({**here, "zenoh": "0.9"}, f"(zenoh 0.9 recorded, {here['zenoh']} here)")]:
+        results_data.pop("provenance", None)
+        if recorded is not None:
+            results_data["provenance"] = recorded
+        out.write_text(json.dumps(results_data))
+        rc = main(["replay", str(tmp_path / "c.run")])
+        said = capsys.readouterr()
+        assert rc == 0 and "results: equal to" in said.out, said
+        lines = said.err.splitlines()
+        assert lines[0] == (f"warning: journal {journal}: other code than this replay's (commit abc "
+                            f"recorded, {here['commit']} here; numpy 0.0.1 recorded, {here['numpy']} here)")
+        assert lines[1:] == ([] if want is None else
+                             [f"warning: results file {out}: other code than this replay's {want}"]), lines
+    results_data["runs"][0]["step_rewards"][5] += 1                 # a difference still exits 1
+    out.write_text(json.dumps(results_data))
+    assert main(["replay", str(tmp_path / "c.run")]) == 1
+    assert capsys.readouterr().err.count("warning: ") == 2
+
+
 def test_replay_of_an_unfinished_run_compares_its_partial_run(tmp_path, capsys):
     cfg = config(*CLIFF)
     out, outputs = journal_in_process(cfg, tmp_path / "p.run", finish=False)
