@@ -68,16 +68,34 @@ def atomic_write(path: str | Path, data: str | bytes, mode: int = 0o644, *,
 
 def read_bounded(path: str | Path, limit: int, what: str) -> bytes:
     """At most `limit` bytes of a regular file (never a FIFO, device or folder); any
-    failure is one ConfigError naming `what` and the path."""
-    p = Path(path)
+    failure is one ConfigError naming `what` and the path.
+
+    The file is opened without blocking (a FIFO swapped in after the check is not waited
+    on) and checked again, by its descriptor, before anything is read."""
+    name = repr(str(path))
+
+    def refuse(st: os.stat_result) -> None:
+        if stat.S_ISDIR(st.st_mode):
+            raise ConfigError(f"{what} {name}: is a folder, not a regular file")
+        if not stat.S_ISREG(st.st_mode):
+            raise ConfigError(f"{what} {name}: not a regular file")
+        if st.st_size > limit:
+            raise ConfigError(f"{what} {name}: larger than {limit} bytes")
+
     try:
-        if not stat.S_ISREG(p.stat().st_mode):
-            raise ConfigError(f"{what} {str(path)!r}: not a regular file")
-        with p.open("rb") as f:
-            data = f.read(limit + 1)
+        refuse(os.stat(path))
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+        try:
+            refuse(os.fstat(fd))
+            with os.fdopen(fd, "rb", closefd=False) as f:
+                data = f.read(limit + 1)
+        finally:
+            os.close(fd)
+    except ConfigError:
+        raise
     except (OSError, ValueError) as exc:        # ValueError: a NUL in the path
         detail = getattr(exc, "strerror", None) or exc
-        raise ConfigError(f"{what} {str(path)!r}: cannot read ({detail})") from None
+        raise ConfigError(f"{what} {name}: cannot read ({detail})") from None
     if len(data) > limit:
-        raise ConfigError(f"{what} {str(path)!r}: larger than {limit} bytes")
+        raise ConfigError(f"{what} {name}: larger than {limit} bytes")
     return data
