@@ -15,7 +15,6 @@ import ipaddress
 import json
 import os
 import stat
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,6 +25,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from dsarsa.common.errors import ConfigError, require
+from dsarsa.common.fileio import atomic_write, read_bounded
 
 FORMAT = "dsarsa-credentials/1"
 FOLDER = "credentials"
@@ -56,34 +56,6 @@ def _pem(cert: x509.Certificate) -> bytes:
 def _key_pem(key) -> bytes:
     return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
                              serialization.NoEncryption())
-
-
-def _write_private(path: Path, data: bytes) -> None:
-    """Write a file that holds a private key: a new file of ours, mode 0600 from its
-    creation on (mkstemp: O_EXCL, so no planted file or symlink is followed), then
-    renamed over `path`."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            os.fchmod(f.fileno(), 0o600)
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
-def _read_regular(path: Path, limit: int, what: str) -> bytes:
-    """At most `limit` bytes of a regular file (never a FIFO, device or folder)."""
-    try:
-        if not stat.S_ISREG(path.stat().st_mode):
-            raise ConfigError(f"{what} {str(path)!r}: not a regular file")
-        with path.open("rb") as f:
-            data = f.read(limit + 1)
-    except OSError as exc:
-        raise ConfigError(f"{what} {str(path)!r}: cannot read ({exc.strerror or exc})") from None
-    require(len(data) <= limit, f"{what} {path}: larger than {limit} bytes")
-    return data
 
 
 def _private_folder(folder: Path) -> None:
@@ -120,11 +92,11 @@ class Bundle:
     def save(self, path: Path) -> None:
         doc = {"format": FORMAT, "role": self.role, "ca": self.ca.decode(),
                "cert": self.cert.decode(), "key": self.key.decode()}
-        _write_private(Path(path), json.dumps(doc, indent=1).encode())
+        atomic_write(path, json.dumps(doc, indent=1).encode(), 0o600)   # a private key: 0600 from creation
 
     @classmethod
     def load(cls, path: str | Path) -> "Bundle":
-        data = _read_regular(Path(path), MAX_BUNDLE, "--credentials")
+        data = read_bounded(path, MAX_BUNDLE, "--credentials")
         try:
             doc = json.loads(data)
         except (ValueError, RecursionError) as exc:
@@ -195,8 +167,8 @@ class Authority:
         cert_path, key_path = folder / "ca.pem", folder / "ca.key"
         if cert_path.exists() or key_path.exists():
             try:
-                cert = x509.load_pem_x509_certificate(_read_regular(cert_path, MAX_BUNDLE, "CA"))
-                key = serialization.load_pem_private_key(_read_regular(key_path, MAX_BUNDLE, "CA key"),
+                cert = x509.load_pem_x509_certificate(read_bounded(cert_path, MAX_BUNDLE, "CA"))
+                key = serialization.load_pem_private_key(read_bounded(key_path, MAX_BUNDLE, "CA key"),
                                                          password=None)
             except (OSError, ValueError, TypeError) as exc:
                 raise ConfigError(f"credentials in {folder}: the CA cannot be read "
@@ -212,8 +184,8 @@ class Authority:
                 .add_extension(_usage(ca=True), critical=True)
                 .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
                 .sign(key, hashes.SHA256()))
-        _write_private(key_path, _key_pem(key))
-        cert_path.write_bytes(_pem(cert))
+        atomic_write(key_path, _key_pem(key), 0o600)
+        atomic_write(cert_path, _pem(cert))
         return cls(folder, cert, key)
 
     def issue(self, name: str, hosts: tuple[str, ...] = (), not_before: dt.datetime | None = None,

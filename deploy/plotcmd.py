@@ -11,9 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
-import os
-import stat
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,8 +19,9 @@ import numpy as np
 
 from dsarsa.common.config import DEFAULT_SLIP, DelaySchedule, RunConfig
 from dsarsa.common.errors import ConfigError, require
+from dsarsa.common.fileio import read_bounded
 from dsarsa.deploy.repro.metrics import matrix
-from dsarsa.deploy.repro.plots import _band, _plt, moving, write_csv
+from dsarsa.deploy.repro.plots import _band, _plt, moving, save_png, write_csv
 from dsarsa.deploy.runargs import check_out_path
 
 MAX_RESULTS_BYTES = 512 << 20
@@ -57,32 +55,6 @@ class Results:
 
 
 # -- reading and checking ----------------------------------------------------------------
-
-def _read_bytes(path: Path) -> bytes:
-    """At most MAX_RESULTS_BYTES of a regular file; opened without blocking so a FIFO
-    is refused rather than waited on."""
-    try:
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
-    except (OSError, ValueError) as exc:       # ValueError: a NUL in the path
-        raise ConfigError(f"results file {str(path)!r}: cannot read "
-                          f"({getattr(exc, 'strerror', None) or exc})") from None
-    try:
-        st = os.fstat(fd)
-        if stat.S_ISDIR(st.st_mode):
-            raise ConfigError(f"results file {str(path)!r}: is a folder, not a regular file")
-        require(stat.S_ISREG(st.st_mode), f"results file {str(path)!r}: not a regular file")
-        require(st.st_size <= MAX_RESULTS_BYTES,
-                f"results file {str(path)!r}: larger than {MAX_RESULTS_BYTES} bytes ({st.st_size})")
-        with os.fdopen(fd, "rb", closefd=False) as f:
-            data = f.read(MAX_RESULTS_BYTES + 1)
-    except OSError as exc:
-        raise ConfigError(f"results file {str(path)!r}: cannot read ({exc.strerror or exc})") from None
-    finally:
-        os.close(fd)
-    require(len(data) <= MAX_RESULTS_BYTES,
-            f"results file {str(path)!r}: larger than {MAX_RESULTS_BYTES} bytes")
-    return data
-
 
 def _no_constant(name: str):
     raise ValueError(f"{name} is not a JSON number")
@@ -165,7 +137,7 @@ def _check_run(cfg: RunConfig, run, where: str) -> None:
 
 
 def read_results(path: Path) -> Results:
-    data = _read_bytes(path)
+    data = read_bounded(path, MAX_RESULTS_BYTES, "results file")
     try:
         payload = json.loads(data, parse_constant=_no_constant)
     except (ValueError, RecursionError) as exc:   # ValueError: bad JSON, not UTF-8, NaN
@@ -304,15 +276,7 @@ def draw(files: Sequence[Results], window: int, png: Path, csv_path: Path) -> No
     fig.suptitle(f"{names if len(names) <= 100 else names[:97] + '...'}\n"
                  "(line: mean over runs; band: 25-75 percentile over runs)", fontsize=10)
     fig.tight_layout()
-    tmp = png.with_name(png.name + ".tmp")
-    try:
-        fig.savefig(tmp, format="png", dpi=110)
-        os.replace(tmp, png)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    finally:
-        plt.close(fig)
+    save_png(fig, png)
     write_csv(csv_path, CSV_HEADER, rows)
 
 

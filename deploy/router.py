@@ -9,16 +9,15 @@ import argparse
 import json
 import os
 import signal
-import stat
 import threading
-from pathlib import Path
 
 from dsarsa.common.errors import ConfigError, require
+from dsarsa.common.fileio import read_bounded
 from dsarsa.common.transport import (USER_RUNTIME, WAKE, Link, add_session_arguments, open_session,
                                      role_logger)
 
 #: The router serves every link: with the roles' single-worker runtime, one slow client's
-#: socket stalled the whole router until the leases expired.
+#: socket would stall the whole router until the leases expire.
 ROUTER_RUNTIME = ("(app: (worker_threads: 2), net: (worker_threads: 2), rx: (worker_threads: 2), "
                   "tx: (worker_threads: 2))")
 
@@ -34,14 +33,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def load_policy(path: str) -> dict:
-    p = Path(path)
+    data = read_bounded(path, MAX_POLICY, "--acl")
     try:
-        require(stat.S_ISREG(p.stat().st_mode), f"--acl {path!r}: not a regular file")
-        with p.open("rb") as f:
-            data = f.read(MAX_POLICY + 1)
-        require(len(data) <= MAX_POLICY, f"--acl {path}: larger than {MAX_POLICY} bytes")
         policy = json.loads(data)
-    except (OSError, ValueError, RecursionError) as exc:
+    except (ValueError, RecursionError) as exc:
         raise ConfigError(f"--acl {path!r}: cannot read a policy ({type(exc).__name__})") from None
     require(isinstance(policy, dict) and policy.get("enabled") is True
             and policy.get("default_permission") == "deny" and policy.get("subjects"),

@@ -327,7 +327,7 @@ def test_replay_finds_a_doctored_proposal_and_a_doctored_results_file(tmp_path, 
     k = doctor_a_proposal(tmp_path / "c.run" / J.FILE_NAME)
     rc = main(["replay", str(tmp_path / "c.run")])
     text = capsys.readouterr().out
-    assert rc == 1 and f"MISMATCH: run 0 episode 0 step " in text and f"slave {k} proposed" in text, text
+    assert rc == 1 and "MISMATCH: run 0 episode 0 step " in text and f"slave {k} proposed" in text, text
     assert "results: equal" in text                # the master took what the journal says it took
 
 

@@ -8,13 +8,13 @@ reads.
 from __future__ import annotations
 
 import csv
-import os
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from dsarsa.common.compose import wmaze
+from dsarsa.common.fileio import atomic_file
 from dsarsa.deploy.repro.metrics import matrix
 from dsarsa.deploy.repro.specs import Figure
 from dsarsa.envsvc.worlds import Cliff
@@ -48,12 +48,20 @@ def moving(m: np.ndarray, w: int) -> np.ndarray:
 
 
 def write_csv(path: Path, header: Sequence[str], rows) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="", encoding="utf-8") as f:
+    """A CSV of `header`, then `rows`, written atomically (UTF-8, the csv module's line ends)."""
+    with atomic_file(path) as f:
         w = csv.writer(f)
         w.writerow(header)
         w.writerows(rows)
-    os.replace(tmp, path)
+
+
+def save_png(fig, path: Path) -> None:
+    """`fig` as a PNG at `path` (110 dpi), written atomically; the figure is closed."""
+    try:
+        with atomic_file(path, text=False) as f:
+            fig.savefig(f, format="png", dpi=110)
+    finally:
+        _plt().close(fig)
 
 
 def _finish(fig, ax, path: Path, title: str) -> None:
@@ -61,8 +69,7 @@ def _finish(fig, ax, path: Path, title: str) -> None:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8.5, loc="upper left", bbox_to_anchor=(1.01, 1.0), framealpha=0.9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    _plt().close(fig)
+    save_png(fig, path)
 
 
 def draw_curves(spec: Figure, curves: Sequence[tuple[str, Sequence[RunRecord]]], out: Path) -> None:
@@ -164,8 +171,7 @@ def draw_switch(spec: Figure, curves: Sequence[tuple[str, str, Sequence[RunRecor
     fig.suptitle(f"{spec.title}\n(line: mean over {runs} runs; band: 25-75 percentile over runs)",
                  fontsize=11)
     fig.tight_layout()
-    fig.savefig(out / f"{spec.key}.png", dpi=110)
-    plt.close(fig)
+    save_png(fig, out / f"{spec.key}.png")
     write_csv(out / f"{spec.key}.csv",
               ("curve", "step", "predicted_delay_mean", "reward_mean", "runs"), rows)
 
@@ -198,8 +204,7 @@ def draw_world(spec: Figure, out: Path, h: int) -> dict:
         ax.set_title("Figure 1: W-maze (our reconstruction)\n"
                      "cell: state, shortest steps to GOAL; start uniform over free cells", fontsize=9)
         fig.tight_layout()
-        fig.savefig(out / "fig1.png", dpi=110)
-        plt.close(fig)
+        save_png(fig, out / "fig1.png")
         write_csv(out / "fig1.csv", ("row", "col", "cell", "state", "steps_to_goal"), rows)
         starts = list(maze.starts)
         return {"cells": maze.n_states, "rows": n_rows, "cols": n_cols, "actions": maze.n_actions,
@@ -221,7 +226,6 @@ def draw_world(spec: Figure, out: Path, h: int) -> dict:
     ax.axis("off")
     ax.set_title(f"Figure 8: cliff edge, h = {h} (actions LEFT, STAY, RIGHT; reward +i in s_i)", fontsize=9)
     fig.tight_layout()
-    fig.savefig(out / "fig8.png", dpi=110)
-    plt.close(fig)
+    save_png(fig, out / "fig8.png")
     write_csv(out / "fig8.csv", ("state", "reward", "note"), rows)
     return {"h": h, "actions": cliff.n_actions, "best_reward_per_step": float(h)}
