@@ -331,7 +331,9 @@ _ALLOWED = {"str": {str}, "str | int": {str, int}, "str | int | None": {str, int
 
 #: Bounds that keep a config from the wire from asking for unbounded work.
 MAX_REWARD = 1e9
-"""The largest reward magnitude anywhere (the wire's bound on a reward)."""
+"""The largest reward magnitude anywhere: the wire refuses a larger one (a forged stream of
+1e308 would make Q inf, then nan), a world that returns one fails, and --rmax-r is
+bounded by it."""
 MAX_SEED = 2**63 - 1
 MAX_KMAX = 1024
 MAX_RMAX_T = 10_000

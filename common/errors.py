@@ -1,4 +1,9 @@
-"""The one error type for bad user input (CLI arguments, files, settings)."""
+"""The one error type for bad user input (CLI arguments, files, settings), and the exit
+statuses the roles share beyond it."""
+
+EXIT_WORLD = 3
+"""The env service's exit status when its world failed: `dsarsa up` does not restart it
+(a world that fails once fails again on the same requests)."""
 
 
 class ConfigError(ValueError):

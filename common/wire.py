@@ -27,21 +27,23 @@ from dataclasses import dataclass, field
 
 import msgpack
 
+from dsarsa.common.config import MAX_REWARD
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.messages import NO_ACTION, Command, Feedback, Observation, Proposal
 
 SCHEMA = 1
 MAX_MESSAGE = 1 << 20          # bytes; reports are split into parts far below this
 REPORT_PART = 2000             # list entries per EnvReport part
-_RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+"""What a run id may be: the key namespace dsarsa/RUN_ID."""
 
 
 class Keys:
     """Every key expression of one run."""
 
     def __init__(self, run_id: str):
-        if not _RUN_ID.match(run_id):
-            raise ConfigError(f"--run-id must match {_RUN_ID.pattern}, got {run_id!r}")
+        if not RUN_ID.match(run_id):
+            raise ConfigError(f"--run-id must match {RUN_ID.pattern}, got {run_id!r}")
         self.run_id = run_id
         root = self.root = f"dsarsa/{run_id}"
         self.cmd = f"{root}/env/cmd"
@@ -341,8 +343,6 @@ def _drops(v) -> dict:
 _SCALARS = (type(None), bool, int, float, str)
 
 
-MAX_REWARD = 1e9
-"""|reward| above this is refused: a forged stream of 1e308 would make Q inf, then nan."""
 _OBS, _FB, _PROP, _CMD = (KINDS.index(c) for c in (Observation, Feedback, Proposal, Command))
 
 

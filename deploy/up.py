@@ -25,10 +25,10 @@ from pathlib import Path
 from dsarsa.common.access import access_control, check_endpoint, endpoint_host
 from dsarsa.common.config import RunConfig
 from dsarsa.common.credentials import Authority
-from dsarsa.common.errors import ConfigError, require
+from dsarsa.common.errors import EXIT_WORLD, ConfigError, require
 from dsarsa.common.journal import FILE_NAME as JOURNAL_FILE
 from dsarsa.common.link import MAX_TICK_MS
-from dsarsa.common.wire import Keys
+from dsarsa.common.wire import RUN_ID, Keys
 from dsarsa.deploy.report import summary
 from dsarsa.deploy.runargs import (add_master_arguments, add_run_arguments, check_out_path,
                                    config_from_args, defaulted, master_flags, master_options)
@@ -36,8 +36,6 @@ from dsarsa.deploy.runargs import (add_master_arguments, add_run_arguments, chec
 STOP_GRACE = 5.0
 UP_FILE = "up.json"
 """The flags of a run, in its run folder, for --resume."""
-EXIT_WORLD = 3
-"""The env service's status when its world failed (dsarsa.envsvc.service): not restarted."""
 #: one BLAS thread per role: kmax+1 processes already share the CPUs.
 CHILD_ENV = {**os.environ, **{v: os.environ.get(v, "1") for v in
                               ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}}
@@ -275,8 +273,8 @@ def main(args: argparse.Namespace) -> int:
     cpus = parse_cpus(args.cpus)
     external = parse_external(args.external_slaves, cfg.slave_ks)
     run_id = args.run_id = args.run_id or os.urandom(4).hex()
-    require(re.match(r"^[A-Za-z0-9_-]{1,64}$", run_id) is not None,
-            f"--run-id must be letters, digits, _ or -, got {run_id!r}")
+    require(RUN_ID.match(run_id) is not None,
+            f"--run-id must be 1 to 64 letters, digits, _ or -, got {run_id!r}")
     scheme = "tcp" if args.insecure else "tls"
     endpoint = args.listen or free_endpoint(scheme)
     check_endpoint(endpoint, secure=not args.insecure)

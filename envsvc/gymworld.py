@@ -19,8 +19,8 @@ import re
 
 import numpy as np
 
+from dsarsa.common.config import MAX_REWARD
 from dsarsa.common.errors import ConfigError, require
-from dsarsa.common.wire import MAX_REWARD
 
 PREFIX = "gym:"
 INSTALL = "pip install 'dsarsa[gym]' (bash deploy/bootstrap.sh installs it)"
