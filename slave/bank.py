@@ -81,6 +81,14 @@ class LearnerOptions:
                 f"got {self.warmup_bootstrap!r}")
 
 
+def check_next(fb: Feedback, episode: int, last: int) -> None:
+    """Refuse a Feedback that is not step `last` + 1 of `episode` with an executed action:
+    a slave's history grows by one step per Feedback, in order (lines 4-7 start it at step 0)."""
+    if fb.episode != episode or fb.step != last + 1 or fb.action == NO_ACTION:
+        raise ValueError(f"feedback out of order: episode {fb.episode} step {fb.step}, "
+                         f"expected episode {episode} step {last + 1}")
+
+
 class Algorithm1Step:
     """One step of a slave's Algorithm 1, in the order both learner forms share: record
     the feedback, learn (lines 10-21), and propose (lines 22-25), or at an episode's end
@@ -225,9 +233,7 @@ class DSarsaBank(Algorithm1Step):
                 if self._window is not None:
                     self._window.fill(False)
             return 0
-        if fb.episode != self.episode or n != self._n + 1 or fb.action == NO_ACTION:
-            raise ValueError(f"feedback out of order: episode {fb.episode} step {n}, "
-                             f"expected episode {self.episode} step {self._n + 1}")
+        check_next(fb, self.episode, self._n)
         self._n = n
         self._acts[n - 1 - self._off] = fb.action         # a_{n-1}, executed by the master
         self._actions.append(fb.action)

@@ -32,8 +32,8 @@ from collections import deque
 import numpy as np
 
 from dsarsa.common.errors import require
-from dsarsa.common.messages import NO_ACTION, Feedback, Proposal
-from dsarsa.slave.bank import Algorithm1Step, LearnerOptions
+from dsarsa.common.messages import Feedback, Proposal
+from dsarsa.slave.bank import Algorithm1Step, LearnerOptions, check_next
 from dsarsa.slave.policies import UniformStream
 
 
@@ -126,9 +126,7 @@ class Slave(Algorithm1Step):
                 if self._window is not None:
                     self._window.clear()
             return 0
-        if fb.episode != self.episode or n != self._n + 1 or fb.action == NO_ACTION:
-            raise ValueError(f"feedback out of order: episode {fb.episode} step {n}, "
-                             f"expected episode {self.episode} step {self._n + 1}")
+        check_next(fb, self.episode, self._n)
         self._n = n
         self._actions.append(fb.action)                     # a_{n-1}, executed by the master
         self._rewards.append(fb.reward)                     # r_n
