@@ -26,6 +26,7 @@ from dsarsa.common.access import access_control, check_endpoint, endpoint_host
 from dsarsa.common.config import RunConfig
 from dsarsa.common.credentials import Authority
 from dsarsa.common.errors import EXIT_WORLD, ConfigError, require
+from dsarsa.common.fileio import atomic_write, read_bounded
 from dsarsa.common.journal import FILE_NAME as JOURNAL_FILE
 from dsarsa.common.link import MAX_TICK_MS
 from dsarsa.common.wire import RUN_ID, Keys
@@ -36,6 +37,8 @@ from dsarsa.deploy.runargs import (add_master_arguments, add_run_arguments, chec
 STOP_GRACE = 5.0
 UP_FILE = "up.json"
 """The flags of a run, in its run folder, for --resume."""
+MAX_UP_FILE = 1 << 20
+"""Bytes: up.json is a few dozen flags."""
 #: one BLAS thread per role: kmax+1 processes already share the CPUs.
 CHILD_ENV = {**os.environ, **{v: os.environ.get(v, "1") for v in
                               ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}}
@@ -43,6 +46,8 @@ CHILD_ENV = {**os.environ, **{v: os.environ.get(v, "1") for v in
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_run_arguments(p)
+    # --out comes from up.json under --resume; main requires it otherwise.
+    next(a for a in p._actions if a.dest == "out").required = False
     g = p.add_argument_group("distributed")
     g.add_argument("--listen", help="router endpoint (default: a free tls/127.0.0.1 port, printed; "
                    "tcp/ with --insecure)")
@@ -65,7 +70,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(default %(default)s)")
     g.add_argument("--resume", metavar="RUNDIR",
                    help="continue the run of RUNDIR, whose whole process tree was killed (dsarsa up "
-                        f"included), from its journal, with the flags it was started with ({UP_FILE})")
+                        f"included), from its journal, with the flags it was started with ({UP_FILE}, "
+                        "--out included); another flag may be given only with the value it has there")
     add_master_arguments(p)
 
 
@@ -133,7 +139,7 @@ def run_credentials(run_dir: Path, run_id: str, slave_ks: list[int], external: l
     a bundle per role started here, and the router's access-control policy."""
     authority = Authority.open(run_dir)
     policy = authority.folder / "acl.json"
-    policy.write_text(json.dumps(access_control(Keys(run_id), slave_ks), indent=1))
+    atomic_write(policy, json.dumps(access_control(Keys(run_id), slave_ks), indent=1))
     names = ["env", "master", *(slave_name(k) for k in slave_ks if k not in external)]
     flags = {name: ["--credentials", str(authority.bundle(name))] for name in names}
     flags["router"] = ["--credentials", str(authority.bundle("router", (host,))), "--acl", str(policy)]
@@ -178,7 +184,7 @@ class Fleet:
         proc = subprocess.Popen(cmd, stdout=stdout, stderr=log, stdin=subprocess.DEVNULL, bufsize=0,
                                 start_new_session=True, preexec_fn=preexec, env=CHILD_ENV)
         self.procs[name] = proc
-        (self.run_dir / "pids.json").write_text(json.dumps({n: p.pid for n, p in self.procs.items()}))
+        atomic_write(self.run_dir / "pids.json", json.dumps({n: p.pid for n, p in self.procs.items()}))
         return proc
 
     def signal(self, names, sig) -> None:
@@ -233,27 +239,60 @@ def _terminate(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
+#: Flags that name a file or folder: up.json holds them absolute, so a resume from any
+#: folder finds the run's files.
+PATH_FLAGS = ("out", "run_dir", "journal")
+
+
 def save_flags(run_dir: Path, args: argparse.Namespace) -> None:
-    """The run's flags (JSON scalars of args), for --resume."""
+    """The run's flags (JSON scalars of args; paths absolute), for --resume."""
     flags = {k: v for k, v in sorted(vars(args).items())
              if not k.startswith("_") and k != "resume" and (v is None or isinstance(v, (str, int, float, bool)))}
-    (run_dir / UP_FILE).write_text(json.dumps({"format": "dsarsa-up/1", "flags": flags}, indent=1))
+    for k in PATH_FLAGS:
+        if flags.get(k):
+            flags[k] = str(Path(flags[k]).resolve())
+    atomic_write(run_dir / UP_FILE, json.dumps({"format": "dsarsa-up/1", "flags": flags}, indent=1))
+
+
+def _flags() -> tuple[dict, dict]:
+    """Every flag of `dsarsa up`: its default, and its name on the command line, by dest."""
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    return vars(p.parse_args([])), {a.dest: a.option_strings[-1] for a in p._actions if a.option_strings}
+
+
+def _same(key: str, given, saved) -> bool:
+    if key in PATH_FLAGS and isinstance(given, str) and isinstance(saved, str):
+        return Path(given).resolve() == Path(saved).resolve()
+    return given == saved
 
 
 def load_flags(args: argparse.Namespace) -> None:
-    """--resume RUNDIR: the flags of that run replace the command line's."""
+    """--resume RUNDIR: the flags of that run replace the command line's. A flag given with
+    another value than the run's is refused, naming it: the journal holds the run those
+    flags made, so a resume goes on with them or not at all."""
     run_dir = Path(args.resume)
     path = run_dir / UP_FILE
     require(path.is_file(), f"--resume {args.resume!r}: no {UP_FILE} there (not a run folder of dsarsa up)")
     try:
-        saved = json.loads(path.read_text())
-    except (OSError, ValueError):
+        saved = json.loads(read_bounded(path, MAX_UP_FILE, UP_FILE))
+    except (ValueError, RecursionError):
         saved = None
     flags = saved.get("flags") if isinstance(saved, dict) and saved.get("format") == "dsarsa-up/1" else None
     require(isinstance(flags, dict), f"--resume {args.resume!r}: {path} is not a {UP_FILE} of dsarsa up")
     require(flags.get("journal"), f"--resume {args.resume!r}: that run wrote no journal (--no-journal)")
     require(Path(flags["journal"]).is_file(), f"--resume {args.resume!r}: its journal "
             f"{flags['journal']} is gone")
+    defaults, names = _flags()
+    if args.run_dir is not None:
+        require(_same("run_dir", args.run_dir, str(run_dir)), f"--run-dir {args.run_dir!r} "
+                f"contradicts --resume {args.resume!r} (the run folder is the one resumed)")
+    for k, v in vars(args).items():
+        if k in flags and k in names and k not in ("resume", "run_dir") and v != defaults.get(k) \
+                and not _same(k, v, flags[k]):
+            given = names[k] if isinstance(v, bool) else f"{names[k]} {v!r}"
+            raise ConfigError(f"--resume {args.resume!r}: {given} contradicts the run's {UP_FILE} "
+                              f"({k} {flags[k]!r}); --resume takes every flag from there")
     for k, v in flags.items():
         if hasattr(args, k):
             setattr(args, k, v)
@@ -263,6 +302,8 @@ def load_flags(args: argparse.Namespace) -> None:
 def main(args: argparse.Namespace) -> int:
     if args.resume:
         load_flags(args)
+    require(args.out is not None, "--out FILE.json is required (unless --resume RUN_DIR, which "
+            f"takes it from the run's {UP_FILE})")
     cfg = config_from_args(args)
     out = check_out_path(args.out)
     master_options(args, out)                 # the master's flags, checked before any process starts
