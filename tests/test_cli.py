@@ -9,6 +9,7 @@ import sys
 
 import pytest
 
+from dsarsa.common.provenance import provenance
 from dsarsa.deploy.cli import main
 
 
@@ -194,7 +195,6 @@ def test_the_summary_of_no_finished_run_says_so():
 
 
 def test_version_is_one_line_of_the_code_and_its_versions_and_imports_no_zenoh():
-    from dsarsa.common.provenance import provenance
     here = provenance()
     code = ("import sys\nfrom dsarsa.deploy.cli import main\n"
             "try:\n    main(['--version'])\nexcept SystemExit as exc:\n    status = exc.code\n"

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from dsarsa.common.compose import run_once
+from dsarsa.common import provenance as P
 from dsarsa.common.config import RunConfig
 from dsarsa.common.provenance import provenance
 from dsarsa.deploy.cli import main as cli_main
@@ -100,7 +101,6 @@ def test_the_report_folder_is_made_as_the_out_folder_is(tmp_path, capsys):
 def test_summary_records_the_code_and_the_csvs_do_not_depend_on_it(tmp_path, monkeypatch):
     """Two runs of the same figures by code of different versions: summary.json says which
     code made each, and every CSV is byte for byte the same."""
-    from dsarsa.common import provenance as P
     flags = ["--runs", "1", "--only", "1,3,8", "--episodes", "2", "--max-steps", "150", "--jobs", "1"]
     assert cli_main(["figures", "--out", str(tmp_path / "a"), *flags]) == 0
     monkeypatch.setattr(P, "_dist_version", lambda name: "9.9.9")
