@@ -1,6 +1,7 @@
-"""The per-step messages of Algorithm 2, shared by the in-process engine and the service.
+"""The per-step messages of Algorithm 2, shared by the in-process runner and the service.
 
-One step n of an episode, as the engine and the Zenoh service both run it:
+One step n of an episode, as the in-process runner (common/compose.run_once) and the Zenoh
+service both run it:
 
     env    -> master : Observation(n, s_n, r_n, done, truncated)
     master -> slaves : Feedback(n, a_{n-1}, r_n, s_n, done, truncated)   (Alg. 2 line 9)
@@ -11,7 +12,7 @@ Step 0 of an episode carries no action (NO_ACTION) and reward 0. Nothing here te
 learner the true delay: the env service keeps its measured lags to itself.
 
 Messages are slotted dataclasses, treated as immutable values. They are not frozen: a
-frozen dataclass costs four times as much to build, and the engine builds kmax+2 a step.
+frozen dataclass costs four times as much to build, and every step builds kmax+2 of them.
 """
 
 from __future__ import annotations

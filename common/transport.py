@@ -1,17 +1,18 @@
 """The one shared module that imports zenoh: sessions, the receive loop, liveliness, and
 the link-latency intake.
 
-Settings follow the issue's measurements on 2 cores: multicast scouting and gossip off,
-zenoh's queued transport (lowlatency off, QoS on: zenoh's defaults), and a single-threaded
+Every session has multicast scouting and gossip off (the roles dial explicit endpoints),
+zenoh's queued transport (lowlatency off, QoS on: zenoh's defaults) and a single-threaded
 runtime with handover (ZENOH_RUNTIME, set here before zenoh is imported; the router
-overrides it). Publishers drop on congestion and are not express, so messages batch: the
-master resends a step message whose answers are missing, so a drop costs --resend-ms.
-The low-latency transport writes to the socket in the router's forwarding path whatever
-the congestion control, and wedged the router for a whole lease in 10 of 30 runs at
-kmax 31 (tests/bench/bench_stall.py; README, Performance). Each role's step
-messages arrive on one subscription whose FifoChannel the role's loop reads itself; control
-and liveliness come through pump threads that wake that loop (see Inbox). No callback runs
-Python code.
+overrides it). Publishers drop on congestion and are not express, so messages batch; the
+master resends a step message whose answers are missing, so a drop costs --resend-ms. The
+queued transport is the one whose congestion control holds: the low-latency one writes to
+the socket in the router's forwarding path whatever the congestion control, so a slow link
+can wedge the router for a whole lease (tests/bench/bench_stall.py shows it at kmax 31).
+
+Each role's step messages arrive on one subscription whose FifoChannel the role's loop
+reads itself; control and liveliness come through pump threads that wake that loop (see
+Inbox). No callback runs Python code.
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ WAKE = 0.5
 
 LEASE_MS = 10000
 """transport/link/tx/lease: a stopped peer is noticed after about this long. Zenoh's default;
-3 s expired busy links on the loaded 2-core machine (a SIGKILLed peer is seen at once)."""
+a lease of 3 s expires busy links on a loaded 2-core machine (a SIGKILLed peer is seen at once)."""
 
 
 def add_session_arguments(p: argparse.ArgumentParser, mode: str = "client") -> None:
@@ -141,9 +142,9 @@ def session_config(link: Link) -> "zenoh.Config":
         conf.insert_json5(f"transport/link/tls/{side}_private_key_base64", _b64(b.key))
         conf.insert_json5("transport/link/tls/enable_mtls", "true")
         conf.insert_json5("transport/link/tls/verify_name_on_connect", "true")
-        # close_link_on_expiration stays off: with the low-latency transport zenoh 1.10.2
-        # panics ("handle should be set") in its expiration task whenever a link closes
-        # (not measured with the queued transport).
+        # close_link_on_expiration stays off: zenoh 1.10.2 panics ("handle should be set")
+        # in its expiration task whenever a link closes under the low-latency transport, and
+        # the queued transport is not known to be free of it.
     if link.access is not None:
         # Sessions: one a role, and slack for a restart; one certificate cannot open hundreds.
         conf.insert_json5("transport/unicast/max_sessions", str(len(link.access["subjects"]) + 8))
@@ -359,9 +360,9 @@ class Outbox:
         if pub is None:
             # Drop on congestion (after wait_before_drop, 1 ms): the master resends a step
             # whose answers are missing. Not express: an express message is a batch of its
-            # own and a link's queue holds 2 batches; measured at kmax 31, express with DROP
-            # made 56 steps in 5 minutes, and with BLOCK the master's link was closed every
-            # 6 s (block/wait_before_close, 5 s).
+            # own and a link's queue holds 2 batches, so at kmax 31 express messages are
+            # dropped at nearly every step (DROP: a resend storm) or block a link until it
+            # is closed (BLOCK, after block/wait_before_close, 5 s).
             pub = self._pubs[key] = self.session.declare_publisher(
                 key, congestion_control=zenoh.CongestionControl.DROP)
         pub.put(payload)

@@ -1,5 +1,6 @@
 """The master's side of a run, without I/O: Observation in, Feedback out; Proposals in,
-Command out. The in-process engine and the master service both drive this object."""
+Command out. MasterLoop drives it, in the in-process runner (common/compose.run_once) and
+in the master service alike."""
 
 from __future__ import annotations
 

@@ -8,7 +8,8 @@
 (e) a bank of slaves k = 0..K is K+1 single slaves (slave.single), and a single slave is
     a bank of one.
 (f) the master takes a most confident proposal; ties are uniform and use its own Generator.
-(g) warmup_bootstrap="greedy" is the diagnostic subclass deploy/figures.py used to define.
+(g) warmup_bootstrap="greedy" equals a reference subclass whose line 18 bootstraps on
+    max_a Q(s_{n-1}, a) in the warm-up.
 """
 
 from __future__ import annotations
@@ -399,12 +400,13 @@ def test_master_draws_depend_only_on_its_own_generator():
 
 
 # ---------------------------------------------------------------------------------------
-# (g) the warm-up counterfactual: the option is the subclass it replaces, bit for bit
+# (g) the warm-up counterfactual: the option equals a reference subclass, bit for bit
 # ---------------------------------------------------------------------------------------
 def _greedy_bootstrap_bank():
-    """deploy/figures.py's diagnostic subclass, copied as it was. Its indexing of the
-    history (_states[n-1], _acts[n-k-1]) is still right: it reads only while n < 2k+3,
-    before the bank first cuts its history back (TRIM_EVERY steps into an episode)."""
+    """The reference: a DSarsaBank whose warm-up updates (k+2 <= n < 2k+3) bootstrap on
+    max_a Q(s_{n-1}, a), by setting Q(s_{n-1}, a_{n-k-1}) to it around the update. Its
+    indexing of the history (_states[n-1], _acts[n-k-1]) holds because it reads only while
+    n < 2k+3, before the bank first cuts its history back (TRIM_EVERY steps into an episode)."""
 
     class GreedyBootstrapBank(DSarsaBank):
         def _learn(self, n: int) -> None:

@@ -95,7 +95,7 @@ def test_a_planted_or_readable_credentials_folder_is_refused(tmp_path):
 def test_a_private_key_is_never_written_through_a_planted_file(tmp_path):
     loot = tmp_path / "loot"
     loot.write_text("")
-    (tmp_path / "b.json.tmp").symlink_to(loot)          # the old fixed temporary name
+    (tmp_path / "b.json.tmp").symlink_to(loot)          # a link planted at a guessable temporary name
     Authority.open(tmp_path / "run").issue("slave-1").save(tmp_path / "b.json")
     assert loot.read_text() == "" and not (tmp_path / "b.json").is_symlink()
     assert oct((tmp_path / "b.json").stat().st_mode & 0o777) == "0o600"

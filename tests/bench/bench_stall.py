@@ -1,4 +1,4 @@
-"""The kmax 31 stall series (issue 11, item 5): N `dsarsa up` runs in a row, none may fail.
+"""The kmax 31 stall series: N `dsarsa up` runs in a row, none may fail.
 
     .venv/bin/python tests/bench/bench_stall.py [--runs 30] [--steps 3000] [--kmax 31]
         [--insecure] [--python OTHER/.venv/bin/python] [--keep-going] [--dir DIR]
