@@ -8,11 +8,11 @@ from pathlib import Path
 from dsarsa.common.config import ALGOS, RunConfig
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.link import Latency
-from dsarsa.deploy.argparsing import ArgumentParser as ArgumentParser   # the commands' parser
+from dsarsa.deploy.argparser import ArgumentParser as ArgumentParser   # the commands' parser
 from dsarsa.master.options import MasterOptions
 
 
-def add_run_arguments(p: argparse.ArgumentParser) -> None:
+def add_run_arguments(p: argparse.ArgumentParser, out_required: bool = True) -> None:
     d = RunConfig()
     g = p.add_argument_group("world")
     g.add_argument("--world", default=d.world,
@@ -47,7 +47,7 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--steps", type=int, help="steps per run in all (cliff default 3000)")
     g.add_argument("--runs", type=int, default=d.runs, help="independent runs (default %(default)s)")
     g.add_argument("--seed", type=int, default=d.seed, help="root seed; run r uses seed+r")
-    g.add_argument("--out", required=True, help="results file, FILE.json")
+    g.add_argument("--out", required=out_required, help="results file, FILE.json")
 
 
 def defaulted(args: argparse.Namespace) -> list[str]:

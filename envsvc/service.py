@@ -11,7 +11,7 @@ from __future__ import annotations
 import time
 
 from dsarsa.common.config import RunConfig
-from dsarsa.common.errors import require
+from dsarsa.common.errors import EXIT_WORLD, require
 from dsarsa.common.messages import Command, Observation
 from dsarsa.common.control import ControlRole
 from dsarsa.common.link import MAX_TICK_MS, DelayedIntake, Latency
@@ -24,9 +24,6 @@ from dsarsa.envsvc.core import EnvCore
 from dsarsa.envsvc.gymworld import WorldError
 
 log = role_logger("env")
-
-EXIT_WORLD = 3
-"""Exit status when the world itself failed: restarting would fail the same way."""
 
 class EnvService(ControlRole):
     role = "env"

@@ -27,6 +27,7 @@ from dsarsa.master.results import results, write_json
 from dsarsa.deploy.compose import run_once
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.messages import NO_ACTION, Command, Feedback, Proposal
+from dsarsa.common.provenance import provenance
 from dsarsa.common.seeding import run_seed
 from dsarsa.deploy.cli import main
 from dsarsa.deploy.runargs import ArgumentParser, add_run_arguments, config_from_args
@@ -229,6 +230,25 @@ def test_a_failed_write_leaves_no_torn_record_behind(tmp_path, monkeypatch):
     assert J.read_all(path)[0] == [header(), J.RunBegin(0, 0), J.EpisodeBegin(0), J.Close(None)]
 
 
+def test_the_header_records_the_code_and_a_journal_without_it_still_reads(tmp_path):
+    path = tmp_path / "j.dsj"
+    J.JournalWriter.create(path, J.Header("new", {}, 0)).close()
+    got = J.read_all(path)[0][0]
+    assert got.provenance == provenance() and set(got.provenance) >= {"dsarsa", "commit", "python",
+                                                                       "numpy", "zenoh"}
+    assert oct(path.stat().st_mode & 0o777) == "0o600"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["j.dsj"]        # no temporary file left
+    old = {"type": "header", "format": J.FORMAT, "run_id": "old", "config": {"world": "cliff"},
+           "seed": 7, "results": None, "created": "2025-01-01T00:00:00Z"}  # written before the key
+    path.write_bytes(J.frame(msgpack.packb(old)) + J.pack(J.RunBegin(0, 7)) + J.pack(J.Close(None)))
+    recs, scan = J.read_all(path)
+    assert recs == [J.Header("old", {"world": "cliff"}, 7, None, "2025-01-01T00:00:00Z", None),
+                    J.RunBegin(0, 7), J.Close(None)] and scan.torn == 0
+    path.write_bytes(J.frame(msgpack.packb({**old, "provenance": ["dsarsa", "0.1.0"]})))
+    with pytest.raises(ConfigError, match="offset 0 is whole but malformed .*provenance"):
+        J.read_all(path)
+
+
 def test_a_file_that_is_not_a_journal_is_one_line_and_exit_2(tmp_path, capsys):
     cases = {"missing": None, "empty": b"", "text": b"hello, world\n" * 10,
              "other format": J.frame(msgpack.packb({"type": "header", "format": "dsarsa-journal/9"})),
@@ -308,8 +328,39 @@ def test_replay_finds_a_doctored_proposal_and_a_doctored_results_file(tmp_path, 
     k = doctor_a_proposal(tmp_path / "c.run" / J.FILE_NAME)
     rc = main(["replay", str(tmp_path / "c.run")])
     text = capsys.readouterr().out
-    assert rc == 1 and f"MISMATCH: run 0 episode 0 step " in text and f"slave {k} proposed" in text, text
+    assert rc == 1 and "MISMATCH: run 0 episode 0 step " in text and f"slave {k} proposed" in text, text
     assert "results: equal" in text                # the master took what the journal says it took
+
+
+def test_replay_warns_once_per_file_made_by_other_code_and_keeps_its_status(tmp_path, capsys):
+    cfg = config(*CLIFF)
+    out, _ = journal_in_process(cfg, tmp_path / "c.run")
+    journal = tmp_path / "c.run" / J.FILE_NAME
+    data = journal.read_bytes()
+    _, payload = frames(data)[0]
+    head = msgpack.unpackb(payload)
+    head["provenance"] = {**head["provenance"], "numpy": "0.0.1", "commit": "abc"}
+    journal.write_bytes(J.frame(msgpack.packb(head)) + data[8 + len(payload):])
+    here = provenance()
+    results_data = json.loads(out.read_text())
+    for recorded, want in [(here, None), (None, "(no code version recorded)"),
+                           ({**here, "zenoh": "0.9"}, f"(zenoh 0.9 recorded, {here['zenoh']} here)")]:
+        results_data.pop("provenance", None)
+        if recorded is not None:
+            results_data["provenance"] = recorded
+        out.write_text(json.dumps(results_data))
+        rc = main(["replay", str(tmp_path / "c.run")])
+        said = capsys.readouterr()
+        assert rc == 0 and "results: equal to" in said.out, said
+        lines = said.err.splitlines()
+        assert lines[0] == (f"warning: journal {journal}: other code than this replay's (commit abc "
+                            f"recorded, {here['commit']} here; numpy 0.0.1 recorded, {here['numpy']} here)")
+        assert lines[1:] == ([] if want is None else
+                             [f"warning: results file {out}: other code than this replay's {want}"]), lines
+    results_data["runs"][0]["step_rewards"][5] += 1                 # a difference still exits 1
+    out.write_text(json.dumps(results_data))
+    assert main(["replay", str(tmp_path / "c.run")]) == 1
+    assert capsys.readouterr().err.count("warning: ") == 2
 
 
 def test_replay_of_an_unfinished_run_compares_its_partial_run(tmp_path, capsys):

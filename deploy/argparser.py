@@ -1,4 +1,10 @@
-"""The CLI's argument parser: argparse, with every error one line and exit status 2."""
+"""The argument parser of every `dsarsa` command: each error is one line naming the value
+(a ConfigError, which the CLI prints and exits 2 on), and a negative number in any float
+form is a value, not an option.
+
+It imports nothing but the standard library and dsarsa's errors, so `dsarsa --version` and
+`dsarsa --help` load no role and no zenoh.
+"""
 
 from __future__ import annotations
 
