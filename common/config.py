@@ -53,7 +53,7 @@ class DelaySchedule:
     entries: tuple[tuple[int, int], ...]  # (first global step, k), sorted, first at 0
 
     @classmethod
-    def parse(cls, text: str | int) -> "DelaySchedule":
+    def parse(cls, text: str | int) -> DelaySchedule:
         if isinstance(text, int):
             require(text >= 0, f"--delay must be >= 0, got {text}")
             return cls(((0, text),))
@@ -208,7 +208,7 @@ class RunConfig:
             names.append("budget")
         return names
 
-    def resolve(self) -> "RunConfig":
+    def resolve(self) -> RunConfig:
         """Fill every unset field from the paper and check every rule."""
         require(self.algo in ALGOS, f"--algo must be one of {', '.join(ALGOS)}, got {self.algo!r}")
         slip = self.slip if self.slip is not None else DEFAULT_SLIP.get(self.world, 0.0)
@@ -312,7 +312,7 @@ class RunConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "RunConfig":
+    def from_dict(cls, d: dict) -> RunConfig:
         """A config from a results file or a Start message: names and value types are
         checked here, every other rule by resolve()."""
         names = {f.name: f.type for f in fields(cls)}

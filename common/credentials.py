@@ -46,7 +46,7 @@ def role_name(role: str, k: int | None = None) -> str:
 
 
 def _now() -> dt.datetime:
-    return dt.datetime.now(dt.timezone.utc)
+    return dt.datetime.now(dt.UTC)
 
 
 def _pem(cert: x509.Certificate) -> bytes:
@@ -123,7 +123,7 @@ class Bundle:
         _write_private(Path(path), json.dumps(doc, indent=1).encode())
 
     @classmethod
-    def load(cls, path: str | Path) -> "Bundle":
+    def load(cls, path: str | Path) -> Bundle:
         data = _read_regular(Path(path), MAX_BUNDLE, "--credentials")
         try:
             doc = json.loads(data)
@@ -184,7 +184,7 @@ class Authority:
         self.folder, self.cert, self.key = folder, cert, key
 
     @classmethod
-    def open(cls, run_dir: str | Path, now: dt.datetime | None = None) -> "Authority":
+    def open(cls, run_dir: str | Path, now: dt.datetime | None = None) -> Authority:
         """The run folder's CA; a new one if it has none (a run folder is one trust domain)."""
         folder = Path(run_dir) / FOLDER
         try:

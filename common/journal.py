@@ -401,7 +401,7 @@ class JournalWriter:
         self._synced = time.monotonic()
 
     @classmethod
-    def create(cls, path: str | Path, header: Header, sync_every: float = SYNC_EVERY) -> "JournalWriter":
+    def create(cls, path: str | Path, header: Header, sync_every: float = SYNC_EVERY) -> JournalWriter:
         """A new journal holding `header`, made whole under a temporary name and then
         renamed over `path` (an older journal there is replaced)."""
         path = Path(path)
@@ -419,7 +419,7 @@ class JournalWriter:
         return cls(fd, path, len(data), sync_every)
 
     @classmethod
-    def open_append(cls, path: str | Path, sync_every: float = SYNC_EVERY) -> tuple["JournalWriter", Recovery]:
+    def open_append(cls, path: str | Path, sync_every: float = SYNC_EVERY) -> tuple[JournalWriter, Recovery]:
         """An existing journal, for appending: its records are read (a corrupt middle is a
         ConfigError and the file is left as it is) and a torn tail is truncated away."""
         path = Path(path)

@@ -10,7 +10,6 @@ import numpy as np
 
 from dsarsa.common.errors import require
 
-
 MAX_LATENCY_MS = 60_000.0
 """A minute: a longer hold is a mistake, not a link (and inf or nan never ends)."""
 MAX_TICK_MS = 60_000.0
@@ -25,7 +24,7 @@ class Latency:
     jitter_ms: float = 0.0
 
     @classmethod
-    def parse(cls, text: str | None) -> "Latency":
+    def parse(cls, text: str | None) -> Latency:
         if not text:
             return cls()
         d, _, j = str(text).partition(":")

@@ -30,7 +30,6 @@ from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass
 
-
 from dsarsa.common.access import check_endpoint, endpoint_host
 from dsarsa.common.credentials import Bundle
 from dsarsa.common.errors import ConfigError, require
@@ -94,7 +93,7 @@ class Link:
             check_endpoint(e, secure=self.credentials is not None)
 
     @classmethod
-    def from_args(cls, args: argparse.Namespace, role: str, access: dict | None = None) -> "Link":
+    def from_args(cls, args: argparse.Namespace, role: str, access: dict | None = None) -> Link:
         """The link of a role's flags: `--credentials` checked for `role` (its common name),
         or `--insecure`; one of the two is needed."""
         require(bool(args.credentials) != bool(args.insecure),
@@ -114,7 +113,7 @@ def _b64(pem: bytes) -> str:
     return json.dumps(base64.b64encode(pem).decode())
 
 
-def session_config(link: Link) -> "zenoh.Config":
+def session_config(link: Link) -> zenoh.Config:
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(link.mode))
     conf.insert_json5("connect/endpoints", json.dumps(list(link.connect)))
@@ -154,7 +153,7 @@ def session_config(link: Link) -> "zenoh.Config":
     return conf
 
 
-def _open(conf: "zenoh.Config"):
+def _open(conf: zenoh.Config):
     """zenoh.open in a helper thread, the main thread waiting in short joins: a role
     still dialling its router (up to CONNECT_S) ends at once on SIGTERM or Ctrl-C, which
     Python runs only between bytecodes of the main thread."""

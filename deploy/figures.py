@@ -21,15 +21,15 @@ import warnings
 from dataclasses import replace
 from pathlib import Path
 
-from dsarsa.master.results import RunOutput, write_json
 from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import ConfigError, require
+from dsarsa.deploy.report import Progress
 from dsarsa.deploy.repro import running
 from dsarsa.deploy.repro.report import render
 from dsarsa.deploy.repro.specs import Budget, cost, figure_runs, parse_only
 from dsarsa.deploy.repro.summary import figure_entry, settings_rows
-from dsarsa.deploy.report import Progress
 from dsarsa.deploy.runcmd import expected_steps
+from dsarsa.master.results import RunOutput, write_json
 
 #: Figure 9's curves timed alone: the paper could not run MBS+R-max on the cliff.
 TIMED = ("mbs-rmax", "dsarsa-k", "dsarsa-x")

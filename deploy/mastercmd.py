@@ -7,8 +7,13 @@ from __future__ import annotations
 import argparse
 
 from dsarsa.common.transport import Link, add_role_arguments
-from dsarsa.deploy.runargs import (add_master_arguments, add_run_arguments, check_out_path,
-                                   config_from_args, master_options)
+from dsarsa.deploy.runargs import (
+    add_master_arguments,
+    add_run_arguments,
+    check_out_path,
+    config_from_args,
+    master_options,
+)
 from dsarsa.envsvc.build import replay_env, world_spaces
 from dsarsa.master.service import serve
 

@@ -18,13 +18,12 @@ import argparse
 import json
 from pathlib import Path
 
-from dsarsa.deploy.compose import replay_learner
-from dsarsa.master.results import results, write_json
 from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.journal import FILE_NAME, Header
+from dsarsa.deploy.compose import replay_learner
 from dsarsa.deploy.runargs import check_out_path
 from dsarsa.master.replay import STANDARD, Replay, replay
-
+from dsarsa.master.results import results, write_json
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -14,8 +14,7 @@ import threading
 from pathlib import Path
 
 from dsarsa.common.errors import ConfigError, require
-from dsarsa.common.transport import (USER_RUNTIME, WAKE, Link, add_session_arguments, open_session,
-                                     role_logger)
+from dsarsa.common.transport import USER_RUNTIME, WAKE, Link, add_session_arguments, open_session, role_logger
 
 #: The router serves every link: with the roles' single-worker runtime, one slow client's
 #: socket stalled the whole router until the leases expired.

@@ -8,7 +8,7 @@ from pathlib import Path
 from dsarsa.common.config import ALGOS, RunConfig
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.link import Latency
-from dsarsa.deploy.argparsing import ArgumentParser as ArgumentParser   # the commands' parser
+from dsarsa.deploy.argparsing import ArgumentParser as ArgumentParser  # the commands' parser
 from dsarsa.master.options import MasterOptions
 
 

@@ -13,10 +13,11 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
 from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import ConfigError
+from dsarsa.deploy.compose import check_config, run_once
 from dsarsa.deploy.report import Progress, summary
 from dsarsa.deploy.runargs import add_run_arguments, check_out_path, config_from_args, defaulted
-from dsarsa.deploy.compose import check_config, run_once
-from dsarsa.master.results import RunOutput, results as results_payload, write_json
+from dsarsa.master.results import RunOutput, write_json
+from dsarsa.master.results import results as results_payload
 
 _progress_queue = None
 

@@ -29,10 +29,17 @@ from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.journal import FILE_NAME as JOURNAL_FILE
 from dsarsa.common.link import MAX_TICK_MS
 from dsarsa.common.wire import Keys
-from dsarsa.deploy.report import summary
 from dsarsa.deploy.compose import check_config
-from dsarsa.deploy.runargs import (add_master_arguments, add_run_arguments, check_out_path,
-                                   config_from_args, defaulted, master_flags, master_options)
+from dsarsa.deploy.report import summary
+from dsarsa.deploy.runargs import (
+    add_master_arguments,
+    add_run_arguments,
+    check_out_path,
+    config_from_args,
+    defaulted,
+    master_flags,
+    master_options,
+)
 
 STOP_GRACE = 5.0
 UP_FILE = "up.json"

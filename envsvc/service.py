@@ -11,13 +11,13 @@ from __future__ import annotations
 import time
 
 from dsarsa.common.config import RunConfig
-from dsarsa.common.errors import require
-from dsarsa.common.messages import Command, Observation
 from dsarsa.common.control import ControlRole
+from dsarsa.common.errors import require
 from dsarsa.common.link import MAX_TICK_MS, DelayedIntake, Latency
+from dsarsa.common.messages import Command, Observation
 from dsarsa.common.protocols import World
 from dsarsa.common.seeding import generator
-from dsarsa.common.transport import (DropLog, Inbox, Link, Outbox, Receiver, declare_token, open_session, role_logger)
+from dsarsa.common.transport import DropLog, Inbox, Link, Outbox, Receiver, declare_token, open_session, role_logger
 from dsarsa.common.wire import Drop, End, EnvReplay, EpisodeStart, Keys, Limits, Start, report_parts
 from dsarsa.envsvc.build import apply_request, build_env, build_world
 from dsarsa.envsvc.core import EnvCore

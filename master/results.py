@@ -3,11 +3,10 @@ finished run, as `dsarsa run` and the master service both write it."""
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-
-import json
 
 from dsarsa.common.config import RunConfig
 from dsarsa.common.fileio import atomic_write

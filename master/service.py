@@ -26,10 +26,25 @@ from dsarsa.common.link import DelayedIntake
 from dsarsa.common.messages import Observation, Proposal
 from dsarsa.common.protocols import Spaces
 from dsarsa.common.seeding import generator, run_seed
-from dsarsa.common.transport import (DropLog, Inbox, Link, Outbox, Receiver, declare_token,
-                                     open_session, role_logger)
-from dsarsa.common.wire import (REPLAY_PART, Ack, Drop, DropReport, End, EnvReplay, EnvReport,
-                                EpisodeStart, Keys, Limits, Ready, Replay, Start, Stop, decode, encode)
+from dsarsa.common.transport import DropLog, Inbox, Link, Outbox, Receiver, declare_token, open_session, role_logger
+from dsarsa.common.wire import (
+    REPLAY_PART,
+    Ack,
+    Drop,
+    DropReport,
+    End,
+    EnvReplay,
+    EnvReport,
+    EpisodeStart,
+    Keys,
+    Limits,
+    Ready,
+    Replay,
+    Start,
+    Stop,
+    decode,
+    encode,
+)
 from dsarsa.master.build import build_loop, build_master
 from dsarsa.master.core import MasterCore
 from dsarsa.master.loop import Finished

@@ -22,7 +22,7 @@ class Policy:
     param: float = 0.0
 
     @classmethod
-    def parse(cls, text: str) -> "Policy":
+    def parse(cls, text: str) -> Policy:
         return cls(*parse_policy(text))
 
     def __str__(self) -> str:

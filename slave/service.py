@@ -12,12 +12,12 @@ import signal
 import time
 from pathlib import Path
 
+from dsarsa.common.config import RunConfig
+from dsarsa.common.control import ControlRole
 from dsarsa.common.errors import require
 from dsarsa.common.messages import Feedback
-from dsarsa.common.transport import (DropLog, Inbox, Link, Outbox, Receiver, declare_token, open_session, role_logger)
-from dsarsa.common.control import ControlRole
-from dsarsa.common.config import RunConfig
 from dsarsa.common.protocols import Learner, Spaces
+from dsarsa.common.transport import DropLog, Inbox, Link, Outbox, Receiver, declare_token, open_session, role_logger
 from dsarsa.common.wire import Ack, Drop, Keys, Limits, Replay, Start
 from dsarsa.slave.build import build_learner, check_learners
 

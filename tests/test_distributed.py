@@ -23,10 +23,10 @@ import pytest
 
 from dsarsa.common.errors import ConfigError
 from dsarsa.deploy.cli import main
-from dsarsa.deploy.runargs import ArgumentParser, add_run_arguments, config_from_args
-from dsarsa.master.results import results as payload
 from dsarsa.deploy.compose import run_once
+from dsarsa.deploy.runargs import ArgumentParser, add_run_arguments, config_from_args
 from dsarsa.deploy.up import free_endpoint, parse_external
+from dsarsa.master.results import results as payload
 
 pytestmark = [pytest.mark.distributed, pytest.mark.timeout(120)]
 ROOT = Path(__file__).resolve().parents[1]

@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from dsarsa.deploy.compose import run_once
 from dsarsa.common.config import RunConfig
 from dsarsa.deploy.cli import main as cli_main
+from dsarsa.deploy.compose import run_once
 from dsarsa.deploy.repro.specs import FIGURES
 
 

@@ -14,13 +14,13 @@ gym = pytest.importorskip("gymnasium")
 
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
-from dsarsa.deploy.agents import make_agent  # noqa: E402
-from dsarsa.envsvc.build import build_env, make_world  # noqa: E402
-from dsarsa.deploy.compose import run_once  # noqa: E402
 from dsarsa.common.config import RunConfig  # noqa: E402
 from dsarsa.common.errors import ConfigError  # noqa: E402
 from dsarsa.common.messages import Command  # noqa: E402
+from dsarsa.deploy.agents import make_agent  # noqa: E402
 from dsarsa.deploy.cli import main  # noqa: E402
+from dsarsa.deploy.compose import run_once  # noqa: E402
+from dsarsa.envsvc.build import build_env, make_world  # noqa: E402
 from dsarsa.envsvc.gymworld import parse_spec  # noqa: E402
 from dsarsa.envsvc.wrappers import ActionDelay  # noqa: E402
 

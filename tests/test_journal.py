@@ -20,16 +20,17 @@ from pathlib import Path
 
 import msgpack
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from dsarsa.common import journal as J
-from dsarsa.master.results import results, write_json
-from dsarsa.deploy.compose import run_once
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.messages import NO_ACTION, Command, Feedback, Proposal
 from dsarsa.common.seeding import run_seed
 from dsarsa.deploy.cli import main
+from dsarsa.deploy.compose import run_once
 from dsarsa.deploy.runargs import ArgumentParser, add_run_arguments, config_from_args
+from dsarsa.master.results import results, write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 STANDARD = ("seed", "episode_returns", "episode_lengths", "step_rewards", "predicted_delay")
@@ -308,7 +309,7 @@ def test_replay_finds_a_doctored_proposal_and_a_doctored_results_file(tmp_path, 
     k = doctor_a_proposal(tmp_path / "c.run" / J.FILE_NAME)
     rc = main(["replay", str(tmp_path / "c.run")])
     text = capsys.readouterr().out
-    assert rc == 1 and f"MISMATCH: run 0 episode 0 step " in text and f"slave {k} proposed" in text, text
+    assert rc == 1 and "MISMATCH: run 0 episode 0 step " in text and f"slave {k} proposed" in text, text
     assert "results: equal" in text                # the master took what the journal says it took
 
 

@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dsarsa.slave.build import build_learner
-from dsarsa.envsvc.build import build_world
-from dsarsa.deploy.compose import run_once
 from dsarsa.common.config import RunConfig
 from dsarsa.common.messages import Command, Observation, Proposal
 from dsarsa.common.wire import EpisodeStart
+from dsarsa.deploy.compose import run_once
+from dsarsa.envsvc.build import build_world
 from dsarsa.master.core import MasterCore
 from dsarsa.master.loop import Finished, MasterLoop
+from dsarsa.slave.build import build_learner
 
 
 def core() -> MasterCore:

@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dsarsa.master.results import results, write_json
-from dsarsa.deploy.compose import run_once
 from dsarsa.common.config import RunConfig
 from dsarsa.deploy.cli import main
+from dsarsa.deploy.compose import run_once
+from dsarsa.master.results import results, write_json
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

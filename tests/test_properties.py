@@ -25,11 +25,11 @@ from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.messages import NO_ACTION, Command, Feedback, Proposal
 from dsarsa.common.seeding import generator
+from dsarsa.deploy.compose import run_once
 from dsarsa.envsvc.core import EnvCore
 from dsarsa.envsvc.delayline import DelayLine, DelaySchedule
 from dsarsa.envsvc.worlds import Slippery, parse_maze
 from dsarsa.master.choice import Master
-from dsarsa.deploy.compose import run_once
 from dsarsa.slave.bank import DSarsaBank, LearnerOptions
 from dsarsa.slave.policies import Policy, UniformStream
 from dsarsa.slave.single import Slave

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from dsarsa.deploy.compose import run_once
 from dsarsa.common.config import RunConfig
+from dsarsa.deploy.compose import run_once
 from dsarsa.deploy.repro import metrics, running
 from dsarsa.master.core import RunRecord
 

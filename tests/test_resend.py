@@ -16,16 +16,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dsarsa.deploy.compose import run_once
 from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.journal import Header, JournalWriter
+from dsarsa.common.journal import read as read_journal
 from dsarsa.common.link import Latency
 from dsarsa.common.transport import Received
-from dsarsa.common.journal import read as read_journal
-from dsarsa.common.wire import Keys, Replay, Start, encode
-from dsarsa.envsvc.service import EnvService
+from dsarsa.common.wire import Keys, Replay, encode
+from dsarsa.deploy.compose import run_once
 from dsarsa.envsvc.build import replay_env, world_spaces
+from dsarsa.envsvc.service import EnvService
 from dsarsa.master.options import MasterOptions
 from dsarsa.master.service import Abort, MasterService
 from dsarsa.master.service import resume as resume_journal

@@ -23,7 +23,7 @@ from dsarsa.common.wire import Keys
 from dsarsa.deploy.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
-NOW = dt.datetime.now(dt.timezone.utc)
+NOW = dt.datetime.now(dt.UTC)
 
 
 # -- credentials ------------------------------------------------------------------------

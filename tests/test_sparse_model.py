@@ -12,19 +12,20 @@ one scalar Slave per k) on random feedback and in whole runs. And what it is for
 from __future__ import annotations
 
 import tracemalloc
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from dsarsa.slave.build import build_learner
-from dsarsa.envsvc.build import build_world
-from dsarsa.deploy.compose import check_config, run_once
 from dsarsa.common.config import MODEL_LIMIT, RunConfig
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.messages import NO_ACTION, Feedback
 from dsarsa.common.seeding import generator
+from dsarsa.deploy.compose import check_config, run_once
+from dsarsa.envsvc.build import build_world
 from dsarsa.slave.bank import DSarsaBank, LearnerOptions
+from dsarsa.slave.build import build_learner
 from dsarsa.slave.policies import Policy
 from dsarsa.slave.single import Slave
 

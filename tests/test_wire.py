@@ -12,9 +12,31 @@ from hypothesis import strategies as st
 
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.messages import NO_ACTION, Command, Feedback, Observation, Proposal
-from dsarsa.common.wire import (REPLAY_PART, EnvReplay, Ack, Replay, KINDS, MAX_MESSAGE, MAX_REWARD, REPORT_PART, SCHEMA, Drop,
-                         DropReport, End, EnvReport, EpisodeStart, Keys, Limits, Message, Ready, Start, Stop,
-                         decode, encode, report_parts)
+from dsarsa.common.wire import (
+    KINDS,
+    MAX_MESSAGE,
+    MAX_REWARD,
+    REPLAY_PART,
+    REPORT_PART,
+    SCHEMA,
+    Ack,
+    Drop,
+    DropReport,
+    End,
+    EnvReplay,
+    EnvReport,
+    EpisodeStart,
+    Keys,
+    Limits,
+    Message,
+    Ready,
+    Replay,
+    Start,
+    Stop,
+    decode,
+    encode,
+    report_parts,
+)
 
 RID = "t-1"
 LIM = Limits(n_states=40, n_actions=4, kmax=15)

@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from dsarsa.envsvc.build import wmaze
 from dsarsa.deploy.repro.metrics import matrix
 from dsarsa.deploy.repro.specs import Figure
+from dsarsa.envsvc.build import wmaze
 from dsarsa.envsvc.worlds import Cliff
 from dsarsa.master.core import RunRecord
 

@@ -13,15 +13,15 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import replace
 
-from dsarsa.deploy.compose import run_once
-from dsarsa.envsvc.build import build_world
-from dsarsa.master.results import RunOutput
-from dsarsa.slave.build import learner_options
 from dsarsa.common.config import RunConfig
 from dsarsa.common.messages import Feedback, Proposal
+from dsarsa.deploy.compose import run_once
 from dsarsa.deploy.repro.metrics import tie_counts, warmup_summary
 from dsarsa.deploy.repro.specs import CurveRun, initial_delay
 from dsarsa.deploy.runcmd import execute
+from dsarsa.envsvc.build import build_world
+from dsarsa.master.results import RunOutput
+from dsarsa.slave.build import learner_options
 
 
 def run_pool(tasks: Sequence[tuple[RunConfig, int]], jobs: int, on_progress: Callable[[int], None],

@@ -9,11 +9,11 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from dsarsa.master.results import RunOutput
 from dsarsa.common.config import DelaySchedule, RunConfig
 from dsarsa.deploy.repro.metrics import curve_metrics, mean_curve_settle, switch_metrics
 from dsarsa.deploy.repro.plots import draw_curves, draw_delay, draw_switch, draw_world
 from dsarsa.deploy.repro.specs import CurveRun, Figure, initial_delay, switch_id
+from dsarsa.master.results import RunOutput
 
 
 def figure_entry(f: Figure, runs: Mapping[str, CurveRun],

@@ -22,9 +22,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from dsarsa.master.results import results
 from dsarsa.deploy.compose import run_once
 from dsarsa.deploy.runargs import ArgumentParser, add_run_arguments, config_from_args
+from dsarsa.master.results import results
 
 STANDARD = ("seed", "episode_returns", "episode_lengths", "step_rewards", "predicted_delay")
 KILLS = (("slave3", 1500), ("env", 3000), ("router", 4500))

@@ -62,12 +62,14 @@ def worker(case: str, steps: int, repeats: int, kmax: int, old: str | None, fold
     """Run one case `repeats` times in this (fresh) process; report S, rates and RSS."""
     if old is not None:
         sys.path.insert(0, old)
-        from common.config import RunConfig, checked_world as build_world     # noqa: E402
-        from master.engine import run_once                                     # noqa: E402
+        from master.engine import run_once  # noqa: E402
+
+        from common.config import RunConfig  # noqa: E402
+        from common.config import checked_world as build_world
     else:
-        from dsarsa.envsvc.build import build_world                # noqa: E402
-        from dsarsa.deploy.compose import run_once                # noqa: E402
-        from dsarsa.common.config import RunConfig                             # noqa: E402
+        from dsarsa.common.config import RunConfig  # noqa: E402
+        from dsarsa.deploy.compose import run_once  # noqa: E402
+        from dsarsa.envsvc.build import build_world  # noqa: E402
         if case.startswith("gym:"):
             try:
                 import gymnasium  # noqa: F401
@@ -93,9 +95,9 @@ def worker(case: str, steps: int, repeats: int, kmax: int, old: str | None, fold
 
 def crossover(steps: int, repeats: int, kmax: int, folder: str) -> None:
     """The bank with dense and with sparse traces on each maze, in this process."""
-    from dsarsa.envsvc.build import build_world
-    from dsarsa.deploy.compose import run_once
     from dsarsa.common.config import RunConfig
+    from dsarsa.deploy.compose import run_once
+    from dsarsa.envsvc.build import build_world
     from dsarsa.slave.bank import DSarsaBank
     print(f"bank traces, dense vs sparse, dsarsa-x kmax {kmax}, {steps} steps, median of {repeats} "
           "(steps per CPU second)")
