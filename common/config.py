@@ -326,8 +326,9 @@ class RunConfig:
 
 
 #: Value types a config field of each annotation takes (an int is also a float).
-_ALLOWED = {"str": {str}, "str | int": {str, int}, "str | int | None": {str, int, type(None)}, "int": {int}, "int | None": {int, type(None)},
-            "float | None": {float, type(None)}, "bool": {bool}, "str | None": {str, type(None)}}
+_ALLOWED = {"str": {str}, "str | int": {str, int}, "str | int | None": {str, int, type(None)}, "int": {int},
+            "int | None": {int, type(None)}, "float | None": {float, type(None)}, "bool": {bool},
+            "str | None": {str, type(None)}}
 
 #: Bounds that keep a config from the wire from asking for unbounded work.
 MAX_REWARD = 1e9

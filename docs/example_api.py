@@ -14,7 +14,7 @@ env = ActionDelay(gym.make("CliffWalking-v1", max_episode_steps=10_000), delay=3
 agent = make_agent("dsarsa-x", env, kmax=6, seed=0)         # slaves k = 0..6; it is not told 3
 
 obs, info = env.reset(seed=0)
-for episode in range(40):
+for _episode in range(40):
     reward, terminated, truncated = 0.0, False, False
     while (action := agent.act(obs, reward, terminated, truncated)) is not None:
         obs, reward, terminated, truncated, info = env.step(action)

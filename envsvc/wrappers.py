@@ -43,7 +43,8 @@ class ActionDelay(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def __init__(self, env: gym.Env, delay: int | str, prefill: str | int = "random"):
         require(not isinstance(delay, bool) and isinstance(delay, (int, str)),
                 f"ActionDelay: delay must be an int or a schedule such as '5@0,2@1500', got {delay!r}")
-        require(not isinstance(prefill, bool), f"ActionDelay: prefill must be random or an action index, got {prefill!r}")
+        require(not isinstance(prefill, bool),
+                f"ActionDelay: prefill must be random or an action index, got {prefill!r}")
         gym.utils.RecordConstructorArgs.__init__(self, delay=delay, prefill=prefill)
         gym.Wrapper.__init__(self, env)
         spec = getattr(env, "spec", None)

@@ -304,7 +304,7 @@ def test_predict_unseen_pair_returns_the_state_itself():
     bank = make_bank([3], n_states=4)
     sc = Script(bank)
     sc.start(2)
-    for n in range(1, 6):
+    for _n in range(1, 6):
         sc.step(0, 0.0, 2)       # all transitions (2, 0, 2): the model never left state 2
     sc.step(1, 0.0, 3)           # n=6: Memorize(s5=2, a2=0, 3)
     # k=3 memorizes from n=5 on: counts(2,0,2) = 1 (n=5), counts(2,0,3) = 1 (n=6): a tie,

@@ -93,7 +93,7 @@ def test_step_runs_of_two_algorithms(files, tmp_path, capsys):
 
 
 def test_episode_runs_with_labels_and_unequal_lengths(files, tmp_path, capsys):
-    (px, dx), (pk, dk) = files["maze_x"], files["maze_k"]
+    (px, dx), (_pk, dk) = files["maze_x"], files["maze_k"]
     short = json.loads(json.dumps(dk))            # run 2 ends an episode early: NaN-padded
     gone = short["runs"][2]["episode_lengths"].pop()
     short["runs"][2]["episode_returns"].pop()

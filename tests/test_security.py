@@ -104,7 +104,8 @@ def test_a_private_key_is_never_written_through_a_planted_file(tmp_path):
 def test_role_names_follow_the_rules():
     assert role_name("slave", 3) == "slave-3" and role_name("env") == "env"
     for role, k, reason in (("slave", None, "--k goes with --role slave"), ("env", 2, "--k goes with"),
-                            ("slave", -1, "--k must be in \\[0, 1024\\]"), ("slave", 10**20, "--k must be in"), ("spy", None, "--role must be")):
+                            ("slave", -1, "--k must be in \\[0, 1024\\]"),
+                            ("slave", 10**20, "--k must be in"), ("spy", None, "--role must be")):
         with pytest.raises(ConfigError, match=reason):
             role_name(role, k)
 

@@ -155,8 +155,9 @@ def _ideal_reason(v: _View, cmp_: str, name: str, k: dict, ref: dict, ideal_c: d
             f"longest {ep['longest_last10']}.")
         if rules.counterfactual_explains(p, g):
             parts.append(
-                f"So, by this counterfactual: those Sarsa targets (Algorithm 1 line 18 reads Q(s_(n−1), a_(n−k−1)) with a "
-                f"misdirected action) cause the long tail and {g['return_all']['mean'] - p['return_all']['mean']:.1f} "
+                f"So, by this counterfactual: those Sarsa targets (Algorithm 1 line 18 reads Q(s_(n−1), a_(n−k−1)) "
+                f"with a misdirected action) cause the long tail and "
+                f"{g['return_all']['mean'] - p['return_all']['mean']:.1f} "
                 f"of the {gap:.1f}; the warm-up actions themselves cost the remaining median "
                 f"{g['excess_last10_median']:.0f} steps per late episode, which early predict removes. "
                 f"Hypothesis (not traced step by step): with α = {ks['alpha']:g} one such target overwrites a good "
@@ -403,7 +404,8 @@ def _delay_claims(v: _View, cmp_: str, delay: str, name: str, maze: bool) -> lis
                     paper="dSARSA(λ)X's first episode takes "
                           + " / ".join(f"{x:.1f}" for x in PAPER_FIRST_EPISODE.values()) + " steps for kmax "
                           + " / ".join(map(str, PAPER_FIRST_EPISODE)) + " (5.1.1).",
-                    ours="; ".join(f"kmax {m_}: {_m(st)} ({'inconclusive (spread ≥ mean)' if vv == 'inconclusive' else vv})"
+                    ours="; ".join(f"kmax {m_}: {_m(st)} "
+                                   f"({'inconclusive (spread ≥ mean)' if vv == 'inconclusive' else vv})"
                                    for m_, st, vv in rows),
                     verdict=rules.combine(list(verdicts.values())),
                     reason="Measured: " + "; ".join(bits) + ". The first episode is an untrained greedy "
@@ -491,7 +493,8 @@ choices in the code, none is hidden):
   {dsarsa_noisy} on the noisy maze (5.1.2: "greedy for all"), and the world's softmax on the cliff (the
   paper names none).
 * **MBS+R-max**: R_max = 0 on the maze (the value at the goal; every step costs -1) and h on the
-  cliff; the discount is the world's γ ({gamma_maze} maze, {gamma_cliff} cliff); T = {rmax_t} value-iteration steps; K1 = {k1}
+  cliff; the discount is the world's γ ({gamma_maze} maze, {gamma_cliff} cliff); T = {rmax_t} \
+value-iteration steps; K1 = {k1}
   noiseless, {k1_noisy} noisy; a pair's model is its first K1 outcomes. It is compared with
   dSARSA(λ)k on equal terms: its policy is {mbs_policy} (R-max explores by optimism; the config
   records it, and `--policy`, `--alpha` and `--lam` are refused for it); like dSARSA(λ)k it learns

@@ -42,7 +42,8 @@ def worker(learner: str, steps: int, every: int, old: str | None) -> list[tuple[
     prefix = "" if old is not None else "dsarsa."
     imp = __import__("importlib").import_module
     messages, seeding = imp(prefix + "common.messages"), imp(prefix + "common.seeding")
-    worlds, core, delayline = imp(prefix + "envsvc.worlds"), imp(prefix + "envsvc.core"), imp(prefix + "envsvc.delayline")
+    worlds, core = imp(prefix + "envsvc.worlds"), imp(prefix + "envsvc.core")
+    delayline = imp(prefix + "envsvc.delayline")
     bank, single, mbs, policies = (imp(prefix + "slave." + m) for m in ("bank", "single", "mbs", "policies"))
     gen, Feedback, Command = seeding.generator, messages.Feedback, messages.Command
 
