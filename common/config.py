@@ -6,33 +6,47 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import asdict, dataclass, fields, replace
+from typing import TypedDict
 
 from dsarsa.common.errors import ConfigError, require
 
 ALGOS = ("sarsa", "dsarsa", "dsarsa-k", "dsarsa-x", "mbs-rmax")
 
+
+class Defaults(TypedDict):
+    """A world family's meta-parameters, where a config leaves them unset."""
+
+    alpha: float
+    gamma: float
+    lam: float
+    policy: str
+    dsarsa_policy: str
+    rmax_k1: int
+    kmax: int
+
+
 # Section 5: (alpha, gamma, lambda, policy, policy for Schuitema's dSARSA(λ), K1, kmax).
-_PAPER = {
+_PAPER: dict[tuple[str, bool], Defaults] = {
     # 5.1.1: greedy, but softmax beta=0.1 for dSARSA(λ); MBS+R-max T=10, K1=1; kmax 15.
-    ("maze", False): dict(alpha=1.0, gamma=0.5, lam=0.5, policy="greedy",
-                          dsarsa_policy="softmax:0.1", rmax_k1=1, kmax=15),
+    ("maze", False): Defaults(alpha=1.0, gamma=0.5, lam=0.5, policy="greedy",
+                              dsarsa_policy="softmax:0.1", rmax_k1=1, kmax=15),
     # 5.1.2: greedy for all; K1=10; kmax 5.
-    ("maze", True): dict(alpha=0.1, gamma=0.5, lam=0.5, policy="greedy",
-                         dsarsa_policy="greedy", rmax_k1=10, kmax=5),
+    ("maze", True): Defaults(alpha=0.1, gamma=0.5, lam=0.5, policy="greedy",
+                             dsarsa_policy="greedy", rmax_k1=10, kmax=5),
     # 5.2.1: softmax beta=0.2 (the paper names no policy for dSARSA(λ): we use the same).
-    ("cliff", False): dict(alpha=0.3, gamma=0.2, lam=0.4, policy="softmax:0.2",
-                           dsarsa_policy="softmax:0.2", rmax_k1=1, kmax=15),
+    ("cliff", False): Defaults(alpha=0.3, gamma=0.2, lam=0.4, policy="softmax:0.2",
+                               dsarsa_policy="softmax:0.2", rmax_k1=1, kmax=15),
     # 5.2.2: softmax beta=0.5.
-    ("cliff", True): dict(alpha=0.05, gamma=0.2, lam=0.4, policy="softmax:0.5",
-                          dsarsa_policy="softmax:0.5", rmax_k1=10, kmax=15),
+    ("cliff", True): Defaults(alpha=0.05, gamma=0.2, lam=0.4, policy="softmax:0.5",
+                              dsarsa_policy="softmax:0.5", rmax_k1=10, kmax=15),
 }
 
 
 # Gymnasium worlds: the paper's values were tuned for its two worlds and do not carry over.
 # These generic defaults (our choice) are the same for every gym:ID world and are named as
 # defaults in the run's summary; the Gymnasium prefill is `random` (no env has a stay action).
-GYM_DEFAULTS = dict(alpha=0.5, gamma=0.95, lam=0.5, policy="egreedy:0.05",
-                    dsarsa_policy="egreedy:0.05", rmax_k1=1, kmax=7)
+GYM_DEFAULTS = Defaults(alpha=0.5, gamma=0.95, lam=0.5, policy="egreedy:0.05",
+                        dsarsa_policy="egreedy:0.05", rmax_k1=1, kmax=7)
 GYM_PREFIX = "gym:"
 
 WORLD_NAMES = ("wmaze", "wmaze-noisy", "cliff", "cliff-noisy")
@@ -294,19 +308,26 @@ class RunConfig:
             gamma=paper["gamma"] if self.gamma is None else self.gamma,
             lam=None if mbs else paper["lam"] if self.lam is None else self.lam,
             rmax_k1=rmax_k1, episodes=episodes, steps=steps, max_steps=max_steps)
-        require(mbs or 0 < out.alpha <= 1, f"--alpha must be in (0, 1], got {out.alpha}")
-        require(0 <= out.gamma <= 1, f"--gamma must be in [0, 1], got {out.gamma}")
-        require(mbs or 0 <= out.lam <= 1, f"--lam must be in [0, 1], got {out.lam}")
+        require(mbs or (out.alpha is not None and 0 < out.alpha <= 1), f"--alpha must be in (0, 1], got {out.alpha}")
+        require(out.gamma is not None and 0 <= out.gamma <= 1, f"--gamma must be in [0, 1], got {out.gamma}")
+        require(mbs or (out.lam is not None and 0 <= out.lam <= 1), f"--lam must be in [0, 1], got {out.lam}")
         return out
 
     @property
     def n_slaves(self) -> int:
-        return self.kmax + 1 if self.algo == "dsarsa-x" else 1
+        if self.algo != "dsarsa-x":
+            return 1
+        assert self.kmax is not None, "resolve() sets kmax for dsarsa-x"
+        return self.kmax + 1
 
     @property
     def slave_ks(self) -> list[int]:
         """The delays the slaves assume: 0..kmax for dsarsa-x, else the one k."""
-        return list(range(self.kmax + 1)) if self.algo == "dsarsa-x" else [self.k]
+        if self.algo == "dsarsa-x":
+            assert self.kmax is not None, "resolve() sets kmax for dsarsa-x"
+            return list(range(self.kmax + 1))
+        assert self.k is not None, "resolve() sets k for every algorithm but dsarsa-x"
+        return [self.k]
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -315,7 +336,7 @@ class RunConfig:
     def from_dict(cls, d: dict) -> RunConfig:
         """A config from a results file or a Start message: names and value types are
         checked here, every other rule by resolve()."""
-        names = {f.name: f.type for f in fields(cls)}
+        names = {f.name: str(f.type) for f in fields(cls)}   # strings: annotations are postponed
         unknown = sorted(set(d) - set(names))
         require(not unknown, f"unknown config keys {unknown}")
         for name, value in d.items():
@@ -326,9 +347,10 @@ class RunConfig:
 
 
 #: Value types a config field of each annotation takes (an int is also a float).
-_ALLOWED = {"str": {str}, "str | int": {str, int}, "str | int | None": {str, int, type(None)}, "int": {int},
-            "int | None": {int, type(None)}, "float | None": {float, type(None)}, "bool": {bool},
-            "str | None": {str, type(None)}}
+_ALLOWED: dict[str, set[type]] = {
+    "str": {str}, "str | int": {str, int}, "str | int | None": {str, int, type(None)}, "int": {int},
+    "int | None": {int, type(None)}, "float | None": {float, type(None)}, "bool": {bool},
+    "str | None": {str, type(None)}}
 
 #: Bounds that keep a config from the wire from asking for unbounded work.
 MAX_REWARD = 1e9

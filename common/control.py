@@ -3,8 +3,26 @@ of Start and Stop. No zenoh: a role passes its outbox, logger and drop log in.""
 
 from __future__ import annotations
 
+import logging
+from typing import Protocol
+
 from dsarsa.common.config import RunConfig
-from dsarsa.common.wire import Drop, DropReport, Ready, Start, Stop, decode, encode
+from dsarsa.common.wire import Drop, DropReport, Keys, Limits, Ready, Start, Stop, decode, encode
+
+
+class Out(Protocol):
+    """Where a role's messages go (common.transport's Outbox)."""
+
+    def put(self, key: str, payload: bytes) -> None: ...
+
+
+class Drops(Protocol):
+    """How a role counts and logs a dropped message (common.transport's DropLog)."""
+
+    def __call__(self, drop: Drop, key: str) -> None: ...
+
+    @property
+    def counts(self) -> dict[str, int]: ...
 
 
 class ControlRole:
@@ -14,6 +32,16 @@ class ControlRole:
 
     role: str
     k: int = 0
+    keys: Keys
+    out: Out
+    run: int
+    limits: Limits | None
+    drop: Drops
+    log: logging.Logger
+
+    def on_start(self, run: int, start: Start) -> None:
+        """Build the role's core for run `run` from `start` (each subclass defines it)."""
+        raise NotImplementedError
 
     def send(self, key: str, body) -> None:
         self.out.put(key, encode(self.keys.run_id, self.run, body))

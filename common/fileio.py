@@ -43,7 +43,8 @@ def atomic_file(path: str | Path, mode: int = 0o644, *, text: bool = True,
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         os.fchmod(fd, mode)
-        with os.fdopen(fd, "w" if text else "wb", **({"encoding": "utf-8", "newline": ""} if text else {})) as f:
+        with os.fdopen(fd, "w" if text else "wb", encoding="utf-8" if text else None,
+                       newline="" if text else None) as f:
             yield f
             f.flush()
             if durable:

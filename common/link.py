@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dsarsa.common.errors import require
+from dsarsa.common.errors import ConfigError, require
 
 MAX_LATENCY_MS = 60_000.0
 """A minute: a longer hold is a mistake, not a link (and inf or nan never ends)."""
@@ -31,8 +31,7 @@ class Latency:
         try:
             out = cls(float(d), float(j) if j else 0.0)
         except ValueError:
-            out = None
-        require(out is not None, f"--link-latency-ms must be D or D:J in ms, got {text!r}")
+            raise ConfigError(f"--link-latency-ms must be D or D:J in ms, got {text!r}") from None
         require(0 <= out.delay_ms <= MAX_LATENCY_MS and 0 <= out.jitter_ms <= out.delay_ms,
                 f"--link-latency-ms needs 0 <= D <= {MAX_LATENCY_MS:g} and 0 <= J <= D, got {text!r}")
         return out

@@ -88,7 +88,7 @@ class Link:
     def __post_init__(self) -> None:
         require(self.mode in ("client", "peer", "router"),
                 f"--mode must be client, peer or router, got {self.mode!r}")
-        require(self.mode != "client" or self.connect, "--mode client needs at least one --connect ENDPOINT")
+        require(self.mode != "client" or bool(self.connect), "--mode client needs at least one --connect ENDPOINT")
         for e in (*self.connect, *self.listen):
             check_endpoint(e, secure=self.credentials is not None)
 
@@ -257,7 +257,7 @@ class Inbox:
         self._wake = session.declare_publisher(wake_key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
         self._side: queue.SimpleQueue = queue.SimpleQueue()
         self._pending: collections.deque[Received] = collections.deque()
-        self._handles = []
+        self._handles: list[zenoh.Subscriber] = []
         self._threads: list[threading.Thread] = []
         self._alarm = _Alarm(self.ring)
         self._alarm.start()
@@ -351,7 +351,7 @@ class Outbox:
 
     def __init__(self, session):
         self.session = session
-        self._pubs: dict[str, object] = {}
+        self._pubs: dict[str, zenoh.Publisher] = {}
 
     def put(self, key: str, payload: bytes) -> None:
         pub = self._pubs.get(key)
