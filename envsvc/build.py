@@ -15,7 +15,7 @@ from dsarsa.common.config import DEFAULT_SLIP, GYM_PREFIX, WORLD_NAMES, RunConfi
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.fileio import read_bounded
 from dsarsa.common.messages import Command, Observation
-from dsarsa.common.protocols import Spaces
+from dsarsa.common.protocols import Spaces, World
 from dsarsa.common.seeding import generator
 from dsarsa.common.wire import EpisodeStart
 from dsarsa.envsvc.core import EnvCore
@@ -43,7 +43,7 @@ def wmaze() -> Maze:
     return parse_maze(text, source="wmaze.txt", name="wmaze")
 
 
-def make_world(spec: str, slip: float | None = None, h: int = 10):
+def make_world(spec: str, slip: float | None = None, h: int = 10) -> World:
     """Build a world from its CLI name: wmaze, wmaze-noisy, cliff, cliff-noisy, maze:PATH
     or gym:ID[:KEY=VALUE,...]."""
     base: Maze | Cliff | GymWorld
@@ -62,15 +62,16 @@ def make_world(spec: str, slip: float | None = None, h: int = 10):
     return Slippery(base, p, name=spec) if p > 0 else base
 
 
-def build_world(cfg: RunConfig):
+def build_world(cfg: RunConfig) -> World:
     """The world of a resolved config, after the checks resolve() cannot make alone: the
     world exists (a maze file reads and parses) and the prefill is one of its actions."""
     world = make_world(cfg.world, cfg.slip, cfg.h)
+    assert cfg.prefill is not None, "resolve() sets the prefill"
     parse_prefill(cfg.prefill, world.n_actions)
     return world
 
 
-def spaces_of(world) -> Spaces:
+def spaces_of(world: World) -> Spaces:
     """What a learner is told of `world`."""
     return Spaces(world.n_states, world.n_actions, world.r_max)
 
@@ -88,10 +89,11 @@ def world_spaces(cfg: RunConfig) -> Spaces:
             gym.close()
 
 
-def build_env(cfg: RunConfig, seed: int, world=None) -> EnvCore:
+def build_env(cfg: RunConfig, seed: int, world: World | None = None) -> EnvCore:
     """Run `seed`'s env core: the world behind the delay line, with the world's and the
     delay line's Generators."""
     world = world or build_world(cfg)
+    assert cfg.prefill is not None, "resolve() sets the prefill"
     return EnvCore(world, DelaySchedule.parse(cfg.delay), cfg.prefill,
                    generator(seed, "world"), generator(seed, "delay"),
                    max_steps=cfg.max_steps, budget=cfg.steps)
@@ -112,10 +114,12 @@ def apply_request(env: EnvCore, request: EpisodeStart | Command, command_steps: 
 
 
 def replay_env(cfg: RunConfig, seed: int, requests: Iterable[EpisodeStart | Command],
-               world=None) -> tuple[list[int], list[int], list[int]]:
+               world: World | None = None) -> tuple[list[int], list[int], list[int]]:
     """A finished run's env measurements, re-derived from its requests in order: (the
     measured lag of every step, the command step and the applied step of every command)."""
-    env, command_steps, applied_steps = build_env(cfg, seed, world), [], []
+    env = build_env(cfg, seed, world)
+    command_steps: list[int] = []
+    applied_steps: list[int] = []
     for request in requests:
         apply_request(env, request, command_steps, applied_steps)
     return env.lags, command_steps, applied_steps

@@ -9,6 +9,7 @@ import numpy as np
 
 from dsarsa.common.errors import require
 from dsarsa.common.messages import Command, Observation
+from dsarsa.common.protocols import World
 from dsarsa.envsvc.delayline import DelayLine, DelaySchedule
 
 
@@ -20,7 +21,7 @@ class EnvCore:
     g (applied step minus sent step), or -1 where the prefill supplied it.
     """
 
-    def __init__(self, world, schedule: DelaySchedule, prefill: str | int,
+    def __init__(self, world: World, schedule: DelaySchedule, prefill: str | int,
                  world_rng: np.random.Generator, delay_rng: np.random.Generator,
                  max_steps: int | None = None, budget: int | None = None):
         require(max_steps is None or max_steps >= 1, f"--max-steps must be >= 1, got {max_steps}")

@@ -48,4 +48,5 @@ class DelayLine:
             return None, None
         if self.prefill == "random":
             return int(self.rng.integers(self.n_actions)), None
+        assert isinstance(self.prefill, int), "parse_prefill: an action index unless hold or random"
         return self.prefill, None

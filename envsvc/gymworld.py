@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import re
+from typing import Any
 
 import numpy as np
 
@@ -95,7 +96,7 @@ def make_gym_env(spec: str):
 def declared_r_max(env) -> float | None:
     """An env's declared largest reward (`reward_range` of the unwrapped env), or None
     where it declares none or an infinite one."""
-    rr = getattr(getattr(env, "unwrapped", env), "reward_range", None)
+    rr: Any = getattr(getattr(env, "unwrapped", env), "reward_range", None)   # whatever the env declares
     try:
         top = float(rr[1])
     except (TypeError, ValueError, IndexError):
@@ -152,7 +153,7 @@ class GymWorld:
         text = str(exc).splitlines()[0] if str(exc) else ""
         return WorldError(f"{self.name}: env.{what} failed: {type(exc).__name__}: {text}"[:500])
 
-    def step(self, state: int, action: int | None, rng: np.random.Generator):
+    def step(self, state: int, action: int | None, rng: np.random.Generator) -> tuple[int, float, bool, bool]:
         """(next state, reward, terminated, truncated) of one env.step."""
         if action is None:
             raise WorldError(f"{self.name} has no stay action: the hold prefill cannot be applied")

@@ -82,6 +82,7 @@ class EnvService(ControlRole):
             self.drop(Drop("refused", "an env replay in real-time mode"), self.keys.env_replay)
             return
         if rep.first == 0:             # the requests from the run's start: a fresh env takes them
+            assert self.built is not None, "handle() passes a replay only once a run is built"
             cfg, seed, world = self.built
             self.env = build_env(cfg, seed, world)
             self._fresh()
@@ -102,6 +103,7 @@ class EnvService(ControlRole):
 
     def on_episode(self, ep: EpisodeStart) -> None:
         env = self.env
+        assert env is not None, "handle() passes a request only once a run is built"
         if ep.episode == env.episode and env.step_index == 0 and self._last_obs is not None:
             self._answer(self._last_obs)                            # a resent start: answer again
             return
@@ -114,6 +116,7 @@ class EnvService(ControlRole):
 
     def on_command(self, cmd: Command) -> None:
         env = self.env
+        assert env is not None, "handle() passes a request only once a run is built"
         if not env.valid_action(cmd.action):                        # refused, never applied
             self.drop(Drop("refused", f"action {cmd.action!r}"), self.keys.cmd)
             return
@@ -123,6 +126,7 @@ class EnvService(ControlRole):
                 self.drop(Drop("stale", f"command for step {cmd.step} with action {cmd.action}, "
                                         f"applied {last.action}"), self.keys.cmd)
             else:                                                   # resent: answer, never apply twice
+                assert self._last_obs is not None, "the answer to the last command (or to its episode's start)"
                 self._answer(self._last_obs)
             return
         if cmd.episode != env.episode or self._episode_over():
@@ -148,6 +152,7 @@ class EnvService(ControlRole):
         return self._last_obs is not None and (self._last_obs.done or self._last_obs.truncated)
 
     def _apply(self, cmd: Command) -> None:
+        assert self.env is not None, "handle() passes a request only once a run is built"
         obs = apply_request(self.env, cmd, self.command_steps, self.applied_steps)
         self._last_obs = obs
         self._answer(obs)
@@ -155,11 +160,13 @@ class EnvService(ControlRole):
             self.next_tick = None
 
     def on_tick(self, now: float) -> None:
+        assert self.newest is not None, "the episode's clock runs from its first command"
         self._apply(self.newest)
         if self.next_tick is not None:
             self.next_tick = max(self.next_tick + self.tick, now)
 
     def report(self) -> None:
+        assert self.env is not None, "handle() asks for the report only once a run is built"
         for part in report_parts(self.env.lags, self.command_steps, self.applied_steps, self.drop.counts):
             self.send(self.keys.report("env"), part)
 
@@ -207,7 +214,7 @@ def serve(run_id: str, link: Link, tick_ms: float, latency: Latency, master_time
         svc = EnvService(keys, out, Receiver(inbox), tick_ms, latency)
         token = declare_token(session, keys.alive_env)             # once subscribed
         log.info("ready on %s", keys.root)
-        master_gone = time.monotonic()
+        master_gone: float | None = time.monotonic()
         try:
             while True:
                 times = [t for t in (svc.next_tick, None if master_gone is None
@@ -227,6 +234,7 @@ def serve(run_id: str, link: Link, tick_ms: float, latency: Latency, master_time
                     master_gone = None if item.alive else now
                     log.info("master %s", "present" if item.alive else "gone")
                 else:
+                    assert item.payload is not None, "a data item, not a liveliness change"
                     verdict = svc.handle(item.key, item.payload)
                     if verdict is not None:
                         return 0 if verdict == "stop" else EXIT_WORLD

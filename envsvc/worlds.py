@@ -12,10 +12,12 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
 from dsarsa.common.errors import ConfigError, require
+from dsarsa.common.protocols import World
 
 HOLD = None
 
@@ -27,7 +29,16 @@ CLIFF_ACTIONS = ("LEFT", "STAY", "RIGHT")
 class FuncWorld:
     """`step` from the four functions; a paper world never truncates by itself."""
 
-    def step(self, state: int, action: int | None, rng: np.random.Generator):
+    def transition(self, state: int, action: int | None, rng: np.random.Generator) -> int:
+        raise NotImplementedError
+
+    def reward(self, state: int, action: int | None, next_state: int) -> float:
+        raise NotImplementedError
+
+    def terminal(self, state: int) -> bool:
+        raise NotImplementedError
+
+    def step(self, state: int, action: int | None, rng: np.random.Generator) -> tuple[int, float, bool, bool]:
         after = self.transition(state, action, rng)
         return after, self.reward(state, action, after), self.terminal(after), False
 
@@ -188,23 +199,47 @@ class Cliff(FuncWorld):
         return False
 
 
+class NamedWorld(World, Protocol):
+    """A world that also names its actions and says whether it is episodic (every world
+    here: Slippery passes both on from its base)."""
+
+    @property
+    def action_names(self) -> tuple[str, ...]: ...
+    @property
+    def episodic(self) -> bool: ...
+
+
 @dataclass(frozen=True)
 class Slippery:
     """Noise: with probability `slip` the chosen action is replaced by a uniformly random
     *other* action. A hold (no command yet) never slips. Any world can be its base."""
 
-    base: object
+    base: NamedWorld
     slip: float
     name: str = field(default="")
 
     def __post_init__(self) -> None:
         require(0.0 <= self.slip <= 1.0, f"--slip must be in [0, 1], got {self.slip}")
 
-    n_states = property(lambda self: self.base.n_states)
-    n_actions = property(lambda self: self.base.n_actions)
-    action_names = property(lambda self: self.base.action_names)
-    episodic = property(lambda self: self.base.episodic)
-    r_max = property(lambda self: self.base.r_max)
+    @property
+    def n_states(self) -> int:
+        return self.base.n_states
+
+    @property
+    def n_actions(self) -> int:
+        return self.base.n_actions
+
+    @property
+    def action_names(self) -> tuple[str, ...]:
+        return self.base.action_names
+
+    @property
+    def episodic(self) -> bool:
+        return self.base.episodic
+
+    @property
+    def r_max(self) -> float | None:
+        return self.base.r_max
 
     def initial(self, rng: np.random.Generator) -> int:
         return self.base.initial(rng)
@@ -216,12 +251,14 @@ class Slippery:
         return action
 
     def transition(self, state: int, action: int | None, rng: np.random.Generator) -> int:
+        assert isinstance(self.base, FuncWorld), "transition and reward are a paper world's"
         return self.base.transition(state, self._slip(action, rng), rng)
 
-    def step(self, state: int, action: int | None, rng: np.random.Generator):
+    def step(self, state: int, action: int | None, rng: np.random.Generator) -> tuple[int, float, bool, bool]:
         return self.base.step(state, self._slip(action, rng), rng)
 
     def reward(self, state: int, action: int | None, next_state: int) -> float:
+        assert isinstance(self.base, FuncWorld), "transition and reward are a paper world's"
         return self.base.reward(state, action, next_state)
 
     def terminal(self, state: int) -> bool:

@@ -17,11 +17,13 @@ This module needs Gymnasium (the [gym] extra).
 
 from __future__ import annotations
 
+from typing import cast
+
 import gymnasium as gym
 import numpy as np
 
 from dsarsa.common.config import DelaySchedule, parse_prefill
-from dsarsa.common.errors import require
+from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.messages import Command
 from dsarsa.common.seeding import generator
 from dsarsa.envsvc.core import EnvCore
@@ -65,7 +67,8 @@ class ActionDelay(gym.Wrapper, gym.utils.RecordConstructorArgs):
         require(seed is None or (isinstance(seed, (int, np.integer)) and not isinstance(seed, bool)
                                  and seed >= 0), f"ActionDelay.reset: seed must be an int >= 0, got {seed!r}")
         if seed is not None or self._core is None:
-            root = int(np.random.SeedSequence().entropy) if seed is None else int(seed)
+            # A SeedSequence made without entropy draws fresh OS entropy, an int.
+            root = int(cast(int, np.random.SeedSequence().entropy)) if seed is None else int(seed)
             self._core = EnvCore(self._world, self._schedule, self._prefill,
                                  generator(root, "world"), generator(root, "delay"))
         core = self._core
@@ -75,7 +78,8 @@ class ActionDelay(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def step(self, action):
         core = self._core
-        require(core is not None, "ActionDelay.step before reset")
+        if core is None:
+            raise ConfigError("ActionDelay.step before reset")
         if self._over:
             raise RuntimeError("ActionDelay.step after the episode ended: call reset() first")
         if isinstance(action, (bool, np.bool_)) or not self.action_space.contains(action):
