@@ -192,7 +192,7 @@ class Received:
     Not frozen: a frozen dataclass costs several times as much to build, once a message."""
 
     key: str
-    payload: bytes | None = None
+    payload: bytes = b""             # b"" for a liveliness change
     alive: bool | None = None
 
 

@@ -234,7 +234,6 @@ def serve(run_id: str, link: Link, tick_ms: float, latency: Latency, master_time
                     master_gone = None if item.alive else now
                     log.info("master %s", "present" if item.alive else "gone")
                 else:
-                    assert item.payload is not None, "a data item, not a liveliness change"
                     verdict = svc.handle(item.key, item.payload)
                     if verdict is not None:
                         return 0 if verdict == "stop" else EXIT_WORLD

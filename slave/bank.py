@@ -86,6 +86,20 @@ class Algorithm1Step:
     the feedback, learn (lines 10-21), and propose (lines 22-25), or at an episode's end
     make the terminal update instead of proposing."""
 
+    opt: LearnerOptions
+
+    def _record(self, fb: Feedback) -> int:
+        raise NotImplementedError
+
+    def _learn(self, n: int) -> None:
+        raise NotImplementedError
+
+    def _terminal(self, n: int) -> None:
+        raise NotImplementedError
+
+    def _propose(self, episode: int, n: int) -> list[Proposal]:
+        raise NotImplementedError
+
     def observe(self, fb: Feedback) -> list[Proposal]:
         """Take step n's feedback; return each slave's proposal (none on an episode's end)."""
         n = self._record(fb)
@@ -134,7 +148,7 @@ class DSarsaBank(Algorithm1Step):
             self._nlive = 0
             self._pos = np.full(K * S * A, -1, dtype=np.int64)   # where a pair is live, or -1
             self._arange_a = np.arange(A)
-            self._traces, self._add_q, self._reset_traces = (
+            self._traces, self._add_q, self._reset_traces = (   # type: ignore[method-assign]  # the sparse forms, bound once per bank
                 self._traces_sparse, self._add_q_sparse, self._reset_traces_sparse)
         else:
             self._e = np.zeros((K, S, A))
@@ -170,7 +184,7 @@ class DSarsaBank(Algorithm1Step):
         self._minus_k = -self._k
         self._conf = np.zeros(K)
         if options.warmup_bootstrap == "greedy":     # chosen once: the paper's rule pays nothing
-            self._learn = self._learn_greedy_warmup
+            self._learn = self._learn_greedy_warmup  # type: ignore[method-assign]  # bound once per instance
 
     # -- public ----------------------------------------------------------------------
     @property

@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from dsarsa.common.config import MODEL_LIMIT, RunConfig
-from dsarsa.common.errors import require
+from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.protocols import Learner, Spaces
 from dsarsa.common.seeding import generator
 from dsarsa.slave.bank import DSarsaBank, LearnerOptions
@@ -45,6 +45,8 @@ def learner_options(cfg: RunConfig) -> LearnerOptions:
     """Algorithm 1's settings for cfg; Schuitema's dSARSA(λ) is the same slave with no
     prediction and its traces not cleared."""
     schuitema = cfg.algo == "dsarsa"
+    assert cfg.alpha is not None and cfg.gamma is not None and cfg.lam is not None and cfg.policy is not None, \
+        "resolve() sets alpha, gamma, lam and the policy of every learner but MBS+R-max"
     return LearnerOptions(
         alpha=cfg.alpha, gamma=cfg.gamma, lam=cfg.lam, policy=Policy.parse(cfg.policy),
         predict=not schuitema, clear_traces=not schuitema,
@@ -64,7 +66,9 @@ def build_learner(cfg: RunConfig, spaces: Spaces, seed: int, ks: Sequence[int] |
     if cfg.algo == "mbs-rmax":
         (k,) = ks
         r_max = rmax_reward(cfg, spaces)
-        require(r_max is not None, "--algo mbs-rmax needs R_max: give --rmax-r R")
+        if r_max is None:
+            raise ConfigError("--algo mbs-rmax needs R_max: give --rmax-r R")
+        assert cfg.gamma is not None and cfg.rmax_k1 is not None, "resolve() sets gamma and rmax_k1"
         return MbsRmax(spaces.n_states, spaces.n_actions, k, cfg.gamma, cfg.rmax_t,
                        cfg.rmax_k1, r_max, generator(seed, "slave", k),
                        early_predict=cfg.early_predict, terminal_update=cfg.terminal_update)

@@ -64,6 +64,7 @@ class SlaveService(ControlRole):
         return (fb.episode, fb.step) == self.expect or (fb.step == 0 and fb.episode > self.last_fb.episode)
 
     def _take(self, fb: Feedback) -> None:
+        assert self.learner is not None, "feedback is taken only once a run's learner is built"
         self.expect = (fb.episode, fb.step + 1)
         self.last_fb, self.answer = fb, self.learner.observe(fb)    # line 9 in, line 7 out
         if fb.last:                                  # no proposal: say it was learned
@@ -87,6 +88,7 @@ class SlaveService(ControlRole):
         one that was lost and came back): learned in order by a fresh learner, exactly as
         if it had been there, and answered only at its last entry."""
         if rep.first == 0:               # the stream from its start: a fresh learner takes it
+            assert self.built is not None, "handle() passes a replay only once a run is built"
             cfg, spaces, seed = self.built
             self.learner = build_learner(cfg, spaces, seed, [self.k])
             self.expect, self.last_fb, self.answer, self.replayed = (0, 0), None, [], 0

@@ -56,7 +56,8 @@ class Slave(Algorithm1Step):
         # Unseen pairs predict s itself; ties in P̂ go to the lowest index (as in DSarsaBank).
         self._ml = [s for s in range(S) for _ in range(A)]
         self._t = self._T = 0
-        self._window = deque(maxlen=options.confidence_window) if options.confidence_window else None
+        self._window: deque[bool] | None = (deque(maxlen=options.confidence_window)
+                                            if options.confidence_window else None)
         self._conf = 0.0
         self._uniforms = UniformStream([rng])
         self._gl = options.gamma * options.lam
@@ -69,7 +70,7 @@ class Slave(Algorithm1Step):
         self._trim_at = self.TRIM_EVERY
         self.episode = -1
         if options.warmup_bootstrap == "greedy":     # chosen once: the paper's rule pays nothing
-            self._learn = self._learn_greedy_warmup
+            self._learn = self._learn_greedy_warmup  # type: ignore[method-assign]  # bound once per instance
 
     # -- the tables, as DSarsaBank holds them (one row per slave) ----------------------
     @property
@@ -182,7 +183,7 @@ class Slave(Algorithm1Step):
         self._T += 1                                        # T <- T + 1
         if self._window is not None:
             self._window.append(hit)
-            self._conf = sum(self._window) / min(self._T, self._window.maxlen)
+            self._conf = sum(self._window) / min(self._T, o.confidence_window)   # the window's maxlen
         else:
             self._conf = self._t / self._T                  # conf_n <- t / T
         counts, row = self._counts, at1 * self.n_states     # line 21: Memorize
