@@ -15,11 +15,12 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, NoReturn
 
 from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.journal import Close, EpisodeBegin, Header, RunBegin, RunEnd, Scan, Step, read
-from dsarsa.common.messages import Command, Observation
+from dsarsa.common.messages import Command, Feedback, Observation, Proposal
 from dsarsa.common.protocols import Learner
 from dsarsa.common.seeding import run_seed
 from dsarsa.common.wire import EpisodeStart
@@ -83,11 +84,11 @@ class Replayer:
         self.loop: MasterLoop | None = None
         self.core: MasterCore | None = None
         self.learner: Learner | None = None
-        self.request = None
+        self.request: EpisodeStart | Command | Finished | None = None
         self.parts: list = []
         self.requests: list = []          # the current run's requests to the env, in order
 
-    def bad(self, text: str):
+    def bad(self, text: str) -> NoReturn:
         raise ConfigError(f"journal {self.out.path}: {text}")
 
     def on_header(self, h: Header) -> None:
@@ -107,6 +108,7 @@ class Replayer:
             self.bad(f"run {r.run} starts before run {self.run} ends")
         if r.run != len(self.out.outputs):
             self.bad(f"run {r.run} starts after {len(self.out.outputs)} finished run(s)")
+        assert self.cfg is not None, "read() yields the header first"
         seed = run_seed(self.cfg.seed, r.run)
         if r.seed != seed:
             self.out.differ(f"run {r.run}", f"seed {r.seed} in the journal, {seed} from the config")
@@ -133,6 +135,7 @@ class Replayer:
         where = f"run {self.run} episode {fb.episode} step {fb.step}"
         if self.loop is None:
             self.bad(f"{where}: a step outside a run")
+        assert self.cfg is not None and self.core is not None, "on_run built the loop and its core"
         if isinstance(req, EpisodeStart):
             expect = (req.episode, 0)
         elif isinstance(req, Command):
@@ -146,7 +149,7 @@ class Replayer:
         if made != fb:
             out.differ(where, f"the journal's Feedback {fb} is not the master's {made}")
         # The learners learn what the slaves got.
-        mine = {p.k: p for p in self.learner.observe(fb)} if self.check else None
+        mine: dict[int, Proposal] = {p.k: p for p in self.learner.observe(fb)} if self.learner is not None else {}
         if fb.last:
             if st.proposals or st.command is not None:
                 self.bad(f"{where}: an episode's last Feedback with proposals or a command")
@@ -165,6 +168,7 @@ class Replayer:
                                   f"{q.action} with confidence {q.confidence!r}")
         out.checked += len(ks) if self.check else 0
         self.request = cmd = self.loop.on_proposals(st.proposals)
+        assert isinstance(cmd, Command) and self.core.chosen is not None, "a decided step has a command"
         add_request(self.requests, cmd)
         if (cmd.action, self.core.chosen.k) != (st.command.action, st.chosen):
             out.differ(where, f"the journal's command is action {st.command.action} of slave "
@@ -178,6 +182,7 @@ class Replayer:
             self.bad(f"the end of run {e.run} outside it")
         if not isinstance(self.request, Finished):
             self.bad(f"run {e.run} ends before its budget is spent (the loop asks for {self.request})")
+        assert self.cfg is not None and self.core is not None, "on_run built the loop and its core"
         if (e.steps, e.episodes) != (self.core.steps, len(self.core.record.episode_lengths)):
             self.out.differ(f"run {e.run}", f"ends after {e.steps} steps and {e.episodes} episodes "
                             f"in the journal; the replay has {self.core.steps} and "
@@ -192,13 +197,15 @@ class Replayer:
         self.requests = []
 
     def finish(self) -> Replay:
-        if self.loop is not None and self.core.steps > 0:
+        if self.loop is not None and self.core is not None and self.core.steps > 0:
+            assert self.cfg is not None, "read() yields the header first"
             self.out.partial = partial_run(self.cfg, self.core, self.parts)
         return self.out
 
     def feed(self, records) -> Replay:
-        handlers = {Header: self.on_header, RunBegin: self.on_run, EpisodeBegin: self.on_episode,
-                    Step: self.on_step, RunEnd: self.on_end}
+        handlers: dict[type, Callable[[Any], None]] = {
+            Header: self.on_header, RunBegin: self.on_run, EpisodeBegin: self.on_episode,
+            Step: self.on_step, RunEnd: self.on_end}
         for rec in records:
             if isinstance(rec, Close):
                 self.out.close = rec
@@ -230,7 +237,9 @@ def add_request(requests: list, request) -> None:
 def run_streams(path: Path, run: int) -> tuple[list, list]:
     """Run `run`'s journaled Feedback stream (what its slaves learned) and its requests to
     the env (EpisodeStart and Command, in the order sent), for a role that rejoins."""
-    feedback, requests, current = [], [], None
+    feedback: list[Feedback] = []
+    requests: list[EpisodeStart | Command] = []
+    current: int | None = None
     for rec in read(path):
         if isinstance(rec, RunBegin):
             if current == run:

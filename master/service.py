@@ -23,7 +23,7 @@ from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.journal import Header, JournalError, JournalWriter
 from dsarsa.common.link import DelayedIntake
-from dsarsa.common.messages import Observation, Proposal
+from dsarsa.common.messages import Command, Feedback, Observation, Proposal
 from dsarsa.common.protocols import Spaces
 from dsarsa.common.seeding import generator, run_seed
 from dsarsa.common.transport import DropLog, Inbox, Link, Outbox, Receiver, declare_token, open_session, role_logger
@@ -123,12 +123,13 @@ class MasterService:
         self.env_rejoining = False           # sent Start mid-run, awaiting its Ready
         self.env_unconfirmed = False         # sent an EnvReplay, its answer not yet in
         self.unconfirmed: set[int] = set()   # slaves sent a Replay, their answer not yet in
-        self._streams = None                 # ((run, journal size), feedback, requests)
+        # ((run, journal size), feedback, requests)
+        self._streams: tuple[tuple[int, int | None], list, list] | None = None
         self.rejoin_timeout = opts.rejoin_timeout
         self.slave_timeout = opts.slave_timeout
         self.lost: dict[int, float] = {}     # members lost mid-run, awaited to rejoin: since when
         self.rejoining: set[int] = set()     # sent Start mid-run, awaiting their Ready
-        self.pending_fb = None               # the Feedback awaiting answers (not yet journaled)
+        self.pending_fb: Feedback | None = None   # the Feedback awaiting answers (not yet journaled)
         self.in_run = False
         self.resent = 0                      # step messages sent again (answers missing)
         self.resent_steps: deque[tuple[int, int]] = deque(maxlen=64)   # feedback resent
@@ -158,6 +159,13 @@ class MasterService:
         self.back: set[int] = set()
         self.sent: dict[tuple[int, int], float] = {}
         self.t0 = time.perf_counter()
+        self.run_seed: int | None = None          # the current run's seed
+        self.core: MasterCore | None = None       # the current run's core
+        self.partial: tuple[MasterCore, list] | None = None   # the current run's core and participants
+        self.run_t0: float | None = None          # when the current run started (perf_counter)
+        # What a resumed batch was rebuilt from (the journal's fold, the finished runs'
+        # outputs and extras), for the driver that resumed it.
+        self.resumed: tuple[Replayer, list[RunOutput], list[dict]] | None = None
 
     # -- messages ------------------------------------------------------------------
     def send(self, key: str, body) -> None:
@@ -223,6 +231,7 @@ class MasterService:
             self.members.discard(who[1])
             faults = self.faults.get(who[1])
             if faults is not None and faults.demoted:
+                assert self.core is not None, "a slave is demoted only during a run"
                 faults.restore(self.core.steps - 1)
             self.demoted.discard(who[1])
             self.behind.discard(who[1])
@@ -249,6 +258,7 @@ class MasterService:
     def send_start(self) -> None:
         """Start for the current run, to a role that (re)joins it mid-run (the others
         answer it again from their cache)."""
+        assert self.run_seed is not None, "a role (re)joins a run under way"
         self.send(self.keys.start, self.start_message(self.run_seed))
 
     def gone(self, what: str) -> str:
@@ -259,7 +269,7 @@ class MasterService:
 
     def event(self, text: str) -> None:
         log.warning("%s", text)
-        line = f"run {self.run} step {self.core.steps if self.run >= 0 else 0}: {text}"
+        line = f"run {self.run} step {self.core.steps if self.run >= 0 and self.core is not None else 0}: {text}"
         if len(self.events) < MAX_EVENTS:
             self.events.append(line)
         else:
@@ -461,6 +471,7 @@ class MasterService:
         journal size: a role's resends within one step reuse them)."""
         at = (self.run, self.journal.size if self.journal is not None else None)
         if self._streams is None or self._streams[0] != at:
+            assert self.journal_path is not None, "a role rejoins only from a journal"
             self._streams = (at, *run_streams(self.journal_path, self.run))
         return self._streams[1], self._streams[2]
 
@@ -587,6 +598,7 @@ class MasterService:
         """A demoted slave's proposal, for any step: it is back if it came within the
         deadline of that step's feedback."""
         f = self.faults[p.k]
+        assert self.core is not None, "proposals are heard during a run"
         f.heard = self.core.steps
         sent = self.sent.get((p.episode, p.step))
         if sent is not None and self.clock() - sent <= self.step_timeout:
@@ -596,6 +608,7 @@ class MasterService:
         """Each member's fault record after a step's collection (counts, not entries)."""
         if self.members <= answered and not self.behind:
             return                              # the common case: all in time, none behind
+        assert self.core is not None, "a step is collected during a run"
         n, back = self.core.steps, self.back
         for k in sorted(self.members):
             f = self.faults[k]
@@ -646,8 +659,9 @@ class MasterService:
         observers = [track] if journal is None else [journal.step, track]
         if resumed is None:
             loop = build_loop(self.cfg, core, observers)
-            request = loop.start()
+            request: Command | EpisodeStart | Finished = loop.start()
         else:                                # its journaled steps are decided: observe the rest
+            assert resumed.loop is not None and resumed.request is not None, "serve() resumes a run under way"
             loop, request = resumed.loop, resumed.request
             loop.observers = tuple(observers)
         self.in_run = True
@@ -680,6 +694,7 @@ class MasterService:
     def progress(self, core: MasterCore) -> None:
         recent = core.record.predicted_delay[-200:]
         est = Counter(recent).most_common(1)[0][0] if recent else -1
+        assert self.run_t0 is not None, "progress is of a run under way"
         rate = core.steps / max(time.perf_counter() - self.run_t0, 1e-9)
         slow = len(self.demoted)
         demoted = f" ({slow} not waited for)" if slow else ""
@@ -727,13 +742,14 @@ class MasterService:
         seed = self.run_seed = run_seed(self.cfg.seed, run)
         self.partial = None
         self.core = core = build_master(self.cfg, seed) if resumed is None else resumed.core
+        assert core is not None, "serve() resumes a run under way"
         self.start_run(run, seed)
         if self.journal is not None and resumed is None:
             self.journal.run(run, seed)
         self.faults = {k: SlaveFaults() for k in self.ks}
         self.demoted, self.behind = set(), set()    # members not waited for; with misses
-        self.back: set[int] = set()                 # demoted members that answered in time
-        self.sent: dict[tuple[int, int], float] = {}  # feedback send times, while some are demoted
+        self.back = set()                           # demoted members that answered in time
+        self.sent = {}                              # feedback send times, while some are demoted
         self.rx.set_link(DelayedIntake(self.latency, generator(seed, "link", 1))
                          if self.latency.active else None, (self.keys.obs,))
         self.run_t0 = time.perf_counter()
@@ -802,8 +818,8 @@ def resume(cfg: RunConfig, opts: MasterOptions, run_id: str, env_replay: DeriveE
     refused. The finished runs are re-derived (the env's measurements by replaying its
     requests); what was measured live and cannot be re-derived (timings, drop counts) is
     taken from the results file when it holds that run."""
-    require(opts.journal is not None and opts.journal.is_file(),
-            f"--resume: no journal at {opts.journal} to resume from")
+    if opts.journal is None or not opts.journal.is_file():
+        raise ConfigError(f"--resume: no journal at {opts.journal} to resume from")
     journal, recovery = JournalWriter.open_append(opts.journal)
     if recovery.cut:
         log.warning("%s: cut", recovery.note)
@@ -811,6 +827,7 @@ def resume(cfg: RunConfig, opts: MasterOptions, run_id: str, env_replay: DeriveE
         folded = Replayer(opts.journal, env_replay=env_replay)
         folded.feed(recovery.records)
         head = folded.out.header
+        assert head is not None, "read() yields the header first"
         require(head.run_id == run_id, f"--resume: the journal is of run {head.run_id}, not {run_id}")
         require(head.config == cfg.to_dict(), "--resume: the journal's config is not this run's "
                 "(resume with the flags the run was started with)")
@@ -834,7 +851,8 @@ def resume(cfg: RunConfig, opts: MasterOptions, run_id: str, env_replay: DeriveE
                       "command_steps": cs, "applied_steps": ap})
         extras.append(extra)
     n = len(folded.out.outputs)
-    at = f", run {folded.run} at step {folded.core.steps}" if folded.loop is not None else ""
+    at = (f", run {folded.run} at step {folded.core.steps}"
+          if folded.loop is not None and folded.core is not None else "")
     log.info("resuming: %d finished run(s)%s", n, at)
     return journal, folded, list(folded.out.outputs), extras
 
@@ -853,7 +871,8 @@ def serve(cfg: RunConfig, spaces: Spaces, opts: MasterOptions, run_id: str, link
     journal = resumed = None
     outputs, extras = [], []
     if opts.resume:
-        require(env_replay is not None, "--resume: the master needs the env's replay to resume")
+        if env_replay is None:
+            raise ConfigError("--resume: the master needs the env's replay to resume")
         journal, resumed, outputs, extras = resume(cfg, opts, run_id, env_replay)
     elif opts.journal is not None:
         header = Header(run_id, cfg.to_dict(), cfg.seed, str(path.resolve()),
@@ -878,12 +897,12 @@ def serve(cfg: RunConfig, spaces: Spaces, opts: MasterOptions, run_id: str, link
                 outputs.append(output)
                 extras.append(extra)
                 if journal is not None:
+                    assert svc.core is not None, "run_one built the run's core"
                     journal.end(run, svc.core.steps, len(output.record.episode_lengths))
                 write_results(cfg, path, outputs, extras, svc, None, None)
         except (Abort, JournalError, KeyboardInterrupt) as exc:
             error = "interrupted (SIGINT/SIGTERM)" if isinstance(exc, KeyboardInterrupt) else str(exc)
-            if getattr(svc, "partial", None) is not None and len(outputs) < cfg.runs \
-                    and svc.partial[0].steps > 0:
+            if svc.partial is not None and len(outputs) < cfg.runs and svc.partial[0].steps > 0:
                 partial = partial_run(cfg, *svc.partial)
         finally:
             svc.stop(error or "done")
