@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass, field
+from typing import final
 
 import msgpack
 
@@ -120,6 +121,7 @@ class Ready:
     k: int
 
 
+@final
 @dataclass(frozen=True, slots=True)
 class EpisodeStart:
     """Episode boundary: the env resets and reports step 0 (Alg. 2 line 5)."""

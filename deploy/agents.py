@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 
@@ -35,6 +36,7 @@ from dsarsa.common.protocols import Spaces
 from dsarsa.common.wire import MAX_REWARD, EpisodeStart
 from dsarsa.envsvc.gymworld import declared_r_max
 from dsarsa.master.build import build_loop, build_master
+from dsarsa.master.loop import Finished
 from dsarsa.slave.build import build_learner, check_learners
 
 
@@ -55,7 +57,7 @@ class Agent:
         self.learner = build_learner(cfg, spaces, seed)
         self.master = build_master(cfg, seed)
         self._loop = build_loop(replace(cfg, episodes=None, steps=None), self.master)
-        self._request = self._loop.start()        # EpisodeStart(0)
+        self._request: Command | EpisodeStart | Finished = self._loop.start()   # EpisodeStart(0)
         self._step = 0
 
     @property
@@ -84,6 +86,7 @@ class Agent:
             raise ValueError(f"reward must be finite and within ±{MAX_REWARD:g}, got {reward!r}")
         done = bool(terminated) and self._step > 0
         cut = bool(truncated) and self._step > 0 and not done
+        assert not isinstance(self._request, Finished), "an agent's loop has no budget"
         episode = self._request.episode
         fb = self._loop.on_observation(Observation(episode, self._step, s, r, done, cut))
         self._request = self._loop.on_proposals(self.learner.observe(fb))
@@ -97,10 +100,12 @@ class Agent:
 
 def spaces_of(env) -> Spaces:
     """The Spaces of a Gymnasium env (or anything with Discrete-like spaces: .n, .start)."""
-    obs, act = getattr(env, "observation_space", None), getattr(env, "action_space", None)
+    obs: Any = getattr(env, "observation_space", None)   # whatever the env has: checked below
+    act: Any = getattr(env, "action_space", None)
     try:
         n_s, n_a = obs.n, act.n
-        s0, a0 = getattr(obs, "start", 0), getattr(act, "start", 0)
+        s0: Any = getattr(obs, "start", 0)
+        a0: Any = getattr(act, "start", 0)
     except AttributeError:
         n_s = n_a = s0 = a0 = None
     if not all(_integer(x) for x in (n_s, n_a, s0, a0)) or getattr(obs, "shape", ()) != () \
@@ -129,7 +134,8 @@ def make_agent(algo: str, env=None, *, n_states: int | None = None, n_actions: i
         spec = getattr(env, "spec", None)
         name = f"{GYM_PREFIX}{spec.id}" if spec is not None else f"{GYM_PREFIX}custom"
     else:
-        require(n_states is not None and n_actions is not None, "make_agent: give env, or n_states and n_actions")
+        if n_states is None or n_actions is None:
+            raise ConfigError("make_agent: give env, or n_states and n_actions")
         require(_integer(n_states) and _integer(n_actions) and n_states >= 1 and n_actions >= 1,
                 f"make_agent: n_states and n_actions must be integers >= 1, got {n_states!r}, {n_actions!r}")
         spaces, name = Spaces(int(n_states), int(n_actions)), f"{GYM_PREFIX}custom"

@@ -12,6 +12,7 @@ from collections.abc import Callable, Sequence
 from functools import lru_cache
 
 from dsarsa.common.config import RunConfig
+from dsarsa.common.messages import Command
 from dsarsa.common.protocols import Learner, Spaces
 from dsarsa.common.seeding import run_seed
 from dsarsa.common.wire import EpisodeStart
@@ -61,7 +62,7 @@ def run_once(cfg: RunConfig, run: int, progress: Callable[[int], None] | None = 
     loop = build_loop(cfg, master, watch)
     on_observation, on_proposals, observe, step = (
         loop.on_observation, loop.on_proposals, learner.observe, env.step)   # the hot path
-    request = loop.start()
+    request: Command | EpisodeStart | Finished = loop.start()
     while type(request) is not Finished:
         obs = env.reset(request.episode) if type(request) is EpisodeStart else step(request)
         request = on_proposals(observe(on_observation(obs)))

@@ -110,7 +110,8 @@ def _main(args: argparse.Namespace) -> int:
     by_cfg: dict[RunConfig, list[RunOutput | None]] = {}
     for (cfg, _), res in zip(tasks, results):
         by_cfg.setdefault(cfg, []).append(res)
-    complete = {cfg for cfg, outs in by_cfg.items() if all(o is not None for o in outs)}
+    complete = {cfg: [o for o in outs if o is not None]          # the configs whose runs all finished
+                for cfg, outs in by_cfg.items() if all(o is not None for o in outs)}
 
     summary: dict = {"runs": budget.runs, "seed": budget.seed, "jobs": args.jobs,
                      "budget": {"episodes": budget.episodes, "steps": budget.steps,
@@ -122,7 +123,7 @@ def _main(args: argparse.Namespace) -> int:
         if not all(run.config in complete for run in runs.values()):
             skipped.append(f.key)            # interrupted before all its runs finished
             continue
-        summary["figures"][f.key] = figure_entry(f, runs, by_cfg, out)
+        summary["figures"][f.key] = figure_entry(f, runs, complete, out)
         summary["settings"] += settings_rows(f.key, runs)
 
     done = [r for r in results if r is not None]

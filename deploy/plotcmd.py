@@ -143,6 +143,7 @@ def _check_run(cfg: RunConfig, run, where: str) -> None:
             f"{where}: episode_returns and episode_lengths differ in length ({len(returns)} vs {len(lengths)})")
     steps = sum(lengths)
     if cfg.steps is None:
+        assert cfg.episodes is not None, "resolve() sets --episodes or --steps"
         require(1 <= len(returns) <= cfg.episodes,
                 f"{where}: must hold 1 to {cfg.episodes} episodes (the config's --episodes), "
                 f"got {len(returns)}")

@@ -76,13 +76,14 @@ def first_difference(name: str, a, b) -> str | None:
 def compare(rep: Replay, data: dict) -> str | None:
     """The first difference between the results file `data` and the replay, or None."""
     require(isinstance(data.get("config"), dict), "the results file has no config")
+    assert rep.header is not None and rep.cfg is not None, "replay() reads the journal's header first"
     for key in sorted(set(data.get("config", {})) | set(rep.header.config)):
         diff = first_difference(f"config {key}", data["config"].get(key), rep.header.config.get(key))
         if diff:
             return diff
     runs = data.get("runs")
-    require(isinstance(runs, list) and all(isinstance(r, dict) for r in runs),
-            "the results file has no list of runs")
+    if not (isinstance(runs, list) and all(isinstance(r, dict) for r in runs)):
+        raise ConfigError("the results file has no list of runs")
     if len(runs) != len(rep.outputs):
         return f"{len(runs)} finished run(s) in the results file, {len(rep.outputs)} in the journal"
     for i, (got, out, parts) in enumerate(zip(runs, rep.outputs, rep.participants)):
@@ -118,6 +119,7 @@ def main(args: argparse.Namespace) -> int:
     path = journal_path(args.rundir)
     rep = replay(path, learners=replay_learner)
     cfg, head = rep.cfg, rep.header
+    assert cfg is not None and head is not None and rep.scan is not None, "replay() reads the header, keeps the scan"
     print(f"dsarsa replay: {path}: run {head.run_id}, {len(rep.outputs)} of {cfg.runs} run(s) "
           f"finished, {rep.steps:,} steps re-derived", flush=True)
     if rep.scan.torn:
@@ -130,7 +132,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"  note: run {len(rep.outputs)} did not finish: {len(rep.partial['predicted_delay']):,} "
               "decided steps of it are journaled")
     if out is not None:
-        data = results(cfg, rep.outputs + [None] * (cfg.runs - len(rep.outputs)))
+        data = results(cfg, [*rep.outputs, *[None] * (cfg.runs - len(rep.outputs))])
         if rep.partial is not None:
             data["partial_run"] = rep.partial
         write_json(out, data)

@@ -43,7 +43,7 @@ def load_policy(path: str) -> dict:
     except (OSError, ValueError, RecursionError) as exc:
         raise ConfigError(f"--acl {path!r}: cannot read a policy ({type(exc).__name__})") from None
     require(isinstance(policy, dict) and policy.get("enabled") is True
-            and policy.get("default_permission") == "deny" and policy.get("subjects"),
+            and policy.get("default_permission") == "deny" and bool(policy.get("subjects")),
             f"--acl {path}: a policy must be a JSON object with enabled true, default_permission "
             "deny and its subjects")
     return policy

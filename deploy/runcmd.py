@@ -34,7 +34,10 @@ def _work(cfg: RunConfig, run: int) -> RunOutput:
 
 def expected_steps(cfg: RunConfig) -> int:
     """A progress-bar total: exact for --steps, a rough guess for episodes."""
-    return cfg.steps if cfg.steps is not None else 40 * cfg.episodes
+    if cfg.steps is not None:
+        return cfg.steps
+    assert cfg.episodes is not None, "resolve() sets --episodes or --steps"
+    return 40 * cfg.episodes
 
 
 def execute(tasks: Sequence[tuple[RunConfig, int]], jobs: int,
@@ -48,9 +51,9 @@ def execute(tasks: Sequence[tuple[RunConfig, int]], jobs: int,
     results: list[RunOutput | None] = [None] * len(tasks)
     if jobs <= 1 or len(tasks) == 1:
         for i, (cfg, run) in enumerate(tasks):
-            results[i] = run_once(cfg, run, progress=on_progress)
+            results[i] = out = run_once(cfg, run, progress=on_progress)
             if on_result:
-                on_result(i, results[i])
+                on_result(i, out)
         return results
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
@@ -62,9 +65,9 @@ def execute(tasks: Sequence[tuple[RunConfig, int]], jobs: int,
             _drain(q, on_progress)
             for fut in done:
                 i = pending.pop(fut)
-                results[i] = fut.result()
+                results[i] = out = fut.result()
                 if on_result:
-                    on_result(i, results[i])
+                    on_result(i, out)
         _drain(q, on_progress)
     finally:
         pool.shutdown(wait=True, cancel_futures=True)

@@ -21,6 +21,7 @@ import sys
 import time
 from dataclasses import fields
 from pathlib import Path
+from typing import IO
 
 from dsarsa.common.access import access_control, check_endpoint, endpoint_host
 from dsarsa.common.config import RunConfig
@@ -172,7 +173,7 @@ class Fleet:
         self.procs: dict[str, subprocess.Popen] = {}
         self.argv: dict[str, list[str]] = {}
         self.cpus: dict[str, list[int] | None] = {}
-        self.logs = []
+        self.logs: list[IO[bytes]] = []
 
     def start(self, name: str, argv: list[str], cpus: list[int] | None = None,
               stdout=subprocess.DEVNULL) -> subprocess.Popen:
@@ -229,6 +230,7 @@ class Fleet:
 
 
 def _read_line(proc: subprocess.Popen, timeout: float) -> str | None:
+    assert proc.stdout is not None, "the router and the master are started with stdout=PIPE"
     sel = selectors.DefaultSelector()
     sel.register(proc.stdout, selectors.EVENT_READ)
     try:
@@ -260,8 +262,9 @@ def load_flags(args: argparse.Namespace) -> None:
     except (OSError, ValueError):
         saved = None
     flags = saved.get("flags") if isinstance(saved, dict) and saved.get("format") == "dsarsa-up/1" else None
-    require(isinstance(flags, dict), f"--resume {args.resume!r}: {path} is not a {UP_FILE} of dsarsa up")
-    require(flags.get("journal"), f"--resume {args.resume!r}: that run wrote no journal (--no-journal)")
+    if not isinstance(flags, dict):
+        raise ConfigError(f"--resume {args.resume!r}: {path} is not a {UP_FILE} of dsarsa up")
+    require(bool(flags.get("journal")), f"--resume {args.resume!r}: that run wrote no journal (--no-journal)")
     require(Path(flags["journal"]).is_file(), f"--resume {args.resume!r}: its journal "
             f"{flags['journal']} is gone")
     for k, v in flags.items():

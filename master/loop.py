@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import final
 
 from dsarsa.common.messages import Command, Feedback, Observation, Proposal
 from dsarsa.common.wire import EpisodeStart
@@ -27,6 +28,7 @@ from dsarsa.master.core import MasterCore
 Observer = Callable[[Feedback, Sequence[Proposal], "Proposal | None"], None]
 
 
+@final
 @dataclass(frozen=True, slots=True)
 class Finished:
     """The run's budget (episodes or steps) is spent."""

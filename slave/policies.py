@@ -74,6 +74,7 @@ class UniformStream:
         self.block = block
         self._buf = np.empty((len(rngs), block, 2))
         self._pos = block
+        self._list: list[list[float]] = []   # next_one's block, as Python floats
 
     def next(self) -> np.ndarray:
         if self._pos == self.block:

@@ -41,7 +41,7 @@ def warmup_mask(lengths: Sequence[int], warmup: int) -> np.ndarray:
     return np.concatenate([np.arange(n) >= warmup for n in lengths]) if lengths else np.zeros(0, bool)
 
 
-def settle_step(pred: Sequence[int], lengths: Sequence[int], true_k: int, limit: int) -> int | None:
+def settle_step(pred: Sequence[int] | np.ndarray, lengths: Sequence[int], true_k: int, limit: int) -> int | None:
     """The first global step g from which the chosen k equals true_k on every step up to
     `limit`, leaving out each episode's first true_k + 2 steps (Algorithm 1 line 10: the
     true slave makes no prediction before n = k + 2, and its confidence is reset each

@@ -180,7 +180,7 @@ def draw_world(spec: Figure, out: Path, h: int) -> dict:
         n_rows, n_cols = len(maze.rows), len(maze.rows[0])
         fig, ax = plt.subplots(figsize=(1.1 * n_cols + 1, 1.1 * n_rows + 1))
         index = {cell: i for i, cell in enumerate(maze.cells)}
-        rows = []
+        rows: list[tuple] = []
         for r in range(n_rows):
             for c in range(n_cols):
                 ch = maze.rows[r][c]

@@ -545,7 +545,7 @@ def _readings(v: _View) -> str:
         cliff_steps=next((s["steps"] for s in v.s["settings"] if s["steps"]), "n/a"),
         horizons=" / ".join(f"{v.f[k]['horizon']} (Figure {k[3:]})" for k in ("fig4", "fig7", "fig11", "fig14")
                             if k in v.f) or "n/a",
-        warm="n/a" if true_k == "n/a" else true_k + 2, true_k=true_k)
+        warm="n/a" if isinstance(true_k, str) else true_k + 2, true_k=true_k)
 
 
 def _settings_table(summary: dict) -> str:

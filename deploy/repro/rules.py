@@ -122,6 +122,7 @@ def x_verdict(x: Mapping, k: Mapping, x_last10: Mapping | None = None,
     ok = as_good(x, k)
     if x_last10 is None:
         return "reproduced" if ok else "not"
+    assert k_last10 is not None, "the last 10 episodes of both, or of neither"
     ok10 = as_good(x_last10, k_last10)
     return "reproduced" if ok and ok10 else "partly" if ok or ok10 else "not"
 

@@ -20,6 +20,7 @@ from dsarsa.deploy.repro.metrics import tie_counts, warmup_summary
 from dsarsa.deploy.repro.specs import CurveRun, initial_delay
 from dsarsa.deploy.runcmd import execute
 from dsarsa.envsvc.build import build_world
+from dsarsa.envsvc.worlds import Maze
 from dsarsa.master.results import RunOutput
 from dsarsa.slave.build import learner_options
 
@@ -80,6 +81,8 @@ def warmup_diagnostic(cfg: RunConfig, runs: int) -> dict:
     counterfactual (LearnerOptions.warmup_bootstrap, diagnostic only) and --early-predict:
     `metrics.warmup_summary` of each."""
     world = build_world(cfg)
+    assert isinstance(world, Maze), "the warm-up diagnostic runs on the noiseless W-maze"
+    assert cfg.k is not None, "resolve() sets dsarsa-k's k"
     dist = world.distances()
     max_start = int(dist[list(world.starts)].max())
     greedy = replace(learner_options(cfg), warmup_bootstrap="greedy")

@@ -117,7 +117,7 @@ def _figure_table() -> tuple[Figure, ...]:
         ]
     x = {"algo": "dsarsa-x"}
     k = {"algo": "dsarsa-k"}
-    noisy = {"world": "wmaze-noisy"}
+    noisy_maze = {"world": "wmaze-noisy"}
     wait = "wait until n ≥ k+2"
     switch_to = 2
     figs += [
@@ -125,17 +125,17 @@ def _figure_table() -> tuple[Figure, ...]:
             Curve("wmaze-episode", "W-maze, scope episode", {**x, "confidence_scope": "episode"}),
             Curve("wmaze-run", "W-maze, scope run", {**x, "confidence_scope": "run"}),
             Curve("wmaze-noisy-episode", "noisy W-maze, scope episode",
-                  {**x, **noisy, "confidence_scope": "episode"}),
-            Curve("wmaze-noisy-run", "noisy W-maze, scope run", {**x, **noisy, "confidence_scope": "run"}),
+                  {**x, **noisy_maze, "confidence_scope": "episode"}),
+            Curve("wmaze-noisy-run", "noisy W-maze, scope run", {**x, **noisy_maze, "confidence_scope": "run"}),
         ), ylim=(-300, 0)),
         Figure("early", "Ablation: --early-predict off (paper) vs on", "wmaze", "episodes", (
             Curve("k-wait", f"dSARSA(λ)k, {wait}", k),
             Curve("k-early", "dSARSA(λ)k, early predict", {**k, "early_predict": True}),
             Curve("x-wait", f"dSARSA(λ)X, {wait}", x),
             Curve("x-early", "dSARSA(λ)X, early predict", {**x, "early_predict": True}),
-            Curve("noisy-k-wait", f"noisy W-maze, dSARSA(λ)k, {wait}", {**k, **noisy}),
+            Curve("noisy-k-wait", f"noisy W-maze, dSARSA(λ)k, {wait}", {**k, **noisy_maze}),
             Curve("noisy-k-early", "noisy W-maze, dSARSA(λ)k, early predict",
-                  {**k, **noisy, "early_predict": True}),
+                  {**k, **noisy_maze, "early_predict": True}),
         ), ylim=(-200, 0)),
         Figure("prefill", "Ablation: prefill hold (ours) vs random", "wmaze", "episodes", (
             Curve("k-hold", "dSARSA(λ)k, hold", k),
@@ -229,6 +229,7 @@ def figure_runs(fig: Figure, budget: Budget) -> dict[str, CurveRun]:
     if fig.kind == "switch":
         for c in fig.curves:
             base = out[c.id].config
+            assert base.steps is not None, "a switch figure's world (the cliff) runs a step budget"
             at = switch_step(base.steps)
             delay = f"{initial_delay(base.delay)}@0,{fig.switch_to}@{at}"
             out[switch_id(c.id)] = CurveRun(switch_id(c.id), f"{c.label} | switch",
@@ -238,10 +239,12 @@ def figure_runs(fig: Figure, budget: Budget) -> dict[str, CurveRun]:
 
 def cost(cfg: RunConfig) -> float:
     """A rough cost, to start the long runs first so both cores stay busy to the end."""
-    width = (cfg.kmax + 1) / 3 if cfg.algo == "dsarsa-x" else 1.0
+    width = cfg.n_slaves / 3 if cfg.algo == "dsarsa-x" else 1.0
     if cfg.family == "cliff":
+        assert cfg.steps is not None, "curve_config gives the cliff a step budget"
         return cfg.steps * width / 3000
     k_true = initial_delay(cfg.delay)
     wrong = cfg.algo == "dsarsa-k" and cfg.k != k_true
     slow = wrong or cfg.algo in ("sarsa", "dsarsa") and k_true > 0
+    assert cfg.episodes is not None, "curve_config gives a maze an episode budget"
     return cfg.episodes * width * (30.0 if wrong and cfg.slip == 0 else 5.0 if slow else 1.0) / 100
