@@ -46,7 +46,7 @@ def role_name(role: str, k: int | None = None) -> str:
 
 
 def _now() -> dt.datetime:
-    return dt.datetime.now(dt.timezone.utc)
+    return dt.datetime.now(dt.UTC)
 
 
 def _pem(cert: x509.Certificate) -> bytes:
@@ -95,7 +95,7 @@ class Bundle:
         atomic_write(path, json.dumps(doc, indent=1).encode(), 0o600)   # a private key: 0600 from creation
 
     @classmethod
-    def load(cls, path: str | Path) -> "Bundle":
+    def load(cls, path: str | Path) -> Bundle:
         data = read_bounded(path, MAX_BUNDLE, "--credentials")
         try:
             doc = json.loads(data)
@@ -156,7 +156,7 @@ class Authority:
         self.folder, self.cert, self.key = folder, cert, key
 
     @classmethod
-    def open(cls, run_dir: str | Path, now: dt.datetime | None = None) -> "Authority":
+    def open(cls, run_dir: str | Path, now: dt.datetime | None = None) -> Authority:
         """The run folder's CA; a new one if it has none (a run folder is one trust domain)."""
         folder = Path(run_dir) / FOLDER
         try:

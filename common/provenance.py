@@ -77,7 +77,8 @@ def describe(recorded: dict | None = None) -> str:
     """A provenance on one line, this process's by default:
     "dsarsa 0.1.0 (commit 3c33e7d4a1b2, Python 3.11.7, numpy 2.4.6, zenoh 1.10.2)"."""
     p = provenance() if recorded is None else recorded
-    commit = f"commit {p['commit'][:12]}, " if p.get("commit") else ""
+    sha = p.get("commit")
+    commit = f"commit {str(sha)[:12]}, " if sha else ""
     return (f"dsarsa {p.get('dsarsa')} ({commit}Python {p.get('python')}, numpy {p.get('numpy')}, "
             f"zenoh {p.get('zenoh')})")
 

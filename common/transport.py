@@ -31,7 +31,6 @@ from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass
 
-
 from dsarsa.common.access import check_endpoint, endpoint_host
 from dsarsa.common.credentials import Bundle
 from dsarsa.common.errors import ConfigError, require
@@ -90,12 +89,12 @@ class Link:
     def __post_init__(self) -> None:
         require(self.mode in ("client", "peer", "router"),
                 f"--mode must be client, peer or router, got {self.mode!r}")
-        require(self.mode != "client" or self.connect, "--mode client needs at least one --connect ENDPOINT")
+        require(self.mode != "client" or bool(self.connect), "--mode client needs at least one --connect ENDPOINT")
         for e in (*self.connect, *self.listen):
             check_endpoint(e, secure=self.credentials is not None)
 
     @classmethod
-    def from_args(cls, args: argparse.Namespace, role: str, access: dict | None = None) -> "Link":
+    def from_args(cls, args: argparse.Namespace, role: str, access: dict | None = None) -> Link:
         """The link of a role's flags: `--credentials` checked for `role` (its common name),
         or `--insecure`; one of the two is needed."""
         require(bool(args.credentials) != bool(args.insecure),
@@ -115,7 +114,7 @@ def _b64(pem: bytes) -> str:
     return json.dumps(base64.b64encode(pem).decode())
 
 
-def session_config(link: Link) -> "zenoh.Config":
+def session_config(link: Link) -> zenoh.Config:
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(link.mode))
     conf.insert_json5("connect/endpoints", json.dumps(list(link.connect)))
@@ -155,7 +154,7 @@ def session_config(link: Link) -> "zenoh.Config":
     return conf
 
 
-def _open(conf: "zenoh.Config"):
+def _open(conf: zenoh.Config):
     """zenoh.open in a helper thread, the main thread waiting in short joins: a role
     still dialling its router (up to CONNECT_S) ends at once on SIGTERM or Ctrl-C, which
     Python runs only between bytecodes of the main thread."""
@@ -194,7 +193,7 @@ class Received:
     Not frozen: a frozen dataclass costs several times as much to build, once a message."""
 
     key: str
-    payload: bytes | None = None
+    payload: bytes = b""             # b"" for a liveliness change
     alive: bool | None = None
 
 
@@ -259,7 +258,7 @@ class Inbox:
         self._wake = session.declare_publisher(wake_key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
         self._side: queue.SimpleQueue = queue.SimpleQueue()
         self._pending: collections.deque[Received] = collections.deque()
-        self._handles = []
+        self._handles: list[zenoh.Subscriber] = []
         self._threads: list[threading.Thread] = []
         self._alarm = _Alarm(self.ring)
         self._alarm.start()
@@ -353,7 +352,7 @@ class Outbox:
 
     def __init__(self, session):
         self.session = session
-        self._pubs: dict[str, object] = {}
+        self._pubs: dict[str, zenoh.Publisher] = {}
 
     def put(self, key: str, payload: bytes) -> None:
         pub = self._pubs.get(key)

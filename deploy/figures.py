@@ -21,16 +21,16 @@ import warnings
 from dataclasses import replace
 from pathlib import Path
 
-from dsarsa.master.results import RunOutput, write_json
 from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.fileio import atomic_write
+from dsarsa.deploy.report import Progress
 from dsarsa.deploy.repro import running
 from dsarsa.deploy.repro.report import render
 from dsarsa.deploy.repro.specs import Budget, cost, figure_runs, parse_only
 from dsarsa.deploy.repro.summary import figure_entry, settings_rows, summary_head
-from dsarsa.deploy.report import Progress
 from dsarsa.deploy.runcmd import expected_steps
+from dsarsa.master.results import RunOutput, write_json
 
 #: Figure 9's curves timed alone: the paper could not run MBS+R-max on the cliff.
 TIMED = ("mbs-rmax", "dsarsa-k", "dsarsa-x")
@@ -112,7 +112,8 @@ def _main(args: argparse.Namespace) -> int:
     by_cfg: dict[RunConfig, list[RunOutput | None]] = {}
     for (cfg, _), res in zip(tasks, results):
         by_cfg.setdefault(cfg, []).append(res)
-    complete = {cfg for cfg, outs in by_cfg.items() if all(o is not None for o in outs)}
+    complete = {cfg: [o for o in outs if o is not None]          # the configs whose runs all finished
+                for cfg, outs in by_cfg.items() if all(o is not None for o in outs)}
 
     summary = summary_head(budget, args.jobs)
     skipped = []
@@ -121,7 +122,7 @@ def _main(args: argparse.Namespace) -> int:
         if not all(run.config in complete for run in runs.values()):
             skipped.append(f.key)            # interrupted before all its runs finished
             continue
-        summary["figures"][f.key] = figure_entry(f, runs, by_cfg, out)
+        summary["figures"][f.key] = figure_entry(f, runs, complete, out)
         summary["settings"] += settings_rows(f.key, runs)
 
     done = [r for r in results if r is not None]

@@ -13,8 +13,7 @@ import threading
 
 from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.fileio import read_bounded
-from dsarsa.common.transport import (USER_RUNTIME, WAKE, Link, add_session_arguments, open_session,
-                                     role_logger)
+from dsarsa.common.transport import USER_RUNTIME, WAKE, Link, add_session_arguments, open_session, role_logger
 
 #: The router serves every link: with the roles' single-worker runtime, one slow client's
 #: socket would stall the whole router until the leases expire.
@@ -39,7 +38,7 @@ def load_policy(path: str) -> dict:
     except (ValueError, RecursionError) as exc:
         raise ConfigError(f"--acl {path!r}: cannot read a policy ({type(exc).__name__})") from None
     require(isinstance(policy, dict) and policy.get("enabled") is True
-            and policy.get("default_permission") == "deny" and policy.get("subjects"),
+            and policy.get("default_permission") == "deny" and bool(policy.get("subjects")),
             f"--acl {path}: a policy must be a JSON object with enabled true, default_permission "
             "deny and its subjects")
     return policy

@@ -21,6 +21,7 @@ import sys
 import time
 from dataclasses import fields
 from pathlib import Path
+from typing import IO
 
 from dsarsa.common.access import access_control, check_endpoint, endpoint_host
 from dsarsa.common.config import RunConfig
@@ -30,10 +31,17 @@ from dsarsa.common.fileio import atomic_write, read_bounded
 from dsarsa.common.journal import FILE_NAME as JOURNAL_FILE
 from dsarsa.common.link import MAX_TICK_MS
 from dsarsa.common.wire import RUN_ID, Keys
-from dsarsa.deploy.report import summary
 from dsarsa.deploy.compose import check_config
-from dsarsa.deploy.runargs import (add_master_arguments, add_run_arguments, check_out_path,
-                                   config_from_args, defaulted, master_flags, master_options)
+from dsarsa.deploy.report import summary
+from dsarsa.deploy.runargs import (
+    add_master_arguments,
+    add_run_arguments,
+    check_out_path,
+    config_from_args,
+    defaulted,
+    master_flags,
+    master_options,
+)
 
 STOP_GRACE = 5.0
 UP_FILE = "up.json"
@@ -167,7 +175,7 @@ class Fleet:
         self.procs: dict[str, subprocess.Popen] = {}
         self.argv: dict[str, list[str]] = {}
         self.cpus: dict[str, list[int] | None] = {}
-        self.logs = []
+        self.logs: list[IO[bytes]] = []
 
     def start(self, name: str, argv: list[str], cpus: list[int] | None = None,
               stdout=subprocess.DEVNULL) -> subprocess.Popen:
@@ -224,6 +232,7 @@ class Fleet:
 
 
 def _read_line(proc: subprocess.Popen, timeout: float) -> str | None:
+    assert proc.stdout is not None, "the router and the master are started with stdout=PIPE"
     sel = selectors.DefaultSelector()
     sel.register(proc.stdout, selectors.EVENT_READ)
     try:
@@ -249,7 +258,7 @@ def save_flags(run_dir: Path, args: argparse.Namespace) -> None:
              if not k.startswith("_") and k != "resume" and (v is None or isinstance(v, (str, int, float, bool)))}
     for k in PATH_FLAGS:
         if flags.get(k):
-            flags[k] = str(Path(flags[k]).resolve())
+            flags[k] = str(Path(str(flags[k])).resolve())
     atomic_write(run_dir / UP_FILE, json.dumps({"format": "dsarsa-up/1", "flags": flags}, indent=1))
 
 
@@ -278,8 +287,9 @@ def load_flags(args: argparse.Namespace) -> None:
     except (ValueError, RecursionError):
         saved = None
     flags = saved.get("flags") if isinstance(saved, dict) and saved.get("format") == "dsarsa-up/1" else None
-    require(isinstance(flags, dict), f"--resume {args.resume!r}: {path} is not a {UP_FILE} of dsarsa up")
-    require(flags.get("journal"), f"--resume {args.resume!r}: that run wrote no journal (--no-journal)")
+    if not isinstance(flags, dict):
+        raise ConfigError(f"--resume {args.resume!r}: {path} is not a {UP_FILE} of dsarsa up")
+    require(bool(flags.get("journal")), f"--resume {args.resume!r}: that run wrote no journal (--no-journal)")
     require(Path(flags["journal"]).is_file(), f"--resume {args.resume!r}: its journal "
             f"{flags['journal']} is gone")
     defaults, names = _flags()

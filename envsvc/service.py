@@ -11,13 +11,13 @@ from __future__ import annotations
 import time
 
 from dsarsa.common.config import RunConfig
-from dsarsa.common.errors import EXIT_WORLD, require
-from dsarsa.common.messages import Command, Observation
 from dsarsa.common.control import ControlRole
+from dsarsa.common.errors import EXIT_WORLD, require
 from dsarsa.common.link import MAX_TICK_MS, DelayedIntake, Latency
+from dsarsa.common.messages import Command, Observation
 from dsarsa.common.protocols import World
 from dsarsa.common.seeding import generator
-from dsarsa.common.transport import (DropLog, Inbox, Link, Outbox, Receiver, declare_token, open_session, role_logger)
+from dsarsa.common.transport import DropLog, Inbox, Link, Outbox, Receiver, declare_token, open_session, role_logger
 from dsarsa.common.wire import Drop, End, EnvReplay, EpisodeStart, Keys, Limits, Start, report_parts
 from dsarsa.envsvc.build import apply_request, build_env, build_world
 from dsarsa.envsvc.core import EnvCore
@@ -79,6 +79,7 @@ class EnvService(ControlRole):
             self.drop(Drop("refused", "an env replay in real-time mode"), self.keys.env_replay)
             return
         if rep.first == 0:             # the requests from the run's start: a fresh env takes them
+            assert self.built is not None, "handle() passes a replay only once a run is built"
             cfg, seed, world = self.built
             self.env = build_env(cfg, seed, world)
             self._fresh()
@@ -99,6 +100,7 @@ class EnvService(ControlRole):
 
     def on_episode(self, ep: EpisodeStart) -> None:
         env = self.env
+        assert env is not None, "handle() passes a request only once a run is built"
         if ep.episode == env.episode and env.step_index == 0 and self._last_obs is not None:
             self._answer(self._last_obs)                            # a resent start: answer again
             return
@@ -111,6 +113,7 @@ class EnvService(ControlRole):
 
     def on_command(self, cmd: Command) -> None:
         env = self.env
+        assert env is not None, "handle() passes a request only once a run is built"
         if not env.valid_action(cmd.action):                        # refused, never applied
             self.drop(Drop("refused", f"action {cmd.action!r}"), self.keys.cmd)
             return
@@ -120,6 +123,7 @@ class EnvService(ControlRole):
                 self.drop(Drop("stale", f"command for step {cmd.step} with action {cmd.action}, "
                                         f"applied {last.action}"), self.keys.cmd)
             else:                                                   # resent: answer, never apply twice
+                assert self._last_obs is not None, "the answer to the last command (or to its episode's start)"
                 self._answer(self._last_obs)
             return
         if cmd.episode != env.episode or self._episode_over():
@@ -145,6 +149,7 @@ class EnvService(ControlRole):
         return self._last_obs is not None and (self._last_obs.done or self._last_obs.truncated)
 
     def _apply(self, cmd: Command) -> None:
+        assert self.env is not None, "handle() passes a request only once a run is built"
         obs = apply_request(self.env, cmd, self.command_steps, self.applied_steps)
         self._last_obs = obs
         self._answer(obs)
@@ -152,11 +157,13 @@ class EnvService(ControlRole):
             self.next_tick = None
 
     def on_tick(self, now: float) -> None:
+        assert self.newest is not None, "the episode's clock runs from its first command"
         self._apply(self.newest)
         if self.next_tick is not None:
             self.next_tick = max(self.next_tick + self.tick, now)
 
     def report(self) -> None:
+        assert self.env is not None, "handle() asks for the report only once a run is built"
         for part in report_parts(self.env.lags, self.command_steps, self.applied_steps, self.drop.counts):
             self.send(self.keys.report("env"), part)
 
@@ -204,7 +211,7 @@ def serve(run_id: str, link: Link, tick_ms: float, latency: Latency, master_time
         svc = EnvService(keys, out, Receiver(inbox), tick_ms, latency)
         token = declare_token(session, keys.alive_env)             # once subscribed
         log.info("ready on %s", keys.root)
-        master_gone = time.monotonic()
+        master_gone: float | None = time.monotonic()
         try:
             while True:
                 times = [t for t in (svc.next_tick, None if master_gone is None

@@ -22,7 +22,7 @@ class Policy:
     param: float = 0.0
 
     @classmethod
-    def parse(cls, text: str) -> "Policy":
+    def parse(cls, text: str) -> Policy:
         return cls(*parse_policy(text))
 
     def __str__(self) -> str:
@@ -74,6 +74,7 @@ class UniformStream:
         self.block = block
         self._buf = np.empty((len(rngs), block, 2))
         self._pos = block
+        self._list: list[list[float]] = []   # next_one's block, as Python floats
 
     def next(self) -> np.ndarray:
         if self._pos == self.block:

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from dsarsa.common import provenance as P
-from dsarsa.deploy.compose import run_once
 from dsarsa.common.config import RunConfig
 from dsarsa.common.provenance import provenance
 from dsarsa.deploy.cli import main as cli_main
+from dsarsa.deploy.compose import run_once
 from dsarsa.deploy.repro.specs import FIGURES
 
 

@@ -20,17 +20,18 @@ from pathlib import Path
 
 import msgpack
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from dsarsa.common import journal as J
-from dsarsa.master.results import results, write_json
-from dsarsa.deploy.compose import run_once
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.messages import NO_ACTION, Command, Feedback, Proposal
 from dsarsa.common.provenance import provenance
 from dsarsa.common.seeding import run_seed
 from dsarsa.deploy.cli import main
+from dsarsa.deploy.compose import run_once
 from dsarsa.deploy.runargs import ArgumentParser, add_run_arguments, config_from_args
+from dsarsa.master.results import results, write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 STANDARD = ("seed", "episode_returns", "episode_lengths", "step_rewards", "predicted_delay")

@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from dsarsa.common.fileio import atomic_file
-from dsarsa.envsvc.build import wmaze
 from dsarsa.deploy.repro.metrics import matrix
 from dsarsa.deploy.repro.specs import Figure
+from dsarsa.envsvc.build import wmaze
 from dsarsa.envsvc.worlds import Cliff
 from dsarsa.master.core import RunRecord
 
@@ -186,7 +186,7 @@ def draw_world(spec: Figure, out: Path, h: int) -> dict:
         n_rows, n_cols = len(maze.rows), len(maze.rows[0])
         fig, ax = plt.subplots(figsize=(1.1 * n_cols + 1, 1.1 * n_rows + 1))
         index = {cell: i for i, cell in enumerate(maze.cells)}
-        rows = []
+        rows: list[tuple] = []
         for r in range(n_rows):
             for c in range(n_cols):
                 ch = maze.rows[r][c]

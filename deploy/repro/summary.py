@@ -10,12 +10,12 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from dsarsa.master.results import RunOutput
 from dsarsa.common.config import DelaySchedule, RunConfig
 from dsarsa.common.provenance import provenance
 from dsarsa.deploy.repro.metrics import curve_metrics, mean_curve_settle, switch_metrics
 from dsarsa.deploy.repro.plots import draw_curves, draw_delay, draw_switch, draw_world
 from dsarsa.deploy.repro.specs import Budget, CurveRun, Figure, initial_delay, switch_id
+from dsarsa.master.results import RunOutput
 
 
 def summary_head(budget: Budget, jobs: int) -> dict:
