@@ -19,31 +19,59 @@ from dsarsa.common.wire import Keys
 def role_grants(keys: Keys, name: str) -> dict[str, list[str]]:
     """The keys of one role, by its certificate's common name: env, master or slave-K."""
     if name == "env":
-        return {"put": [keys.obs, keys.ready("env"), keys.report("env")],
-                "publish_into": [keys.to_master], "subscribe": [keys.to_env, keys.to_all],
-                "token": [keys.alive_env], "watch": [keys.alive_master]}
+        return {
+            "put": [keys.obs, keys.ready("env"), keys.report("env")],
+            "publish_into": [keys.to_master],
+            "subscribe": [keys.to_env, keys.to_all],
+            "token": [keys.alive_env],
+            "watch": [keys.alive_master],
+        }
     if name == "master":
-        return {"put": [keys.cmd, keys.episode, keys.env_replay, keys.feedback, keys.replays, keys.start, keys.end,
-                        keys.stop],
-                "publish_into": [keys.to_env, keys.to_slaves, keys.to_all],
-                "subscribe": [keys.to_master], "token": [keys.alive_master], "watch": [keys.alive_any]}
+        return {
+            "put": [
+                keys.cmd,
+                keys.episode,
+                keys.env_replay,
+                keys.feedback,
+                keys.replays,
+                keys.start,
+                keys.end,
+                keys.stop,
+            ],
+            "publish_into": [keys.to_env, keys.to_slaves, keys.to_all],
+            "subscribe": [keys.to_master],
+            "token": [keys.alive_master],
+            "watch": [keys.alive_any],
+        }
     k = int(name.removeprefix("slave-"))
-    return {"put": [keys.proposal(k), keys.ready(f"slave/{k}"), keys.report(f"slave/{k}")],
-            "publish_into": [keys.to_master], "subscribe": [keys.to_slaves, keys.to_all],
-            "token": [keys.alive_slave(k)], "watch": [keys.alive_master]}
+    return {
+        "put": [keys.proposal(k), keys.ready(f"slave/{k}"), keys.report(f"slave/{k}")],
+        "publish_into": [keys.to_master],
+        "subscribe": [keys.to_slaves, keys.to_all],
+        "token": [keys.alive_slave(k)],
+        "watch": [keys.alive_master],
+    }
 
 
 def _rules(name: str, g: dict[str, list[str]]) -> list[dict]:
     def rule(what: str, flow: str, messages: list[str], key_exprs: list[str]) -> dict:
-        return {"id": f"{name}-{what}", "permission": "allow", "flows": [flow],
-                "messages": messages, "key_exprs": key_exprs}
-    return [rule("put", "ingress", ["put"], g["put"]),
-            rule("publish", "egress", ["declare_subscriber"], g["publish_into"]),
-            rule("subscribe", "ingress", ["declare_subscriber"], g["subscribe"]),
-            rule("receive", "egress", ["put"], g["subscribe"]),
-            rule("token", "ingress", ["liveliness_token"], g["token"]),
-            rule("watch", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], g["watch"]),
-            rule("see", "egress", ["liveliness_token"], g["watch"])]
+        return {
+            "id": f"{name}-{what}",
+            "permission": "allow",
+            "flows": [flow],
+            "messages": messages,
+            "key_exprs": key_exprs,
+        }
+
+    return [
+        rule("put", "ingress", ["put"], g["put"]),
+        rule("publish", "egress", ["declare_subscriber"], g["publish_into"]),
+        rule("subscribe", "ingress", ["declare_subscriber"], g["subscribe"]),
+        rule("receive", "egress", ["put"], g["subscribe"]),
+        rule("token", "ingress", ["liveliness_token"], g["token"]),
+        rule("watch", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], g["watch"]),
+        rule("see", "egress", ["liveliness_token"], g["watch"]),
+    ]
 
 
 def access_control(keys: Keys, slave_ks: Sequence[int]) -> dict:
@@ -54,8 +82,7 @@ def access_control(keys: Keys, slave_ks: Sequence[int]) -> dict:
         rules += mine
         subjects.append({"id": name, "cert_common_names": [name]})
         policies.append({"id": name, "subjects": [name], "rules": [r["id"] for r in mine]})
-    return {"enabled": True, "default_permission": "deny", "rules": rules,
-            "subjects": subjects, "policies": policies}
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
 def endpoint_host(endpoint: str) -> str:
@@ -68,10 +95,20 @@ def endpoint_host(endpoint: str) -> str:
 def check_endpoint(e: str, secure: bool) -> None:
     """An endpoint a role may use: tls/HOST:PORT with credentials, tcp/HOST:PORT without;
     no #options or ?metadata (the link's settings are the role's, not the endpoint's)."""
-    require("#" not in e and "?" not in e, f"endpoint {e!r}: no #options or ?metadata: "
-            "the link's settings are the role's, not the endpoint's")
-    require(not secure or ":" not in endpoint_host(e), f"endpoint {e!r}: TLS over an IPv6 "
-            "literal does not connect with zenoh 1.10; use an IPv4 address or a name")
-    require(e.startswith("tls/" if secure else "tcp/"), f"endpoint {e!r}: with "
-            + ("--credentials the bus is tls/HOST:PORT (plain tcp/ needs --insecure)" if secure else
-               "--insecure the bus is tcp/HOST:PORT (tls needs --credentials)"))
+    require(
+        "#" not in e and "?" not in e,
+        f"endpoint {e!r}: no #options or ?metadata: the link's settings are the role's, not the endpoint's",
+    )
+    require(
+        not secure or ":" not in endpoint_host(e),
+        f"endpoint {e!r}: TLS over an IPv6 literal does not connect with zenoh 1.10; use an IPv4 address or a name",
+    )
+    require(
+        e.startswith("tls/" if secure else "tcp/"),
+        f"endpoint {e!r}: with "
+        + (
+            "--credentials the bus is tls/HOST:PORT (plain tcp/ needs --insecure)"
+            if secure
+            else "--insecure the bus is tcp/HOST:PORT (tls needs --credentials)"
+        ),
+    )

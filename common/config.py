@@ -28,25 +28,30 @@ class Defaults(TypedDict):
 # Section 5: (alpha, gamma, lambda, policy, policy for Schuitema's dSARSA(λ), K1, kmax).
 _PAPER: dict[tuple[str, bool], Defaults] = {
     # 5.1.1: greedy, but softmax beta=0.1 for dSARSA(λ); MBS+R-max T=10, K1=1; kmax 15.
-    ("maze", False): Defaults(alpha=1.0, gamma=0.5, lam=0.5, policy="greedy",
-                              dsarsa_policy="softmax:0.1", rmax_k1=1, kmax=15),
+    ("maze", False): Defaults(
+        alpha=1.0, gamma=0.5, lam=0.5, policy="greedy", dsarsa_policy="softmax:0.1", rmax_k1=1, kmax=15
+    ),
     # 5.1.2: greedy for all; K1=10; kmax 5.
-    ("maze", True): Defaults(alpha=0.1, gamma=0.5, lam=0.5, policy="greedy",
-                             dsarsa_policy="greedy", rmax_k1=10, kmax=5),
+    ("maze", True): Defaults(
+        alpha=0.1, gamma=0.5, lam=0.5, policy="greedy", dsarsa_policy="greedy", rmax_k1=10, kmax=5
+    ),
     # 5.2.1: softmax beta=0.2 (the paper names no policy for dSARSA(λ): we use the same).
-    ("cliff", False): Defaults(alpha=0.3, gamma=0.2, lam=0.4, policy="softmax:0.2",
-                               dsarsa_policy="softmax:0.2", rmax_k1=1, kmax=15),
+    ("cliff", False): Defaults(
+        alpha=0.3, gamma=0.2, lam=0.4, policy="softmax:0.2", dsarsa_policy="softmax:0.2", rmax_k1=1, kmax=15
+    ),
     # 5.2.2: softmax beta=0.5.
-    ("cliff", True): Defaults(alpha=0.05, gamma=0.2, lam=0.4, policy="softmax:0.5",
-                              dsarsa_policy="softmax:0.5", rmax_k1=10, kmax=15),
+    ("cliff", True): Defaults(
+        alpha=0.05, gamma=0.2, lam=0.4, policy="softmax:0.5", dsarsa_policy="softmax:0.5", rmax_k1=10, kmax=15
+    ),
 }
 
 
 # Gymnasium worlds: the paper's values were tuned for its two worlds and do not carry over.
 # These generic defaults (our choice) are the same for every gym:ID world and are named as
 # defaults in the run's summary; the Gymnasium prefill is `random` (no env has a stay action).
-GYM_DEFAULTS = Defaults(alpha=0.5, gamma=0.95, lam=0.5, policy="egreedy:0.05",
-                        dsarsa_policy="egreedy:0.05", rmax_k1=1, kmax=7)
+GYM_DEFAULTS = Defaults(
+    alpha=0.5, gamma=0.95, lam=0.5, policy="egreedy:0.05", dsarsa_policy="egreedy:0.05", rmax_k1=1, kmax=7
+)
 GYM_PREFIX = "gym:"
 
 WORLD_NAMES = ("wmaze", "wmaze-noisy", "cliff", "cliff-noisy")
@@ -56,7 +61,7 @@ DEFAULT_SLIP = {"wmaze": 0.0, "wmaze-noisy": 0.3, "cliff": 0.0, "cliff-noisy": 0
 
 # -- the settings' value types ---------------------------------------------------------
 MAX_ENTRIES = 1000
-_NUMBER = re.compile(r"-?[0-9]{1,12}")   # ASCII digits only: str.isdigit() also takes '²'
+_NUMBER = re.compile(r"-?[0-9]{1,12}")  # ASCII digits only: str.isdigit() also takes '²'
 
 
 @dataclass(frozen=True)
@@ -85,8 +90,7 @@ class DelaySchedule:
             require(at >= 0, f"--delay step must be >= 0, got {at} in {shown!r}")
             entries.append((at, k))
         steps = [at for at, _ in entries]
-        require(steps == sorted(set(steps)),
-                f"--delay steps must be strictly increasing, got {shown!r}")
+        require(steps == sorted(set(steps)), f"--delay steps must be strictly increasing, got {shown!r}")
         require(steps[0] == 0, f"--delay must start at step 0, got {shown!r}")
         return cls(tuple(entries))
 
@@ -118,14 +122,13 @@ def parse_prefill(text: str | int, n_actions: int | None = None) -> str | int:
     if isinstance(text, int) or _NUMBER.fullmatch(str(text)):
         index = int(text)
         limit = f" < {n_actions}" if n_actions is not None else ""
-        require(index >= 0 and (n_actions is None or index < n_actions),
-                f"--prefill action index must be >= 0{limit}, got {index}")
+        require(
+            index >= 0 and (n_actions is None or index < n_actions),
+            f"--prefill action index must be >= 0{limit}, got {index}",
+        )
         return index
-    require(text in ("hold", "random"),
-            f"--prefill must be hold, random or an action index, got {str(text)[:40]!r}")
+    require(text in ("hold", "random"), f"--prefill must be hold, random or an action index, got {str(text)[:40]!r}")
     return str(text)
-
-
 
 
 def parse_policy(text: str) -> tuple[str, float]:
@@ -214,8 +217,9 @@ class RunConfig:
         """The settings an unresolved config leaves to resolve()'s defaults (those that
         apply to its algorithm): meta-parameters, kmax, the budget."""
         mbs = self.algo == "mbs-rmax"
-        names = [n for n in ("alpha", "gamma", "lam", "policy")
-                 if getattr(self, n) is None and not (mbs and n != "gamma")]
+        names = [
+            n for n in ("alpha", "gamma", "lam", "policy") if getattr(self, n) is None and not (mbs and n != "gamma")
+        ]
         if self.algo == "dsarsa-x" and self.kmax is None:
             names.append("kmax")
         if self.episodes is None and self.steps is None:
@@ -231,23 +235,30 @@ class RunConfig:
         paper = GYM_DEFAULTS if gym else _PAPER[(self.family, slip > 0)]
         schedule = DelaySchedule.parse(self.delay)
         prefill = parse_prefill(("random" if gym else "hold") if self.prefill is None else self.prefill)
-        require(not (gym and prefill == "hold"),
-                f"--prefill hold needs a stay action, and a Gymnasium env has none: use random "
-                f"(the default on {self.world}) or an action index")
-        require(self.rmax_r is None or (math.isfinite(self.rmax_r) and abs(self.rmax_r) <= MAX_REWARD),
-                f"--rmax-r must be a finite number within ±{MAX_REWARD:g} (the bound on a reward), "
-                f"got {self.rmax_r}")
-        require(self.rmax_r is None or self.algo == "mbs-rmax",
-                f"--rmax-r applies only to --algo mbs-rmax, got {self.rmax_r}")
+        require(
+            not (gym and prefill == "hold"),
+            f"--prefill hold needs a stay action, and a Gymnasium env has none: use random "
+            f"(the default on {self.world}) or an action index",
+        )
+        require(
+            self.rmax_r is None or (math.isfinite(self.rmax_r) and abs(self.rmax_r) <= MAX_REWARD),
+            f"--rmax-r must be a finite number within ±{MAX_REWARD:g} (the bound on a reward), got {self.rmax_r}",
+        )
+        require(
+            self.rmax_r is None or self.algo == "mbs-rmax",
+            f"--rmax-r applies only to --algo mbs-rmax, got {self.rmax_r}",
+        )
         require(self.runs >= 1, f"--runs must be >= 1, got {self.runs}")
-        require(0 <= self.seed <= MAX_SEED - self.runs,
-                f"--seed must be in [0, 2**63 - 1 - runs] (run seeds cross the wire as 64-bit ints), "
-                f"got {self.seed}")
+        require(
+            0 <= self.seed <= MAX_SEED - self.runs,
+            f"--seed must be in [0, 2**63 - 1 - runs] (run seeds cross the wire as 64-bit ints), got {self.seed}",
+        )
         require(self.h >= 2, f"--h must be >= 2, got {self.h}")
         require(self.rmax_t >= 1, f"--rmax-t must be >= 1, got {self.rmax_t}")
         require(self.rmax_t <= MAX_RMAX_T, f"--rmax-t must be <= {MAX_RMAX_T}, got {self.rmax_t}")
-        require(not (self.episodes is not None and self.steps is not None),
-                "--episodes and --steps are exclusive, got both")
+        require(
+            not (self.episodes is not None and self.steps is not None), "--episodes and --steps are exclusive, got both"
+        )
         episodic = self.family != "cliff"
         episodes, steps = self.episodes, self.steps
         if episodes is None and steps is None:
@@ -256,9 +267,10 @@ class RunConfig:
         require(steps is None or steps >= 1, f"--steps must be >= 1, got {steps}")
         max_steps = self.max_steps if self.max_steps is not None else (10_000 if episodic else None)
         require(max_steps is None or max_steps >= 1, f"--max-steps must be >= 1, got {max_steps}")
-        require(episodic or steps is not None or max_steps is not None,
-                f"--episodes on {self.world} needs --max-steps (the cliff never terminates), "
-                f"got --episodes {episodes}")
+        require(
+            episodic or steps is not None or max_steps is not None,
+            f"--episodes on {self.world} needs --max-steps (the cliff never terminates), got --episodes {episodes}",
+        )
 
         if self.algo == "sarsa":
             require(self.k in (None, 0), f"--k does not apply to --algo sarsa (k = 0), got {self.k}")
@@ -282,32 +294,51 @@ class RunConfig:
             # size and no trace, so these settings would be recorded but never used.
             for name in ("alpha", "lam"):
                 value = getattr(self, name)
-                require(value is None, f"--{name} does not apply to --algo mbs-rmax "
-                                       f"(it plans by value iteration), got {value}")
-            require(self.policy in (None, "greedy"), "--policy does not apply to --algo mbs-rmax "
-                    f"(R-max acts greedily on its planned values), got {self.policy!r}")
-            require(self.confidence_scope == "episode" and self.confidence_window == 0,
-                    "--confidence-scope and --confidence-window do not apply to --algo mbs-rmax "
-                    "(a single learner: no master chooses by confidence)")
+                require(
+                    value is None,
+                    f"--{name} does not apply to --algo mbs-rmax (it plans by value iteration), got {value}",
+                )
+            require(
+                self.policy in (None, "greedy"),
+                "--policy does not apply to --algo mbs-rmax "
+                f"(R-max acts greedily on its planned values), got {self.policy!r}",
+            )
+            require(
+                self.confidence_scope == "episode" and self.confidence_window == 0,
+                "--confidence-scope and --confidence-window do not apply to --algo mbs-rmax "
+                "(a single learner: no master chooses by confidence)",
+            )
         policy = self.policy or (paper["dsarsa_policy"] if self.algo == "dsarsa" else paper["policy"])
         policy = "greedy" if mbs else policy_name(*parse_policy(policy))
         rmax_k1 = paper["rmax_k1"] if self.rmax_k1 is None else self.rmax_k1
         require(rmax_k1 >= 1, f"--rmax-k1 must be >= 1, got {rmax_k1}")
         # The early rollout treats the steps before the first command as holds.
-        require(not self.early_predict or prefill == "hold",
-                f"--early-predict needs --prefill hold, got {prefill!r}")
-        require(self.confidence_scope in ("episode", "run"),
-                f"--confidence-scope must be episode or run, got {self.confidence_scope!r}")
-        require(self.confidence_window >= 0,
-                f"--confidence-window must be >= 0, got {self.confidence_window}")
-        require(self.confidence_window <= MAX_WINDOW,
-                f"--confidence-window must be <= {MAX_WINDOW}, got {self.confidence_window}")
+        require(not self.early_predict or prefill == "hold", f"--early-predict needs --prefill hold, got {prefill!r}")
+        require(
+            self.confidence_scope in ("episode", "run"),
+            f"--confidence-scope must be episode or run, got {self.confidence_scope!r}",
+        )
+        require(self.confidence_window >= 0, f"--confidence-window must be >= 0, got {self.confidence_window}")
+        require(
+            self.confidence_window <= MAX_WINDOW,
+            f"--confidence-window must be <= {MAX_WINDOW}, got {self.confidence_window}",
+        )
         out = replace(
-            self, slip=slip, delay=str(schedule), prefill=prefill, k=k, kmax=kmax, policy=policy,
+            self,
+            slip=slip,
+            delay=str(schedule),
+            prefill=prefill,
+            k=k,
+            kmax=kmax,
+            policy=policy,
             alpha=None if mbs else paper["alpha"] if self.alpha is None else self.alpha,
             gamma=paper["gamma"] if self.gamma is None else self.gamma,
             lam=None if mbs else paper["lam"] if self.lam is None else self.lam,
-            rmax_k1=rmax_k1, episodes=episodes, steps=steps, max_steps=max_steps)
+            rmax_k1=rmax_k1,
+            episodes=episodes,
+            steps=steps,
+            max_steps=max_steps,
+        )
         require(mbs or (out.alpha is not None and 0 < out.alpha <= 1), f"--alpha must be in (0, 1], got {out.alpha}")
         require(out.gamma is not None and 0 <= out.gamma <= 1, f"--gamma must be in [0, 1], got {out.gamma}")
         require(mbs or (out.lam is not None and 0 <= out.lam <= 1), f"--lam must be in [0, 1], got {out.lam}")
@@ -336,21 +367,29 @@ class RunConfig:
     def from_dict(cls, d: dict) -> RunConfig:
         """A config from a results file or a Start message: names and value types are
         checked here, every other rule by resolve()."""
-        names = {f.name: str(f.type) for f in fields(cls)}   # strings: annotations are postponed
+        names = {f.name: str(f.type) for f in fields(cls)}  # strings: annotations are postponed
         unknown = sorted(set(d) - set(names))
         require(not unknown, f"unknown config keys {unknown}")
         for name, value in d.items():
             allowed = _ALLOWED[names[name]]
-            require(type(value) in allowed or (float in allowed and type(value) is int),
-                    f"config {name} must be {names[name]}, got {type(value).__name__}")
+            require(
+                type(value) in allowed or (float in allowed and type(value) is int),
+                f"config {name} must be {names[name]}, got {type(value).__name__}",
+            )
         return cls(**d)
 
 
 #: Value types a config field of each annotation takes (an int is also a float).
 _ALLOWED: dict[str, set[type]] = {
-    "str": {str}, "str | int": {str, int}, "str | int | None": {str, int, type(None)}, "int": {int},
-    "int | None": {int, type(None)}, "float | None": {float, type(None)}, "bool": {bool},
-    "str | None": {str, type(None)}}
+    "str": {str},
+    "str | int": {str, int},
+    "str | int | None": {str, int, type(None)},
+    "int": {int},
+    "int | None": {int, type(None)},
+    "float | None": {float, type(None)},
+    "bool": {bool},
+    "str | None": {str, type(None)},
+}
 
 #: Bounds that keep a config from the wire from asking for unbounded work.
 MAX_REWARD = 1e9

@@ -76,7 +76,7 @@ class ControlRole:
         if key == self.keys.start and isinstance(body, Start):
             try:
                 self.on_start(got.run, body)
-            except Exception as exc:    # a config from the wire this role cannot build
+            except Exception as exc:  # a config from the wire this role cannot build
                 self.drop(Drop("config", f"{type(exc).__name__}: {exc}"), key)
             return None, None
         if key == self.keys.stop and isinstance(body, Stop):

@@ -30,8 +30,7 @@ def fsync_dir(path: Path) -> None:
 
 
 @contextmanager
-def atomic_file(path: str | Path, mode: int = 0o644, *, text: bool = True,
-                durable: bool = False) -> Iterator[IO]:
+def atomic_file(path: str | Path, mode: int = 0o644, *, text: bool = True, durable: bool = False) -> Iterator[IO]:
     """A new file that replaces `path` only when the `with` block ends without error.
 
     The data goes to a fresh temporary file beside `path` (mkstemp: created with O_EXCL,
@@ -43,8 +42,9 @@ def atomic_file(path: str | Path, mode: int = 0o644, *, text: bool = True,
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         os.fchmod(fd, mode)
-        with os.fdopen(fd, "w" if text else "wb", encoding="utf-8" if text else None,
-                       newline="" if text else None) as f:
+        with os.fdopen(
+            fd, "w" if text else "wb", encoding="utf-8" if text else None, newline="" if text else None
+        ) as f:
             yield f
             f.flush()
             if durable:
@@ -60,8 +60,7 @@ def atomic_file(path: str | Path, mode: int = 0o644, *, text: bool = True,
         fsync_dir(path)
 
 
-def atomic_write(path: str | Path, data: str | bytes, mode: int = 0o644, *,
-                 durable: bool = False) -> None:
+def atomic_write(path: str | Path, data: str | bytes, mode: int = 0o644, *, durable: bool = False) -> None:
     """Write `data` (text as UTF-8) to `path` with `atomic_file`."""
     with atomic_file(path, mode, text=isinstance(data, str), durable=durable) as f:
         f.write(data)
@@ -94,7 +93,7 @@ def read_bounded(path: str | Path, limit: int, what: str) -> bytes:
             os.close(fd)
     except ConfigError:
         raise
-    except (OSError, ValueError) as exc:        # ValueError: a NUL in the path
+    except (OSError, ValueError) as exc:  # ValueError: a NUL in the path
         detail = getattr(exc, "strerror", None) or exc
         raise ConfigError(f"{what} {name}: cannot read ({detail})") from None
     if len(data) > limit:

@@ -74,6 +74,7 @@ _NOT_ZERO = re.compile(rb"[^\x00]")
 
 # -- the records ----------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class Header:
     """The first record: what the batch is."""
@@ -180,11 +181,12 @@ def _typed(d) -> Record | None:
         if results is not None and not isinstance(results, str):
             raise TypeError("results is not a string")
         made_by = d.get("provenance")
-        if made_by is not None and not (isinstance(made_by, dict) and all(
-                isinstance(k, str) and (v is None or isinstance(v, str)) for k, v in made_by.items())):
+        if made_by is not None and not (
+            isinstance(made_by, dict)
+            and all(isinstance(k, str) and (v is None or isinstance(v, str)) for k, v in made_by.items())
+        ):
             raise TypeError("provenance is not a map of names to strings")
-        return Header(d["run_id"], d["config"], _int(d["seed"]), results, str(d.get("created", "")),
-                      made_by)
+        return Header(d["run_id"], d["config"], _int(d["seed"]), results, str(d.get("created", "")), made_by)
     if kind == "run":
         return RunBegin(_int(d["run"]), _int(d["seed"]))
     if kind == "episode":
@@ -200,9 +202,16 @@ def _typed(d) -> Record | None:
 def _payload(rec: Record) -> dict:
     """The msgpack map of a record (step records are written by JournalWriter.step)."""
     if isinstance(rec, Header):
-        return {"type": "header", "format": FORMAT, "run_id": rec.run_id, "config": rec.config,
-                "seed": rec.seed, "results": rec.results, "created": rec.created,
-                "provenance": rec.provenance}
+        return {
+            "type": "header",
+            "format": FORMAT,
+            "run_id": rec.run_id,
+            "config": rec.config,
+            "seed": rec.seed,
+            "results": rec.results,
+            "created": rec.created,
+            "provenance": rec.provenance,
+        }
     if isinstance(rec, RunBegin):
         return {"type": "run", "run": rec.run, "seed": rec.seed}
     if isinstance(rec, EpisodeBegin):
@@ -212,16 +221,17 @@ def _payload(rec: Record) -> dict:
     if isinstance(rec, Close):
         return {"type": "close", "error": rec.error}
     if isinstance(rec, Step):
-        return _step_map(rec.feedback, rec.proposals,
-                         None if rec.command is None else (rec.command.action, rec.chosen))
+        return _step_map(rec.feedback, rec.proposals, None if rec.command is None else (rec.command.action, rec.chosen))
     raise TypeError(f"not a journal record: {rec!r}")
 
 
 def _step_map(fb: Feedback, proposals: Sequence[Proposal], command) -> dict:
-    return {"type": "step",
-            "fb": [fb.episode, fb.step, fb.action, fb.reward, fb.state, fb.done, fb.truncated],
-            "proposals": [[p.k, p.action, p.confidence] for p in proposals],
-            "command": None if command is None else list(command)}
+    return {
+        "type": "step",
+        "fb": [fb.episode, fb.step, fb.action, fb.reward, fb.state, fb.done, fb.truncated],
+        "proposals": [[p.k, p.action, p.confidence] for p in proposals],
+        "command": None if command is None else list(command),
+    }
 
 
 def frame(payload: bytes) -> bytes:
@@ -235,6 +245,7 @@ def pack(rec: Record) -> bytes:
 
 
 # -- reading --------------------------------------------------------------------------------
+
 
 @dataclass
 class Scan:
@@ -254,16 +265,21 @@ class Scan:
         return self.size - self.end
 
     def describe(self) -> str:
-        return (f"journal {self.path}: torn tail of {self.torn} byte(s) at offset {self.end} "
-                f"({self.why}), after the last whole record")
+        return (
+            f"journal {self.path}: torn tail of {self.torn} byte(s) at offset {self.end} "
+            f"({self.why}), after the last whole record"
+        )
 
 
 def _whole_record_at(mm, pos: int, size: int) -> bool:
     if pos + _HEAD.size >= size:
         return False
     length, crc = _HEAD.unpack_from(mm, pos)
-    return 1 <= length <= MAX_RECORD and pos + _HEAD.size + length <= size \
-        and zlib.crc32(mm[pos + _HEAD.size:pos + _HEAD.size + length]) == crc
+    return (
+        1 <= length <= MAX_RECORD
+        and pos + _HEAD.size + length <= size
+        and zlib.crc32(mm[pos + _HEAD.size : pos + _HEAD.size + length]) == crc
+    )
 
 
 def _damage_after(fd: int, off: int, size: int) -> str | None:
@@ -273,11 +289,11 @@ def _damage_after(fd: int, off: int, size: int) -> str | None:
     the search for a record start is bounded by one record's length."""
     if off + 1 + _HEAD.size >= size:
         return None
-    window = min(size, off + _HEAD.size + MAX_RECORD + 1)   # the next record starts before this
+    window = min(size, off + _HEAD.size + MAX_RECORD + 1)  # the next record starts before this
     with mmap.mmap(fd, size, access=mmap.ACCESS_READ) as mm:
         pos = off + 1
         while pos < window and pos + _HEAD.size < size:
-            if mm[pos:pos + 4] == b"\0\0\0\0":
+            if mm[pos : pos + 4] == b"\0\0\0\0":
                 m = _NOT_ZERO.search(mm, pos)
                 if m is None:
                     return None
@@ -314,13 +330,14 @@ def _frames(f, scan: Scan) -> Iterator[tuple[int, bytes]]:
                 elif zlib.crc32(payload) != crc:
                     why = "bad checksum"
         if why:
-            if off == 0:                     # create() renames a journal only once its header is whole
-                raise ConfigError(f"journal {scan.path}: not a {FORMAT} journal (its first record "
-                                  f"is not whole: {why})")
+            if off == 0:  # create() renames a journal only once its header is whole
+                raise ConfigError(f"journal {scan.path}: not a {FORMAT} journal (its first record is not whole: {why})")
             damage = _damage_after(f.fileno(), off, size)
             if damage is not None:
-                raise ConfigError(f"journal {scan.path}: corrupt record at offset {off} ({why}), "
-                                  f"{damage}: the file is damaged in the middle, refusing it")
+                raise ConfigError(
+                    f"journal {scan.path}: corrupt record at offset {off} ({why}), "
+                    f"{damage}: the file is damaged in the middle, refusing it"
+                )
             scan.why = why
             break
         yield off, payload
@@ -334,8 +351,9 @@ def _decode(path: Path, off: int, payload: bytes) -> Record | None:
     except ConfigError as exc:
         raise ConfigError(f"journal {path}: record at offset {off}: {exc}") from None
     except (ValueError, TypeError, KeyError, msgpack.UnpackException) as exc:
-        raise ConfigError(f"journal {path}: record at offset {off} is whole but malformed "
-                          f"({type(exc).__name__}: {str(exc)[:80]})") from None
+        raise ConfigError(
+            f"journal {path}: record at offset {off} is whole but malformed ({type(exc).__name__}: {str(exc)[:80]})"
+        ) from None
 
 
 def read(path: str | Path, scan: Scan | None = None) -> Iterator[Record]:
@@ -358,14 +376,14 @@ def read(path: str | Path, scan: Scan | None = None) -> Iterator[Record]:
         for off, payload in _frames(f, scan):
             rec = _decode(path, off, payload)
             if first and not isinstance(rec, Header):
-                raise ConfigError(f"journal {path}: not a {FORMAT} journal (its first record "
-                                  "is not a header)")
+                raise ConfigError(f"journal {path}: not a {FORMAT} journal (its first record is not a header)")
             first = False
             if rec is not None:
                 yield rec
         if first:
-            raise ConfigError(f"journal {path}: no header record "
-                              f"({'empty file' if scan.size == 0 else scan.describe()})")
+            raise ConfigError(
+                f"journal {path}: no header record ({'empty file' if scan.size == 0 else scan.describe()})"
+            )
 
 
 def read_all(path: str | Path) -> tuple[list[Record], Scan]:
@@ -374,6 +392,7 @@ def read_all(path: str | Path) -> tuple[list[Record], Scan]:
 
 
 # -- writing --------------------------------------------------------------------------------
+
 
 @dataclass
 class Recovery:
@@ -436,11 +455,11 @@ class JournalWriter:
         start, end = self.size, self.size + len(data)
         try:
             n = os.write(self.fd, data)
-            while n < len(data):             # a regular file writes all of it, but for a full disk
+            while n < len(data):  # a regular file writes all of it, but for a full disk
                 n += os.write(self.fd, memoryview(data)[n:])
-        except BaseException as exc:         # never leave a torn record behind a live writer
+        except BaseException as exc:  # never leave a torn record behind a live writer
             if os.fstat(self.fd).st_size == end:
-                self.size = end              # whole, then interrupted (SIGTERM): it stays
+                self.size = end  # whole, then interrupted (SIGTERM): it stays
             else:
                 os.ftruncate(self.fd, start)
             if isinstance(exc, OSError):
@@ -466,8 +485,7 @@ class JournalWriter:
 
     def step(self, fb: Feedback, proposals: Sequence[Proposal], chosen: Proposal | None) -> None:
         """The MasterLoop observer: one step record per Feedback, after its decision."""
-        self._append(self._packb(_step_map(fb, proposals, None if chosen is None
-                                           else (chosen.action, chosen.k))))
+        self._append(self._packb(_step_map(fb, proposals, None if chosen is None else (chosen.action, chosen.k))))
 
     def end(self, run: int, steps: int, episodes: int) -> None:
         self.write(RunEnd(run, steps, episodes))

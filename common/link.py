@@ -32,8 +32,10 @@ class Latency:
             out = cls(float(d), float(j) if j else 0.0)
         except ValueError:
             raise ConfigError(f"--link-latency-ms must be D or D:J in ms, got {text!r}") from None
-        require(0 <= out.delay_ms <= MAX_LATENCY_MS and 0 <= out.jitter_ms <= out.delay_ms,
-                f"--link-latency-ms needs 0 <= D <= {MAX_LATENCY_MS:g} and 0 <= J <= D, got {text!r}")
+        require(
+            0 <= out.delay_ms <= MAX_LATENCY_MS and 0 <= out.jitter_ms <= out.delay_ms,
+            f"--link-latency-ms needs 0 <= D <= {MAX_LATENCY_MS:g} and 0 <= J <= D, got {text!r}",
+        )
         return out
 
     def __str__(self) -> str:

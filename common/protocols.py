@@ -40,8 +40,7 @@ class World(Protocol):
 
     def initial(self, rng: np.random.Generator) -> int: ...
 
-    def step(self, state: int, action: int | None,
-             rng: np.random.Generator) -> tuple[int, float, bool, bool]:
+    def step(self, state: int, action: int | None, rng: np.random.Generator) -> tuple[int, float, bool, bool]:
         """(next state, reward, terminated, truncated)."""
         ...
 

@@ -34,18 +34,18 @@ def _git_commit(start: Path) -> str | None:
     checkout, or one whose files cannot be read)."""
     for folder in (start, *start.parents):
         git = folder / ".git"
-        if git.is_file():                             # a worktree: "gitdir: PATH"
+        if git.is_file():  # a worktree: "gitdir: PATH"
             text = git.read_text(encoding="utf-8").strip()
             if not text.startswith("gitdir:"):
                 return None
-            git = (folder / text[len("gitdir:"):].strip()).resolve()
+            git = (folder / text[len("gitdir:") :].strip()).resolve()
         if not git.is_dir():
             continue
         try:
             head = (git / "HEAD").read_text(encoding="utf-8").strip()
             if not head.startswith("ref:"):
-                return head or None                   # a detached HEAD
-            ref = head[len("ref:"):].strip()
+                return head or None  # a detached HEAD
+            ref = head[len("ref:") :].strip()
             common = git
             if (git / "commondir").is_file():
                 common = (git / (git / "commondir").read_text(encoding="utf-8").strip()).resolve()
@@ -68,9 +68,13 @@ def _git_commit(start: Path) -> str | None:
 def provenance() -> dict[str, str | None]:
     """{dsarsa, commit, python, numpy, zenoh}: the code and the versions of this process.
     `commit` is None unless the package runs from a git checkout."""
-    return {"dsarsa": version(), "commit": _git_commit(Path(__file__).resolve().parent),
-            "python": platform.python_version(), "numpy": _dist_version("numpy"),
-            "zenoh": _dist_version("eclipse-zenoh")}
+    return {
+        "dsarsa": version(),
+        "commit": _git_commit(Path(__file__).resolve().parent),
+        "python": platform.python_version(),
+        "numpy": _dist_version("numpy"),
+        "zenoh": _dist_version("eclipse-zenoh"),
+    }
 
 
 def describe(recorded: dict | None = None) -> str:
@@ -79,8 +83,9 @@ def describe(recorded: dict | None = None) -> str:
     p = provenance() if recorded is None else recorded
     sha = p.get("commit")
     commit = f"commit {str(sha)[:12]}, " if sha else ""
-    return (f"dsarsa {p.get('dsarsa')} ({commit}Python {p.get('python')}, numpy {p.get('numpy')}, "
-            f"zenoh {p.get('zenoh')})")
+    return (
+        f"dsarsa {p.get('dsarsa')} ({commit}Python {p.get('python')}, numpy {p.get('numpy')}, zenoh {p.get('zenoh')})"
+    )
 
 
 def differences(recorded: object, current: dict[str, str | None] | None = None) -> list[str]:
@@ -89,5 +94,6 @@ def differences(recorded: object, current: dict[str, str | None] | None = None) 
     here = provenance() if current is None else current
     if not isinstance(recorded, dict):
         return ["no code version recorded"]
-    return [f"{key} {recorded.get(key)} recorded, {value} here" for key, value in here.items()
-            if recorded.get(key) != value]
+    return [
+        f"{key} {recorded.get(key)} recorded, {value} here" for key, value in here.items() if recorded.get(key) != value
+    ]

@@ -20,5 +20,4 @@ def run_seed(root_seed: int, run: int) -> int:
 
 def generator(seed: int, component: str, k: int = 0) -> np.random.Generator:
     """The Generator owned by `component` ('world', 'delay', 'master', 'slave', 'link')."""
-    return np.random.Generator(np.random.PCG64(
-        np.random.SeedSequence(seed, spawn_key=(_NAMES[component], k))))
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=(_NAMES[component], k))))

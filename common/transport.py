@@ -37,8 +37,10 @@ from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.link import DelayedIntake
 from dsarsa.common.wire import MAX_MESSAGE, Drop
 
-RUNTIME = ("(acc: (handover: app), net: (handover: app), rx: (handover: app), tx: (handover: app), "
-           "app: (worker_threads: 1, max_blocking_threads: 2))")
+RUNTIME = (
+    "(acc: (handover: app), net: (handover: app), rx: (handover: app), tx: (handover: app), "
+    "app: (worker_threads: 1, max_blocking_threads: 2))"
+)
 USER_RUNTIME = "ZENOH_RUNTIME" in os.environ
 os.environ.setdefault("ZENOH_RUNTIME", RUNTIME)
 
@@ -57,17 +59,30 @@ a lease of 3 s expires busy links on a loaded 2-core machine (a SIGKILLed peer i
 
 def add_session_arguments(p: argparse.ArgumentParser, mode: str = "client") -> None:
     g = p.add_argument_group("zenoh")
-    g.add_argument("--mode", default=mode, choices=("client", "peer", "router"),
-                   help="zenoh session mode (default %(default)s)")
-    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint to connect to, e.g. tls/127.0.0.1:7447 (repeatable)")
-    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint to listen on (repeatable)")
-    g.add_argument("--credentials", metavar="BUNDLE",
-                   help="this role's credentials (CA, certificate, key), e.g. from "
-                        "`dsarsa credentials issue`; needed unless --insecure")
-    g.add_argument("--insecure", action="store_true",
-                   help="plain TCP, no authentication, no access control (benchmarks, debugging)")
+    g.add_argument(
+        "--mode", default=mode, choices=("client", "peer", "router"), help="zenoh session mode (default %(default)s)"
+    )
+    g.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint to connect to, e.g. tls/127.0.0.1:7447 (repeatable)",
+    )
+    g.add_argument(
+        "--listen", action="append", default=[], metavar="ENDPOINT", help="endpoint to listen on (repeatable)"
+    )
+    g.add_argument(
+        "--credentials",
+        metavar="BUNDLE",
+        help="this role's credentials (CA, certificate, key), e.g. from "
+        "`dsarsa credentials issue`; needed unless --insecure",
+    )
+    g.add_argument(
+        "--insecure",
+        action="store_true",
+        help="plain TCP, no authentication, no access control (benchmarks, debugging)",
+    )
 
 
 #: The command that runs each role (a slave's role is slave-K).
@@ -87,8 +102,7 @@ class Link:
     access: dict | None = None
 
     def __post_init__(self) -> None:
-        require(self.mode in ("client", "peer", "router"),
-                f"--mode must be client, peer or router, got {self.mode!r}")
+        require(self.mode in ("client", "peer", "router"), f"--mode must be client, peer or router, got {self.mode!r}")
         require(self.mode != "client" or bool(self.connect), "--mode client needs at least one --connect ENDPOINT")
         for e in (*self.connect, *self.listen):
             check_endpoint(e, secure=self.credentials is not None)
@@ -97,10 +111,11 @@ class Link:
     def from_args(cls, args: argparse.Namespace, role: str, access: dict | None = None) -> Link:
         """The link of a role's flags: `--credentials` checked for `role` (its common name),
         or `--insecure`; one of the two is needed."""
-        require(bool(args.credentials) != bool(args.insecure),
-                f"dsarsa {COMMANDS.get(role, 'slave')} needs --credentials BUNDLE or, to run without "
-                "authentication and encryption, --insecure (got "
-                + ("both" if args.credentials else "neither") + ")")
+        require(
+            bool(args.credentials) != bool(args.insecure),
+            f"dsarsa {COMMANDS.get(role, 'slave')} needs --credentials BUNDLE or, to run without "
+            "authentication and encryption, --insecure (got " + ("both" if args.credentials else "neither") + ")",
+        )
         bundle = None
         if args.credentials:
             bundle = Bundle.load(args.credentials)
@@ -163,8 +178,9 @@ def _open(conf: zenoh.Config):
     def dial() -> None:
         try:
             got["session"] = zenoh.open(conf)
-        except BaseException as exc:          # handed to the main thread
+        except BaseException as exc:  # handed to the main thread
             got["error"] = exc
+
     t = threading.Thread(target=dial, name="zenoh-open", daemon=True)
     t.start()
     while t.is_alive():
@@ -180,9 +196,11 @@ def open_session(link: Link):
         session = _open(session_config(link))
     except zenoh.ZError as exc:
         where = ", ".join(link.connect or link.listen)
-        raise ConfigError(f"cannot join the bus at {where} within {CONNECT_S} s: no router there, "
-                          "or it refused this role's credentials (another run's CA?) "
-                          f"[{str(exc)[:80]}]") from None
+        raise ConfigError(
+            f"cannot join the bus at {where} within {CONNECT_S} s: no router there, "
+            "or it refused this role's credentials (another run's CA?) "
+            f"[{str(exc)[:80]}]"
+        ) from None
     with session:
         yield session
 
@@ -193,7 +211,7 @@ class Received:
     Not frozen: a frozen dataclass costs several times as much to build, once a message."""
 
     key: str
-    payload: bytes = b""             # b"" for a liveliness change
+    payload: bytes = b""  # b"" for a liveliness change
     alive: bool | None = None
 
 
@@ -268,12 +286,12 @@ class Inbox:
         try:
             self._wake.put(b"")
         except zenoh.ZError:
-            return                          # closing: the loop is not waiting any more
+            return  # closing: the loop is not waiting any more
 
     def _pump(self, handle, liveliness: bool) -> None:
         put = self._side.put
         try:
-            for sample in handle:          # ends when the subscriber is undeclared
+            for sample in handle:  # ends when the subscriber is undeclared
                 put((liveliness, sample))
                 self.ring()
         except zenoh.ZError:
@@ -281,8 +299,9 @@ class Inbox:
 
     def _add(self, handle, liveliness: bool) -> None:
         self._handles.append(handle)
-        t = threading.Thread(target=self._pump, args=(handle, liveliness), daemon=True,
-                             name=f"pump-{len(self._handles)}")
+        t = threading.Thread(
+            target=self._pump, args=(handle, liveliness), daemon=True, name=f"pump-{len(self._handles)}"
+        )
         t.start()
         self._threads.append(t)
 
@@ -292,14 +311,16 @@ class Inbox:
 
     def watch(self, key: str) -> None:
         """Liveliness tokens under `key`, including those already present."""
-        self._add(self.session.liveliness().declare_subscriber(
-            key, zenoh.handlers.FifoChannel(self.CAPACITY), history=True), True)
+        self._add(
+            self.session.liveliness().declare_subscriber(key, zenoh.handlers.FifoChannel(self.CAPACITY), history=True),
+            True,
+        )
 
     @staticmethod
     def _received(sample, key: str, liveliness: bool = False) -> Received:
         if liveliness:
             return Received(key, alive=sample.kind == zenoh.SampleKind.PUT)
-        return Received(key, sample.payload.to_bytes())    # a DELETE's payload is b""
+        return Received(key, sample.payload.to_bytes())  # a DELETE's payload is b""
 
     def _take_side(self) -> None:
         """Side items after every data sample already in the channel: a control message
@@ -362,8 +383,7 @@ class Outbox:
             # own and a link's queue holds 2 batches, so at kmax 31 express messages are
             # dropped at nearly every step (DROP: a resend storm) or block a link until it
             # is closed (BLOCK, after block/wait_before_close, 5 s).
-            pub = self._pubs[key] = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.DROP)
+            pub = self._pubs[key] = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP)
         pub.put(payload)
 
     def close(self) -> None:
@@ -408,6 +428,7 @@ class Receiver:
                 self.intake.push(item, time.monotonic())
                 continue
             return item
+
 
 # -- what every role shares ---------------------------------------------------------------
 def add_role_arguments(p: argparse.ArgumentParser, mode: str = "client") -> None:
@@ -460,8 +481,14 @@ class DropLog:
 
     def __call__(self, drop: Drop, key: str) -> None:
         if self.counter.add(drop.reason):
-            self.log.warning("dropped a message on %s: %s (%s; %d %s drops so far)", key,
-                             drop.reason, drop.detail, self.counter.counts[drop.reason], drop.reason)
+            self.log.warning(
+                "dropped a message on %s: %s (%s; %d %s drops so far)",
+                key,
+                drop.reason,
+                drop.detail,
+                self.counter.counts[drop.reason],
+                drop.reason,
+            )
 
     @property
     def counts(self) -> dict[str, int]:

@@ -33,8 +33,8 @@ from dsarsa.common.errors import ConfigError
 from dsarsa.common.messages import NO_ACTION, Command, Feedback, Observation, Proposal
 
 SCHEMA = 1
-MAX_MESSAGE = 1 << 20          # bytes; reports are split into parts far below this
-REPORT_PART = 2000             # list entries per EnvReport part
+MAX_MESSAGE = 1 << 20  # bytes; reports are split into parts far below this
+REPORT_PART = 2000  # list entries per EnvReport part
 RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 """What a run id may be: the key namespace dsarsa/RUN_ID."""
 
@@ -98,9 +98,17 @@ class Keys:
 
     def data_keys(self, kmax: int) -> list[str]:
         """Every concrete data key of the run (for tests and tools)."""
-        return ([self.cmd, self.episode, self.feedback, self.obs, self.start, self.end, self.stop,
-                 self.report("env"), self.ready("env")]
-                + [self.proposal(k) for k in range(kmax + 1)])
+        return [
+            self.cmd,
+            self.episode,
+            self.feedback,
+            self.obs,
+            self.start,
+            self.end,
+            self.stop,
+            self.report("env"),
+            self.ready("env"),
+        ] + [self.proposal(k) for k in range(kmax + 1)]
 
 
 # -- control messages -----------------------------------------------------------------
@@ -206,8 +214,22 @@ class DropReport:
     drops: dict = field(default_factory=dict)
 
 
-KINDS = (Observation, Feedback, Proposal, Command, Start, Ready, EpisodeStart, End, Stop,
-         EnvReport, DropReport, Ack, Replay, EnvReplay)
+KINDS = (
+    Observation,
+    Feedback,
+    Proposal,
+    Command,
+    Start,
+    Ready,
+    EpisodeStart,
+    End,
+    Stop,
+    EnvReport,
+    DropReport,
+    Ack,
+    Replay,
+    EnvReplay,
+)
 _CODE = {cls: i for i, cls in enumerate(KINDS)}
 
 
@@ -228,8 +250,19 @@ class Limits:
     kmax: int
 
 
-DROP_REASONS = ("malformed", "schema", "run-id", "kind", "type", "range", "config", "stale",
-                "refused", "late", "duplicate")
+DROP_REASONS = (
+    "malformed",
+    "schema",
+    "run-id",
+    "kind",
+    "type",
+    "range",
+    "config",
+    "stale",
+    "refused",
+    "late",
+    "duplicate",
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -273,35 +306,52 @@ def encode(run_id: str, run: int, body) -> bytes:
     elif isinstance(body, Ack):
         fields_ = [body.episode, body.step, body.k]
     elif isinstance(body, Replay):
-        fields_ = [body.k, body.first, body.last,
-                   [[f.episode, f.step, f.action, float(f.reward), f.state, f.done, f.truncated]
-                    for f in body.feedback]]
+        fields_ = [
+            body.k,
+            body.first,
+            body.last,
+            [[f.episode, f.step, f.action, float(f.reward), f.state, f.done, f.truncated] for f in body.feedback],
+        ]
     elif isinstance(body, EnvReplay):
-        fields_ = [body.first, body.last,
-                   [[r.episode] if isinstance(r, EpisodeStart) else [r.episode, r.step, r.action]
-                    for r in body.requests]]
+        fields_ = [
+            body.first,
+            body.last,
+            [[r.episode] if isinstance(r, EpisodeStart) else [r.episode, r.step, r.action] for r in body.requests],
+        ]
     elif isinstance(body, EnvReport):
-        fields_ = [body.part, body.parts, list(body.lags), list(body.command_steps),
-                   list(body.applied_steps), dict(body.drops)]
+        fields_ = [
+            body.part,
+            body.parts,
+            list(body.lags),
+            list(body.command_steps),
+            list(body.applied_steps),
+            dict(body.drops),
+        ]
     else:
         fields_ = [body.role, body.k, dict(body.drops)]
     return msgpack.packb([SCHEMA, run_id, code, run, *fields_], use_bin_type=True)
 
 
-def report_parts(lags: list, command_steps: list, applied_steps: list,
-                 drops: dict) -> list[EnvReport]:
+def report_parts(lags: list, command_steps: list, applied_steps: list, drops: dict) -> list[EnvReport]:
     """The env's measurements split into messages of REPORT_PART entries."""
     n = len(lags)
     parts = max(1, -(-n // REPORT_PART))
-    return [EnvReport(i, parts, lags[i * REPORT_PART:(i + 1) * REPORT_PART],
-                      command_steps[i * REPORT_PART:(i + 1) * REPORT_PART],
-                      applied_steps[i * REPORT_PART:(i + 1) * REPORT_PART],
-                      drops if i == 0 else {}) for i in range(parts)]
+    return [
+        EnvReport(
+            i,
+            parts,
+            lags[i * REPORT_PART : (i + 1) * REPORT_PART],
+            command_steps[i * REPORT_PART : (i + 1) * REPORT_PART],
+            applied_steps[i * REPORT_PART : (i + 1) * REPORT_PART],
+            drops if i == 0 else {},
+        )
+        for i in range(parts)
+    ]
 
 
 # -- decode -------------------------------------------------------------------------
 def _int(v, name: str, lo: int | None = None, hi: int | None = None) -> int:
-    if type(v) is not int:                  # msgpack gives exact ints; bool is not one
+    if type(v) is not int:  # msgpack gives exact ints; bool is not one
         raise _Invalid("type", f"{name} must be an int, got {type(v).__name__}")
     if (lo is not None and v < lo) or (hi is not None and v >= hi):
         raise _Invalid("range", f"{name} must be in [{lo}, {hi}), got {v}")
@@ -357,28 +407,62 @@ def _step_body(code: int, f: list, lim: Limits):
     n = len(f)
     if code == _FB and n == 7:
         ep, step, a, r, s, done, trunc = f
-        if (type(ep) is int and type(step) is int and type(a) is int and type(r) is float
-                and type(s) is int and type(done) is bool and type(trunc) is bool
-                and ep >= 0 and step >= 0 and NO_ACTION <= a < lim.n_actions
-                and (a == NO_ACTION) == (step == 0) and 0 <= s < lim.n_states
-                and -MAX_REWARD <= r <= MAX_REWARD):
+        if (
+            type(ep) is int
+            and type(step) is int
+            and type(a) is int
+            and type(r) is float
+            and type(s) is int
+            and type(done) is bool
+            and type(trunc) is bool
+            and ep >= 0
+            and step >= 0
+            and NO_ACTION <= a < lim.n_actions
+            and (a == NO_ACTION) == (step == 0)
+            and 0 <= s < lim.n_states
+            and -MAX_REWARD <= r <= MAX_REWARD
+        ):
             return Feedback(ep, step, a, r, s, done, trunc)
     elif code == _PROP and n == 5:
         ep, step, k, a, c = f
-        if (type(ep) is int and type(step) is int and type(k) is int and type(a) is int
-                and type(c) is float and ep >= 0 and step >= 0 and 0 <= k <= lim.kmax
-                and 0 <= a < lim.n_actions and 0.0 <= c <= 1.0):
+        if (
+            type(ep) is int
+            and type(step) is int
+            and type(k) is int
+            and type(a) is int
+            and type(c) is float
+            and ep >= 0
+            and step >= 0
+            and 0 <= k <= lim.kmax
+            and 0 <= a < lim.n_actions
+            and 0.0 <= c <= 1.0
+        ):
             return Proposal(ep, step, k, a, c)
     elif code == _OBS and n == 6:
         ep, step, s, r, done, trunc = f
-        if (type(ep) is int and type(step) is int and type(s) is int and type(r) is float
-                and type(done) is bool and type(trunc) is bool and ep >= 0 and step >= 0
-                and 0 <= s < lim.n_states and -MAX_REWARD <= r <= MAX_REWARD):
+        if (
+            type(ep) is int
+            and type(step) is int
+            and type(s) is int
+            and type(r) is float
+            and type(done) is bool
+            and type(trunc) is bool
+            and ep >= 0
+            and step >= 0
+            and 0 <= s < lim.n_states
+            and -MAX_REWARD <= r <= MAX_REWARD
+        ):
             return Observation(ep, step, s, r, done, trunc)
     elif code == _CMD and n == 3:
         ep, step, a = f
-        if (type(ep) is int and type(step) is int and type(a) is int and ep >= 0 and step >= 0
-                and 0 <= a < lim.n_actions):
+        if (
+            type(ep) is int
+            and type(step) is int
+            and type(a) is int
+            and ep >= 0
+            and step >= 0
+            and 0 <= a < lim.n_actions
+        ):
             return Command(ep, step, a)
     return None
 
@@ -403,30 +487,45 @@ def _body(code: int, f: list, lim: Limits | None):
     cls = KINDS[code]
     if cls is Observation:
         arity(6)
-        return Observation(_int(f[0], "episode", 0), _int(f[1], "step", 0),
-                           _int(f[2], "state", 0, ns), _reward(f[3]),
-                           _bool(f[4], "done"), _bool(f[5], "truncated"))
+        return Observation(
+            _int(f[0], "episode", 0),
+            _int(f[1], "step", 0),
+            _int(f[2], "state", 0, ns),
+            _reward(f[3]),
+            _bool(f[4], "done"),
+            _bool(f[5], "truncated"),
+        )
     if cls is Feedback:
         arity(7)
         step = _int(f[1], "step", 0)
         action = _int(f[2], "action", NO_ACTION, na)
         if (action == NO_ACTION) != (step == 0):
             raise _Invalid("range", f"action {action} at step {step}: NO_ACTION only at step 0")
-        return Feedback(_int(f[0], "episode", 0), step, action, _reward(f[3]),
-                        _int(f[4], "state", 0, ns), _bool(f[5], "done"), _bool(f[6], "truncated"))
+        return Feedback(
+            _int(f[0], "episode", 0),
+            step,
+            action,
+            _reward(f[3]),
+            _int(f[4], "state", 0, ns),
+            _bool(f[5], "done"),
+            _bool(f[6], "truncated"),
+        )
     if cls is Proposal:
         arity(5)
-        return Proposal(_int(f[0], "episode", 0), _int(f[1], "step", 0),
-                        _int(f[2], "k", 0, lim.kmax + 1 if lim else None),
-                        _int(f[3], "action", 0, na), _float(f[4], "confidence", 0.0, 1.0))
+        return Proposal(
+            _int(f[0], "episode", 0),
+            _int(f[1], "step", 0),
+            _int(f[2], "k", 0, lim.kmax + 1 if lim else None),
+            _int(f[3], "action", 0, na),
+            _float(f[4], "confidence", 0.0, 1.0),
+        )
     if cls is Command:
         arity(3)
         return Command(_int(f[0], "episode", 0), _int(f[1], "step", 0), _int(f[2], "action", 0, na))
     if cls is Start:
         arity(3)
         cfg, sp = f[1], f[2]
-        if not isinstance(cfg, dict) or not all(
-                isinstance(k, str) and isinstance(v, _SCALARS) for k, v in cfg.items()):
+        if not isinstance(cfg, dict) or not all(isinstance(k, str) and isinstance(v, _SCALARS) for k, v in cfg.items()):
             raise _Invalid("type", "config must be a map of names to scalars")
         if not isinstance(sp, list) or len(sp) != 3:
             raise _Invalid("type", "spaces must be [n_states, n_actions, r_max]")
@@ -450,26 +549,33 @@ def _body(code: int, f: list, lim: Limits | None):
     if cls is EnvReport:
         arity(6)
         parts = _int(f[1], "parts", 1)
-        return EnvReport(_int(f[0], "part", 0, parts), parts, _ints(f[2], "lags", -1),
-                         _ints(f[3], "command_steps", -1), _ints(f[4], "applied_steps", 0),
-                         _drops(f[5]))
+        return EnvReport(
+            _int(f[0], "part", 0, parts),
+            parts,
+            _ints(f[2], "lags", -1),
+            _ints(f[3], "command_steps", -1),
+            _ints(f[4], "applied_steps", 0),
+            _drops(f[5]),
+        )
     if cls is Replay:
         arity(4)
         fbs = []
         for e in _entries(f[3], (7,)):
             fb = _step_body(_FB, e, lim) if lim else None
             fbs.append(fb if fb is not None else _body(_FB, e, lim))
-        return Replay(_int(f[0], "k", 0, lim.kmax + 1 if lim else None), _int(f[1], "first", 0),
-                      _bool(f[2], "last"), fbs)
+        return Replay(
+            _int(f[0], "k", 0, lim.kmax + 1 if lim else None), _int(f[1], "first", 0), _bool(f[2], "last"), fbs
+        )
     if cls is EnvReplay:
         arity(3)
-        reqs = [EpisodeStart(_int(e[0], "episode", 0)) if len(e) == 1 else _body(_CMD, e, lim)
-                for e in _entries(f[2], (1, 3))]
+        reqs = [
+            EpisodeStart(_int(e[0], "episode", 0)) if len(e) == 1 else _body(_CMD, e, lim)
+            for e in _entries(f[2], (1, 3))
+        ]
         return EnvReplay(_int(f[0], "first", 0), _bool(f[1], "last"), reqs)
     arity(3)
     if cls is Ack:
-        return Ack(_int(f[0], "episode", 0), _int(f[1], "step", 0),
-                   _int(f[2], "k", 0, lim.kmax + 1 if lim else None))
+        return Ack(_int(f[0], "episode", 0), _int(f[1], "step", 0), _int(f[2], "k", 0, lim.kmax + 1 if lim else None))
     return DropReport(_str(f[0], "role", 20), _int(f[1], "k", 0), _drops(f[2]))
 
 

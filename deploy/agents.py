@@ -43,9 +43,23 @@ from dsarsa.slave.build import build_learner, check_learners
 def _integer(x) -> bool:
     return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
 
+
 #: The RunConfig fields an agent takes (the rest describe the world or the budget).
-SETTINGS = ("k", "kmax", "alpha", "gamma", "lam", "policy", "confidence_scope",
-            "confidence_window", "early_predict", "terminal_update", "rmax_t", "rmax_k1", "rmax_r")
+SETTINGS = (
+    "k",
+    "kmax",
+    "alpha",
+    "gamma",
+    "lam",
+    "policy",
+    "confidence_scope",
+    "confidence_window",
+    "early_predict",
+    "terminal_update",
+    "rmax_t",
+    "rmax_k1",
+    "rmax_r",
+)
 
 
 class Agent:
@@ -53,11 +67,11 @@ class Agent:
 
     def __init__(self, cfg: RunConfig, spaces: Spaces, seed: int):
         self.config, self.spaces, self.seed = cfg, spaces, seed
-        check_learners(cfg, spaces)             # R_max for mbs-rmax; the tables' size
+        check_learners(cfg, spaces)  # R_max for mbs-rmax; the tables' size
         self.learner = build_learner(cfg, spaces, seed)
         self.master = build_master(cfg, seed)
         self._loop = build_loop(replace(cfg, episodes=None, steps=None), self.master)
-        self._request: Command | EpisodeStart | Finished = self._loop.start()   # EpisodeStart(0)
+        self._request: Command | EpisodeStart | Finished = self._loop.start()  # EpisodeStart(0)
         self._step = 0
 
     @property
@@ -70,15 +84,15 @@ class Agent:
         """The k of the slave whose action was taken last (dsarsa-x's delay estimate)."""
         return None if self.master.chosen is None else self.master.chosen.k
 
-    def act(self, observation, reward: float = 0.0, terminated: bool = False,
-            truncated: bool = False) -> int | None:
+    def act(self, observation, reward: float = 0.0, terminated: bool = False, truncated: bool = False) -> int | None:
         """Take step n's observation (and r_n, unread at step 0); return a_n, or None when
         the episode has ended (Algorithm 2, lines 7-9, with the learners' Algorithm 1)."""
         sp = self.spaces
         s = int(observation) - sp.obs_start if _integer(observation) else -1
         if not 0 <= s < sp.n_states:
-            raise ValueError(f"observation {observation!r} is not a state of Discrete({sp.n_states}, "
-                             f"start={sp.obs_start})")
+            raise ValueError(
+                f"observation {observation!r} is not a state of Discrete({sp.n_states}, start={sp.obs_start})"
+            )
         if isinstance(reward, (bool, np.bool_)) or not isinstance(reward, (int, float, np.integer, np.floating)):
             raise ValueError(f"reward must be a real number, got {reward!r}")
         r = float(reward) if self._step else 0.0
@@ -100,7 +114,7 @@ class Agent:
 
 def spaces_of(env) -> Spaces:
     """The Spaces of a Gymnasium env (or anything with Discrete-like spaces: .n, .start)."""
-    obs: Any = getattr(env, "observation_space", None)   # whatever the env has: checked below
+    obs: Any = getattr(env, "observation_space", None)  # whatever the env has: checked below
     act: Any = getattr(env, "action_space", None)
     try:
         n_s, n_a = obs.n, act.n
@@ -108,16 +122,19 @@ def spaces_of(env) -> Spaces:
         a0: Any = getattr(act, "start", 0)
     except AttributeError:
         n_s = n_a = s0 = a0 = None
-    if not all(_integer(x) for x in (n_s, n_a, s0, a0)) or getattr(obs, "shape", ()) != () \
-            or getattr(act, "shape", ()) != ():
-        raise ConfigError(f"make_agent: the env's observation and action spaces must be Discrete, "
-                          f"got {obs} and {act}")
+    if (
+        not all(_integer(x) for x in (n_s, n_a, s0, a0))
+        or getattr(obs, "shape", ()) != ()
+        or getattr(act, "shape", ()) != ()
+    ):
+        raise ConfigError(f"make_agent: the env's observation and action spaces must be Discrete, got {obs} and {act}")
     n_s, n_a, s0, a0 = int(n_s), int(n_a), int(s0), int(a0)
     return Spaces(n_s, n_a, declared_r_max(env), s0, a0)
 
 
-def make_agent(algo: str, env=None, *, n_states: int | None = None, n_actions: int | None = None,
-               seed: int = 0, **settings) -> Agent:
+def make_agent(
+    algo: str, env=None, *, n_states: int | None = None, n_actions: int | None = None, seed: int = 0, **settings
+) -> Agent:
     """An agent for `env` (its Discrete spaces), or for n_states x n_actions.
 
     `settings` are `dsarsa run`'s learner flags as keywords (kmax, k, alpha, gamma, lam,
@@ -136,12 +153,13 @@ def make_agent(algo: str, env=None, *, n_states: int | None = None, n_actions: i
     else:
         if n_states is None or n_actions is None:
             raise ConfigError("make_agent: give env, or n_states and n_actions")
-        require(_integer(n_states) and _integer(n_actions) and n_states >= 1 and n_actions >= 1,
-                f"make_agent: n_states and n_actions must be integers >= 1, got {n_states!r}, {n_actions!r}")
+        require(
+            _integer(n_states) and _integer(n_actions) and n_states >= 1 and n_actions >= 1,
+            f"make_agent: n_states and n_actions must be integers >= 1, got {n_states!r}, {n_actions!r}",
+        )
         spaces, name = Spaces(int(n_states), int(n_actions)), f"{GYM_PREFIX}custom"
     if algo in ("dsarsa", "dsarsa-k", "mbs-rmax"):
         require(settings.get("k") is not None, f"make_agent: {algo} needs k, the delay it assumes")
     # resolve() wants a delay; the agent is never told one, so its config records its own k.
-    cfg = RunConfig(world=name, algo=algo, seed=seed, runs=1,
-                    delay=str(settings.get("k") or 0), **settings).resolve()
+    cfg = RunConfig(world=name, algo=algo, seed=seed, runs=1, delay=str(settings.get("k") or 0), **settings).resolve()
     return Agent(cfg, spaces, seed)

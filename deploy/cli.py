@@ -19,11 +19,15 @@ COMMANDS = {
     "slave": ("dsarsa.deploy.slavecmd", "one slave role (Zenoh), --k K"),
     "router": ("dsarsa.deploy.router", "a Zenoh router session (no zenohd needed)"),
     "credentials": ("dsarsa.deploy.credcmd", "credentials for a role that joins from another host"),
-    "figures": ("dsarsa.deploy.figures", "regenerate the paper's Figures 1-14 and the ablations, "
-                "with CSVs, summary.json and the reproduction report"),
+    "figures": (
+        "dsarsa.deploy.figures",
+        "regenerate the paper's Figures 1-14 and the ablations, with CSVs, summary.json and the reproduction report",
+    ),
     "plot": ("dsarsa.deploy.plotcmd", "draw results files of run/up as FIG.png, with FIG.csv beside it"),
-    "replay": ("dsarsa.deploy.replaycmd", "re-derive a run's results from its journal (RUNDIR/journal.dsj) "
-               "and check them against its results file"),
+    "replay": (
+        "dsarsa.deploy.replaycmd",
+        "re-derive a run's results from its journal (RUNDIR/journal.dsj) and check them against its results file",
+    ),
 }
 
 
@@ -32,8 +36,13 @@ class _Version(argparse.Action):
     line, then exit 0 (read from metadata: no role and no zenoh is imported)."""
 
     def __init__(self, option_strings, dest, **kwargs):
-        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS,
-                         help="print the version, git commit and Python, numpy and zenoh versions, and exit")
+        super().__init__(
+            option_strings,
+            dest,
+            nargs=0,
+            default=argparse.SUPPRESS,
+            help="print the version, git commit and Python, numpy and zenoh versions, and exit",
+        )
 
     def __call__(self, parser, namespace, values, option_string=None):
         print(describe())
@@ -42,8 +51,10 @@ class _Version(argparse.Action):
 
 def build_parser(command: str | None = None) -> ArgumentParser:
     """The parser; only `command`'s module is imported (the others are listed by name)."""
-    p = ArgumentParser(prog="dsarsa", description="Reinforcement learning under control delay "
-                       "(Saito, Narisawa & Shinohara, ICAART 2012).")
+    p = ArgumentParser(
+        prog="dsarsa",
+        description="Reinforcement learning under control delay (Saito, Narisawa & Shinohara, ICAART 2012).",
+    )
     p.add_argument("--version", action=_Version)
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=ArgumentParser)
     sub.required = True

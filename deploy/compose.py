@@ -43,25 +43,36 @@ def replay_learner(cfg: RunConfig, seed: int) -> Learner:
     return build_learner(cfg, _spaces(cfg), seed)
 
 
-def run_once(cfg: RunConfig, run: int, progress: Callable[[int], None] | None = None,
-             progress_every: int = 2000, observers: Sequence[Observer] = (),
-             options: LearnerOptions | None = None) -> RunOutput:
+def run_once(
+    cfg: RunConfig,
+    run: int,
+    progress: Callable[[int], None] | None = None,
+    progress_every: int = 2000,
+    observers: Sequence[Observer] = (),
+    options: LearnerOptions | None = None,
+) -> RunOutput:
     """Run `run` of a resolved config in this process: Algorithm 2's loop answered by
     direct calls to the env core and the learners; `options` replaces the learners'
     settings (for diagnostics)."""
     seed = run_seed(cfg.seed, run)
     env = build_env(cfg, seed)
-    learner = build_learner(cfg, spaces_of(env.world), seed, options=options)   # every slave of the run
+    learner = build_learner(cfg, spaces_of(env.world), seed, options=options)  # every slave of the run
     master = build_master(cfg, seed)
     watch = list(observers)
     if progress is not None:
+
         def tick(fb, proposals, chosen) -> None:
             if chosen is not None and master.steps % progress_every == 0:
                 progress(progress_every)
+
         watch.append(tick)
     loop = build_loop(cfg, master, watch)
     on_observation, on_proposals, observe, step = (
-        loop.on_observation, loop.on_proposals, learner.observe, env.step)   # the hot path
+        loop.on_observation,
+        loop.on_proposals,
+        learner.observe,
+        env.step,
+    )  # the hot path
     request: Command | EpisodeStart | Finished = loop.start()
     while type(request) is not Finished:
         obs = env.reset(request.episode) if type(request) is EpisodeStart else step(request)

@@ -13,12 +13,18 @@ from dsarsa.envsvc.service import serve
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_role_arguments(p)
-    p.add_argument("--tick-ms", type=float, default=0.0,
-                   help="real-time mode: advance every T ms (default 0: lock-step)")
-    p.add_argument("--link-latency-ms", default=None, metavar="D[:J]",
-                   help="hold each message from the master D ms (± J, seeded)")
-    p.add_argument("--master-timeout", type=float, default=30.0,
-                   help="exit if the master is absent this many seconds (default %(default)s)")
+    p.add_argument(
+        "--tick-ms", type=float, default=0.0, help="real-time mode: advance every T ms (default 0: lock-step)"
+    )
+    p.add_argument(
+        "--link-latency-ms", default=None, metavar="D[:J]", help="hold each message from the master D ms (± J, seeded)"
+    )
+    p.add_argument(
+        "--master-timeout",
+        type=float,
+        default=30.0,
+        help="exit if the master is absent this many seconds (default %(default)s)",
+    )
 
 
 def main(args: argparse.Namespace) -> int:

@@ -64,7 +64,7 @@ def _make_folder(folder: Path, flag: str) -> Path:
 
 
 def main(args: argparse.Namespace) -> int:
-    with warnings.catch_warnings():   # all-NaN columns (a tiny budget) are expected, not errors
+    with warnings.catch_warnings():  # all-NaN columns (a tiny budget) are expected, not errors
         warnings.filterwarnings("ignore", "Mean of empty slice", RuntimeWarning)
         warnings.filterwarnings("ignore", "Degrees of freedom", RuntimeWarning)
         warnings.filterwarnings("ignore", "All-NaN slice", RuntimeWarning)
@@ -82,8 +82,7 @@ def _main(args: argparse.Namespace) -> int:
     require(not report.is_dir(), f"--report {str(report)!r} is a folder")
     out = _make_folder(Path(args.out), "--out")
     _make_folder(report.parent, "--report")
-    budget = Budget(runs=args.runs, seed=args.seed, episodes=args.episodes, steps=args.steps,
-                    max_steps=args.max_steps)
+    budget = Budget(runs=args.runs, seed=args.seed, episodes=args.episodes, steps=args.steps, max_steps=args.max_steps)
     t_start = time.perf_counter()
 
     per_fig = {f.key: figure_runs(f, budget) for f in figs if f.kind != "drawing"}
@@ -94,8 +93,11 @@ def _main(args: argparse.Namespace) -> int:
     configs = sorted(unique, key=cost, reverse=True)
     tasks = [(cfg, r) for cfg in configs for r in range(budget.runs)]
     guess = sum(expected_steps(cfg) for cfg, _ in tasks)
-    print(f"figures: {len(figs)} figure(s), {len(configs)} distinct curve(s), {len(tasks)} run(s) "
-          f"on {min(args.jobs, max(len(tasks), 1))} process(es)", file=sys.stderr)
+    print(
+        f"figures: {len(figs)} figure(s), {len(configs)} distinct curve(s), {len(tasks)} run(s) "
+        f"on {min(args.jobs, max(len(tasks), 1))} process(es)",
+        file=sys.stderr,
+    )
     bar = Progress(guess, "figures")
     results: list[RunOutput | None] = [None] * len(tasks)
 
@@ -112,52 +114,66 @@ def _main(args: argparse.Namespace) -> int:
     by_cfg: dict[RunConfig, list[RunOutput | None]] = {}
     for (cfg, _), res in zip(tasks, results):
         by_cfg.setdefault(cfg, []).append(res)
-    complete = {cfg: [o for o in outs if o is not None]          # the configs whose runs all finished
-                for cfg, outs in by_cfg.items() if all(o is not None for o in outs)}
+    complete = {
+        cfg: [o for o in outs if o is not None]  # the configs whose runs all finished
+        for cfg, outs in by_cfg.items()
+        if all(o is not None for o in outs)
+    }
 
     summary = summary_head(budget, args.jobs)
     skipped = []
     for f in figs:
         runs = per_fig.get(f.key, {})
         if not all(run.config in complete for run in runs.values()):
-            skipped.append(f.key)            # interrupted before all its runs finished
+            skipped.append(f.key)  # interrupted before all its runs finished
             continue
         summary["figures"][f.key] = figure_entry(f, runs, complete, out)
         summary["settings"] += settings_rows(f.key, runs)
 
     done = [r for r in results if r is not None]
-    timing: dict = {"pool_seconds": t_pool, "tasks": len(tasks), "finished_tasks": len(done),
-                    "total_steps": int(sum(sum(r.record.episode_lengths) for r in done))}
+    timing: dict = {
+        "pool_seconds": t_pool,
+        "tasks": len(tasks),
+        "finished_tasks": len(done),
+        "total_steps": int(sum(sum(r.record.episode_lengths) for r in done)),
+    }
     if not interrupted:
         try:
             t_diag = time.perf_counter()
-            summary["diagnostics"] = running.diagnostics(running.diagnostic_tasks(per_fig, budget.runs),
-                                                         min(args.jobs, 2))
+            summary["diagnostics"] = running.diagnostics(
+                running.diagnostic_tasks(per_fig, budget.runs), min(args.jobs, 2)
+            )
             timing["diagnostics_seconds"] = time.perf_counter() - t_diag
             if "fig9" in per_fig:
                 fig9 = per_fig["fig9"]
                 timing["cliff_one_run_seconds"] = {
-                    cid: {"label": fig9[cid].label,
-                          "seconds": running.time_one_run(replace(fig9[cid].config, runs=1))}
-                    for cid in TIMED}
+                    cid: {"label": fig9[cid].label, "seconds": running.time_one_run(replace(fig9[cid].config, runs=1))}
+                    for cid in TIMED
+                }
                 timing["cliff_steps_per_run"] = fig9["mbs-rmax"].config.steps
         except KeyboardInterrupt:
             interrupted = True
     summary["timing"] = timing
-    summary["elapsed_seconds"] = time.perf_counter() - t_start   # all but writing the report
+    summary["elapsed_seconds"] = time.perf_counter() - t_start  # all but writing the report
 
     if interrupted:
         summary["incomplete"] = True
         summary["skipped_figures"] = skipped
         write_json(out / "summary.json", summary)
-        print(f"figures: interrupted after {len(done)} of {len(tasks)} runs; wrote {out / 'summary.json'} "
-              f"(incomplete) and {len(summary['figures'])} figure(s) whose runs all finished"
-              + (f", skipped {', '.join(skipped)}" if skipped else "") + "; no report", file=sys.stderr)
+        print(
+            f"figures: interrupted after {len(done)} of {len(tasks)} runs; wrote {out / 'summary.json'} "
+            f"(incomplete) and {len(summary['figures'])} figure(s) whose runs all finished"
+            + (f", skipped {', '.join(skipped)}" if skipped else "")
+            + "; no report",
+            file=sys.stderr,
+        )
         return 130
 
     atomic_write(report, render(summary, os.path.relpath(out, report.parent)))
     write_json(out / "summary.json", summary)
-    print(f"figures: {len(figs)} figure(s) in {out}, report {report}; {len(tasks)} runs, "
-          f"{timing['total_steps']:,} steps; pool {t_pool:.1f} s, elapsed "
-          f"{summary['elapsed_seconds']:.1f} s")
+    print(
+        f"figures: {len(figs)} figure(s) in {out}, report {report}; {len(tasks)} runs, "
+        f"{timing['total_steps']:,} steps; pool {t_pool:.1f} s, elapsed "
+        f"{summary['elapsed_seconds']:.1f} s"
+    )
     return 0

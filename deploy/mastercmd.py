@@ -22,14 +22,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_run_arguments(p)
     add_role_arguments(p)
     add_master_arguments(p)
-    p.add_argument("--resume", action="store_true",
-                   help="continue the batch of the existing --journal: rebuild this master from it, "
-                        "and the env and slaves by replaying it to them (dsarsa up restarts a "
-                        "killed master so)")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the batch of the existing --journal: rebuild this master from it, "
+        "and the env and slaves by replaying it to them (dsarsa up restarts a "
+        "killed master so)",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    spaces = world_spaces(cfg)           # the world's sizes, which Start tells the slaves
+    spaces = world_spaces(cfg)  # the world's sizes, which Start tells the slaves
     opts = master_options(args, check_out_path(args.out), resume=args.resume)
     return serve(cfg, spaces, opts, args.run_id, Link.from_args(args, "master"), env_replay=replay_env)

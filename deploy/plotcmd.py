@@ -56,6 +56,7 @@ class Results:
 
 # -- reading and checking ----------------------------------------------------------------
 
+
 def _no_constant(name: str):
     raise ValueError(f"{name} is not a JSON number")
 
@@ -65,22 +66,27 @@ def _numbers(name: str, values, where: str, integer: bool = False) -> None:
     require(isinstance(values, list), f"{where}: {name} must be a list, got {type(values).__name__}")
     bad = next((i for i, v in enumerate(values) if type(v) not in kinds), None)
     if bad is not None:
-        raise ConfigError(f"{where}: {name} must hold only {'integers' if integer else 'numbers'}, "
-                          f"got {type(values[bad]).__name__} {values[bad]!r:.40} at index {bad}")
+        raise ConfigError(
+            f"{where}: {name} must hold only {'integers' if integer else 'numbers'}, "
+            f"got {type(values[bad]).__name__} {values[bad]!r:.40} at index {bad}"
+        )
     # No NaN, no infinity, and nothing a run could not write (a reward is within ±1e9, so
     # a return within ±1e18): the mean over runs then cannot overflow.
-    require(integer or all(-1e18 <= v <= 1e18 for v in values),
-            f"{where}: {name} must hold only finite numbers within ±1e18")
+    require(
+        integer or all(-1e18 <= v <= 1e18 for v in values),
+        f"{where}: {name} must hold only finite numbers within ±1e18",
+    )
 
 
 def check_results(path: Path, data) -> Results:
     """The checked contents of one results file; ConfigError names the first broken rule."""
     where = f"results file {str(path)!r}"
-    require(isinstance(data, dict), f"{where}: not a results file (a JSON object with "
-                                    f"'config' and 'runs'), got a JSON {type(data).__name__}")
+    require(
+        isinstance(data, dict),
+        f"{where}: not a results file (a JSON object with 'config' and 'runs'), got a JSON {type(data).__name__}",
+    )
     missing = [k for k in ("config", "runs") if k not in data]
-    require(not missing, f"{where}: not a results file (a JSON object with 'config' and 'runs'), "
-                         f"missing {missing}")
+    require(not missing, f"{where}: not a results file (a JSON object with 'config' and 'runs'), missing {missing}")
     incomplete = data.get("incomplete", False)
     require(type(incomplete) is bool, f"{where}: 'incomplete' must be true or false")
     raw = data["config"]
@@ -112,47 +118,58 @@ def _check_run(cfg: RunConfig, run, where: str) -> None:
     _numbers("episode_returns", returns, where)
     _numbers("episode_lengths", lengths, where, integer=True)
     require(all(n >= 0 for n in lengths), f"{where}: episode_lengths must be >= 0")
-    require(len(returns) == len(lengths),
-            f"{where}: episode_returns and episode_lengths differ in length ({len(returns)} vs {len(lengths)})")
+    require(
+        len(returns) == len(lengths),
+        f"{where}: episode_returns and episode_lengths differ in length ({len(returns)} vs {len(lengths)})",
+    )
     steps = sum(lengths)
     if cfg.steps is None:
         assert cfg.episodes is not None, "resolve() sets --episodes or --steps"
-        require(1 <= len(returns) <= cfg.episodes,
-                f"{where}: must hold 1 to {cfg.episodes} episodes (the config's --episodes), "
-                f"got {len(returns)}")
+        require(
+            1 <= len(returns) <= cfg.episodes,
+            f"{where}: must hold 1 to {cfg.episodes} episodes (the config's --episodes), got {len(returns)}",
+        )
     else:
         rewards = run["step_rewards"]
         _numbers("step_rewards", rewards, where)
-        require(1 <= len(rewards) <= cfg.steps,
-                f"{where}: step_rewards must hold 1 to {cfg.steps} steps (the config's --steps), "
-                f"got {len(rewards)}")
-        require(len(rewards) == steps, f"{where}: step_rewards holds {len(rewards)} steps but "
-                                       f"episode_lengths add up to {steps}")
+        require(
+            1 <= len(rewards) <= cfg.steps,
+            f"{where}: step_rewards must hold 1 to {cfg.steps} steps (the config's --steps), got {len(rewards)}",
+        )
+        require(
+            len(rewards) == steps,
+            f"{where}: step_rewards holds {len(rewards)} steps but episode_lengths add up to {steps}",
+        )
     if cfg.algo == "dsarsa-x":
         k = run["predicted_delay"]
         _numbers("predicted_delay", k, where, integer=True)
-        require(len(k) == steps, f"{where}: predicted_delay holds {len(k)} steps but "
-                                 f"episode_lengths add up to {steps}")
-        require(all(0 <= v <= cfg.kmax for v in k),
-                f"{where}: predicted_delay must be in [0, kmax={cfg.kmax}]")
+        require(len(k) == steps, f"{where}: predicted_delay holds {len(k)} steps but episode_lengths add up to {steps}")
+        require(all(0 <= v <= cfg.kmax for v in k), f"{where}: predicted_delay must be in [0, kmax={cfg.kmax}]")
 
 
 def read_results(path: Path) -> Results:
     data = read_bounded(path, MAX_RESULTS_BYTES, "results file")
     try:
         payload = json.loads(data, parse_constant=_no_constant)
-    except (ValueError, RecursionError) as exc:   # ValueError: bad JSON, not UTF-8, NaN
-        raise ConfigError(f"results file {str(path)!r}: not JSON ({exc.__class__.__name__}: "
-                          f"{str(exc)[:120]})") from None
+    except (ValueError, RecursionError) as exc:  # ValueError: bad JSON, not UTF-8, NaN
+        raise ConfigError(
+            f"results file {str(path)!r}: not JSON ({exc.__class__.__name__}: {str(exc)[:120]})"
+        ) from None
     return check_results(path, payload)
 
 
 # -- labels and numbers ------------------------------------------------------------------
 
+
 def auto_label(cfg: RunConfig) -> str:
     """E.g. 'dsarsa-x kmax=15, wmaze, delay 5' or 'dsarsa-k k=5, cliff slip 0.02, delay 5'."""
-    learner = (f"dsarsa-x kmax={cfg.kmax}" if cfg.algo == "dsarsa-x" else
-               "sarsa" if cfg.algo == "sarsa" else f"{cfg.algo} k={cfg.k}")
+    learner = (
+        f"dsarsa-x kmax={cfg.kmax}"
+        if cfg.algo == "dsarsa-x"
+        else "sarsa"
+        if cfg.algo == "sarsa"
+        else f"{cfg.algo} k={cfg.k}"
+    )
     world = cfg.world if len(cfg.world) <= 60 else cfg.world[:57] + "..."
     if cfg.slip != DEFAULT_SLIP.get(cfg.world, 0.0):
         world += f" slip {cfg.slip:g}"
@@ -167,12 +184,12 @@ def assign_labels(files: Sequence[Results], given: Sequence[str] | None) -> None
         return
     labels = [auto_label(f.cfg) for f in files]
     for i, label in enumerate(labels):
-        if labels.count(label) > 1:                # tell identical settings apart by file
+        if labels.count(label) > 1:  # tell identical settings apart by file
             files[i].label = f"{label} [{files[i].path.name}]"
         else:
             files[i].label = label
     seen: dict[str, int] = {}
-    for f in files:                                # the same file name twice
+    for f in files:  # the same file name twice
         seen[f.label] = seen.get(f.label, 0) + 1
         if seen[f.label] > 1:
             f.label = f"{f.label} #{seen[f.label]}"
@@ -211,11 +228,14 @@ def summary_line(f: Results, window: int) -> str:
 
 # -- drawing -----------------------------------------------------------------------------
 
+
 def _rows(f: Results, quantity: str, unit: str, m: np.ndarray, stats) -> list[tuple]:
     x = np.arange(1, m.shape[1] + 1)
     n = np.sum(np.isfinite(m), axis=0)
-    return [(f.label, str(f.path), quantity, unit, int(xi), repr(float(a)), repr(float(b)), repr(float(c)), int(k))
-            for xi, a, b, c, k in zip(x, *stats, n)]
+    return [
+        (f.label, str(f.path), quantity, unit, int(xi), repr(float(a)), repr(float(b)), repr(float(c)), int(k))
+        for xi, a, b, c, k in zip(x, *stats, n)
+    ]
 
 
 def _true_delay(ax, files: Sequence[Results], colors: dict[str, str]) -> None:
@@ -225,7 +245,7 @@ def _true_delay(ax, files: Sequence[Results], colors: dict[str, str]) -> None:
     for f in files:
         sched = DelaySchedule.parse(f.cfg.delay)
         color = "0.3" if len(delays) == 1 else colors[f.label]
-        label = f"true delay k = {f.cfg.delay}"     # in the file's colour when they differ
+        label = f"true delay k = {f.cfg.delay}"  # in the file's colour when they differ
         if len(sched.entries) == 1:
             ax.axhline(sched.initial, ls="--", lw=1.1, color=color, label=label)
         else:
@@ -239,14 +259,13 @@ def _true_delay(ax, files: Sequence[Results], colors: dict[str, str]) -> None:
 
 def draw(files: Sequence[Results], window: int, png: Path, csv_path: Path) -> None:
     plt = _plt()
-    plt.rcParams["text.parse_math"] = False        # a label or file name with $...$ is text
+    plt.rcParams["text.parse_math"] = False  # a label or file name with $...$ is text
     predicting = [f for f in files if f.predicts]
     n_panels = 2 if predicting else 1
     fig, axes = plt.subplots(n_panels, 1, figsize=(11, 4.6 * n_panels), squeeze=False)
     ax1 = axes[0, 0]
     by_steps = files[0].by_steps
-    quantity = (f"reward per step (moving mean over {window} steps)" if by_steps
-                else "return per episode")
+    quantity = f"reward per step (moving mean over {window} steps)" if by_steps else "return per episode"
     unit = "step" if by_steps else "episode"
     rows: list[tuple] = []
     colors: dict[str, str] = {}
@@ -256,15 +275,15 @@ def draw(files: Sequence[Results], window: int, png: Path, csv_path: Path) -> No
         colors[f.label] = ax1.lines[-1].get_color()
         rows += _rows(f, quantity, unit, m, stats)
     ax1.set_xlabel("Number of steps" if by_steps else "Number of episodes")
-    ax1.set_ylabel(f"Reward per step\n(moving mean, {window} steps)" if by_steps
-                   else "Return of the episode")
+    ax1.set_ylabel(f"Reward per step\n(moving mean, {window} steps)" if by_steps else "Return of the episode")
     ax1.set_title("Learning curve", fontsize=11)
     if predicting:
         ax2 = axes[1, 0]
         for f in predicting:
             m = delay_matrix(f, window)
-            stats = _band(ax2, np.arange(1, m.shape[1] + 1), m, f"{f.label} ({len(f.runs)} runs)",
-                          color=colors[f.label])
+            stats = _band(
+                ax2, np.arange(1, m.shape[1] + 1), m, f"{f.label} ({len(f.runs)} runs)", color=colors[f.label]
+            )
             rows += _rows(f, f"predicted delay (moving mean over {window} steps)", "step", m, stats)
         _true_delay(ax2, predicting, colors)
         ax2.set_xlabel("Number of steps" + ("" if by_steps else " (over episodes)"))
@@ -274,14 +293,18 @@ def draw(files: Sequence[Results], window: int, png: Path, csv_path: Path) -> No
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8.5, loc="upper left", bbox_to_anchor=(1.01, 1.0), framealpha=0.9)
     names = ", ".join(f.path.name for f in files)
-    fig.suptitle(f"{names if len(names) <= 100 else names[:97] + '...'}\n"
-                 "(line: mean over runs; band: 25-75 percentile over runs)", fontsize=10)
+    fig.suptitle(
+        f"{names if len(names) <= 100 else names[:97] + '...'}\n"
+        "(line: mean over runs; band: 25-75 percentile over runs)",
+        fontsize=10,
+    )
     fig.tight_layout()
     save_png(fig, png)
     write_csv(csv_path, CSV_HEADER, rows)
 
 
 # -- the command -------------------------------------------------------------------------
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.description = (
@@ -291,26 +314,45 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "curve, the mean over its runs with the 25-75 percentile band. The plotted numbers go "
         "to a CSV beside the PNG (same name, .csv; long format: curve, file, quantity, x_unit, "
         "x, mean, q25, q75, runs). Episode-based and step-based files are not mixed in one "
-        "figure: plot them separately.")
-    p.add_argument("results", nargs="+", metavar="RESULTS.json", type=Path,
-                   help="results files written by `dsarsa run` or `dsarsa up` (--out)")
-    p.add_argument("--out", required=True, metavar="FIG.png",
-                   help="the figure; the CSV of its numbers is written beside it as FIG.csv")
-    p.add_argument("--window", type=int, default=100,
-                   help="steps of the trailing moving mean for rewards per step and the "
-                        "predicted delay (default %(default)s)")
-    p.add_argument("--label", action="append", default=None, metavar="LABEL",
-                   help="legend label of a file, once per file in order (default: from its config, "
-                        "e.g. 'dsarsa-x kmax=15, wmaze, delay 5')")
+        "figure: plot them separately."
+    )
+    p.add_argument(
+        "results",
+        nargs="+",
+        metavar="RESULTS.json",
+        type=Path,
+        help="results files written by `dsarsa run` or `dsarsa up` (--out)",
+    )
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="FIG.png",
+        help="the figure; the CSV of its numbers is written beside it as FIG.csv",
+    )
+    p.add_argument(
+        "--window",
+        type=int,
+        default=100,
+        help="steps of the trailing moving mean for rewards per step and the predicted delay (default %(default)s)",
+    )
+    p.add_argument(
+        "--label",
+        action="append",
+        default=None,
+        metavar="LABEL",
+        help="legend label of a file, once per file in order (default: from its config, "
+        "e.g. 'dsarsa-x kmax=15, wmaze, delay 5')",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
     require(args.window >= 1, f"--window must be >= 1, got {args.window}")
     labels = args.label
     if labels is not None:
-        require(len(labels) == len(args.results),
-                f"--label given {len(labels)} time(s) for {len(args.results)} results file(s); "
-                "give one per file or none")
+        require(
+            len(labels) == len(args.results),
+            f"--label given {len(labels)} time(s) for {len(args.results)} results file(s); give one per file or none",
+        )
         require(all(s.strip() for s in labels), "--label must not be empty")
         dup = next((s for s in labels if labels.count(s) > 1), None)
         require(dup is None, f"--label values must differ, got {dup!r} twice")
@@ -322,9 +364,11 @@ def main(args: argparse.Namespace) -> int:
     if len(kinds) > 1:
         ep = next(f for f in files if not f.by_steps)
         st = next(f for f in files if f.by_steps)
-        raise ConfigError(f"cannot mix episode-based and step-based results in one figure: "
-                          f"{str(ep.path)!r} has --episodes {ep.cfg.episodes}, {str(st.path)!r} has "
-                          f"--steps {st.cfg.steps}; plot them separately")
+        raise ConfigError(
+            f"cannot mix episode-based and step-based results in one figure: "
+            f"{str(ep.path)!r} has --episodes {ep.cfg.episodes}, {str(st.path)!r} has "
+            f"--steps {st.cfg.steps}; plot them separately"
+        )
     assign_labels(files, labels)
     draw(files, args.window, png, csv_path)
     for f in files:

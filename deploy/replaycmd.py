@@ -32,20 +32,26 @@ from dsarsa.master.results import results, write_json
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("rundir", metavar="RUNDIR",
-                   help=f"the run folder of `dsarsa up` (holding {FILE_NAME}), or a journal file")
+    p.add_argument(
+        "rundir", metavar="RUNDIR", help=f"the run folder of `dsarsa up` (holding {FILE_NAME}), or a journal file"
+    )
     p.add_argument("--out", help="write the re-derived results to FILE.json (the `dsarsa run` schema)")
-    p.add_argument("--results", metavar="FILE.json",
-                   help="the results file to compare with (default: the one the journal names, "
-                        "else RUNDIR without .run, plus .json)")
+    p.add_argument(
+        "--results",
+        metavar="FILE.json",
+        help="the results file to compare with (default: the one the journal names, "
+        "else RUNDIR without .run, plus .json)",
+    )
 
 
 def journal_path(rundir: str) -> Path:
     p = Path(rundir)
     if p.is_dir():
         j = p / FILE_NAME
-        require(j.is_file(), f"RUNDIR {rundir!r} holds no {FILE_NAME} (a run of `dsarsa up "
-                             "--no-journal`, or not a run folder)")
+        require(
+            j.is_file(),
+            f"RUNDIR {rundir!r} holds no {FILE_NAME} (a run of `dsarsa up --no-journal`, or not a run folder)",
+        )
         return j
     require(p.is_file(), f"RUNDIR {rundir!r} does not exist")
     return p
@@ -58,12 +64,14 @@ def results_path(given: str | None, header: Header, journal: Path) -> Path:
     candidates = [Path(header.results)] if header.results else []
     rundir = journal.parent
     if rundir.suffix == ".run" and all(c.resolve() != rundir.with_suffix(".json").resolve() for c in candidates):
-        candidates.append(rundir.with_suffix(".json"))      # the run folder was moved with it
+        candidates.append(rundir.with_suffix(".json"))  # the run folder was moved with it
     for c in candidates:
         if c.is_file():
             return c
-    raise ConfigError(f"no results file to compare with ({', '.join(map(str, candidates)) or 'none named'}"
-                      f" not found); --results FILE.json names one")
+    raise ConfigError(
+        f"no results file to compare with ({', '.join(map(str, candidates)) or 'none named'}"
+        f" not found); --results FILE.json names one"
+    )
 
 
 def first_difference(name: str, a, b) -> str | None:
@@ -95,7 +103,7 @@ def compare(rep: Replay, data: dict) -> str | None:
         mine = {**out.as_json(rep.cfg), "participants": parts}
         for name in (*STANDARD, "participants"):
             if name == "participants" and name not in got:
-                continue                              # a `dsarsa run` file has no participants
+                continue  # a `dsarsa run` file has no participants
             diff = first_difference(f"run {i} {name}", got.get(name), mine.get(name))
             if diff:
                 return diff
@@ -109,11 +117,15 @@ def compare_partial(got: dict, mine: dict) -> str | None:
     taken one more observation (its rewards and returns) before it stopped."""
     for name in (*STANDARD, "participants"):
         a, b = got.get(name), mine.get(name)
-        if name in ("seed", "participants") or not isinstance(a, list) \
-                or not isinstance(b, list) or len(a) not in (len(b), len(b) + 1):
+        if (
+            name in ("seed", "participants")
+            or not isinstance(a, list)
+            or not isinstance(b, list)
+            or len(a) not in (len(b), len(b) + 1)
+        ):
             diff = first_difference(f"partial run {name}", a, b)
         else:
-            diff = first_difference(f"partial run {name}", a[:len(b)], b)
+            diff = first_difference(f"partial run {name}", a[: len(b)], b)
         if diff:
             return diff
     return None
@@ -124,8 +136,7 @@ def warn_code(what: str, path: Path, recorded: object) -> None:
     diffs = differences(recorded)
     if diffs:
         detail = "; ".join(diffs) if isinstance(recorded, dict) else diffs[0]
-        print(f"warning: {what} {path}: other code than this replay's ({detail})", file=sys.stderr,
-              flush=True)
+        print(f"warning: {what} {path}: other code than this replay's ({detail})", file=sys.stderr, flush=True)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -134,8 +145,11 @@ def main(args: argparse.Namespace) -> int:
     rep = replay(path, learners=replay_learner)
     cfg, head = rep.cfg, rep.header
     assert cfg is not None and head is not None and rep.scan is not None, "replay() reads the header, keeps the scan"
-    print(f"dsarsa replay: {path}: run {head.run_id}, {len(rep.outputs)} of {cfg.runs} run(s) "
-          f"finished, {rep.steps:,} steps re-derived", flush=True)
+    print(
+        f"dsarsa replay: {path}: run {head.run_id}, {len(rep.outputs)} of {cfg.runs} run(s) "
+        f"finished, {rep.steps:,} steps re-derived",
+        flush=True,
+    )
     warn_code("journal", path, head.provenance)
     if rep.scan.torn:
         print(f"  note: {rep.scan.describe()}; ignored")
@@ -144,8 +158,10 @@ def main(args: argparse.Namespace) -> int:
     elif rep.close.error:
         print(f"  note: its master stopped with: {rep.close.error}")
     if rep.partial is not None:
-        print(f"  note: run {len(rep.outputs)} did not finish: {len(rep.partial['predicted_delay']):,} "
-              "decided steps of it are journaled")
+        print(
+            f"  note: run {len(rep.outputs)} did not finish: {len(rep.partial['predicted_delay']):,} "
+            "decided steps of it are journaled"
+        )
     if out is not None:
         data = results(cfg, [*rep.outputs, *[None] * (cfg.runs - len(rep.outputs))])
         if rep.partial is not None:
@@ -153,8 +169,10 @@ def main(args: argparse.Namespace) -> int:
         write_json(out, data)
         print(f"  wrote {out}")
     if rep.mismatch is None:
-        print(f"  proposals: all {rep.checked:,} equal their slaves' learners; every Feedback and "
-              "command equals the master's")
+        print(
+            f"  proposals: all {rep.checked:,} equal their slaves' learners; every Feedback and "
+            "command equals the master's"
+        )
     else:
         print(f"  MISMATCH: {rep.mismatch}")
     rpath = results_path(args.results, head, path)
@@ -165,8 +183,9 @@ def main(args: argparse.Namespace) -> int:
     require(isinstance(data, dict), f"results file {str(rpath)!r} is not a results file")
     warn_code("results file", rpath, data.get("provenance"))
     own = data.get("distributed", {}).get("run_id") if isinstance(data.get("distributed"), dict) else None
-    require(own in (None, head.run_id), f"results file {str(rpath)!r} is of run {own}, and the "
-            f"journal of run {head.run_id}")
+    require(
+        own in (None, head.run_id), f"results file {str(rpath)!r} is of run {own}, and the journal of run {head.run_id}"
+    )
     diff = compare(rep, data)
     if diff is None:
         names = [*STANDARD, *(["participants"] if all("participants" in r for r in data["runs"]) else [])]

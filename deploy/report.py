@@ -51,12 +51,19 @@ def summary(payload: dict, elapsed: float, defaulted: Sequence[str] = ()) -> str
     the user left to the defaults (said when they are not the paper's)."""
     cfg, runs = payload["config"], payload["runs"]
     if not runs:
-        return (f"dsarsa {cfg['algo']} on {cfg['world']}: no run finished"
-                f" ({elapsed:.1f} s); a partial run, if any, is in the results file")
-    lines = [f"dsarsa {cfg['algo']} on {cfg['world']} (slip {cfg['slip']}), true delay {cfg['delay']}, "
-             f"prefill {cfg['prefill']}, {len(runs)} run(s), seed {cfg['seed']}"]
-    learner = (f"γ={cfg['gamma']} policy={cfg['policy']}" if cfg["algo"] == "mbs-rmax" else
-               f"α={cfg['alpha']} γ={cfg['gamma']} λ={cfg['lam']} policy={cfg['policy']}")
+        return (
+            f"dsarsa {cfg['algo']} on {cfg['world']}: no run finished"
+            f" ({elapsed:.1f} s); a partial run, if any, is in the results file"
+        )
+    lines = [
+        f"dsarsa {cfg['algo']} on {cfg['world']} (slip {cfg['slip']}), true delay {cfg['delay']}, "
+        f"prefill {cfg['prefill']}, {len(runs)} run(s), seed {cfg['seed']}"
+    ]
+    learner = (
+        f"γ={cfg['gamma']} policy={cfg['policy']}"
+        if cfg["algo"] == "mbs-rmax"
+        else f"α={cfg['alpha']} γ={cfg['gamma']} λ={cfg['lam']} policy={cfg['policy']}"
+    )
     if cfg["algo"] == "dsarsa-x":
         learner += f" kmax={cfg['kmax']} confidence={cfg['confidence_scope']}"
     elif cfg["k"] is not None:
@@ -65,13 +72,18 @@ def summary(payload: dict, elapsed: float, defaulted: Sequence[str] = ()) -> str
         learner += f" T={cfg['rmax_t']} K1={cfg['rmax_k1']}"
     lines.append("  " + learner)
     if cfg["world"].startswith("gym:"):
+
         def shown(n: str) -> str:
             if n == "budget":
                 return f"{cfg['episodes']} episodes" if cfg["steps"] is None else f"{cfg['steps']} steps"
             return f"{_SYMBOL[n]}={cfg[n]}"
+
         if defaulted:
-            lines.append("  " + ", ".join(shown(n) for n in defaulted)
-                         + ": dsarsa's generic defaults for Gymnasium worlds, not the paper's")
+            lines.append(
+                "  "
+                + ", ".join(shown(n) for n in defaulted)
+                + ": dsarsa's generic defaults for Gymnasium worlds, not the paper's"
+            )
         if cfg["prefill"] == "random":
             lines.append("  prefill random: a Gymnasium env has no stay action (--prefill A for a fixed one)")
     steps = sum(sum(r["episode_lengths"]) for r in runs)
@@ -82,7 +94,7 @@ def summary(payload: dict, elapsed: float, defaulted: Sequence[str] = ()) -> str
         rets = [np.mean(r["episode_returns"][-10:]) for r in runs if r["episode_returns"]]
         lines.append(f"  return, mean of last 10 episodes: {_ms(rets)}")
     else:
-        tail = [np.mean(r["step_rewards"][-len(r["step_rewards"]) // 10:]) for r in runs if r.get("step_rewards")]
+        tail = [np.mean(r["step_rewards"][-len(r["step_rewards"]) // 10 :]) for r in runs if r.get("step_rewards")]
         whole = [np.mean(r["step_rewards"]) for r in runs if r.get("step_rewards")]
         lines.append(f"  reward per step: whole run {_ms(whole)}, last 10% {_ms(tail)}")
     if cfg["algo"] == "dsarsa-x":
@@ -91,7 +103,9 @@ def summary(payload: dict, elapsed: float, defaulted: Sequence[str] = ()) -> str
         vals, counts = np.unique(np.concatenate(pd) if pd else [], return_counts=True)
         mode = int(vals[counts.argmax()]) if vals.size else -1
         after = [float(np.mean(p[200:] == mode)) for p in pd if p.size > 200]
-        lines.append(f"  predicted delay: final {final}; most chosen k = {mode}, "
-                     f"chosen on {100 * np.mean(after) if after else 0:.1f}% of steps after step 200")
+        lines.append(
+            f"  predicted delay: final {final}; most chosen k = {mode}, "
+            f"chosen on {100 * np.mean(after) if after else 0:.1f}% of steps after step 200"
+        )
     lines.append(f"  {steps:,} steps in {elapsed:.1f} s ({steps / max(elapsed, 1e-9):,.0f} steps/s overall)")
     return "\n".join(lines)

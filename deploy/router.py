@@ -17,8 +17,9 @@ from dsarsa.common.transport import USER_RUNTIME, WAKE, Link, add_session_argume
 
 #: The router serves every link: with the roles' single-worker runtime, one slow client's
 #: socket would stall the whole router until the leases expire.
-ROUTER_RUNTIME = ("(app: (worker_threads: 2), net: (worker_threads: 2), rx: (worker_threads: 2), "
-                  "tx: (worker_threads: 2))")
+ROUTER_RUNTIME = (
+    "(app: (worker_threads: 2), net: (worker_threads: 2), rx: (worker_threads: 2), tx: (worker_threads: 2))"
+)
 
 
 MAX_POLICY = 4 << 20
@@ -27,8 +28,11 @@ MAX_POLICY = 4 << 20
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_session_arguments(p, mode="router")
-    p.add_argument("--acl", metavar="POLICY.json",
-                   help="the run's access-control policy (dsarsa up writes one); needed with --credentials")
+    p.add_argument(
+        "--acl",
+        metavar="POLICY.json",
+        help="the run's access-control policy (dsarsa up writes one); needed with --credentials",
+    )
 
 
 def load_policy(path: str) -> dict:
@@ -37,31 +41,35 @@ def load_policy(path: str) -> dict:
         policy = json.loads(data)
     except (ValueError, RecursionError) as exc:
         raise ConfigError(f"--acl {path!r}: cannot read a policy ({type(exc).__name__})") from None
-    require(isinstance(policy, dict) and policy.get("enabled") is True
-            and policy.get("default_permission") == "deny" and bool(policy.get("subjects")),
-            f"--acl {path}: a policy must be a JSON object with enabled true, default_permission "
-            "deny and its subjects")
+    require(
+        isinstance(policy, dict)
+        and policy.get("enabled") is True
+        and policy.get("default_permission") == "deny"
+        and bool(policy.get("subjects")),
+        f"--acl {path}: a policy must be a JSON object with enabled true, default_permission deny and its subjects",
+    )
     return policy
 
 
 def main(args: argparse.Namespace) -> int:
     require(args.listen or args.connect, "dsarsa router needs --listen ENDPOINT (or --connect)")
-    require(not args.credentials or args.acl,
-            "dsarsa router --credentials needs --acl POLICY.json: without one every holder of a "
-            "run certificate could publish on every key")
+    require(
+        not args.credentials or args.acl,
+        "dsarsa router --credentials needs --acl POLICY.json: without one every holder of a "
+        "run certificate could publish on every key",
+    )
     require(not (args.insecure and args.acl), "--acl needs TLS: it names certificates (drop --insecure)")
     link = Link.from_args(args, "router", load_policy(args.acl) if args.acl else None)
     log = role_logger("router")
     if not USER_RUNTIME:
-        os.environ["ZENOH_RUNTIME"] = ROUTER_RUNTIME   # read by zenoh when the session opens
+        os.environ["ZENOH_RUNTIME"] = ROUTER_RUNTIME  # read by zenoh when the session opens
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda signum, frame: stop.set())
     with open_session(link):
         log.info("router up, listening on %s", ", ".join(args.listen))
         print("ready " + " ".join(args.listen), flush=True)
-        while not stop.wait(WAKE):   # a bounded wait, so the handler gets to run
+        while not stop.wait(WAKE):  # a bounded wait, so the handler gets to run
             pass
     log.info("router stopped")
     return 0
-

@@ -40,9 +40,12 @@ def expected_steps(cfg: RunConfig) -> int:
     return 40 * cfg.episodes
 
 
-def execute(tasks: Sequence[tuple[RunConfig, int]], jobs: int,
-            on_progress: Callable[[int], None] | None = None,
-            on_result: Callable[[int, RunOutput], None] | None = None) -> list[RunOutput | None]:
+def execute(
+    tasks: Sequence[tuple[RunConfig, int]],
+    jobs: int,
+    on_progress: Callable[[int], None] | None = None,
+    on_result: Callable[[int, RunOutput], None] | None = None,
+) -> list[RunOutput | None]:
     """Run (config, run index) tasks on `jobs` processes; results in task order.
 
     On KeyboardInterrupt the finished results are kept (the rest stay None) and the
@@ -86,13 +89,14 @@ def _drain(q, on_progress) -> None:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_run_arguments(p)
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
-                   help="worker processes for the runs (default: all CPUs)")
+    p.add_argument(
+        "--jobs", type=int, default=os.cpu_count() or 1, help="worker processes for the runs (default: all CPUs)"
+    )
 
 
 def main(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    check_config(cfg)                                    # a bad maze file fails here, once
+    check_config(cfg)  # a bad maze file fails here, once
     out = check_out_path(args.out)
     if args.jobs < 1:
         raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
@@ -111,7 +115,7 @@ def main(args: argparse.Namespace) -> int:
         write_json(out, data)
         print(f"interrupted: wrote {len(data['runs'])} finished run(s) of {cfg.runs} to {out}", file=sys.stderr)
         return 130
-    except ConfigError as exc:           # a world that failed while it ran (a Gymnasium env)
+    except ConfigError as exc:  # a world that failed while it ran (a Gymnasium env)
         bar.close()
         data = results_payload(cfg, outputs)
         write_json(out, data)

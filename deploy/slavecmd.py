@@ -14,8 +14,12 @@ from dsarsa.slave.service import serve
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--k", type=int, required=True, help="the delay this slave assumes")
     add_role_arguments(p)
-    p.add_argument("--master-timeout", type=float, default=30.0,
-                   help="exit if the master is absent this many seconds (default %(default)s)")
+    p.add_argument(
+        "--master-timeout",
+        type=float,
+        default=30.0,
+        help="exit if the master is absent this many seconds (default %(default)s)",
+    )
 
 
 def main(args: argparse.Namespace) -> int:

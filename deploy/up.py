@@ -49,36 +49,59 @@ UP_FILE = "up.json"
 MAX_UP_FILE = 1 << 20
 """Bytes: up.json is a few dozen flags."""
 #: one BLAS thread per role: kmax+1 processes already share the CPUs.
-CHILD_ENV = {**os.environ, **{v: os.environ.get(v, "1") for v in
-                              ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}}
+CHILD_ENV = {
+    **os.environ,
+    **{v: os.environ.get(v, "1") for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")},
+}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    add_run_arguments(p, out_required=False)          # under --resume, --out comes from up.json
+    add_run_arguments(p, out_required=False)  # under --resume, --out comes from up.json
     g = p.add_argument_group("distributed")
-    g.add_argument("--listen", help="router endpoint (default: a free tls/127.0.0.1 port, printed; "
-                   "tcp/ with --insecure)")
-    g.add_argument("--insecure", action="store_true",
-                   help="plain TCP with no credentials and no access control (benchmarks, debugging)")
+    g.add_argument(
+        "--listen", help="router endpoint (default: a free tls/127.0.0.1 port, printed; tcp/ with --insecure)"
+    )
+    g.add_argument(
+        "--insecure",
+        action="store_true",
+        help="plain TCP with no credentials and no access control (benchmarks, debugging)",
+    )
     g.add_argument("--cpus", help="CPUs for the slaves, e.g. 0,1 or 0-3 (default: all)")
-    g.add_argument("--external-slaves", metavar="K,K", default="",
-                   help="slaves not started here: they join from other hosts through the router")
+    g.add_argument(
+        "--external-slaves",
+        metavar="K,K",
+        default="",
+        help="slaves not started here: they join from other hosts through the router",
+    )
     g.add_argument("--run-id", help="key namespace dsarsa/RUN_ID (default: random)")
     g.add_argument("--run-dir", help="folder for the logs (default: OUT without .json, plus .run)")
     g.add_argument("--tick-ms", type=float, default=0.0, help="real-time env: advance every T ms")
-    g.add_argument("--no-journal", action="store_true",
-                   help=f"write no run journal (default: RUN_DIR/{JOURNAL_FILE}, for `dsarsa replay` "
-                        "and for a restarted slave to rejoin from)")
-    g.add_argument("--max-restarts", type=int, default=3,
-                   help="restarts of each process that dies mid-run (a slave, the env service, the "
-                        "master, the router); each rebuilds from the journal (default %(default)s; 0: none)")
-    g.add_argument("--restart-backoff", type=float, default=0.5,
-                   help="seconds before a dead process's first restart, doubling each time "
-                        "(default %(default)s)")
-    g.add_argument("--resume", metavar="RUNDIR",
-                   help="continue the run of RUNDIR, whose whole process tree was killed (dsarsa up "
-                        f"included), from its journal, with the flags it was started with ({UP_FILE}, "
-                        "--out included); another flag may be given only with the value it has there")
+    g.add_argument(
+        "--no-journal",
+        action="store_true",
+        help=f"write no run journal (default: RUN_DIR/{JOURNAL_FILE}, for `dsarsa replay` "
+        "and for a restarted slave to rejoin from)",
+    )
+    g.add_argument(
+        "--max-restarts",
+        type=int,
+        default=3,
+        help="restarts of each process that dies mid-run (a slave, the env service, the "
+        "master, the router); each rebuilds from the journal (default %(default)s; 0: none)",
+    )
+    g.add_argument(
+        "--restart-backoff",
+        type=float,
+        default=0.5,
+        help="seconds before a dead process's first restart, doubling each time (default %(default)s)",
+    )
+    g.add_argument(
+        "--resume",
+        metavar="RUNDIR",
+        help="continue the run of RUNDIR, whose whole process tree was killed (dsarsa up "
+        f"included), from its journal, with the flags it was started with ({UP_FILE}, "
+        "--out included); another flag may be given only with the value it has there",
+    )
     add_master_arguments(p)
 
 
@@ -89,8 +112,10 @@ def parse_cpus(text: str | None) -> list[int]:
     cpus: list[int] = []
     for part in text.split(","):
         lo, _, hi = part.partition("-")
-        require(lo.isdigit() and (not hi or hi.isdigit()) and int(lo) <= int(hi or lo) < 4096,
-                f"--cpus must be like 0,1 or 0-3 (ranges low to high), got {text!r}")
+        require(
+            lo.isdigit() and (not hi or hi.isdigit()) and int(lo) <= int(hi or lo) < 4096,
+            f"--cpus must be like 0,1 or 0-3 (ranges low to high), got {text!r}",
+        )
         cpus.extend(range(int(lo), int(hi or lo) + 1))
     bad = sorted(set(cpus) - set(allowed))
     require(not bad, f"--cpus {bad} not available here (allowed {allowed})")
@@ -140,8 +165,9 @@ def slave_name(k: int) -> str:
     return f"slave-{k}"
 
 
-def run_credentials(run_dir: Path, run_id: str, slave_ks: list[int], external: list[int],
-                    host: str) -> dict[str, list[str]]:
+def run_credentials(
+    run_dir: Path, run_id: str, slave_ks: list[int], external: list[int], host: str
+) -> dict[str, list[str]]:
     """Each role's flags for a secure run: the run folder's CA (made once, then reused),
     a bundle per role started here, and the router's access-control policy."""
     authority = Authority.open(run_dir)
@@ -177,19 +203,29 @@ class Fleet:
         self.cpus: dict[str, list[int] | None] = {}
         self.logs: list[IO[bytes]] = []
 
-    def start(self, name: str, argv: list[str], cpus: list[int] | None = None,
-              stdout=subprocess.DEVNULL) -> subprocess.Popen:
+    def start(
+        self, name: str, argv: list[str], cpus: list[int] | None = None, stdout=subprocess.DEVNULL
+    ) -> subprocess.Popen:
         log = open(self.run_dir / f"{name}.log", "ab" if name in self.procs or self.append else "wb")
         self.logs.append(log)
         self.argv[name], self.cpus[name] = argv, cpus
         cmd = [sys.executable, "-m", "dsarsa.deploy.cli", *argv]
+
         def preexec() -> None:
             _die_with_parent()
             if cpus:
                 os.sched_setaffinity(0, cpus)
 
-        proc = subprocess.Popen(cmd, stdout=stdout, stderr=log, stdin=subprocess.DEVNULL, bufsize=0,
-                                start_new_session=True, preexec_fn=preexec, env=CHILD_ENV)
+        proc = subprocess.Popen(
+            cmd,
+            stdout=stdout,
+            stderr=log,
+            stdin=subprocess.DEVNULL,
+            bufsize=0,
+            start_new_session=True,
+            preexec_fn=preexec,
+            env=CHILD_ENV,
+        )
         self.procs[name] = proc
         atomic_write(self.run_dir / "pids.json", json.dumps({n: p.pid for n, p in self.procs.items()}))
         return proc
@@ -219,7 +255,7 @@ class Fleet:
         if not self.wait(names, grace):
             self.signal(names, signal.SIGKILL)
             self.wait(names, grace)
-        for n in names:   # children a role may have left in its group
+        for n in names:  # children a role may have left in its group
             try:
                 os.killpg(self.procs[n].pid, signal.SIGKILL)
             except (ProcessLookupError, PermissionError):
@@ -254,8 +290,11 @@ PATH_FLAGS = ("out", "run_dir", "journal")
 
 def save_flags(run_dir: Path, args: argparse.Namespace) -> None:
     """The run's flags (JSON scalars of args; paths absolute), for --resume."""
-    flags = {k: v for k, v in sorted(vars(args).items())
-             if not k.startswith("_") and k != "resume" and (v is None or isinstance(v, (str, int, float, bool)))}
+    flags = {
+        k: v
+        for k, v in sorted(vars(args).items())
+        if not k.startswith("_") and k != "resume" and (v is None or isinstance(v, (str, int, float, bool)))
+    }
     for k in PATH_FLAGS:
         if flags.get(k):
             flags[k] = str(Path(str(flags[k])).resolve())
@@ -290,18 +329,26 @@ def load_flags(args: argparse.Namespace) -> None:
     if not isinstance(flags, dict):
         raise ConfigError(f"--resume {args.resume!r}: {path} is not a {UP_FILE} of dsarsa up")
     require(bool(flags.get("journal")), f"--resume {args.resume!r}: that run wrote no journal (--no-journal)")
-    require(Path(flags["journal"]).is_file(), f"--resume {args.resume!r}: its journal "
-            f"{flags['journal']} is gone")
+    require(Path(flags["journal"]).is_file(), f"--resume {args.resume!r}: its journal {flags['journal']} is gone")
     defaults, names = _flags()
     if args.run_dir is not None:
-        require(_same("run_dir", args.run_dir, str(run_dir)), f"--run-dir {args.run_dir!r} "
-                f"contradicts --resume {args.resume!r} (the run folder is the one resumed)")
+        require(
+            _same("run_dir", args.run_dir, str(run_dir)),
+            f"--run-dir {args.run_dir!r} contradicts --resume {args.resume!r} (the run folder is the one resumed)",
+        )
     for k, v in vars(args).items():
-        if k in flags and k in names and k not in ("resume", "run_dir") and v != defaults.get(k) \
-                and not _same(k, v, flags[k]):
+        if (
+            k in flags
+            and k in names
+            and k not in ("resume", "run_dir")
+            and v != defaults.get(k)
+            and not _same(k, v, flags[k])
+        ):
             given = names[k] if isinstance(v, bool) else f"{names[k]} {v!r}"
-            raise ConfigError(f"--resume {args.resume!r}: {given} contradicts the run's {UP_FILE} "
-                              f"({k} {flags[k]!r}); --resume takes every flag from there")
+            raise ConfigError(
+                f"--resume {args.resume!r}: {given} contradicts the run's {UP_FILE} "
+                f"({k} {flags[k]!r}); --resume takes every flag from there"
+            )
     for k, v in flags.items():
         if hasattr(args, k):
             setattr(args, k, v)
@@ -311,12 +358,14 @@ def load_flags(args: argparse.Namespace) -> None:
 def main(args: argparse.Namespace) -> int:
     if args.resume:
         load_flags(args)
-    require(args.out is not None, "--out FILE.json is required (unless --resume RUN_DIR, which "
-            f"takes it from the run's {UP_FILE})")
+    require(
+        args.out is not None,
+        f"--out FILE.json is required (unless --resume RUN_DIR, which takes it from the run's {UP_FILE})",
+    )
     cfg = config_from_args(args)
-    check_config(cfg)                                    # a bad maze file fails here, once
+    check_config(cfg)  # a bad maze file fails here, once
     out = check_out_path(args.out)
-    master_options(args, out)                 # the master's flags, checked before any process starts
+    master_options(args, out)  # the master's flags, checked before any process starts
     require(0 <= args.tick_ms <= MAX_TICK_MS, f"--tick-ms must be in [0, {MAX_TICK_MS:g}], got {args.tick_ms}")
     require(not (args.no_journal and args.journal), "--journal and --no-journal are exclusive")
     require(0 <= args.max_restarts <= 1000, f"--max-restarts must be in [0, 1000], got {args.max_restarts}")
@@ -324,21 +373,25 @@ def main(args: argparse.Namespace) -> int:
     cpus = parse_cpus(args.cpus)
     external = parse_external(args.external_slaves, cfg.slave_ks)
     run_id = args.run_id = args.run_id or os.urandom(4).hex()
-    require(RUN_ID.match(run_id) is not None,
-            f"--run-id must be 1 to 64 letters, digits, _ or -, got {run_id!r}")
+    require(RUN_ID.match(run_id) is not None, f"--run-id must be 1 to 64 letters, digits, _ or -, got {run_id!r}")
     scheme = "tcp" if args.insecure else "tls"
     endpoint = args.listen or free_endpoint(scheme)
     check_endpoint(endpoint, secure=not args.insecure)
-    require(not endpoint.endswith(":0"), f"--listen {endpoint!r}: port 0 makes the router pick one "
-            "the roles cannot know; name a port, or leave --listen out for a free one")
-    require(args.insecure or endpoint_host(endpoint) not in ("0.0.0.0", "::", ""),
-            f"--listen {endpoint!r}: name the address the roles dial (it goes into the router's "
-            "certificate), not a wildcard")
+    require(
+        not endpoint.endswith(":0"),
+        f"--listen {endpoint!r}: port 0 makes the router pick one "
+        "the roles cannot know; name a port, or leave --listen out for a free one",
+    )
+    require(
+        args.insecure or endpoint_host(endpoint) not in ("0.0.0.0", "::", ""),
+        f"--listen {endpoint!r}: name the address the roles dial (it goes into the router's "
+        "certificate), not a wildcard",
+    )
     run_dir = Path(args.run_dir) if args.run_dir else out.with_suffix(".run")
     require(not run_dir.exists() or run_dir.is_dir(), f"--run-dir {str(run_dir)!r} exists and is not a folder")
-    run_dir.mkdir(mode=0o700, parents=True, exist_ok=True)     # logs name the run id and port
+    run_dir.mkdir(mode=0o700, parents=True, exist_ok=True)  # logs name the run id and port
     if args.journal is None and not args.no_journal:
-        args.journal = str(run_dir / JOURNAL_FILE)                 # master_flags passes it on
+        args.journal = str(run_dir / JOURNAL_FILE)  # master_flags passes it on
     if args.resume:
         print(f"dsarsa up: resuming run {run_id} from {args.journal}", flush=True)
     else:
@@ -355,8 +408,7 @@ def main(args: argparse.Namespace) -> int:
     role = ["--run-id", run_id, "--connect", endpoint]
     failed: dict[str, int] = {}
     try:
-        router = fleet.start("router", ["router", "--listen", endpoint, *creds["router"]],
-                             stdout=subprocess.PIPE)
+        router = fleet.start("router", ["router", "--listen", endpoint, *creds["router"]], stdout=subprocess.PIPE)
         line = _read_line(router, 20.0)
         if not line or not line.startswith("ready"):
             raise ConfigError(f"the router did not start on {endpoint} (see {run_dir}/router.log)")
@@ -365,39 +417,55 @@ def main(args: argparse.Namespace) -> int:
             env_flags += ["--link-latency-ms", args.link_latency_ms]
         fleet.start("env", ["envsvc", *role, *env_flags, *creds["env"]], cpus)
         if external:
-            issue = ("" if args.insecure else f"dsarsa credentials issue --run {run_dir} --role slave "
-                     "--k K --out BUNDLE, then ")
-            print(f"dsarsa up: waiting for external slave(s) k={','.join(map(str, external))}: {issue}"
-                  f"dsarsa slave --k K --run-id {run_id} --connect {endpoint} "
-                  + ("--insecure" if args.insecure else "--credentials BUNDLE"), flush=True)
+            issue = (
+                ""
+                if args.insecure
+                else f"dsarsa credentials issue --run {run_dir} --role slave --k K --out BUNDLE, then "
+            )
+            print(
+                f"dsarsa up: waiting for external slave(s) k={','.join(map(str, external))}: {issue}"
+                f"dsarsa slave --k K --run-id {run_id} --connect {endpoint} "
+                + ("--insecure" if args.insecure else "--credentials BUNDLE"),
+                flush=True,
+            )
         for i, k in enumerate(k for k in cfg.slave_ks if k not in external):
-            fleet.start(f"slave{k}", ["slave", "--k", str(k), *role, *creds[slave_name(k)]],
-                        [cpus[i % len(cpus)]])
-        master_argv = ["master", *run_flags(args), *role, *master_flags(args), *creds["master"],
-                       "--out", str(out), *(["--resume"] if args.resume else [])]
+            fleet.start(f"slave{k}", ["slave", "--k", str(k), *role, *creds[slave_name(k)]], [cpus[i % len(cpus)]])
+        master_argv = [
+            "master",
+            *run_flags(args),
+            *role,
+            *master_flags(args),
+            *creds["master"],
+            "--out",
+            str(out),
+            *(["--resume"] if args.resume else []),
+        ]
         master = fleet.start("master", master_argv, cpus, stdout=subprocess.PIPE)
         others = [n for n in fleet.procs if n != "master"]
         restarts: dict[str, int] = {}
-        due: dict[str, float] = {}               # a dead process's restart time (backoff)
+        due: dict[str, float] = {}  # a dead process's restart time (backoff)
 
         def recoverable(n: str, rc: int) -> bool:
             """Whether a process that died mid-run is restarted: it rebuilds from the
             journal (the router's clients reconnect to it by themselves)."""
             if restarts.get(n, 0) >= args.max_restarts:
                 return False
-            if n == "master":                    # killed; an error of its own is its answer
+            if n == "master":  # killed; an error of its own is its answer
                 return rc < 0 and bool(args.journal)
-            if n == "env":                       # real time cannot be replayed
+            if n == "env":  # real time cannot be replayed
                 return rc != EXIT_WORLD and bool(args.journal) and not args.tick_ms
             return True
 
         def died(n: str, rc: int) -> None:
             if recoverable(n, rc):
                 used = restarts.get(n, 0)
-                wait = args.restart_backoff * 2 ** used
+                wait = args.restart_backoff * 2**used
                 due[n] = time.monotonic() + wait
-                print(f"  {n} exited with status {rc}; restarting it in {wait:g} s "
-                      f"({used + 1} of {args.max_restarts}; log: {run_dir}/{n}.log)", flush=True)
+                print(
+                    f"  {n} exited with status {rc}; restarting it in {wait:g} s "
+                    f"({used + 1} of {args.max_restarts}; log: {run_dir}/{n}.log)",
+                    flush=True,
+                )
             else:
                 failed[n] = rc
                 print(f"  {n} exited with status {rc} (log: {run_dir}/{n}.log)", flush=True)
@@ -411,7 +479,7 @@ def main(args: argparse.Namespace) -> int:
             if line:
                 print(f"  {line.rstrip()}", flush=True)
                 asked = re.fullmatch(r"restart slave (\d+)", line.strip())
-                if asked and f"slave{asked[1]}" in fleet.procs:   # silent past --slave-timeout
+                if asked and f"slave{asked[1]}" in fleet.procs:  # silent past --slave-timeout
                     fleet.signal([f"slave{asked[1]}"], signal.SIGKILL)
             for n in others:
                 rc = fleet.procs[n].poll()
@@ -422,10 +490,10 @@ def main(args: argparse.Namespace) -> int:
                 if time.monotonic() >= t:
                     del due[n]
                     restarts[n] = restarts.get(n, 0) + 1
-                    if n == "master":            # it resumes from the journal
+                    if n == "master":  # it resumes from the journal
                         argv = [*fleet.argv[n], *([] if "--resume" in fleet.argv[n] else ["--resume"])]
                         master = fleet.start(n, argv, fleet.cpus[n], stdout=subprocess.PIPE)
-                    else:                        # it rejoins from the journal
+                    else:  # it rejoins from the journal
                         fleet.start(n, fleet.argv[n], fleet.cpus[n])
             if "master" not in due and (line == "" or (line is None and master.poll() is not None)):
                 rc = master.wait()
@@ -437,7 +505,7 @@ def main(args: argparse.Namespace) -> int:
         master.wait()
         if master.returncode != 0:
             failed["master"] = master.returncode
-        roles = [n for n in others if n != "router"]      # the router is stopped by close()
+        roles = [n for n in others if n != "router"]  # the router is stopped by close()
         if not fleet.wait(roles, STOP_GRACE):
             print("  some roles did not stop on Stop; stopping them", flush=True)
         for n in roles:
@@ -454,8 +522,7 @@ def main(args: argparse.Namespace) -> int:
         fleet.close()
     data = read_own_results(out, run_id)
     if data is None:
-        print(f"dsarsa up: the master wrote no results for run {run_id} (see {run_dir}/master.log)",
-              file=sys.stderr)
+        print(f"dsarsa up: the master wrote no results for run {run_id} (see {run_dir}/master.log)", file=sys.stderr)
         failed.setdefault("master", -1)
     else:
         print(summary(data, time.perf_counter() - t0, defaulted(args)))
@@ -471,7 +538,8 @@ def main(args: argparse.Namespace) -> int:
             where = run_dir if Path(args.journal) == run_dir / JOURNAL_FILE else args.journal
             print(f"  journal: {args.journal} (check it: dsarsa replay {where})")
     if failed:
-        print("dsarsa up: failed roles: " + ", ".join(f"{n} (status {rc})" for n, rc in failed.items()),
-              file=sys.stderr)
+        print(
+            "dsarsa up: failed roles: " + ", ".join(f"{n} (status {rc})" for n, rc in failed.items()), file=sys.stderr
+        )
         return 1
     return 0

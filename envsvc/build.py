@@ -50,14 +50,13 @@ def make_world(spec: str, slip: float | None = None, h: int = 10) -> World:
     if spec.startswith(GYM_PREFIX):
         base, default_slip = GymWorld(make_gym_env(spec), spec), 0.0
     elif spec.startswith("maze:"):
-        base, default_slip = load_maze(spec[len("maze:"):]), 0.0
+        base, default_slip = load_maze(spec[len("maze:") :]), 0.0
     elif spec in ("wmaze", "wmaze-noisy"):
         base, default_slip = wmaze(), DEFAULT_SLIP[spec]
     elif spec in ("cliff", "cliff-noisy"):
         base, default_slip = Cliff(h=h), DEFAULT_SLIP[spec]
     else:
-        raise ConfigError(f"--world must be one of {', '.join(WORLD_NAMES)}, maze:PATH or gym:ID, "
-                          f"got {spec[:80]!r}")
+        raise ConfigError(f"--world must be one of {', '.join(WORLD_NAMES)}, maze:PATH or gym:ID, got {spec[:80]!r}")
     p = default_slip if slip is None else slip
     return Slippery(base, p, name=spec) if p > 0 else base
 
@@ -94,13 +93,20 @@ def build_env(cfg: RunConfig, seed: int, world: World | None = None) -> EnvCore:
     delay line's Generators."""
     world = world or build_world(cfg)
     assert cfg.prefill is not None, "resolve() sets the prefill"
-    return EnvCore(world, DelaySchedule.parse(cfg.delay), cfg.prefill,
-                   generator(seed, "world"), generator(seed, "delay"),
-                   max_steps=cfg.max_steps, budget=cfg.steps)
+    return EnvCore(
+        world,
+        DelaySchedule.parse(cfg.delay),
+        cfg.prefill,
+        generator(seed, "world"),
+        generator(seed, "delay"),
+        max_steps=cfg.max_steps,
+        budget=cfg.steps,
+    )
 
 
-def apply_request(env: EnvCore, request: EpisodeStart | Command, command_steps: list[int],
-                  applied_steps: list[int]) -> Observation:
+def apply_request(
+    env: EnvCore, request: EpisodeStart | Command, command_steps: list[int], applied_steps: list[int]
+) -> Observation:
     """One lock-step request to the env: an EpisodeStart resets it (Alg. 2 line 5), a
     Command is applied at the env's current step (line 8), and which command step was
     applied at which step is recorded. The env service applies live requests with it, and
@@ -113,8 +119,9 @@ def apply_request(env: EnvCore, request: EpisodeStart | Command, command_steps: 
     return env.step(Command(request.episode, env.step_index, request.action))
 
 
-def replay_env(cfg: RunConfig, seed: int, requests: Iterable[EpisodeStart | Command],
-               world: World | None = None) -> tuple[list[int], list[int], list[int]]:
+def replay_env(
+    cfg: RunConfig, seed: int, requests: Iterable[EpisodeStart | Command], world: World | None = None
+) -> tuple[list[int], list[int], list[int]]:
     """A finished run's env measurements, re-derived from its requests in order: (the
     measured lag of every step, the command step and the applied step of every command)."""
     env = build_env(cfg, seed, world)

@@ -21,9 +21,16 @@ class EnvCore:
     g (applied step minus sent step), or -1 where the prefill supplied it.
     """
 
-    def __init__(self, world: World, schedule: DelaySchedule, prefill: str | int,
-                 world_rng: np.random.Generator, delay_rng: np.random.Generator,
-                 max_steps: int | None = None, budget: int | None = None):
+    def __init__(
+        self,
+        world: World,
+        schedule: DelaySchedule,
+        prefill: str | int,
+        world_rng: np.random.Generator,
+        delay_rng: np.random.Generator,
+        max_steps: int | None = None,
+        budget: int | None = None,
+    ):
         require(max_steps is None or max_steps >= 1, f"--max-steps must be >= 1, got {max_steps}")
         require(budget is None or budget >= 1, f"--steps must be >= 1, got {budget}")
         self.world = world
@@ -48,12 +55,10 @@ class EnvCore:
         self.step_index = 0
         self.line.reset()
         self.state = self.world.initial(self.rng)
-        return Observation(episode, 0, self.state, 0.0, self.world.terminal(self.state),
-                           self._truncated())
+        return Observation(episode, 0, self.state, 0.0, self.world.terminal(self.state), self._truncated())
 
     def _truncated(self) -> bool:
-        return ((self.max_steps is not None and self.step_index >= self.max_steps)
-                or self.exhausted)
+        return (self.max_steps is not None and self.step_index >= self.max_steps) or self.exhausted
 
     def valid_action(self, action: int) -> bool:
         return isinstance(action, int) and 0 <= action < self.world.n_actions
@@ -61,8 +66,10 @@ class EnvCore:
     def step(self, command: Command) -> Observation:
         """Apply the action due now (sent k steps ago, or the prefill); report step n+1."""
         if command.episode != self.episode or command.step != self.step_index:
-            raise ValueError(f"command for episode {command.episode} step {command.step}, "
-                             f"expected episode {self.episode} step {self.step_index}")
+            raise ValueError(
+                f"command for episode {command.episode} step {command.step}, "
+                f"expected episode {self.episode} step {self.step_index}"
+            )
         if not self.valid_action(command.action):
             raise ValueError(f"action must be in [0, {self.world.n_actions}), got {command.action!r}")
         applied, sent = self.line.send(command.action, self.step_index, self.global_step)
@@ -70,5 +77,6 @@ class EnvCore:
         self.state, reward, done, truncated = self.world.step(self.state, applied, self.rng)
         self.step_index += 1
         self.global_step += 1
-        return Observation(self.episode, self.step_index, self.state, reward, done,
-                           (not done) and (truncated or self._truncated()))
+        return Observation(
+            self.episode, self.step_index, self.state, reward, done, (not done) and (truncated or self._truncated())
+        )

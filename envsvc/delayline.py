@@ -22,8 +22,7 @@ class DelayLine:
 
     __slots__ = ("schedule", "prefill", "n_actions", "rng", "_pending")
 
-    def __init__(self, schedule: DelaySchedule, prefill: str | int, n_actions: int,
-                 rng: np.random.Generator):
+    def __init__(self, schedule: DelaySchedule, prefill: str | int, n_actions: int, rng: np.random.Generator):
         self.schedule = schedule
         self.prefill = parse_prefill(prefill, n_actions)
         self.n_actions = n_actions

@@ -41,8 +41,10 @@ def _value(text: str, item: str):
     (the string 'False' is true)."""
     if text in _LITERALS:
         return _LITERALS[text]
-    require(text.lower() not in ("true", "false", "null", "none"),
-            f"keyword {item!r}: write true, false or null (JSON), not {text!r}, which would be a string")
+    require(
+        text.lower() not in ("true", "false", "null", "none"),
+        f"keyword {item!r}: write true, false or null (JSON), not {text!r}, which would be a string",
+    )
     if _NUMBER.fullmatch(text):
         return int(text) if text.lstrip("-").isdigit() else float(text)
     if len(text) >= 2 and text[0] == text[-1] == '"' and '"' not in text[1:-1] and "\\" not in text:
@@ -54,16 +56,20 @@ def parse_spec(spec: str) -> tuple[str, dict]:
     """(env id, keyword arguments) of `gym:ID[:KEY=VALUE,...]`; ConfigError names the fault."""
     require(spec.startswith(PREFIX), f"--world {spec[:80]!r} is not a gym:ID world")
     require(len(spec) <= MAX_SPEC, f"--world gym:... must be at most {MAX_SPEC} characters, got {len(spec)}")
-    body = spec[len(PREFIX):]
+    body = spec[len(PREFIX) :]
     env_id, _, rest = body.partition(":")
-    require(bool(_ID.fullmatch(env_id)),
-            f"--world gym:ID needs a registered Gymnasium id (letters, digits, _ . / -), got {env_id!r}")
+    require(
+        bool(_ID.fullmatch(env_id)),
+        f"--world gym:ID needs a registered Gymnasium id (letters, digits, _ . / -), got {env_id!r}",
+    )
     kwargs: dict = {}
     if rest:
         for item in rest.split(","):
             key, eq, text = item.partition("=")
-            require(bool(eq) and bool(_KEY.fullmatch(key)),
-                    f"--world {spec!r}: keyword {item!r} must be KEY=VALUE with KEY an identifier")
+            require(
+                bool(eq) and bool(_KEY.fullmatch(key)),
+                f"--world {spec!r}: keyword {item!r} must be KEY=VALUE with KEY an identifier",
+            )
             require(key not in kwargs, f"--world {spec!r}: keyword {key!r} given twice")
             require(key != "render_mode", f"--world {spec!r}: render_mode is not taken, a run does not render")
             kwargs[key] = _value(text, item)
@@ -88,7 +94,7 @@ def make_gym_env(spec: str):
         raise ConfigError(f"--world gym:{env_id}: no such registered Gymnasium env{hint}")
     try:
         return gym.make(env_id, **kwargs)
-    except Exception as exc:           # the env's own constructor: a bad keyword or value
+    except Exception as exc:  # the env's own constructor: a bad keyword or value
         text = str(exc).splitlines()[0] if str(exc) else ""
         raise ConfigError(f"--world {spec!r}: gymnasium.make failed: {type(exc).__name__}: {text}") from None
 
@@ -96,7 +102,7 @@ def make_gym_env(spec: str):
 def declared_r_max(env) -> float | None:
     """An env's declared largest reward (`reward_range` of the unwrapped env), or None
     where it declares none or an infinite one."""
-    rr: Any = getattr(getattr(env, "unwrapped", env), "reward_range", None)   # whatever the env declares
+    rr: Any = getattr(getattr(env, "unwrapped", env), "reward_range", None)  # whatever the env declares
     try:
         top = float(rr[1])
     except (TypeError, ValueError, IndexError):
@@ -117,15 +123,14 @@ class GymWorld:
         gym = _gymnasium()
         Discrete = gym.spaces.Discrete
         for what, space in (("observation", env.observation_space), ("action", env.action_space)):
-            require(isinstance(space, Discrete),
-                    f"--world {name}: its {what} space must be Discrete, got {space}")
+            require(isinstance(space, Discrete), f"--world {name}: its {what} space must be Discrete, got {space}")
         self.env, self.name = env, name
         self.obs_start = int(env.observation_space.start)
         self.act_start = int(env.action_space.start)
         self.n_states = int(env.observation_space.n)
         self.n_actions = int(env.action_space.n)
         self.action_names = tuple(str(a + self.act_start) for a in range(self.n_actions))
-        self.info: dict = {}                  # the env's last info (ActionDelay passes it on)
+        self.info: dict = {}  # the env's last info (ActionDelay passes it on)
 
     @property
     def r_max(self) -> float | None:

@@ -25,6 +25,7 @@ from dsarsa.envsvc.gymworld import WorldError
 
 log = role_logger("env")
 
+
 class EnvService(ControlRole):
     role = "env"
 
@@ -35,31 +36,36 @@ class EnvService(ControlRole):
         self.drop = DropLog(log)
         self.run = -1
         self.env: EnvCore | None = None
-        self.built: tuple[RunConfig, int, World] | None = None   # to start over for a replay
+        self.built: tuple[RunConfig, int, World] | None = None  # to start over for a replay
         self.limits: Limits | None = None
         self.command_steps: list[int] = []
         self.applied_steps: list[int] = []
-        self.newest: Command | None = None     # real-time: newest command of the episode
+        self.newest: Command | None = None  # real-time: newest command of the episode
         self.next_tick: float | None = None
-        self._last_obs: Observation | None = None   # the last answer, sent again to a resend
-        self._last_cmd: Command | None = None       # lock-step: the command it answered
-        self.quiet = False                          # replaying: apply, do not answer
-        self.replayed = 0                           # EnvReplay entries applied
+        self._last_obs: Observation | None = None  # the last answer, sent again to a resend
+        self._last_cmd: Command | None = None  # lock-step: the command it answered
+        self.quiet = False  # replaying: apply, do not answer
+        self.replayed = 0  # EnvReplay entries applied
 
     def on_start(self, run: int, start: Start) -> None:
         cfg = self.start_config(run, start, self.env is not None)
         if cfg is None:
             return
-        world = build_world(cfg)                  # the world exists, the prefill is one of its actions
-        env = build_env(cfg, start.seed, world)   # may refuse the config: nothing changed yet
+        world = build_world(cfg)  # the world exists, the prefill is one of its actions
+        env = build_env(cfg, start.seed, world)  # may refuse the config: nothing changed yet
         self.run, self.env, self.built = run, env, (cfg, start.seed, world)
         self.limits = Limits(world.n_states, world.n_actions, max(cfg.slave_ks))
         self._fresh()
-        intake = (DelayedIntake(self.latency, generator(start.seed, "link", 0))
-                  if self.latency.active else None)
+        intake = DelayedIntake(self.latency, generator(start.seed, "link", 0)) if self.latency.active else None
         self.rx.set_link(intake, (self.keys.cmd, self.keys.episode))
-        log.info("run %d: seed %d, %s, delay %s%s", run, start.seed, cfg.world, cfg.delay,
-                 f", tick {self.tick * 1000:g} ms" if self.tick else "")
+        log.info(
+            "run %d: seed %d, %s, delay %s%s",
+            run,
+            start.seed,
+            cfg.world,
+            cfg.delay,
+            f", tick {self.tick * 1000:g} ms" if self.tick else "",
+        )
         self.hello()
 
     def _fresh(self) -> None:
@@ -75,17 +81,18 @@ class EnvService(ControlRole):
         """The run's requests so far, for an env service that (re)joined mid-run (a new
         process, or one cut off by a router restart): a fresh env applies them in order,
         exactly as it would have live, and answers only the last."""
-        if self.tick:                  # real time cannot be replayed: time did not stop
+        if self.tick:  # real time cannot be replayed: time did not stop
             self.drop(Drop("refused", "an env replay in real-time mode"), self.keys.env_replay)
             return
-        if rep.first == 0:             # the requests from the run's start: a fresh env takes them
+        if rep.first == 0:  # the requests from the run's start: a fresh env takes them
             assert self.built is not None, "handle() passes a replay only once a run is built"
             cfg, seed, world = self.built
             self.env = build_env(cfg, seed, world)
             self._fresh()
         if rep.first != self.replayed:
-            self.drop(Drop("stale", f"env replay from entry {rep.first}, expected {self.replayed}"),
-                      self.keys.env_replay)
+            self.drop(
+                Drop("stale", f"env replay from entry {rep.first}, expected {self.replayed}"), self.keys.env_replay
+            )
             return
         self.quiet = True
         try:
@@ -102,27 +109,29 @@ class EnvService(ControlRole):
         env = self.env
         assert env is not None, "handle() passes a request only once a run is built"
         if ep.episode == env.episode and env.step_index == 0 and self._last_obs is not None:
-            self._answer(self._last_obs)                            # a resent start: answer again
+            self._answer(self._last_obs)  # a resent start: answer again
             return
         if ep.episode != env.episode + 1:
             self.drop(Drop("stale", f"episode {ep.episode} after {env.episode}"), self.keys.episode)
             return
         self.newest, self.next_tick, self._last_cmd = None, None, None
         self._last_obs = obs = apply_request(env, ep, self.command_steps, self.applied_steps)
-        self._answer(obs)                                            # Alg. 2 line 5
+        self._answer(obs)  # Alg. 2 line 5
 
     def on_command(self, cmd: Command) -> None:
         env = self.env
         assert env is not None, "handle() passes a request only once a run is built"
-        if not env.valid_action(cmd.action):                        # refused, never applied
+        if not env.valid_action(cmd.action):  # refused, never applied
             self.drop(Drop("refused", f"action {cmd.action!r}"), self.keys.cmd)
             return
         last = self._last_cmd
         if not self.tick and last is not None and (cmd.episode, cmd.step) == (last.episode, last.step):
-            if cmd.action != last.action:                           # the same step, another action
-                self.drop(Drop("stale", f"command for step {cmd.step} with action {cmd.action}, "
-                                        f"applied {last.action}"), self.keys.cmd)
-            else:                                                   # resent: answer, never apply twice
+            if cmd.action != last.action:  # the same step, another action
+                self.drop(
+                    Drop("stale", f"command for step {cmd.step} with action {cmd.action}, applied {last.action}"),
+                    self.keys.cmd,
+                )
+            else:  # resent: answer, never apply twice
                 assert self._last_obs is not None, "the answer to the last command (or to its episode's start)"
                 self._answer(self._last_obs)
             return
@@ -130,20 +139,20 @@ class EnvService(ControlRole):
             self.drop(Drop("stale", f"command for episode {cmd.episode} step {cmd.step}"), self.keys.cmd)
             return
         if self.tick:
-            if cmd == self.newest:                                   # resent: already taken
+            if cmd == self.newest:  # resent: already taken
                 return
             if cmd.step > env.step_index or (self.newest is not None and cmd.step <= self.newest.step):
                 self.drop(Drop("stale", f"command for step {cmd.step}"), self.keys.cmd)
                 return
             self.newest = cmd
-            if self.next_tick is None:                              # the episode's clock starts
+            if self.next_tick is None:  # the episode's clock starts
                 self.next_tick = time.monotonic()
             return
         if cmd.step != env.step_index:
             self.drop(Drop("stale", f"command for step {cmd.step}, expected {env.step_index}"), self.keys.cmd)
             return
         self._last_cmd = cmd
-        self._apply(cmd)                                            # Alg. 2 line 8
+        self._apply(cmd)  # Alg. 2 line 8
 
     def _episode_over(self) -> bool:
         return self._last_obs is not None and (self._last_obs.done or self._last_obs.truncated)
@@ -209,13 +218,16 @@ def serve(run_id: str, link: Link, tick_ms: float, latency: Latency, master_time
         inbox.side(keys.to_all)
         inbox.watch(keys.alive_master)
         svc = EnvService(keys, out, Receiver(inbox), tick_ms, latency)
-        token = declare_token(session, keys.alive_env)             # once subscribed
+        token = declare_token(session, keys.alive_env)  # once subscribed
         log.info("ready on %s", keys.root)
         master_gone: float | None = time.monotonic()
         try:
             while True:
-                times = [t for t in (svc.next_tick, None if master_gone is None
-                                     else master_gone + master_timeout) if t is not None]
+                times = [
+                    t
+                    for t in (svc.next_tick, None if master_gone is None else master_gone + master_timeout)
+                    if t is not None
+                ]
                 item = svc.rx.get(min(times) if times else None)
                 now = time.monotonic()
                 if item is None:
@@ -238,4 +250,3 @@ def serve(run_id: str, link: Link, tick_ms: float, latency: Latency, master_time
             token.undeclare()
             inbox.close()
             out.close()
-

@@ -86,7 +86,7 @@ class Maze(FuncWorld):
 
     def distances(self) -> np.ndarray:
         """Shortest number of moves from each state to the nearest goal (BFS)."""
-        before: list[list[int]] = [[] for _ in range(self.n_states)]   # s -> states one move before
+        before: list[list[int]] = [[] for _ in range(self.n_states)]  # s -> states one move before
         for p, row in enumerate(self.table):
             for s in set(row):
                 before[s].append(p)
@@ -94,7 +94,7 @@ class Maze(FuncWorld):
         queue = deque(self.goals)
         for g in self.goals:
             dist[g] = 0
-        while queue:                                  # O(S * A), not O(S^2)
+        while queue:  # O(S * A), not O(S^2)
             s = queue.popleft()
             for p in before[s]:
                 if dist[p] < 0:
@@ -118,11 +118,13 @@ def parse_maze(text: str, source: str = "<string>", name: str = "maze") -> Maze:
         if len(line) != width:
             raise ConfigError(
                 f"maze file {source} line {r + 1} col {min(len(line), width) + 1}: "
-                f"ragged row, length {len(line)} but line 1 has {width}")
+                f"ragged row, length {len(line)} but line 1 has {width}"
+            )
         for c, ch in enumerate(line):
             if ch not in "#.GS":
-                raise ConfigError(f"maze file {source} line {r + 1} col {c + 1}: "
-                                  f"unknown character {ch!r} (allowed: # . G S)")
+                raise ConfigError(
+                    f"maze file {source} line {r + 1} col {c + 1}: unknown character {ch!r} (allowed: # . G S)"
+                )
             if ch == "#":
                 continue
             index[(r, c)] = len(cells)
@@ -136,20 +138,25 @@ def parse_maze(text: str, source: str = "<string>", name: str = "maze") -> Maze:
         starts = [i for i in range(len(cells)) if i not in goals]
     require(bool(starts), f"maze file {source}: no free cell to start from")
     table = []
-    for (r, c) in cells:
+    for r, c in cells:
         row = []
         for a in MAZE_ACTIONS:
             dr, dc = _MOVES[a]
             row.append(index.get((r + dr, c + dc), index[(r, c)]))
         table.append(tuple(row))
-    maze = Maze(name=name, rows=tuple(lines), cells=tuple(cells), goals=frozenset(goals),
-                starts=tuple(starts), table=tuple(table))
+    maze = Maze(
+        name=name,
+        rows=tuple(lines),
+        cells=tuple(cells),
+        goals=frozenset(goals),
+        starts=tuple(starts),
+        table=tuple(table),
+    )
     dist = maze.distances()
     for s in starts:
         if dist[s] < 0:
             r, c = cells[s]
-            raise ConfigError(f"maze file {source} line {r + 1} col {c + 1}: "
-                              "goal unreachable from this start cell")
+            raise ConfigError(f"maze file {source} line {r + 1} col {c + 1}: goal unreachable from this start cell")
     return maze
 
 

@@ -43,18 +43,24 @@ class ActionDelay(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """
 
     def __init__(self, env: gym.Env, delay: int | str, prefill: str | int = "random"):
-        require(not isinstance(delay, bool) and isinstance(delay, (int, str)),
-                f"ActionDelay: delay must be an int or a schedule such as '5@0,2@1500', got {delay!r}")
-        require(not isinstance(prefill, bool),
-                f"ActionDelay: prefill must be random or an action index, got {prefill!r}")
+        require(
+            not isinstance(delay, bool) and isinstance(delay, (int, str)),
+            f"ActionDelay: delay must be an int or a schedule such as '5@0,2@1500', got {delay!r}",
+        )
+        require(
+            not isinstance(prefill, bool), f"ActionDelay: prefill must be random or an action index, got {prefill!r}"
+        )
         gym.utils.RecordConstructorArgs.__init__(self, delay=delay, prefill=prefill)
         gym.Wrapper.__init__(self, env)
         spec = getattr(env, "spec", None)
         self._world = GymWorld(env, f"gym:{spec.id}" if spec is not None else type(env.unwrapped).__name__)
         self._schedule = DelaySchedule.parse(delay)
         self._prefill = parse_prefill(prefill, self._world.n_actions)
-        require(self._prefill != "hold", "ActionDelay: prefill hold needs a stay action, and a "
-                "Gymnasium env has none: use random or an action index")
+        require(
+            self._prefill != "hold",
+            "ActionDelay: prefill hold needs a stay action, and a "
+            "Gymnasium env has none: use random or an action index",
+        )
         self._core: EnvCore | None = None
         self._over = False
 
@@ -64,13 +70,16 @@ class ActionDelay(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         require(not options, f"ActionDelay.reset: options are not passed on, got {options!r}")
-        require(seed is None or (isinstance(seed, (int, np.integer)) and not isinstance(seed, bool)
-                                 and seed >= 0), f"ActionDelay.reset: seed must be an int >= 0, got {seed!r}")
+        require(
+            seed is None or (isinstance(seed, (int, np.integer)) and not isinstance(seed, bool) and seed >= 0),
+            f"ActionDelay.reset: seed must be an int >= 0, got {seed!r}",
+        )
         if seed is not None or self._core is None:
             # A SeedSequence made without entropy draws fresh OS entropy, an int.
             root = int(cast(int, np.random.SeedSequence().entropy)) if seed is None else int(seed)
-            self._core = EnvCore(self._world, self._schedule, self._prefill,
-                                 generator(root, "world"), generator(root, "delay"))
+            self._core = EnvCore(
+                self._world, self._schedule, self._prefill, generator(root, "world"), generator(root, "delay")
+            )
         core = self._core
         obs = core.reset(core.episode + 1)
         self._over = False
@@ -85,7 +94,12 @@ class ActionDelay(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if isinstance(action, (bool, np.bool_)) or not self.action_space.contains(action):
             raise ValueError(f"ActionDelay.step: action {action!r} is not in {self.action_space}")
         obs = core.step(Command(core.episode, core.step_index, int(action) - self._world.act_start))
-        lag = core.lags.pop()                      # the wrapper keeps no history of its own
+        lag = core.lags.pop()  # the wrapper keeps no history of its own
         self._over = obs.done or obs.truncated
-        return (obs.state + self._world.obs_start, obs.reward, obs.done, obs.truncated,
-                {**self._world.info, "lag": lag})
+        return (
+            obs.state + self._world.obs_start,
+            obs.reward,
+            obs.done,
+            obs.truncated,
+            {**self._world.info, "lag": lag},
+        )

@@ -33,7 +33,7 @@ class MasterCore:
         self._last_action = NO_ACTION
         self._return = 0.0
         self.steps = 0
-        self.chosen: Proposal | None = None   # the last decision's proposal
+        self.chosen: Proposal | None = None  # the last decision's proposal
 
     def feedback(self, obs: Observation) -> Feedback:
         """Line 9: give all slaves a_n, r_{n+1} and s_{n+1}."""
@@ -45,8 +45,7 @@ class MasterCore:
         if obs.done or obs.truncated:
             self.record.episode_returns.append(self._return)
             self.record.episode_lengths.append(obs.step)
-        return Feedback(obs.episode, obs.step, self._last_action, obs.reward, obs.state,
-                        obs.done, obs.truncated)
+        return Feedback(obs.episode, obs.step, self._last_action, obs.reward, obs.state, obs.done, obs.truncated)
 
     def decide(self, episode: int, step: int, proposals: Sequence[Proposal]) -> Command:
         """Lines 7-8: take the action of the most confident slave; its k is the predicted delay."""

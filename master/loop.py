@@ -37,13 +37,12 @@ class Finished:
 class MasterLoop:
     """Whole episodes until `episodes` are done or `budget` steps are decided."""
 
-    def __init__(self, core: MasterCore, episodes: int | None, budget: int | None,
-                 observers: Sequence[Observer] = ()):
+    def __init__(self, core: MasterCore, episodes: int | None, budget: int | None, observers: Sequence[Observer] = ()):
         self.core = core
         self.episodes, self.budget = episodes, budget
         self.observers = tuple(observers)
         self.episode = -1
-        self._fb: Feedback | None = None      # the Feedback awaiting its proposals
+        self._fb: Feedback | None = None  # the Feedback awaiting its proposals
 
     @property
     def exhausted(self) -> bool:
@@ -53,7 +52,7 @@ class MasterLoop:
         self.episode += 1
         if (self.episodes is not None and self.episode >= self.episodes) or self.exhausted:
             return Finished()
-        return EpisodeStart(self.episode)                 # line 5: the env resets
+        return EpisodeStart(self.episode)  # line 5: the env resets
 
     def start(self) -> EpisodeStart | Finished:
         if self.episode != -1:

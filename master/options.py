@@ -50,11 +50,18 @@ class MasterOptions:
             require(v > 0 and v < float("inf"), f"--{name.replace('_', '-')} must be > 0 and finite, got {v}")
         require(self.progress_every >= 1, f"--progress-every must be >= 1, got {self.progress_every}")
         require(self.demote_after >= 1, f"--demote-after must be >= 1, got {self.demote_after}")
-        require(self.resend_ms > 0 and self.resend_ms < float("inf"),
-                f"--resend-ms must be > 0 and finite, got {self.resend_ms}")
-        require(self.slave_timeout > 0 and self.slave_timeout < float("inf"),
-                f"--slave-timeout must be > 0 and finite, got {self.slave_timeout}")
-        require(self.rejoin_timeout > 0 and self.rejoin_timeout < float("inf"),
-                f"--rejoin-timeout must be > 0 and finite, got {self.rejoin_timeout}")
-        require(self.on_slave_loss in ("wait", "skip"),
-                f"--on-slave-loss must be wait or skip, got {self.on_slave_loss!r}")
+        require(
+            self.resend_ms > 0 and self.resend_ms < float("inf"),
+            f"--resend-ms must be > 0 and finite, got {self.resend_ms}",
+        )
+        require(
+            self.slave_timeout > 0 and self.slave_timeout < float("inf"),
+            f"--slave-timeout must be > 0 and finite, got {self.slave_timeout}",
+        )
+        require(
+            self.rejoin_timeout > 0 and self.rejoin_timeout < float("inf"),
+            f"--rejoin-timeout must be > 0 and finite, got {self.rejoin_timeout}",
+        )
+        require(
+            self.on_slave_loss in ("wait", "skip"), f"--on-slave-loss must be wait or skip, got {self.on_slave_loss!r}"
+        )

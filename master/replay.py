@@ -37,6 +37,7 @@ DeriveEnv = Callable[[RunConfig, int, Sequence["EpisodeStart | Command"]], tuple
 STANDARD = ("seed", "episode_returns", "episode_lengths", "step_rewards", "predicted_delay")
 """The results' standard fields of a run, as `dsarsa run` writes them."""
 
+
 def track(participants: list, step: int, ks: list[int]) -> None:
     """The results' `participants`: [first step, steps, ks] for each stretch of equal ks."""
     if participants and participants[-1][2] == ks:
@@ -53,13 +54,13 @@ class Replay:
     header: Header | None = None
     cfg: RunConfig | None = None
     outputs: list[RunOutput] = field(default_factory=list)
-    participants: list[list] = field(default_factory=list)      # per finished run
+    participants: list[list] = field(default_factory=list)  # per finished run
     env: list[tuple[list, list, list]] = field(default_factory=list)
     """Per finished run, with `derive_env`: the env's lags, command steps and applied steps."""
-    partial: dict | None = None                                 # the unfinished run, if any
+    partial: dict | None = None  # the unfinished run, if any
     steps: int = 0
-    checked: int = 0                                            # proposals checked
-    mismatch: str | None = None                                 # the first one
+    checked: int = 0  # proposals checked
+    mismatch: str | None = None  # the first one
     close: Close | None = None
     scan: Scan | None = None
 
@@ -73,8 +74,7 @@ class Replayer:
     factory, one learner of every slave too; with an env replay, each finished run's env
     replayed)."""
 
-    def __init__(self, path: Path, learners: LearnerFactory | None = None,
-                 env_replay: DeriveEnv | None = None):
+    def __init__(self, path: Path, learners: LearnerFactory | None = None, env_replay: DeriveEnv | None = None):
         self.out = Replay(path)
         self.learners, self.env_replay = learners, env_replay
         self.check = learners is not None
@@ -86,7 +86,7 @@ class Replayer:
         self.learner: Learner | None = None
         self.request: EpisodeStart | Command | Finished | None = None
         self.parts: list = []
-        self.requests: list = []          # the current run's requests to the env, in order
+        self.requests: list = []  # the current run's requests to the env, in order
 
     def bad(self, text: str) -> NoReturn:
         raise ConfigError(f"journal {self.out.path}: {text}")
@@ -99,8 +99,7 @@ class Replayer:
             cfg = RunConfig.from_dict(h.config).resolve()
         except ConfigError as exc:
             self.bad(f"its config is refused: {exc}")
-        require(cfg.seed == h.seed, f"journal {self.out.path}: its root seed {h.seed} is not its "
-                f"config's {cfg.seed}")
+        require(cfg.seed == h.seed, f"journal {self.out.path}: its root seed {h.seed} is not its config's {cfg.seed}")
         self.out.cfg = self.cfg = cfg
 
     def on_run(self, r: RunBegin) -> None:
@@ -144,8 +143,7 @@ class Replayer:
             self.bad(f"{where}: a step after the run's budget is spent")
         if (fb.episode, fb.step) != expect:
             self.bad(f"{where}: out of order, the loop expects episode {expect[0]} step {expect[1]}")
-        made = self.loop.on_observation(Observation(fb.episode, fb.step, fb.state, fb.reward,
-                                                    fb.done, fb.truncated))
+        made = self.loop.on_observation(Observation(fb.episode, fb.step, fb.state, fb.reward, fb.done, fb.truncated))
         if made != fb:
             out.differ(where, f"the journal's Feedback {fb} is not the master's {made}")
         # The learners learn what the slaves got.
@@ -163,17 +161,23 @@ class Replayer:
         for p in st.proposals if self.check else ():
             q = mine[p.k]
             if (p.action, p.confidence) != (q.action, q.confidence):
-                out.differ(where, f"slave {p.k} proposed action {p.action} with confidence "
-                                  f"{p.confidence!r} in the journal; its learner proposes action "
-                                  f"{q.action} with confidence {q.confidence!r}")
+                out.differ(
+                    where,
+                    f"slave {p.k} proposed action {p.action} with confidence "
+                    f"{p.confidence!r} in the journal; its learner proposes action "
+                    f"{q.action} with confidence {q.confidence!r}",
+                )
         out.checked += len(ks) if self.check else 0
         self.request = cmd = self.loop.on_proposals(st.proposals)
         assert isinstance(cmd, Command) and self.core.chosen is not None, "a decided step has a command"
         add_request(self.requests, cmd)
         if (cmd.action, self.core.chosen.k) != (st.command.action, st.chosen):
-            out.differ(where, f"the journal's command is action {st.command.action} of slave "
-                              f"{st.chosen}; the master chooses action {cmd.action} of slave "
-                              f"{self.core.chosen.k}")
+            out.differ(
+                where,
+                f"the journal's command is action {st.command.action} of slave "
+                f"{st.chosen}; the master chooses action {cmd.action} of slave "
+                f"{self.core.chosen.k}",
+            )
         track(self.parts, self.core.steps - 1, ks)
         out.steps += 1
 
@@ -184,11 +188,14 @@ class Replayer:
             self.bad(f"run {e.run} ends before its budget is spent (the loop asks for {self.request})")
         assert self.cfg is not None and self.core is not None, "on_run built the loop and its core"
         if (e.steps, e.episodes) != (self.core.steps, len(self.core.record.episode_lengths)):
-            self.out.differ(f"run {e.run}", f"ends after {e.steps} steps and {e.episodes} episodes "
-                            f"in the journal; the replay has {self.core.steps} and "
-                            f"{len(self.core.record.episode_lengths)}")
+            self.out.differ(
+                f"run {e.run}",
+                f"ends after {e.steps} steps and {e.episodes} episodes "
+                f"in the journal; the replay has {self.core.steps} and "
+                f"{len(self.core.record.episode_lengths)}",
+            )
         lags: list = []
-        if self.env_replay is not None:      # the env's measurements: its requests, replayed
+        if self.env_replay is not None:  # the env's measurements: its requests, replayed
             lags, cs, ap = self.env_replay(self.cfg, self.seed, self.requests)
             self.out.env.append((lags, cs, ap))
         self.out.outputs.append(RunOutput(self.core.record, lags))
@@ -204,27 +211,28 @@ class Replayer:
 
     def feed(self, records) -> Replay:
         handlers: dict[type, Callable[[Any], None]] = {
-            Header: self.on_header, RunBegin: self.on_run, EpisodeBegin: self.on_episode,
-            Step: self.on_step, RunEnd: self.on_end}
+            Header: self.on_header,
+            RunBegin: self.on_run,
+            EpisodeBegin: self.on_episode,
+            Step: self.on_step,
+            RunEnd: self.on_end,
+        }
         for rec in records:
             if isinstance(rec, Close):
                 self.out.close = rec
             else:
-                self.out.close = None        # records after a close: the run was resumed
+                self.out.close = None  # records after a close: the run was resumed
                 handlers[type(rec)](rec)
         return self.finish()
 
 
-def replay(path: Path, learners: LearnerFactory | None = None,
-           env_replay: DeriveEnv | None = None) -> Replay:
+def replay(path: Path, learners: LearnerFactory | None = None, env_replay: DeriveEnv | None = None) -> Replay:
     """Every run of the journal at `path`, re-derived (ConfigError: a bad journal), the
     proposals checked against `learners`' when it is given."""
     scan = Scan(path)
     out = Replayer(path, learners, env_replay).feed(read(path, scan))
     out.scan = scan
     return out
-
-
 
 
 def add_request(requests: list, request) -> None:
@@ -268,5 +276,5 @@ def partial_run(cfg: RunConfig, core, participants: list) -> dict:
     out, so that step_rewards and predicted_delay have one entry per step."""
     out = {**RunOutput(core.record, []).as_json(cfg), "participants": participants}
     if "step_rewards" in out and "predicted_delay" in out:
-        out["predicted_delay"] = out["predicted_delay"][:len(out["step_rewards"])]
+        out["predicted_delay"] = out["predicted_delay"][: len(out["step_rewards"])]
     return out

@@ -17,12 +17,11 @@ from dsarsa.master.core import RunRecord
 @dataclass
 class RunOutput:
     record: RunRecord
-    lags: list[int]          # the env's measured delay per step (-1: prefill)
+    lags: list[int]  # the env's measured delay per step (-1: prefill)
 
     def as_json(self, cfg: RunConfig) -> dict:
         r = self.record
-        out: dict = {"seed": r.seed, "episode_returns": r.episode_returns,
-                     "episode_lengths": r.episode_lengths}
+        out: dict = {"seed": r.seed, "episode_returns": r.episode_returns, "episode_lengths": r.episode_lengths}
         if cfg.steps is not None:
             out["step_rewards"] = r.step_rewards
         if cfg.algo == "dsarsa-x":

@@ -74,12 +74,12 @@ class SlaveFaults:
     __slots__ = ("missed", "in_a_row", "spans", "older_spans", "heard", "stalled")
 
     def __init__(self):
-        self.missed = 0              # deadlines missed in all
-        self.in_a_row = 0            # deadlines missed since its last answer in time
-        self.spans: deque[list[int]] = deque(maxlen=MAX_SPANS)   # [first, last]; last -1: open
+        self.missed = 0  # deadlines missed in all
+        self.in_a_row = 0  # deadlines missed since its last answer in time
+        self.spans: deque[list[int]] = deque(maxlen=MAX_SPANS)  # [first, last]; last -1: open
         self.older_spans = 0
-        self.heard = 0               # the master's step when it last heard from it (demoted)
-        self.stalled = False         # too far behind: waited for, not demoted again until it answers
+        self.heard = 0  # the master's step when it last heard from it (demoted)
+        self.stalled = False  # too far behind: waited for, not demoted again until it answers
 
     @property
     def demoted(self) -> bool:
@@ -97,8 +97,7 @@ class SlaveFaults:
         self.spans[-1][1] = last
 
     def as_json(self) -> dict:
-        return {"missed": self.missed, "demoted_spans": [list(s) for s in self.spans],
-                "older_spans": self.older_spans}
+        return {"missed": self.missed, "demoted_spans": [list(s) for s in self.spans], "older_spans": self.older_spans}
 
 
 ENV = ("env", 0)
@@ -110,47 +109,55 @@ class Abort(Exception):
 
 
 class MasterService:
-    def __init__(self, cfg: RunConfig, spaces: Spaces, keys: Keys, out: Outbox, rx: Receiver,
-                 opts: MasterOptions, journal: JournalWriter | None = None):
+    def __init__(
+        self,
+        cfg: RunConfig,
+        spaces: Spaces,
+        keys: Keys,
+        out: Outbox,
+        rx: Receiver,
+        opts: MasterOptions,
+        journal: JournalWriter | None = None,
+    ):
         self.cfg, self.spaces, self.keys, self.out, self.rx = cfg, spaces, keys, out, rx
         self.journal = journal
-        self.clock = time.monotonic          # every deadline's clock (tests put a fake one)
+        self.clock = time.monotonic  # every deadline's clock (tests put a fake one)
         self.resend = opts.resend_ms / 1000.0
         self.waits = opts.on_slave_loss == "wait"
-        self.journal_path = opts.journal     # where a rejoining role's stream comes from
-        self.rejoins = opts.journal is not None and self.waits   # a lost env is waited for
-        self.env_lost: float | None = None   # since when the env is gone or rejoining
-        self.env_rejoining = False           # sent Start mid-run, awaiting its Ready
-        self.env_unconfirmed = False         # sent an EnvReplay, its answer not yet in
-        self.unconfirmed: set[int] = set()   # slaves sent a Replay, their answer not yet in
+        self.journal_path = opts.journal  # where a rejoining role's stream comes from
+        self.rejoins = opts.journal is not None and self.waits  # a lost env is waited for
+        self.env_lost: float | None = None  # since when the env is gone or rejoining
+        self.env_rejoining = False  # sent Start mid-run, awaiting its Ready
+        self.env_unconfirmed = False  # sent an EnvReplay, its answer not yet in
+        self.unconfirmed: set[int] = set()  # slaves sent a Replay, their answer not yet in
         # ((run, journal size), feedback, requests)
         self._streams: tuple[tuple[int, int | None], list, list] | None = None
         self.rejoin_timeout = opts.rejoin_timeout
         self.slave_timeout = opts.slave_timeout
-        self.lost: dict[int, float] = {}     # members lost mid-run, awaited to rejoin: since when
-        self.rejoining: set[int] = set()     # sent Start mid-run, awaiting their Ready
-        self.pending_fb: Feedback | None = None   # the Feedback awaiting answers (not yet journaled)
+        self.lost: dict[int, float] = {}  # members lost mid-run, awaited to rejoin: since when
+        self.rejoining: set[int] = set()  # sent Start mid-run, awaiting their Ready
+        self.pending_fb: Feedback | None = None  # the Feedback awaiting answers (not yet journaled)
         self.in_run = False
-        self.resent = 0                      # step messages sent again (answers missing)
-        self.resent_steps: deque[tuple[int, int]] = deque(maxlen=64)   # feedback resent
+        self.resent = 0  # step messages sent again (answers missing)
+        self.resent_steps: deque[tuple[int, int]] = deque(maxlen=64)  # feedback resent
         self.step_timeout, self.env_timeout = opts.step_timeout, opts.env_timeout
         self.ready_timeout = opts.ready_timeout
         self.latency = opts.link_latency
         self.progress_every = opts.progress_every
-        self.progress_out = True             # progress lines on stdout (a pipe to dsarsa up)
+        self.progress_out = True  # progress lines on stdout (a pipe to dsarsa up)
         self.demote_after = opts.demote_after
         self.drop = DropLog(log)
         self.ks = cfg.slave_ks
         self.prop_keys = {k: keys.proposal(k) for k in self.ks}
         self.limits = Limits(spaces.n_states, spaces.n_actions, max(self.ks))
         self.present: set[tuple[str, int]] = set()
-        self.saw_self = False                # its own token seen: its loss means the router's
-        self.members: set[int] = set()      # slaves taking part in the current run
+        self.saw_self = False  # its own token seen: its loss means the router's
+        self.members: set[int] = set()  # slaves taking part in the current run
         self.run = -1
         self.stopping = False
         self.early: deque[Observation] = deque()
         self.reports: dict[str, dict] = {}
-        self.events: list[str] = []               # the first MAX_EVENTS
+        self.events: list[str] = []  # the first MAX_EVENTS
         self.last_events: deque[str] = deque(maxlen=MAX_EVENTS)
         self.events_dropped = 0
         self.faults: dict[int, SlaveFaults] = {}
@@ -159,10 +166,10 @@ class MasterService:
         self.back: set[int] = set()
         self.sent: dict[tuple[int, int], float] = {}
         self.t0 = time.perf_counter()
-        self.run_seed: int | None = None          # the current run's seed
-        self.core: MasterCore | None = None       # the current run's core
-        self.partial: tuple[MasterCore, list] | None = None   # the current run's core and participants
-        self.run_t0: float | None = None          # when the current run started (perf_counter)
+        self.run_seed: int | None = None  # the current run's seed
+        self.core: MasterCore | None = None  # the current run's core
+        self.partial: tuple[MasterCore, list] | None = None  # the current run's core and participants
+        self.run_t0: float | None = None  # when the current run started (perf_counter)
         # What a resumed batch was rebuilt from (the journal's fold, the finished runs'
         # outputs and extras), for the driver that resumed it.
         self.resumed: tuple[Replayer, list[RunOutput], list[dict]] | None = None
@@ -196,12 +203,15 @@ class MasterService:
             self.drop(Drop("stale", f"{type(got.body).__name__} of run {got.run}"), item.key)
             return "drop", None
         body = got.body
-        if type(body) is Ready and body.role == "slave" and body.k in self.rejoining \
-                and item.key == self.keys.ready(f"slave/{body.k}"):
+        if (
+            type(body) is Ready
+            and body.role == "slave"
+            and body.k in self.rejoining
+            and item.key == self.keys.ready(f"slave/{body.k}")
+        ):
             self.replay_to(body.k)
             return "rejoin", None
-        if type(body) is Ready and body.role == "env" and self.env_rejoining \
-                and item.key == self.keys.ready("env"):
+        if type(body) is Ready and body.role == "env" and self.env_rejoining and item.key == self.keys.ready("env"):
             self.replay_env()
             return "rejoin", None
         return item.key, got.body
@@ -219,9 +229,8 @@ class MasterService:
         if who == ENV and self.in_run and not self.stopping and self.rejoins:
             if not alive:
                 self.env_lost, self.env_rejoining = self.clock(), False
-                self.event(f"env service lost (token gone); waiting up to {self.rejoin_timeout:g} s "
-                           "for it to rejoin")
-            else:                                       # restarted, or back after a router restart
+                self.event(f"env service lost (token gone); waiting up to {self.rejoin_timeout:g} s for it to rejoin")
+            else:  # restarted, or back after a router restart
                 if self.env_lost is None:
                     self.env_lost = self.clock()
                 self.env_rejoining = True
@@ -237,14 +246,24 @@ class MasterService:
             self.behind.discard(who[1])
             if self.journal_path is not None and self.waits:
                 self.lost[who[1]] = self.clock()
-                self.event(f"{name} lost (token gone); waiting up to {self.rejoin_timeout:g} s "
-                           "for it to rejoin (--on-slave-loss wait)")
+                self.event(
+                    f"{name} lost (token gone); waiting up to {self.rejoin_timeout:g} s "
+                    "for it to rejoin (--on-slave-loss wait)"
+                )
             else:
-                self.event(f"{name} lost (token gone); going on with {len(self.members)} slave(s)"
-                           + ("" if self.journal_path is None else "; it may rejoin"))
-        elif who[0] == "slave" and alive and self.in_run and not self.stopping \
-                and self.journal_path is not None and who[1] not in self.members:
-            self.rejoining.add(who[1])                 # a restarted (or late) slave: Start it
+                self.event(
+                    f"{name} lost (token gone); going on with {len(self.members)} slave(s)"
+                    + ("" if self.journal_path is None else "; it may rejoin")
+                )
+        elif (
+            who[0] == "slave"
+            and alive
+            and self.in_run
+            and not self.stopping
+            and self.journal_path is not None
+            and who[1] not in self.members
+        ):
+            self.rejoining.add(who[1])  # a restarted (or late) slave: Start it
             self.send_start()
             self.event(f"{name} present mid-run: sent Start, to rejoin from the journal")
         elif self.run >= 0 and who[0] != "master" and not self.stopping:
@@ -326,37 +345,43 @@ class MasterService:
             body = self.early.popleft()
             if (body.episode, body.step) == (episode, step):
                 return body
-            self.drop(Drop("stale", f"observation {body.episode}/{body.step}, "
-                                    f"expected {episode}/{step}"), self.keys.obs)
+            self.drop(
+                Drop("stale", f"observation {body.episode}/{body.step}, expected {episode}/{step}"), self.keys.obs
+            )
         deadline = self.clock() + self.env_timeout
         again = self._resend_at(deadline)
         key_out = self.keys.episode if isinstance(request, EpisodeStart) else self.keys.cmd
         while True:
             if ENV not in self.present or self.env_rejoining:
                 if not self.rejoins or self.env_lost is None:
-                    raise Abort(f"{self.gone('the env service is gone')} (its liveliness token vanished; "
-                                f"waiting for episode {episode} step {step})")
+                    raise Abort(
+                        f"{self.gone('the env service is gone')} (its liveliness token vanished; "
+                        f"waiting for episode {episode} step {step})"
+                    )
                 give_up = self.env_lost + self.rejoin_timeout
                 if self.clock() >= give_up:
-                    raise Abort(f"the env service is gone and did not rejoin within "
-                                f"{self.rejoin_timeout:g} s (waiting for episode {episode} step {step})")
+                    raise Abort(
+                        f"the env service is gone and did not rejoin within "
+                        f"{self.rejoin_timeout:g} s (waiting for episode {episode} step {step})"
+                    )
                 got = self.next_message(min(give_up, self.clock() + max(self.resend, 1.0)))
-                deadline = self.clock() + self.env_timeout     # its silence counts from its return
+                deadline = self.clock() + self.env_timeout  # its silence counts from its return
                 again = self._resend_at(deadline)
                 if got is None:
-                    if self.env_rejoining and ENV in self.present:   # its Ready may be lost
+                    if self.env_rejoining and ENV in self.present:  # its Ready may be lost
                         self.send_start()
                     continue
             else:
                 got = self.next_message(again)
                 if got is None:
                     if self.clock() >= deadline:
-                        raise Abort(f"env service silent for {self.env_timeout:g} s "
-                                    f"(waiting for episode {episode} step {step})")
-                    if self.env_unconfirmed:      # a rebuilt env's replay may be lost: all again
+                        raise Abort(
+                            f"env service silent for {self.env_timeout:g} s (waiting for episode {episode} step {step})"
+                        )
+                    if self.env_unconfirmed:  # a rebuilt env's replay may be lost: all again
                         self.replay_env(again=True)
                     else:
-                        self.send(key_out, request)                       # resend
+                        self.send(key_out, request)  # resend
                     self.resent += 1
                     again = self._resend_at(deadline)
                     continue
@@ -366,8 +391,13 @@ class MasterService:
                     self.env_unconfirmed = False
                     return body
                 older = (body.episode, body.step) < (episode, step)
-                self.drop(Drop("duplicate" if older else "stale", f"observation {body.episode}/"
-                                        f"{body.step}, expected {episode}/{step}"), key)
+                self.drop(
+                    Drop(
+                        "duplicate" if older else "stale",
+                        f"observation {body.episode}/{body.step}, expected {episode}/{step}",
+                    ),
+                    key,
+                )
             elif isinstance(body, Proposal):
                 if body.k in self.demoted:
                     self._heard(body)
@@ -399,18 +429,18 @@ class MasterService:
         self.pending_fb = fb
         size = -1
         while True:
-            if len(members) != size:           # a member may leave while we wait
+            if len(members) != size:  # a member may leave while we wait
                 size = len(members)
                 wait_for = (members - demoted) or members
                 have = len(wait_for & got.keys())
             if have >= len(wait_for) and not self.awaiting_rejoin():
                 break
             item = self.next_message(again)
-            if item is None and have >= len(wait_for):       # only a lost slave is awaited
+            if item is None and have >= len(wait_for):  # only a lost slave is awaited
                 deadline = again = self.clock() + self.resend
                 continue
             if item is None and self.clock() < deadline:
-                self.send(self.keys.feedback, fb)                         # resend
+                self.send(self.keys.feedback, fb)  # resend
                 self.replay_again(got.keys())
                 self.resent += 1
                 if not self.resent_steps or self.resent_steps[-1] != (episode, step):
@@ -420,14 +450,16 @@ class MasterService:
             if item is None:
                 if not self.members:
                     raise Abort(self.gone("every slave is gone"))
-                if got and self.waits:       # present but silent: wait on, resending
+                if got and self.waits:  # present but silent: wait on, resending
                     silent = sorted(wait_for - got.keys())
                     waited = self.clock() - began
                     if waited >= self.slave_timeout:
                         self.give_up(silent, waited)
                         continue
-                    self.event(f"slaves {silent} silent for {self.step_timeout:g} s at step {step}; "
-                               "waiting (--on-slave-loss wait)")
+                    self.event(
+                        f"slaves {silent} silent for {self.step_timeout:g} s at step {step}; "
+                        "waiting (--on-slave-loss wait)"
+                    )
                     deadline = self.clock() + self.step_timeout
                     again = self._resend_at(deadline)
                     continue
@@ -441,7 +473,7 @@ class MasterService:
             key, body = item
             if not isinstance(body, Proposal):
                 if key == self.keys.obs and isinstance(body, Observation):
-                    self.early.append(body)          # real-time mode: the env runs ahead
+                    self.early.append(body)  # real-time mode: the env runs ahead
                 continue
             if key != (prop_keys.get(body.k) or self.keys.proposal(body.k)):
                 self.drop(Drop("range", f"proposal of slave {body.k} on {key}"), key)
@@ -455,7 +487,7 @@ class MasterService:
                 self.drop(Drop("stale", f"conflicting or non-member proposal of slave {body.k}"), key)
             else:
                 got[body.k] = body
-                if self.unconfirmed:                 # only after a rejoin
+                if self.unconfirmed:  # only after a rejoin
                     self.unconfirmed.discard(body.k)
                 have += body.k in wait_for
                 if body.k in demoted:
@@ -486,10 +518,10 @@ class MasterService:
             return
         if self.pending_fb is not None:
             stream.append(self.pending_fb)
-        if stream and self.pending_fb is None:      # between steps: its answer is an echo
+        if stream and self.pending_fb is None:  # between steps: its answer is an echo
             self.resent_steps.append((stream[-1].episode, stream[-1].step))
         for i in range(0, len(stream), REPLAY_PART):
-            part = stream[i:i + REPLAY_PART]
+            part = stream[i : i + REPLAY_PART]
             self.send(self.keys.replay(k), Replay(k, i, i + len(part) == len(stream), part))
         if stream:
             self.unconfirmed.add(k)
@@ -516,7 +548,7 @@ class MasterService:
         except ConfigError as exc:
             raise Abort(f"the env service cannot rejoin: {exc}") from None
         for i in range(0, len(requests), REPLAY_PART):
-            part = requests[i:i + REPLAY_PART]
+            part = requests[i : i + REPLAY_PART]
             self.send(self.keys.env_replay, EnvReplay(i, i + len(part) == len(requests), part))
         self.env_unconfirmed = bool(requests)
         if not again:
@@ -530,9 +562,10 @@ class MasterService:
             self.members.discard(k)
             if self.journal_path is not None:
                 self.lost[k] = self.clock()
-            self.event(f"slave {k} silent for {waited:.0f} s (--slave-timeout): taken out; "
-                       + ("waiting for it to rejoin" if self.journal_path is not None else
-                          "going on without it"))
+            self.event(
+                f"slave {k} silent for {waited:.0f} s (--slave-timeout): taken out; "
+                + ("waiting for it to rejoin" if self.journal_path is not None else "going on without it")
+            )
             self.say(f"restart slave {k}")
 
     def say(self, line: str) -> None:
@@ -553,8 +586,10 @@ class MasterService:
             if now - since >= self.rejoin_timeout:
                 del self.lost[k]
                 self.rejoining.discard(k)
-                self.event(f"slave {k} did not rejoin within {self.rejoin_timeout:g} s; going on "
-                           f"with {len(self.members)} slave(s)")
+                self.event(
+                    f"slave {k} did not rejoin within {self.rejoin_timeout:g} s; going on "
+                    f"with {len(self.members)} slave(s)"
+                )
         return bool(self.lost)
 
     def confirm(self, fb) -> None:
@@ -574,23 +609,28 @@ class MasterService:
             if item is None:
                 if self.clock() >= deadline:
                     missing = sorted(wait_for - acked)
-                    self.event(f"slaves {missing} did not acknowledge the last step {fb.step} of "
-                               f"episode {fb.episode} within {self.step_timeout:g} s"
-                               + ("; waiting (--on-slave-loss wait)" if self.waits else ""))
+                    self.event(
+                        f"slaves {missing} did not acknowledge the last step {fb.step} of "
+                        f"episode {fb.episode} within {self.step_timeout:g} s"
+                        + ("; waiting (--on-slave-loss wait)" if self.waits else "")
+                    )
                     if not self.waits:
                         self.pending_fb = None
                         return
                     if self.clock() - began >= self.slave_timeout:
                         self.give_up(missing, self.clock() - began)
                     deadline = self.clock() + self.step_timeout
-                self.send(self.keys.feedback, fb)                         # resend
+                self.send(self.keys.feedback, fb)  # resend
                 self.replay_again(acked)
                 self.resent += 1
                 again = self._resend_at(deadline)
                 continue
             key, body = item
-            if isinstance(body, Ack) and key == self.prop_keys.get(body.k) \
-                    and (body.episode, body.step) == (fb.episode, fb.step):
+            if (
+                isinstance(body, Ack)
+                and key == self.prop_keys.get(body.k)
+                and (body.episode, body.step) == (fb.episode, fb.step)
+            ):
                 acked.add(body.k)
                 self.unconfirmed.discard(body.k)
 
@@ -607,7 +647,7 @@ class MasterService:
     def _account(self, step: int, answered) -> None:
         """Each member's fault record after a step's collection (counts, not entries)."""
         if self.members <= answered and not self.behind:
-            return                              # the common case: all in time, none behind
+            return  # the common case: all in time, none behind
         assert self.core is not None, "a step is collected during a run"
         n, back = self.core.steps, self.back
         for k in sorted(self.members):
@@ -620,13 +660,15 @@ class MasterService:
                 f.in_a_row, f.stalled = 0, False
                 self.behind.discard(k)
                 continue
-            if f.demoted:                    # not waited for: no deadline to miss
+            if f.demoted:  # not waited for: no deadline to miss
                 if n - f.heard > MAX_LEAD:
                     f.restore(n)
                     f.stalled = True
                     self.demoted.discard(k)
-                    self.event(f"slave {k} is {n - f.heard} steps behind: waited for again from "
-                               f"step {n + 1}, so that its backlog on the bus stays bounded")
+                    self.event(
+                        f"slave {k} is {n - f.heard} steps behind: waited for again from "
+                        f"step {n + 1}, so that its backlog on the bus stays bounded"
+                    )
                 continue
             f.missed += 1
             f.in_a_row += 1
@@ -634,16 +676,17 @@ class MasterService:
             if f.in_a_row >= self.demote_after and not f.stalled:
                 f.demote(n)
                 self.demoted.add(k)
-                self.event(f"slave {k} missed {f.in_a_row} deadlines in a row: not waited for "
-                           f"from step {n + 1}")
+                self.event(f"slave {k} missed {f.in_a_row} deadlines in a row: not waited for from step {n + 1}")
             elif f.in_a_row == 1:
                 self.event(f"slave {k} missed the {self.step_timeout:g} s deadline of step {step}")
         back.clear()
 
-    def run_episodes(self, core: MasterCore, participants: list, decision: deque,
-                     resumed: Replayer | None = None) -> None:
+    def run_episodes(
+        self, core: MasterCore, participants: list, decision: deque, resumed: Replayer | None = None
+    ) -> None:
         """Algorithm 2's loop (MasterLoop), its requests answered with messages; with
         `resumed`, the loop rebuilt from the journal, from its next request on."""
+
         def track(fb, proposals, chosen) -> None:
             if chosen is None:
                 return
@@ -660,27 +703,27 @@ class MasterService:
         if resumed is None:
             loop = build_loop(self.cfg, core, observers)
             request: Command | EpisodeStart | Finished = loop.start()
-        else:                                # its journaled steps are decided: observe the rest
+        else:  # its journaled steps are decided: observe the rest
             assert resumed.loop is not None and resumed.request is not None, "serve() resumes a run under way"
             loop, request = resumed.loop, resumed.request
             loop.observers = tuple(observers)
         self.in_run = True
         sent = self.sent
-        t_obs = 0.0                          # when the observation the command answers came
+        t_obs = 0.0  # when the observation the command answers came
         while not isinstance(request, Finished):
             if isinstance(request, EpisodeStart):
                 if journal is not None:
                     journal.episode(request.episode)
-                self.send(self.keys.episode, request)                     # line 5
+                self.send(self.keys.episode, request)  # line 5
                 obs = self.wait_obs(request.episode, 0, request)
             else:
-                self.send(self.keys.cmd, request)                         # line 8
+                self.send(self.keys.cmd, request)  # line 8
                 decision.append(time.perf_counter() - t_obs)
                 obs = self.wait_obs(request.episode, request.step + 1, request)
             t_obs = time.perf_counter()
             fb = loop.on_observation(obs)
-            self.send(self.keys.feedback, fb)                             # line 9
-            if self.demoted:                 # when it went out, to judge a demoted slave's answer
+            self.send(self.keys.feedback, fb)  # line 9
+            if self.demoted:  # when it went out, to judge a demoted slave's answer
                 sent[(fb.episode, fb.step)] = self.clock()
                 if len(sent) > MAX_LEAD:
                     del sent[next(iter(sent))]
@@ -698,12 +741,14 @@ class MasterService:
         rate = core.steps / max(time.perf_counter() - self.run_t0, 1e-9)
         slow = len(self.demoted)
         demoted = f" ({slow} not waited for)" if slow else ""
-        line = (f"run {self.run} step {core.steps} episode {len(core.record.episode_lengths)} "
-                f"estimated delay {est} slaves {len(self.members)}{demoted} {rate:,.0f} steps/s")
+        line = (
+            f"run {self.run} step {core.steps} episode {len(core.record.episode_lengths)} "
+            f"estimated delay {est} slaves {len(self.members)}{demoted} {rate:,.0f} steps/s"
+        )
         if self.progress_out:
             try:
                 print(line, flush=True)
-            except (BrokenPipeError, OSError):       # the reader (dsarsa up) is gone: log only
+            except (BrokenPipeError, OSError):  # the reader (dsarsa up) is gone: log only
                 self.progress_out = False
                 log.warning("stdout is closed: progress goes to this log only")
         if not self.progress_out:
@@ -714,7 +759,7 @@ class MasterService:
         # Parts are grouped by the count they claim, so a stray part cannot spoil the real set.
         groups: dict[int, dict[int, EnvReport]] = {}
         deadline = self.clock() + self.env_timeout
-        every = max(1.0, self.resend)        # a report may be many parts: resend End slowly
+        every = max(1.0, self.resend)  # a report may be many parts: resend End slowly
         again = min(deadline, self.clock() + every)
         while True:
             got = self.next_message(again)
@@ -730,12 +775,17 @@ class MasterService:
                     self.drop(Drop("range", f"env report part {body.part}: lists of unequal length"), key)
                     continue
                 parts = groups.setdefault(body.parts, {})
-                parts[body.part] = body            # part < parts: decode checked it
+                parts[body.part] = body  # part < parts: decode checked it
                 if len(parts) == body.parts:
                     ordered = [parts[i] for i in range(body.parts)]
-                    return EnvReport(0, 1, [x for p in ordered for x in p.lags],
-                                     [x for p in ordered for x in p.command_steps],
-                                     [x for p in ordered for x in p.applied_steps], ordered[0].drops)
+                    return EnvReport(
+                        0,
+                        1,
+                        [x for p in ordered for x in p.lags],
+                        [x for p in ordered for x in p.command_steps],
+                        [x for p in ordered for x in p.applied_steps],
+                        ordered[0].drops,
+                    )
 
     def run_one(self, run: int, resumed: Replayer | None = None) -> tuple[RunOutput, dict]:
         """Run `run` of the batch; with `resumed`, the run as its journal left it."""
@@ -747,16 +797,17 @@ class MasterService:
         if self.journal is not None and resumed is None:
             self.journal.run(run, seed)
         self.faults = {k: SlaveFaults() for k in self.ks}
-        self.demoted, self.behind = set(), set()    # members not waited for; with misses
-        self.back = set()                           # demoted members that answered in time
-        self.sent = {}                              # feedback send times, while some are demoted
-        self.rx.set_link(DelayedIntake(self.latency, generator(seed, "link", 1))
-                         if self.latency.active else None, (self.keys.obs,))
+        self.demoted, self.behind = set(), set()  # members not waited for; with misses
+        self.back = set()  # demoted members that answered in time
+        self.sent = {}  # feedback send times, while some are demoted
+        self.rx.set_link(
+            DelayedIntake(self.latency, generator(seed, "link", 1)) if self.latency.active else None, (self.keys.obs,)
+        )
         self.run_t0 = time.perf_counter()
         participants: list = [] if resumed is None else resumed.parts
         decision: deque[float] = deque(maxlen=DECISIONS)
         self.partial = (core, participants)
-        if resumed is not None:              # every role rebuilt from the journal, then on
+        if resumed is not None:  # every role rebuilt from the journal, then on
             self.in_run = True
             self.replay_env()
             for k in sorted(self.members):
@@ -766,14 +817,19 @@ class MasterService:
         elapsed = time.perf_counter() - self.run_t0
         self.progress(core)
         rep = self.env_report(core.steps)
-        extra = {"participants": participants, "env_lags": rep.lags,
-                 "experienced_delay": experienced(rep.lags, rep.command_steps, rep.applied_steps),
-                 "command_steps": rep.command_steps,
-                 "applied_steps": rep.applied_steps, "env_drops": rep.drops,
-                 "steps_per_s": core.steps / max(elapsed, 1e-9),
-                 "decision_ms": {q: float(np.percentile(decision, int(q[1:]))) * 1000 if decision else None
-                                 for q in ("p50", "p99")},
-                 "slave_faults": {str(k): f.as_json() for k, f in sorted(self.faults.items()) if f.missed}}
+        extra = {
+            "participants": participants,
+            "env_lags": rep.lags,
+            "experienced_delay": experienced(rep.lags, rep.command_steps, rep.applied_steps),
+            "command_steps": rep.command_steps,
+            "applied_steps": rep.applied_steps,
+            "env_drops": rep.drops,
+            "steps_per_s": core.steps / max(elapsed, 1e-9),
+            "decision_ms": {
+                q: float(np.percentile(decision, int(q[1:]))) * 1000 if decision else None for q in ("p50", "p99")
+            },
+            "slave_faults": {str(k): f.as_json() for k, f in sorted(self.faults.items()) if f.missed},
+        }
         return RunOutput(core.record, rep.lags), extra
 
     def stop(self, reason: str) -> None:
@@ -783,9 +839,9 @@ class MasterService:
         deadline = self.clock() + 2.0
 
         def missing() -> set[str]:
-            want = ({"env"} if ENV in self.present else set()) | {
-                f"slave{k}" for r, k in self.present if r == "slave"}
+            want = ({"env"} if ENV in self.present else set()) | {f"slave{k}" for r, k in self.present if r == "slave"}
             return want - self.reports.keys()
+
         while True:
             self.send(self.keys.stop, Stop(reason))
             again = min(deadline, self.clock() + max(self.resend, 0.5))
@@ -795,17 +851,25 @@ class MasterService:
                 return
 
 
-def write_results(cfg: RunConfig, path, outputs, extras, svc: MasterService, error: str | None,
-                  partial: dict | None) -> dict:
+def write_results(
+    cfg: RunConfig, path, outputs, extras, svc: MasterService, error: str | None, partial: dict | None
+) -> dict:
     data = results(cfg, outputs + [None] * (cfg.runs - len(outputs)))
     for run, extra in zip(data["runs"], extras):
         run.update(extra)
     data["distributed"] = {
-        "run_id": svc.keys.run_id, "slaves": svc.ks, "step_timeout": svc.step_timeout,
-        "demote_after": svc.demote_after, "link_latency_ms": str(svc.latency),
-        "resend_ms": svc.resend * 1000.0, "resent": svc.resent,
-        "events": svc.events + list(svc.last_events), "events_not_kept": svc.events_dropped,
-        "drops": {"master": svc.drop.counts, **svc.reports}, "error": error}
+        "run_id": svc.keys.run_id,
+        "slaves": svc.ks,
+        "step_timeout": svc.step_timeout,
+        "demote_after": svc.demote_after,
+        "link_latency_ms": str(svc.latency),
+        "resend_ms": svc.resend * 1000.0,
+        "resent": svc.resent,
+        "events": svc.events + list(svc.last_events),
+        "events_not_kept": svc.events_dropped,
+        "drops": {"master": svc.drop.counts, **svc.reports},
+        "error": error,
+    }
     if partial is not None:
         data["partial_run"] = partial
     write_json(path, data)
@@ -829,8 +893,10 @@ def resume(cfg: RunConfig, opts: MasterOptions, run_id: str, env_replay: DeriveE
         head = folded.out.header
         assert head is not None, "read() yields the header first"
         require(head.run_id == run_id, f"--resume: the journal is of run {head.run_id}, not {run_id}")
-        require(head.config == cfg.to_dict(), "--resume: the journal's config is not this run's "
-                "(resume with the flags the run was started with)")
+        require(
+            head.config == cfg.to_dict(),
+            "--resume: the journal's config is not this run's (resume with the flags the run was started with)",
+        )
     except BaseException:
         journal.abandon()
         raise
@@ -842,17 +908,25 @@ def resume(cfg: RunConfig, opts: MasterOptions, run_id: str, env_replay: DeriveE
     except (OSError, ValueError, AttributeError):
         pass
     extras = []
-    for i, (output, parts, (lags, cs, ap)) in enumerate(zip(folded.out.outputs, folded.out.participants,
-                                                             folded.out.env)):
-        live = old[i] if i < len(old) and isinstance(old[i], dict) \
-            and old[i].get("seed") == output.record.seed else {}
+    for i, (output, parts, (lags, cs, ap)) in enumerate(
+        zip(folded.out.outputs, folded.out.participants, folded.out.env)
+    ):
+        live = old[i] if i < len(old) and isinstance(old[i], dict) and old[i].get("seed") == output.record.seed else {}
         extra = {k: v for k, v in live.items() if k not in STANDARD}
-        extra.update({"participants": parts, "env_lags": lags, "experienced_delay": experienced(lags, cs, ap),
-                      "command_steps": cs, "applied_steps": ap})
+        extra.update(
+            {
+                "participants": parts,
+                "env_lags": lags,
+                "experienced_delay": experienced(lags, cs, ap),
+                "command_steps": cs,
+                "applied_steps": ap,
+            }
+        )
         extras.append(extra)
     n = len(folded.out.outputs)
-    at = (f", run {folded.run} at step {folded.core.steps}"
-          if folded.loop is not None and folded.core is not None else "")
+    at = (
+        f", run {folded.run} at step {folded.core.steps}" if folded.loop is not None and folded.core is not None else ""
+    )
     log.info("resuming: %d finished run(s)%s", n, at)
     return journal, folded, list(folded.out.outputs), extras
 
@@ -861,8 +935,9 @@ def _interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
-def serve(cfg: RunConfig, spaces: Spaces, opts: MasterOptions, run_id: str, link: Link,
-          env_replay: DeriveEnv | None = None) -> int:
+def serve(
+    cfg: RunConfig, spaces: Spaces, opts: MasterOptions, run_id: str, link: Link, env_replay: DeriveEnv | None = None
+) -> int:
     """Run the batch of `cfg`, in a world of `spaces`, as the master of run `run_id`; write
     opts.out; exit status. `env_replay` re-derives a finished run's env measurements when
     the master resumes (opts.resume needs it)."""
@@ -875,13 +950,13 @@ def serve(cfg: RunConfig, spaces: Spaces, opts: MasterOptions, run_id: str, link
             raise ConfigError("--resume: the master needs the env's replay to resume")
         journal, resumed, outputs, extras = resume(cfg, opts, run_id, env_replay)
     elif opts.journal is not None:
-        header = Header(run_id, cfg.to_dict(), cfg.seed, str(path.resolve()),
-                        time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+        header = Header(
+            run_id, cfg.to_dict(), cfg.seed, str(path.resolve()), time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        )
         try:
             journal = JournalWriter.create(opts.journal, header)
         except OSError as exc:
-            raise ConfigError(f"--journal {str(opts.journal)!r} cannot be written "
-                              f"({exc.strerror or exc})") from None
+            raise ConfigError(f"--journal {str(opts.journal)!r} cannot be written ({exc.strerror or exc})") from None
     signal.signal(signal.SIGTERM, _interrupt)
     with open_session(link) as session:
         inbox, out = Inbox(session, keys.to_master, keys.wake("master")), Outbox(session)
@@ -892,8 +967,9 @@ def serve(cfg: RunConfig, spaces: Spaces, opts: MasterOptions, run_id: str, link
         try:
             svc.wait_present()
             for run in range(len(outputs), cfg.runs):
-                output, extra = svc.run_one(run, resumed if resumed is not None
-                                            and resumed.loop is not None and resumed.run == run else None)
+                output, extra = svc.run_one(
+                    run, resumed if resumed is not None and resumed.loop is not None and resumed.run == run else None
+                )
                 outputs.append(output)
                 extras.append(extra)
                 if journal is not None:
@@ -917,10 +993,11 @@ def serve(cfg: RunConfig, spaces: Spaces, opts: MasterOptions, run_id: str, link
             out.close()
     if error:
         if error.startswith("interrupted"):
-            print(f"dsarsa master: interrupted; wrote {len(data['runs'])} finished run(s) and the "
-                  f"partial one to {path}", file=sys.stderr)
+            print(
+                f"dsarsa master: interrupted; wrote {len(data['runs'])} finished run(s) and the partial one to {path}",
+                file=sys.stderr,
+            )
             return 130
-        print(f"dsarsa master: error: {error}; wrote {len(data['runs'])} finished run(s) to {path}",
-              file=sys.stderr)
+        print(f"dsarsa master: error: {error}; wrote {len(data['runs'])} finished run(s) to {path}", file=sys.stderr)
         return 1
     return 0

@@ -72,21 +72,24 @@ class LearnerOptions:
         require(0 < self.alpha <= 1, f"--alpha must be in (0, 1], got {self.alpha}")
         require(0 <= self.gamma <= 1, f"--gamma must be in [0, 1], got {self.gamma}")
         require(0 <= self.lam <= 1, f"--lam must be in [0, 1], got {self.lam}")
-        require(self.confidence_scope in ("episode", "run"),
-                f"--confidence-scope must be episode or run, got {self.confidence_scope!r}")
-        require(self.confidence_window >= 0,
-                f"--confidence-window must be >= 0, got {self.confidence_window}")
-        require(self.warmup_bootstrap in ("sarsa", "greedy"),
-                "warmup_bootstrap must be 'sarsa' (the paper) or 'greedy' (a diagnostic), "
-                f"got {self.warmup_bootstrap!r}")
+        require(
+            self.confidence_scope in ("episode", "run"),
+            f"--confidence-scope must be episode or run, got {self.confidence_scope!r}",
+        )
+        require(self.confidence_window >= 0, f"--confidence-window must be >= 0, got {self.confidence_window}")
+        require(
+            self.warmup_bootstrap in ("sarsa", "greedy"),
+            f"warmup_bootstrap must be 'sarsa' (the paper) or 'greedy' (a diagnostic), got {self.warmup_bootstrap!r}",
+        )
 
 
 def check_next(fb: Feedback, episode: int, last: int) -> None:
     """Refuse a Feedback that is not step `last` + 1 of `episode` with an executed action:
     a slave's history grows by one step per Feedback, in order (lines 4-7 start it at step 0)."""
     if fb.episode != episode or fb.step != last + 1 or fb.action == NO_ACTION:
-        raise ValueError(f"feedback out of order: episode {fb.episode} step {fb.step}, "
-                         f"expected episode {episode} step {last + 1}")
+        raise ValueError(
+            f"feedback out of order: episode {fb.episode} step {fb.step}, expected episode {episode} step {last + 1}"
+        )
 
 
 class Algorithm1Step:
@@ -133,8 +136,9 @@ class DSarsaBank(Algorithm1Step):
     #: the live list's first size, per slave (it grows as needed).
     LIVE_START = 64
 
-    def __init__(self, n_states: int, n_actions: int, ks: list[int], options: LearnerOptions,
-                 rngs: list[np.random.Generator]):
+    def __init__(
+        self, n_states: int, n_actions: int, ks: list[int], options: LearnerOptions, rngs: list[np.random.Generator]
+    ):
         ks = [int(k) for k in ks]
         require(len(ks) >= 1 and all(k >= 0 for k in ks), f"slave delays must be >= 0, got {ks}")
         require(ks == sorted(set(ks)), f"slave delays must be strictly increasing, got {ks}")
@@ -145,19 +149,22 @@ class DSarsaBank(Algorithm1Step):
         K, S, A = len(ks), n_states, n_actions
         self._k = np.array(ks, dtype=np.int64)
         self._rows = np.arange(K)
-        self.Q = np.zeros((K, S, A))                     # lines 1-3
+        self.Q = np.zeros((K, S, A))  # lines 1-3
         # The traces: dense, or (a large bank) only the live ones (see the module docstring).
         self.sparse_traces = K * S * A > self.SPARSE_TRACES
         if self.sparse_traces:
             cap = self.LIVE_START * K
-            self._live = np.empty(cap, dtype=np.int64)   # flat (slave, s, a) of each live trace
-            self._lv = np.empty(cap)                     # its value
-            self._lrow = np.empty(cap, dtype=np.int64)   # its slave
+            self._live = np.empty(cap, dtype=np.int64)  # flat (slave, s, a) of each live trace
+            self._lv = np.empty(cap)  # its value
+            self._lrow = np.empty(cap, dtype=np.int64)  # its slave
             self._nlive = 0
-            self._pos = np.full(K * S * A, -1, dtype=np.int64)   # where a pair is live, or -1
+            self._pos = np.full(K * S * A, -1, dtype=np.int64)  # where a pair is live, or -1
             self._arange_a = np.arange(A)
-            self._traces, self._add_q, self._reset_traces = (   # type: ignore[method-assign]  # the sparse forms, bound once per bank
-                self._traces_sparse, self._add_q_sparse, self._reset_traces_sparse)
+            self._traces, self._add_q, self._reset_traces = (  # type: ignore[method-assign]  # the sparse forms, bound once per bank
+                self._traces_sparse,
+                self._add_q_sparse,
+                self._reset_traces_sparse,
+            )
         else:
             self._e = np.zeros((K, S, A))
             self._ef = self._e.reshape(-1)
@@ -167,20 +174,19 @@ class DSarsaBank(Algorithm1Step):
         # Most likely successor of (s, a). Unseen pairs predict s itself (our choice, the
         # paper is silent); ties in P̂ go to the lowest state index (our choice).
         self.ml = np.broadcast_to(np.arange(S)[None, :, None], (K, S, A)).copy()
-        states = list(range(S))                          # one int object per state, shared
-        self._ml_list = [[[s] * A for s in states] for _ in range(K)]   # mirror for rollouts
-        self.hits = np.zeros(K, dtype=np.int64)          # t
-        self.tries = np.zeros(K, dtype=np.int64)         # T
-        self._window = (np.zeros((K, options.confidence_window), dtype=bool)
-                        if options.confidence_window else None)
+        states = list(range(S))  # one int object per state, shared
+        self._ml_list = [[[s] * A for s in states] for _ in range(K)]  # mirror for rollouts
+        self.hits = np.zeros(K, dtype=np.int64)  # t
+        self.tries = np.zeros(K, dtype=np.int64)  # T
+        self._window = np.zeros((K, options.confidence_window), dtype=bool) if options.confidence_window else None
         self._uniforms = UniformStream(rngs)
         self._gl = options.gamma * options.lam
         # The tails of the episode's history, each ending at the last step n observed.
-        self._states: list[int] = []                     # ..., s_{n-1}, s_n
-        self._actions: list[int] = []                    # ..., a_{n-2}, a_{n-1}
-        self._rewards: list[float] = []                  # ..., r_{n-1}, r_n
-        self._keep = ks[-1] + 2                          # a_{n-kmax-2}, ..., a_{n-1}
-        self._n = -1                                     # the last step observed
+        self._states: list[int] = []  # ..., s_{n-1}, s_n
+        self._actions: list[int] = []  # ..., a_{n-2}, a_{n-1}
+        self._rewards: list[float] = []  # ..., r_{n-1}, r_n
+        self._keep = ks[-1] + 2  # a_{n-kmax-2}, ..., a_{n-1}
+        self._n = -1  # the last step observed
         self._trim_at = self.TRIM_EVERY
         # _actions as a numpy array for `take`: both hold a_j at index j - _off.
         self._acts = np.zeros(self._keep + self.TRIM_EVERY, dtype=np.int64)
@@ -191,7 +197,7 @@ class DSarsaBank(Algorithm1Step):
         self._base = self._rows * (S * A)
         self._minus_k = -self._k
         self._conf = np.zeros(K)
-        if options.warmup_bootstrap == "greedy":     # chosen once: the paper's rule pays nothing
+        if options.warmup_bootstrap == "greedy":  # chosen once: the paper's rule pays nothing
             self._learn = self._learn_greedy_warmup  # type: ignore[method-assign]  # bound once per instance
 
     # -- public ----------------------------------------------------------------------
@@ -225,7 +231,7 @@ class DSarsaBank(Algorithm1Step):
             n = np.minimum(self.tries[:m], self._window.shape[1])
             self._conf[:m] = self._window[:m].sum(axis=1) / n
         else:
-            self._conf[:m] = self.hits[:m] / self.tries[:m]    # conf_n <- t / T
+            self._conf[:m] = self.hits[:m] / self.tries[:m]  # conf_n <- t / T
 
     def _propose(self, episode: int, n: int) -> list[Proposal]:
         actions = self._choose(n)
@@ -235,7 +241,7 @@ class DSarsaBank(Algorithm1Step):
     # -- steps of Algorithm 1 ---------------------------------------------------------
     def _record(self, fb: Feedback) -> int:
         n = fb.step
-        if n == 0:                                        # lines 4-7 (and the slave's t, T)
+        if n == 0:  # lines 4-7 (and the slave's t, T)
             self.episode = fb.episode
             self._reset_traces()
             self._states, self._actions, self._rewards = [fb.state], [], [0.0]
@@ -249,10 +255,10 @@ class DSarsaBank(Algorithm1Step):
             return 0
         check_next(fb, self.episode, self._n)
         self._n = n
-        self._acts[n - 1 - self._off] = fb.action         # a_{n-1}, executed by the master
+        self._acts[n - 1 - self._off] = fb.action  # a_{n-1}, executed by the master
         self._actions.append(fb.action)
-        self._rewards.append(fb.reward)                   # r_n
-        self._states.append(fb.state)                     # s_n
+        self._rewards.append(fb.reward)  # r_n
+        self._states.append(fb.state)  # s_n
         if n >= self._trim_at:
             self._trim(n)
         return n
@@ -261,9 +267,9 @@ class DSarsaBank(Algorithm1Step):
         """Cut the history back to what steps n and n+1 read."""
         del self._states[:-3]
         del self._rewards[:-2]
-        del self._actions[:-self._keep]
-        off, self._off = self._off, max(0, n - self._keep)      # _actions[0] is a_{_off}
-        self._acts[:n - self._off] = self._acts[self._off - off:n - off].copy()
+        del self._actions[: -self._keep]
+        off, self._off = self._off, max(0, n - self._keep)  # _actions[0] is a_{_off}
+        self._acts[: n - self._off] = self._acts[self._off - off : n - off].copy()
         self._trim_at = n + self.TRIM_EVERY
 
     def _active(self, n: int) -> int:
@@ -282,41 +288,41 @@ class DSarsaBank(Algorithm1Step):
         states = self._states
         s2, s1, s0 = states[-3], states[-2], states[-1]
         at = (self._minus_k if whole else self._minus_k[:m]) + (n - 2 - self._off)
-        b = self._acts.take(at)                           # a_{n-k-2}
-        c = self._acts.take(at + 1)                       # a_{n-k-1}
-        at2 = base + s2 * A + b                           # flat index of (s_{n-2}, a_{n-k-2})
-        at1 = base + s1 * A + c                           # flat index of (s_{n-1}, a_{n-k-1})
-        self._traces(m, s2, at2)                          # lines 12-17
+        b = self._acts.take(at)  # a_{n-k-2}
+        c = self._acts.take(at + 1)  # a_{n-k-1}
+        at2 = base + s2 * A + b  # flat index of (s_{n-2}, a_{n-k-2})
+        at1 = base + s1 * A + c  # flat index of (s_{n-1}, a_{n-k-1})
+        self._traces(m, s2, at2)  # lines 12-17
         Qf = self._Qf
-        delta = self._rewards[-2] + o.gamma * Qf.take(at1) - Qf.take(at2)     # line 18
-        self._add_q(m, o.alpha * delta)                   # lines 19-20
+        delta = self._rewards[-2] + o.gamma * Qf.take(at1) - Qf.take(at2)  # line 18
+        self._add_q(m, o.alpha * delta)  # lines 19-20
         if not o.predict:
             return
-        guess = self._mlf.take(at1)                       # ŝ_n = Predict(s_{n-1}, {a_{n-k-1}})
+        guess = self._mlf.take(at1)  # ŝ_n = Predict(s_{n-1}, {a_{n-k-1}})
         hit = guess == s0
-        self.hits[:m] += hit                              # if ŝ_n = s_n then t <- t + 1
-        self.tries[:m] += 1                               # T <- T + 1
+        self.hits[:m] += hit  # if ŝ_n = s_n then t <- t + 1
+        self.tries[:m] += 1  # T <- T + 1
         if self._window is not None:
             self._window[:m] = np.roll(self._window[:m], -1, axis=1)
             self._window[:m, -1] = hit
-        self._update_confidence(m)                        # conf_n <- t / T
-        self._memorize(at1, guess, s0)                    # line 21
+        self._update_confidence(m)  # conf_n <- t / T
+        self._memorize(at1, guess, s0)  # line 21
 
     def _learn_greedy_warmup(self, n: int) -> None:
         """_learn with warmup_bootstrap="greedy" (a diagnostic, not the paper's): for the
         slaves with k+2 <= n < 2k+3, line 18 reads max_a Q(s_{n-1}, a) in place of
         Q(s_{n-1}, a_{n-k-1}), which keeps only the update's own change afterwards."""
         m = self._active(n)
-        lo = bisect_left(self.ks, (n - 1) // 2)          # n < 2k + 3
+        lo = bisect_left(self.ks, (n - 1) // 2)  # n < 2k + 3
         if lo >= m:
             return DSarsaBank._learn(self, n)
         rows, k = self._rows[lo:m], self._k[lo:m]
         s1 = self._states[-2]
-        c = self._acts[n - k - 1 - self._off]            # a_{n-k-1}
+        c = self._acts[n - k - 1 - self._off]  # a_{n-k-1}
         held, best = self.Q[rows, s1, c], self.Q[rows, s1].max(axis=1)
-        self.Q[rows, s1, c] = best                       # line 18 reads Q(s_{n-1}, a_{n-k-1})
+        self.Q[rows, s1, c] = best  # line 18 reads Q(s_{n-1}, a_{n-k-1})
         DSarsaBank._learn(self, n)
-        self.Q[rows, s1, c] += held - best               # keep the update's own change
+        self.Q[rows, s1, c] += held - best  # keep the update's own change
 
     def _memorize(self, at: np.ndarray, old: np.ndarray, s_next: int) -> None:
         """Memorize(s, a, s') for each slave's (s, a) at flat index `at`, keeping the
@@ -327,7 +333,7 @@ class DSarsaBank(Algorithm1Step):
             row = flat * S
             c_new = counts.get(row + s_next, 0) + 1
             counts[row + s_next] = c_new
-            c_old = counts.get(row + o, 0)               # c_new itself if o is s_next
+            c_old = counts.get(row + o, 0)  # c_new itself if o is s_next
             if c_new > c_old or (c_new == c_old and s_next < o):
                 self._mlf[flat] = s_next
                 i, rest = divmod(flat, S * A)
@@ -335,13 +341,13 @@ class DSarsaBank(Algorithm1Step):
 
     def _terminal(self, n: int) -> None:
         """The final transition into a terminal s_n: δ = r_n - Q(s_{n-1}, a_{n-k-1})."""
-        m = bisect_right(self.ks, n - 1)                  # n >= k + 1
+        m = bisect_right(self.ks, n - 1)  # n >= k + 1
         if m == 0:
             return
         k = self._k[:m]
         s1 = self._states[-2]
-        c = self._acts[n - k - 1 - self._off]             # a_{n-k-1}
-        at = self._base[:m] + s1 * self.n_actions + c     # flat index of (s_{n-1}, a_{n-k-1})
+        c = self._acts[n - k - 1 - self._off]  # a_{n-k-1}
+        at = self._base[:m] + s1 * self.n_actions + c  # flat index of (s_{n-1}, a_{n-k-1})
         self._traces(m, s1, at)
         delta = self._rewards[-1] - self._Qf.take(at)
         self._add_q(m, self.opt.alpha * delta)
@@ -369,11 +375,11 @@ class DSarsaBank(Algorithm1Step):
     # 0.0 as in the dense form.
     def _traces_sparse(self, m: int, s: int, at: np.ndarray) -> None:
         n, lv, pos = self._nlive, self._lv, self._pos
-        lv[:n] *= self._gl                                # line 17, on the live traces
-        if self.opt.clear_traces:                         # lines 14-15
+        lv[:n] *= self._gl  # line 17, on the live traces
+        if self.opt.clear_traces:  # lines 14-15
             where = pos.take((self._base[:m] + s * self.n_actions)[:, None] + self._arange_a)
             lv[where[where >= 0]] = 0.0
-        where = pos.take(at)                              # lines 12-13
+        where = pos.take(at)  # lines 12-13
         lv[where[where >= 0]] = 1.0
         new = at[where < 0]
         if new.size:
@@ -394,22 +400,22 @@ class DSarsaBank(Algorithm1Step):
                 self._lrow = np.empty(cap, dtype=np.int64)
             self._live[:n], self._lv[:n], self._lrow[:n] = live, lv, lrow
             self._pos[live] = np.arange(n)
-        self._live[n:n + k] = new
-        self._lv[n:n + k] = 1.0
-        self._lrow[n:n + k] = new // self.Q[0].size
+        self._live[n : n + k] = new
+        self._lv[n : n + k] = 1.0
+        self._lrow[n : n + k] = new // self.Q[0].size
         self._pos[new] = np.arange(n, n + k)
         self._nlive = n + k
 
     def _add_q_sparse(self, m: int, ad: np.ndarray) -> None:
         n = self._nlive
         if n:
-            if m < len(self.ks):              # the others have no live trace: αδ = 0 adds 0
+            if m < len(self.ks):  # the others have no live trace: αδ = 0 adds 0
                 ad = np.concatenate((ad, np.zeros(len(self.ks) - m)))
             live, Qf = self._live[:n], self._Qf
             Qf.put(live, Qf.take(live) + ad.take(self._lrow[:n]) * self._lv[:n])
 
     def _reset_traces_sparse(self) -> None:
-        self._pos[self._live[:self._nlive]] = -1
+        self._pos[self._live[: self._nlive]] = -1
         self._nlive = 0
 
     def predicted_states(self, n: int) -> np.ndarray:
@@ -429,10 +435,10 @@ class DSarsaBank(Algorithm1Step):
             if k == 0:
                 continue
             if n < k + 2 and not self.opt.early_predict:
-                break                                      # ks sorted: the rest wait too
+                break  # ks sorted: the rest wait too
             table = self._ml_list[i]
             s = s_now
-            for a in acts[-k:]:                           # the pending a_{max(0,n-k)..n-1}
+            for a in acts[-k:]:  # the pending a_{max(0,n-k)..n-1}
                 s = table[s][a]
             out[i] = s
         return np.array(out)

@@ -27,35 +27,48 @@ def check_learners(cfg: RunConfig, spaces: Spaces) -> None:
     """The learners of cfg fit a world of `spaces`: MBS+R-max has an R_max, and the tables
     fit in memory."""
     if cfg.algo == "mbs-rmax":
-        require(rmax_reward(cfg, spaces) is not None,
-                f"--algo mbs-rmax needs R_max, and {cfg.world} declares no reward range: give --rmax-r R")
+        require(
+            rmax_reward(cfg, spaces) is not None,
+            f"--algo mbs-rmax needs R_max, and {cfg.world} declares no reward range: give --rmax-r R",
+        )
     S, A = spaces.n_states, spaces.n_actions
     # What a learner allocates up front, per slave: Q, the traces and ml, S x A entries of
     # 8 bytes each; MBS+R-max also plans on float S x A x S arrays (about three). The sparse
     # count model grows with the transitions seen, not with S², and is not counted here.
     dense = cfg.algo == "mbs-rmax"
     need = cfg.n_slaves * S * A * 8 * (3 + (3 * S if dense else 0))
-    require(need <= MODEL_LIMIT,
-            f"model too large: {cfg.n_slaves} slave(s) x {S} states x {A} actions"
-            f"{f' x {S} states' if dense else ''} needs {need / 2**20:,.0f} MiB up front, "
-            f"limit {MODEL_LIMIT / 2**20:,.0f} MiB (lower --h, --kmax or the maze size)")
+    require(
+        need <= MODEL_LIMIT,
+        f"model too large: {cfg.n_slaves} slave(s) x {S} states x {A} actions"
+        f"{f' x {S} states' if dense else ''} needs {need / 2**20:,.0f} MiB up front, "
+        f"limit {MODEL_LIMIT / 2**20:,.0f} MiB (lower --h, --kmax or the maze size)",
+    )
 
 
 def learner_options(cfg: RunConfig) -> LearnerOptions:
     """Algorithm 1's settings for cfg; Schuitema's dSARSA(λ) is the same slave with no
     prediction and its traces not cleared."""
     schuitema = cfg.algo == "dsarsa"
-    assert cfg.alpha is not None and cfg.gamma is not None and cfg.lam is not None and cfg.policy is not None, \
+    assert cfg.alpha is not None and cfg.gamma is not None and cfg.lam is not None and cfg.policy is not None, (
         "resolve() sets alpha, gamma, lam and the policy of every learner but MBS+R-max"
+    )
     return LearnerOptions(
-        alpha=cfg.alpha, gamma=cfg.gamma, lam=cfg.lam, policy=Policy.parse(cfg.policy),
-        predict=not schuitema, clear_traces=not schuitema,
-        confidence_scope=cfg.confidence_scope, confidence_window=cfg.confidence_window,
-        early_predict=cfg.early_predict, terminal_update=cfg.terminal_update)
+        alpha=cfg.alpha,
+        gamma=cfg.gamma,
+        lam=cfg.lam,
+        policy=Policy.parse(cfg.policy),
+        predict=not schuitema,
+        clear_traces=not schuitema,
+        confidence_scope=cfg.confidence_scope,
+        confidence_window=cfg.confidence_window,
+        early_predict=cfg.early_predict,
+        terminal_update=cfg.terminal_update,
+    )
 
 
-def build_learner(cfg: RunConfig, spaces: Spaces, seed: int, ks: Sequence[int] | None = None,
-                  options: LearnerOptions | None = None) -> Learner:
+def build_learner(
+    cfg: RunConfig, spaces: Spaces, seed: int, ks: Sequence[int] | None = None, options: LearnerOptions | None = None
+) -> Learner:
     """One learner object for the slaves `ks` (default: all of the run's slaves);
     `options` replaces the ones the config gives (for diagnostics).
 
@@ -69,11 +82,19 @@ def build_learner(cfg: RunConfig, spaces: Spaces, seed: int, ks: Sequence[int] |
         if r_max is None:
             raise ConfigError("--algo mbs-rmax needs R_max: give --rmax-r R")
         assert cfg.gamma is not None and cfg.rmax_k1 is not None, "resolve() sets gamma and rmax_k1"
-        return MbsRmax(spaces.n_states, spaces.n_actions, k, cfg.gamma, cfg.rmax_t,
-                       cfg.rmax_k1, r_max, generator(seed, "slave", k),
-                       early_predict=cfg.early_predict, terminal_update=cfg.terminal_update)
+        return MbsRmax(
+            spaces.n_states,
+            spaces.n_actions,
+            k,
+            cfg.gamma,
+            cfg.rmax_t,
+            cfg.rmax_k1,
+            r_max,
+            generator(seed, "slave", k),
+            early_predict=cfg.early_predict,
+            terminal_update=cfg.terminal_update,
+        )
     options = options or learner_options(cfg)
-    if len(ks) == 1:                       # one slave: the scalar form, bitwise the same
+    if len(ks) == 1:  # one slave: the scalar form, bitwise the same
         return Slave(spaces.n_states, spaces.n_actions, ks[0], options, generator(seed, "slave", ks[0]))
-    return DSarsaBank(spaces.n_states, spaces.n_actions, ks, options,
-                      [generator(seed, "slave", k) for k in ks])
+    return DSarsaBank(spaces.n_states, spaces.n_actions, ks, options, [generator(seed, "slave", k) for k in ks])

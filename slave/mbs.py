@@ -32,21 +32,31 @@ class MbsRmax:
     #: how often the history lists are cut back to what a step still reads.
     TRIM_EVERY = 64
 
-    def __init__(self, n_states: int, n_actions: int, k: int, gamma: float, horizon: int,
-                 k1: int, r_max: float, rng: np.random.Generator, early_predict: bool = False,
-                 terminal_update: bool = True):
+    def __init__(
+        self,
+        n_states: int,
+        n_actions: int,
+        k: int,
+        gamma: float,
+        horizon: int,
+        k1: int,
+        r_max: float,
+        rng: np.random.Generator,
+        early_predict: bool = False,
+        terminal_update: bool = True,
+    ):
         require(k >= 0, f"--k must be >= 0, got {k}")
         require(horizon >= 1, f"--rmax-t must be >= 1, got {horizon}")
         require(k1 >= 1, f"--rmax-k1 must be >= 1, got {k1}")
         self.ks = [k]
         self.k, self.gamma, self.horizon, self.k1, self.r_max = k, gamma, horizon, k1, r_max
         self.early_predict = early_predict
-        self.terminal_update = terminal_update     # learn at an episode's last step (as dSARSA(λ)k)
+        self.terminal_update = terminal_update  # learn at an episode's last step (as dSARSA(λ)k)
         S, A = n_states, n_actions
         self.counts = np.zeros((S, A, S), dtype=np.int64)
         self.visits = np.zeros((S, A), dtype=np.int64)
         self.reward_sum = np.zeros((S, A))
-        self.terminal = np.zeros(S, dtype=bool)    # states seen with done: value 0
+        self.terminal = np.zeros(S, dtype=bool)  # states seen with done: value 0
         # Unseen pairs predict s itself; ties go to the lowest state index (as in the bank).
         self.ml = np.broadcast_to(np.arange(S)[:, None], (S, A)).copy()
         self.Q = np.zeros((S, A))
@@ -55,9 +65,9 @@ class MbsRmax:
         self._policy = Policy("greedy")
         self._uniforms = UniformStream([rng])
         # The tails of the episode's history, each ending at the last step n observed.
-        self._states: list[int] = []               # ..., s_{n-1}, s_n
-        self._actions: list[int] = []              # ..., a_{n-2}, a_{n-1}
-        self._n = -1                               # the last step observed
+        self._states: list[int] = []  # ..., s_{n-1}, s_n
+        self._actions: list[int] = []  # ..., a_{n-2}, a_{n-1}
+        self._n = -1  # the last step observed
         self._trim_at = self.TRIM_EVERY
         self.plans = 0
         self._plan()
@@ -91,11 +101,11 @@ class MbsRmax:
             self._states.append(fb.state)
             if n >= self._trim_at:
                 del self._states[:-2]
-                del self._actions[:-(self.k + 1)]
+                del self._actions[: -(self.k + 1)]
                 self._trim_at = n + self.TRIM_EVERY
             replan = False
             learn = self.terminal_update or not fb.last
-            if learn and fb.done and not self.terminal[fb.state]:   # s_n itself: no delayed action involved
+            if learn and fb.done and not self.terminal[fb.state]:  # s_n itself: no delayed action involved
                 self.terminal[fb.state] = True
                 replan = True
             # Our choice (Walsh et al. and the paper are silent): Algorithm 1's n >= k+2 warm-up.
@@ -131,6 +141,6 @@ class MbsRmax:
     def _predict(self, n: int) -> int:
         s, k = self._states[-1], self.k
         if k and (n >= k + 2 or self.early_predict):
-            for a in self._actions[-k:]:                   # a_{max(0,n-k)}, ..., a_{n-1}
+            for a in self._actions[-k:]:  # a_{max(0,n-k)}, ..., a_{n-1}
                 s = int(self.ml[s, a])
         return s

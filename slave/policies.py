@@ -60,7 +60,7 @@ class Policy:
             return int(u0 * len(q))
         top = max(q)
         ties = [i for i, x in enumerate(q) if x == top]
-        return ties[int(u0 * len(ties))] if ties else 0     # no ties only if q holds nan: select's 0
+        return ties[int(u0 * len(ties))] if ties else 0  # no ties only if q holds nan: select's 0
 
 
 class UniformStream:
@@ -74,7 +74,7 @@ class UniformStream:
         self.block = block
         self._buf = np.empty((len(rngs), block, 2))
         self._pos = block
-        self._list: list[list[float]] = []   # next_one's block, as Python floats
+        self._list: list[list[float]] = []  # next_one's block, as Python floats
 
     def next(self) -> np.ndarray:
         if self._pos == self.block:

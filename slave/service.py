@@ -31,12 +31,12 @@ class SlaveService(ControlRole):
         self.drop = DropLog(log)
         self.run = -1
         self.learner: Learner | None = None
-        self.built: tuple[RunConfig, Spaces, int] | None = None   # to start over for a replay
+        self.built: tuple[RunConfig, Spaces, int] | None = None  # to start over for a replay
         self.limits: Limits | None = None
-        self.expect: tuple[int, int] | None = None   # (episode, step) of the next Feedback
-        self.last_fb: Feedback | None = None          # the last Feedback learned, and its answer
+        self.expect: tuple[int, int] | None = None  # (episode, step) of the next Feedback
+        self.last_fb: Feedback | None = None  # the last Feedback learned, and its answer
         self.answer: list = []
-        self.replayed = 0                             # Replay entries learned
+        self.replayed = 0  # Replay entries learned
 
     def on_start(self, run: int, start: Start) -> None:
         cfg = self.start_config(run, start, self.learner is not None)
@@ -45,9 +45,9 @@ class SlaveService(ControlRole):
         if self.k not in cfg.slave_ks:
             self.log.error("run %d has slaves %s, not k=%d: sitting it out", run, cfg.slave_ks, self.k)
             return
-        spaces = Spaces(*start.spaces)                           # the world's sizes, from the master
-        check_learners(cfg, spaces)                              # the model-size rule (may refuse)
-        learner = build_learner(cfg, spaces, start.seed, [self.k])   # Alg. 2 line 3 (may refuse)
+        spaces = Spaces(*start.spaces)  # the world's sizes, from the master
+        check_learners(cfg, spaces)  # the model-size rule (may refuse)
+        learner = build_learner(cfg, spaces, start.seed, [self.k])  # Alg. 2 line 3 (may refuse)
         self.run, self.learner = run, learner
         self.built = (cfg, spaces, start.seed)
         self.limits = Limits(spaces.n_states, spaces.n_actions, max(cfg.slave_ks))
@@ -66,18 +66,20 @@ class SlaveService(ControlRole):
     def _take(self, fb: Feedback) -> None:
         assert self.learner is not None, "feedback is taken only once a run's learner is built"
         self.expect = (fb.episode, fb.step + 1)
-        self.last_fb, self.answer = fb, self.learner.observe(fb)    # line 9 in, line 7 out
-        if fb.last:                                  # no proposal: say it was learned
+        self.last_fb, self.answer = fb, self.learner.observe(fb)  # line 9 in, line 7 out
+        if fb.last:  # no proposal: say it was learned
             self.answer = [Ack(fb.episode, fb.step, self.k)]
 
     def on_feedback(self, fb: Feedback) -> None:
         if not self._expected(fb):
-            if self.last_fb == fb:                  # resent by the master: answer again, learn once
+            if self.last_fb == fb:  # resent by the master: answer again, learn once
                 for proposal in self.answer:
                     self.send(self.proposal_key, proposal)
                 return
-            self.drop(Drop("stale", f"feedback episode {fb.episode} step {fb.step}, expected "
-                                    f"{self.expect}"), self.keys.feedback)
+            self.drop(
+                Drop("stale", f"feedback episode {fb.episode} step {fb.step}, expected {self.expect}"),
+                self.keys.feedback,
+            )
             return
         self._take(fb)
         for proposal in self.answer:
@@ -87,19 +89,22 @@ class SlaveService(ControlRole):
         """The run's Feedback so far, for a slave that (re)joined mid-run (a new process, or
         one that was lost and came back): learned in order by a fresh learner, exactly as
         if it had been there, and answered only at its last entry."""
-        if rep.first == 0:               # the stream from its start: a fresh learner takes it
+        if rep.first == 0:  # the stream from its start: a fresh learner takes it
             assert self.built is not None, "handle() passes a replay only once a run is built"
             cfg, spaces, seed = self.built
             self.learner = build_learner(cfg, spaces, seed, [self.k])
             self.expect, self.last_fb, self.answer, self.replayed = (0, 0), None, [], 0
         if rep.first != self.replayed:
-            self.drop(Drop("stale", f"replay from entry {rep.first}, expected {self.replayed}"),
-                      self.keys.replay(self.k))
+            self.drop(
+                Drop("stale", f"replay from entry {rep.first}, expected {self.replayed}"), self.keys.replay(self.k)
+            )
             return
         for fb in rep.feedback:
             if not self._expected(fb):
-                self.drop(Drop("stale", f"replay entry episode {fb.episode} step {fb.step}, "
-                                        f"expected {self.expect}"), self.keys.replay(self.k))
+                self.drop(
+                    Drop("stale", f"replay entry episode {fb.episode} step {fb.step}, expected {self.expect}"),
+                    self.keys.replay(self.k),
+                )
                 return
             self._take(fb)
         self.replayed += len(rep.feedback)
@@ -113,12 +118,11 @@ class SlaveService(ControlRole):
         if got is None:
             return verdict
         body = got.body
-        if key == self.keys.feedback and type(body) is Feedback and got.run == self.run \
-                and self.learner is not None:
-            self.on_feedback(body)                                   # the step's message
+        if key == self.keys.feedback and type(body) is Feedback and got.run == self.run and self.learner is not None:
+            self.on_feedback(body)  # the step's message
         elif type(body) is Replay and key == self.keys.replay(body.k):
             if body.k == self.k and got.run == self.run and self.learner is not None:
-                self.on_replay(body)                                 # others' replays: not ours
+                self.on_replay(body)  # others' replays: not ours
         elif key == self.keys.end:
             pass
         elif self.learner is None or got.run != self.run:
@@ -151,7 +155,7 @@ def _stall(stall, log):
         return left - 1, marker
     marker.touch()
     log.warning("%s: no longer reading the subscriber (fault injection)", FAULT_ENV)
-    signal.pause()                    # alive, its token declared, its queue filling up: until killed
+    signal.pause()  # alive, its token declared, its queue filling up: until killed
 
 
 def serve(k: int, run_id: str, link: Link, master_timeout: float) -> int:
@@ -168,7 +172,7 @@ def serve(k: int, run_id: str, link: Link, master_timeout: float) -> int:
         inbox.watch(keys.alive_master)
         rx = Receiver(inbox)
         svc = SlaveService(k, keys, out, log)
-        token = declare_token(session, keys.alive_slave(k))   # once subscribed
+        token = declare_token(session, keys.alive_slave(k))  # once subscribed
         log.info("ready on %s", keys.root)
         master_gone: float | None = time.monotonic()
         try:

@@ -43,33 +43,33 @@ class Slave(Algorithm1Step):
     #: how often the history lists are cut back to what Algorithm 1 still reads.
     TRIM_EVERY = 64
 
-    def __init__(self, n_states: int, n_actions: int, k: int, options: LearnerOptions,
-                 rng: np.random.Generator):
+    def __init__(self, n_states: int, n_actions: int, k: int, options: LearnerOptions, rng: np.random.Generator):
         require(k >= 0, f"slave delays must be >= 0, got {k}")
         S, A = n_states, n_actions
         self.n_states, self.n_actions, self.k, self.ks, self.opt = S, A, k, [k], options
-        self._Q = [0.0] * (S * A)                          # lines 1-3, flat (s, a)
-        self._e: dict[int, float] = {}                     # the non-zero traces
+        self._Q = [0.0] * (S * A)  # lines 1-3, flat (s, a)
+        self._e: dict[int, float] = {}  # the non-zero traces
         # Memorize's tallies of the successors seen, at the flat (s, a, s') index; an
         # absent key is a zero count (sparse: no S x A x S table, see the module docstring).
         self._counts: dict[int, int] = {}
         # Unseen pairs predict s itself; ties in P̂ go to the lowest index (as in DSarsaBank).
         self._ml = [s for s in range(S) for _ in range(A)]
         self._t = self._T = 0
-        self._window: deque[bool] | None = (deque(maxlen=options.confidence_window)
-                                            if options.confidence_window else None)
+        self._window: deque[bool] | None = (
+            deque(maxlen=options.confidence_window) if options.confidence_window else None
+        )
         self._conf = 0.0
         self._uniforms = UniformStream([rng])
         self._gl = options.gamma * options.lam
         # The tails of the episode's history, each ending at the last step n observed.
-        self._states: list[int] = []                       # ..., s_{n-1}, s_n
-        self._actions: list[int] = []                      # ..., a_{n-2}, a_{n-1}
-        self._rewards: list[float] = []                    # ..., r_{n-1}, r_n
-        self._keep = k + 2                                 # a_{n-k-2}, ..., a_{n-1}
-        self._n = -1                                       # the last step observed
+        self._states: list[int] = []  # ..., s_{n-1}, s_n
+        self._actions: list[int] = []  # ..., a_{n-2}, a_{n-1}
+        self._rewards: list[float] = []  # ..., r_{n-1}, r_n
+        self._keep = k + 2  # a_{n-k-2}, ..., a_{n-1}
+        self._n = -1  # the last step observed
         self._trim_at = self.TRIM_EVERY
         self.episode = -1
-        if options.warmup_bootstrap == "greedy":     # chosen once: the paper's rule pays nothing
+        if options.warmup_bootstrap == "greedy":  # chosen once: the paper's rule pays nothing
             self._learn = self._learn_greedy_warmup  # type: ignore[method-assign]  # bound once per instance
 
     # -- the tables, as DSarsaBank holds them (one row per slave) ----------------------
@@ -116,7 +116,7 @@ class Slave(Algorithm1Step):
 
     def _record(self, fb: Feedback) -> int:
         n = fb.step
-        if n == 0:                                          # lines 4-7 (and the slave's t, T)
+        if n == 0:  # lines 4-7 (and the slave's t, T)
             self.episode = fb.episode
             self._e.clear()
             self._states, self._actions, self._rewards = [fb.state], [], [0.0]
@@ -129,9 +129,9 @@ class Slave(Algorithm1Step):
             return 0
         check_next(fb, self.episode, self._n)
         self._n = n
-        self._actions.append(fb.action)                     # a_{n-1}, executed by the master
-        self._rewards.append(fb.reward)                     # r_n
-        self._states.append(fb.state)                       # s_n
+        self._actions.append(fb.action)  # a_{n-1}, executed by the master
+        self._rewards.append(fb.reward)  # r_n
+        self._states.append(fb.state)  # s_n
         if n >= self._trim_at:
             self._trim(n)
         return n
@@ -143,7 +143,7 @@ class Slave(Algorithm1Step):
         12-13 set it again (the e property reads an absent trace as 0.0)."""
         del self._states[:-3]
         del self._rewards[:-2]
-        del self._actions[:-self._keep]
+        del self._actions[: -self._keep]
         self._e = {i: x for i, x in self._e.items() if x}
         self._trim_at = n + self.TRIM_EVERY
 
@@ -151,13 +151,13 @@ class Slave(Algorithm1Step):
         """Lines 12-20: decay, clear the other actions of s, set (s, a) to 1, Q += αδe."""
         e, gl, A = self._e, self._gl, self.n_actions
         for i in e:
-            e[i] *= gl                                      # line 17 (s' != s)
+            e[i] *= gl  # line 17 (s' != s)
         if self.opt.clear_traces:
-            for i in range(s * A, s * A + A):               # lines 14-15
+            for i in range(s * A, s * A + A):  # lines 14-15
                 e.pop(i, None)
-        e[at] = 1.0                                         # lines 12-13
+        e[at] = 1.0  # lines 12-13
         ad, Q = self.opt.alpha * delta, self._Q
-        for i, x in e.items():                              # lines 19-20
+        for i, x in e.items():  # lines 19-20
             Q[i] += ad * x
 
     def _learn(self, n: int) -> None:
@@ -168,26 +168,26 @@ class Slave(Algorithm1Step):
         o, A, Q = self.opt, self.n_actions, self._Q
         states, actions = self._states, self._actions
         s2, s1, s0 = states[-3], states[-2], states[-1]
-        at2 = s2 * A + actions[-k - 2]                      # (s_{n-2}, a_{n-k-2})
-        at1 = s1 * A + actions[-k - 1]                      # (s_{n-1}, a_{n-k-1})
+        at2 = s2 * A + actions[-k - 2]  # (s_{n-2}, a_{n-k-2})
+        at1 = s1 * A + actions[-k - 1]  # (s_{n-1}, a_{n-k-1})
         # Line 18, read before the trace update changes nothing in Q (as in DSarsaBank).
         delta = self._rewards[-2] + o.gamma * Q[at1] - Q[at2]
         self._trace_update(s2, at2, delta)
         if not o.predict:
             return
-        guess = self._ml[at1]                               # ŝ_n = Predict(s_{n-1}, {a_{n-k-1}})
+        guess = self._ml[at1]  # ŝ_n = Predict(s_{n-1}, {a_{n-k-1}})
         hit = guess == s0
-        self._t += hit                                      # if ŝ_n = s_n then t <- t + 1
-        self._T += 1                                        # T <- T + 1
+        self._t += hit  # if ŝ_n = s_n then t <- t + 1
+        self._T += 1  # T <- T + 1
         if self._window is not None:
             self._window.append(hit)
-            self._conf = sum(self._window) / min(self._T, o.confidence_window)   # the window's maxlen
+            self._conf = sum(self._window) / min(self._T, o.confidence_window)  # the window's maxlen
         else:
-            self._conf = self._t / self._T                  # conf_n <- t / T
-        counts, row = self._counts, at1 * self.n_states     # line 21: Memorize
+            self._conf = self._t / self._T  # conf_n <- t / T
+        counts, row = self._counts, at1 * self.n_states  # line 21: Memorize
         c_new = counts.get(row + s0, 0) + 1
         counts[row + s0] = c_new
-        c_old = counts.get(row + guess, 0)                  # c_new itself if guess is s0
+        c_old = counts.get(row + guess, 0)  # c_new itself if guess is s0
         if c_new > c_old or (c_new == c_old and s0 < guess):
             self._ml[at1] = s0
 
@@ -200,11 +200,11 @@ class Slave(Algorithm1Step):
             return Slave._learn(self, n)
         A, Q = self.n_actions, self._Q
         s1 = self._states[-2]
-        at1 = s1 * A + self._actions[-k - 1]                # (s_{n-1}, a_{n-k-1})
-        held, best = Q[at1], max(Q[s1 * A:s1 * A + A])
-        Q[at1] = best                                       # line 18 reads Q(s_{n-1}, a_{n-k-1})
+        at1 = s1 * A + self._actions[-k - 1]  # (s_{n-1}, a_{n-k-1})
+        held, best = Q[at1], max(Q[s1 * A : s1 * A + A])
+        Q[at1] = best  # line 18 reads Q(s_{n-1}, a_{n-k-1})
         Slave._learn(self, n)
-        Q[at1] += held - best                               # keep the update's own change
+        Q[at1] += held - best  # keep the update's own change
 
     def _terminal(self, n: int) -> None:
         """The final transition into a terminal s_n: δ = r_n - Q(s_{n-1}, a_{n-k-1})."""
@@ -227,7 +227,7 @@ class Slave(Algorithm1Step):
         k, A, o = self.k, self.n_actions, self.opt
         if o.predict and k and (n >= k + 2 or o.early_predict):
             ml = self._ml
-            for a in self._actions[-k:]:                    # the pending a_{max(0,n-k)..n-1}
+            for a in self._actions[-k:]:  # the pending a_{max(0,n-k)..n-1}
                 s = ml[s * A + a]
         return s
 
@@ -239,4 +239,4 @@ class Slave(Algorithm1Step):
         selection for lines 8 and 25 at n = 0, as in DSarsaBank)."""
         s, A = self._predict(n), self.n_actions
         u0, u1 = self._uniforms.next_one()
-        return self.opt.policy.select_one(self._Q[s * A:s * A + A], u0, u1)
+        return self.opt.policy.select_one(self._Q[s * A : s * A + A], u0, u1)

@@ -38,10 +38,8 @@ def implementation(request):
     SINGLE = False
 
 
-def make_bank(ks, n_states=3, n_actions=2, alpha=0.5, gamma=0.5, lam=0.5, policy="greedy",
-              seed=0, **options):
-    opt = LearnerOptions(alpha=alpha, gamma=gamma, lam=lam, policy=Policy.parse(policy),
-                         **options)
+def make_bank(ks, n_states=3, n_actions=2, alpha=0.5, gamma=0.5, lam=0.5, policy="greedy", seed=0, **options):
+    opt = LearnerOptions(alpha=alpha, gamma=gamma, lam=lam, policy=Policy.parse(policy), **options)
     rngs = [np.random.Generator(np.random.PCG64(seed + i)) for i in range(len(ks))]
     if SINGLE and len(ks) == 1:
         return Slave(n_states, n_actions, ks[0], opt, rngs[0])
@@ -60,8 +58,7 @@ class Script:
 
     def step(self, action: int, reward: float, state: int, done=False, truncated=False):
         self.n += 1
-        return self.bank.observe(Feedback(self.episode, self.n, action, reward, state,
-                                          done, truncated))
+        return self.bank.observe(Feedback(self.episode, self.n, action, reward, state, done, truncated))
 
 
 def arr(rows):
@@ -85,7 +82,7 @@ def test_k0_nothing_is_learned_before_n_equals_2():
     bank = make_bank([0])
     sc = Script(bank)
     sc.start(0)
-    sc.step(1, -1.0, 1)                       # n = 1 < k + 2 = 2: line 25 only
+    sc.step(1, -1.0, 1)  # n = 1 < k + 2 = 2: line 25 only
     assert not bank.Q.any() and not bank.e.any() and not bank.counts.any()
     assert bank.tries[0] == 0
 
@@ -108,8 +105,7 @@ def test_k0_traces_and_q_after_each_step_replacing_with_clearing():
         #      δ = r3 + γQ(s3=0,a3=0) - Q(2,1) = -3 + 0 - 0 = -3, αδ = -1.5
         #      Q(0,1) = -0.75 - 1.5*0.0625 = -0.84375; Q(1,0) = -1 - 1.5*0.25 = -1.375
         #      Q(2,1) = -1.5
-        4: (arr([[0, 0.0625], [0.25, 0], [0, 1]]),
-            arr([[0, -0.84375], [-1.375, 0], [0, -1.5]])),
+        4: (arr([[0, 0.0625], [0.25, 0], [0, 1]]), arr([[0, -0.84375], [-1.375, 0], [0, -1.5]])),
         # n=5: decay: e(0,1) = 0.015625, e(1,0) = 0.0625, e(2,1) = 0.25;
         #      s_{n-2} = s3 = 0 with a3 = 0: e(0,0) <- 1 and e(0,1) <- 0 (line 15).
         #      δ = r4 + γQ(s4=1,a4=0) - Q(0,0) = -4 + 0.5*(-1.375) - 0 = -4.6875
@@ -117,8 +113,7 @@ def test_k0_traces_and_q_after_each_step_replacing_with_clearing():
         #      Q(0,0) = -2.34375; Q(0,1) unchanged -0.84375 (trace cleared)
         #      Q(1,0) = -1.375 - 2.34375*0.0625 = -1.521484375
         #      Q(2,1) = -1.5 - 2.34375*0.25 = -2.0859375
-        5: (arr([[1, 0], [0.0625, 0], [0, 0.25]]),
-            arr([[-2.34375, -0.84375], [-1.521484375, 0], [0, -2.0859375]])),
+        5: (arr([[1, 0], [0.0625, 0], [0, 0.25]]), arr([[-2.34375, -0.84375], [-1.521484375, 0], [0, -2.0859375]])),
     }
     for n, item in enumerate(K0_SCRIPT[1:], start=2):
         props[n] = sc.step(*item)
@@ -126,9 +121,9 @@ def test_k0_traces_and_q_after_each_step_replacing_with_clearing():
         np.testing.assert_allclose(bank.e[0], e, rtol=0, atol=1e-12, err_msg=f"e at n={n}")
         np.testing.assert_allclose(bank.Q[0], q, rtol=0, atol=1e-12, err_msg=f"Q at n={n}")
     # line 23 with k = 0 reads Q(s_n, .): greedy, unique maxima here
-    assert props[3][0].action == 0            # Q(s3=0) = [0, -0.75]
-    assert props[4][0].action == 1            # Q(s4=1) = [-1.375, 0]  (master ran a4=0)
-    assert props[5][0].action == 0            # Q(s5=2) = [0, -2.0859375]
+    assert props[3][0].action == 0  # Q(s3=0) = [0, -0.75]
+    assert props[4][0].action == 1  # Q(s4=1) = [-1.375, 0]  (master ran a4=0)
+    assert props[5][0].action == 0  # Q(s5=2) = [0, -2.0859375]
 
 
 def test_k0_plain_replacing_traces_without_clearing():
@@ -140,11 +135,10 @@ def test_k0_plain_replacing_traces_without_clearing():
     for item in K0_SCRIPT:
         sc.step(*item)
     # e(0,1) = 0.25**3 = 0.015625 stays; Q(0,1) = -0.84375 - 2.34375*0.015625 = -0.88037109375
-    np.testing.assert_allclose(bank.e[0], arr([[1, 0.015625], [0.0625, 0], [0, 0.25]]),
-                               rtol=0, atol=1e-12)
+    np.testing.assert_allclose(bank.e[0], arr([[1, 0.015625], [0.0625, 0], [0, 0.25]]), rtol=0, atol=1e-12)
     np.testing.assert_allclose(
-        bank.Q[0], arr([[-2.34375, -0.88037109375], [-1.521484375, 0], [0, -2.0859375]]),
-        rtol=0, atol=1e-12)
+        bank.Q[0], arr([[-2.34375, -0.88037109375], [-1.521484375, 0], [0, -2.0859375]]), rtol=0, atol=1e-12
+    )
 
 
 def test_k0_memorize_and_confidence_before_memorize():
@@ -152,7 +146,7 @@ def test_k0_memorize_and_confidence_before_memorize():
     sc = Script(bank)
     p0 = sc.start(0)
     p1 = sc.step(*K0_SCRIPT[0])
-    assert p0[0].confidence == 0.0 and p1[0].confidence == 0.0   # no prediction yet (T=0)
+    assert p0[0].confidence == 0.0 and p1[0].confidence == 0.0  # no prediction yet (T=0)
     seen = []
     for item in K0_SCRIPT[1:]:
         p = sc.step(*item)
@@ -164,7 +158,7 @@ def test_k0_memorize_and_confidence_before_memorize():
     # n=5: Predict(s4=1, a4=0): memorized at n=2 -> 2 == s5=2  t=1 T=4, conf 1/4
     assert seen == [(0, 1, 0.0), (0, 2, 0.0), (0, 3, 0.0), (1, 4, 0.25)]
     c = bank.counts[0]
-    assert c[1, 0, 2] == 2 and c[2, 1, 0] == 1 and c[0, 0, 1] == 1   # line 21 tallies
+    assert c[1, 0, 2] == 2 and c[2, 1, 0] == 1 and c[0, 0, 1] == 1  # line 21 tallies
     assert c.sum() == 4
     assert bank.ml[0, 1, 0] == 2 and bank.ml[0, 2, 1] == 0 and bank.ml[0, 0, 0] == 1
     assert bank.ml[0, 0, 1] == 0 and bank.ml[0, 1, 1] == 1 and bank.ml[0, 2, 0] == 2  # unseen: s
@@ -174,14 +168,14 @@ def test_memorize_ties_go_to_lowest_state_and_majority_wins():
     bank = make_bank([0])
     sc = Script(bank)
     sc.start(1)
-    sc.step(0, 0.0, 1)             # s1 = 1 (a0 = 0)
-    sc.step(0, 0.0, 2)             # n=2: Memorize(s1=1, a1=0, 2): ml(1,0) = 2
+    sc.step(0, 0.0, 1)  # s1 = 1 (a0 = 0)
+    sc.step(0, 0.0, 2)  # n=2: Memorize(s1=1, a1=0, 2): ml(1,0) = 2
     assert bank.ml[0, 1, 0] == 2
-    sc.step(0, 0.0, 1)             # n=3: Memorize(s2=2, a2=0, 1)
-    sc.step(0, 0.0, 0)             # n=4: Memorize(s3=1, a3=0, 0): counts 0:1, 2:1 tie -> 0
+    sc.step(0, 0.0, 1)  # n=3: Memorize(s2=2, a2=0, 1)
+    sc.step(0, 0.0, 0)  # n=4: Memorize(s3=1, a3=0, 0): counts 0:1, 2:1 tie -> 0
     assert bank.ml[0, 1, 0] == 0
-    sc.step(0, 0.0, 1)             # n=5: Memorize(s4=0, a4=0, 1)
-    sc.step(0, 0.0, 2)             # n=6: Memorize(s5=1, a5=0, 2): counts 0:1, 2:2 -> 2
+    sc.step(0, 0.0, 1)  # n=5: Memorize(s4=0, a4=0, 1)
+    sc.step(0, 0.0, 2)  # n=6: Memorize(s5=1, a5=0, 2): counts 0:1, 2:2 -> 2
     assert bank.ml[0, 1, 0] == 2
     assert list(bank.counts[0, 1, 0]) == [1, 0, 2]
 
@@ -198,8 +192,7 @@ def test_memorize_ties_go_to_lowest_state_and_majority_wins():
 # 5 :  0    1   -5
 # 6 :  1    0   -6
 # 7 :  2    -   -7
-K1_SCRIPT = [(1, -1.0, 0), (1, -2.0, 1), (0, -3.0, 2), (0, -4.0, 1), (1, -5.0, 0),
-             (1, -6.0, 1), (0, -7.0, 2)]
+K1_SCRIPT = [(1, -1.0, 0), (1, -2.0, 1), (0, -3.0, 2), (0, -4.0, 1), (1, -5.0, 0), (1, -6.0, 1), (0, -7.0, 2)]
 
 
 def test_k1_step_by_step():
@@ -207,7 +200,7 @@ def test_k1_step_by_step():
     sc = Script(bank)
     sc.start(0)
     sc.step(*K1_SCRIPT[0])
-    sc.step(*K1_SCRIPT[1])                                  # n = 2 < k + 2 = 3
+    sc.step(*K1_SCRIPT[1])  # n = 2 < k + 2 = 3
     assert not bank.Q.any() and not bank.e.any() and bank.tries[0] == 0
     expected = {
         # n=3: e(s1=0, a0=1) <- 1; δ = r2 + γQ(s2=1, a1=1) - Q(0,1) = -2 -> Q(0,1) = -1
@@ -228,8 +221,7 @@ def test_k1_step_by_step():
         #      Q(0,1) = -1.5 - 2.875*0.015625 = -1.544921875, Q(1,0) = -2.875,
         #      Q(2,0) = -2 - 2.875*0.25 = -2.71875, Q(1,1) stays -2
         #      conf: Predict(s5=0, a4=1) unseen -> 0 != s6=1; Memorize(0,1,1)
-        6: (arr([[0, 0.015625], [1, 0], [0.25, 0]]),
-            arr([[0, -1.544921875], [-2.875, -2], [-2.71875, 0]]), 0, 4),
+        6: (arr([[0, 0.015625], [1, 0], [0.25, 0]]), arr([[0, -1.544921875], [-2.875, -2], [-2.71875, 0]]), 0, 4),
         # n=7: e(1,0)=0.25, e(2,0)=0.0625; s5=0 with a4=1: e(0,1) <- 1, e(0,0) <- 0
         #      δ = r6 + γQ(s6=1, a5=1) - Q(0,1) = -6 + 0.5*(-2) + 1.544921875 = -5.455078125
         #      αδ = -2.7275390625
@@ -237,8 +229,12 @@ def test_k1_step_by_step():
         #      Q(1,0) = -2.875 - 2.7275390625*0.25 = -3.556884765625
         #      Q(2,0) = -2.71875 - 2.7275390625*0.0625 = -2.88922119140625
         #      conf: Predict(s6=1, a5=1) = ml(1,1) = 2 == s7 = 2: hit, t=1, T=5
-        7: (arr([[0, 1], [0.25, 0], [0.0625, 0]]),
-            arr([[0, -4.2724609375], [-3.556884765625, -2], [-2.88922119140625, 0]]), 1, 5),
+        7: (
+            arr([[0, 1], [0.25, 0], [0.0625, 0]]),
+            arr([[0, -4.2724609375], [-3.556884765625, -2], [-2.88922119140625, 0]]),
+            1,
+            5,
+        ),
     }
     predicted = {}
     for n, item in enumerate(K1_SCRIPT[2:], start=3):
@@ -250,9 +246,9 @@ def test_k1_step_by_step():
         assert p[0].confidence == pytest.approx(t / T)
         predicted[n] = int(bank.predicted_states(n)[0])
         if n == 4:
-            assert p[0].action == 0        # ŝ5 = Predict(s4=1, {a3=0}) = 1 (unseen); Q(1)=[0,-1.5]
+            assert p[0].action == 0  # ŝ5 = Predict(s4=1, {a3=0}) = 1 (unseen); Q(1)=[0,-1.5]
         if n == 5:
-            assert p[0].action == 0        # ŝ6 = Predict(s5=0, {a4=1}) = 0; Q(0) = [0, -1.5]
+            assert p[0].action == 0  # ŝ6 = Predict(s5=0, {a4=1}) = 0; Q(0) = [0, -1.5]
     # line 22, k=1: ŝ_{n+1} = ml(s_n, a_{n-1})
     # n=3: ml(2, a2=0) unseen -> 2; n=4: ml(1, a3=0) unseen -> 1;
     # n=5: ml(0, a4=1) unseen -> 0; n=6: ml(1, a5=1) = 2; n=7: ml(2, a6=0) = 1 (from n=4)
@@ -274,8 +270,7 @@ def test_k1_step_by_step():
 # 4 :  1    0      n=4: Memorize(s3=0, a1=0, 1)
 # 5 :  2    1      n=5: Memorize(s4=1, a2=1, 2)
 # 6 :  0    -      n=6: Memorize(s5=2, a3=1, 0)
-K2_SCRIPT = [(0, -1.0, 0), (0, -1.0, 0), (1, -1.0, 0), (1, -1.0, 1), (0, -1.0, 2),
-             (1, -1.0, 0)]
+K2_SCRIPT = [(0, -1.0, 0), (0, -1.0, 0), (1, -1.0, 0), (1, -1.0, 1), (0, -1.0, 2), (1, -1.0, 0)]
 
 
 def test_k2_learning_starts_at_n_equals_4_and_predict_recursion_order():
@@ -283,11 +278,11 @@ def test_k2_learning_starts_at_n_equals_4_and_predict_recursion_order():
     sc = Script(bank)
     sc.start(0)
     for item in K2_SCRIPT[:3]:
-        sc.step(*item)                                      # n = 1..3 < k + 2 = 4
+        sc.step(*item)  # n = 1..3 < k + 2 = 4
     assert not bank.Q.any() and not bank.counts.any() and bank.tries[0] == 0
     for item in K2_SCRIPT[3:]:
         sc.step(*item)
-    assert bank.tries[0] == 3                               # n = 4, 5, 6
+    assert bank.tries[0] == 3  # n = 4, 5, 6
     assert bank.ml[0, 0, 0] == 1 and bank.ml[0, 1, 1] == 2 and bank.ml[0, 2, 1] == 0
     # n=6: ŝ8 = Predict(s6=0, {a4=0, a5=1}): ŝ7 = ml(0, a4=0) = 1, ŝ8 = ml(1, a5=1) = 2.
     # (The reversed order would give ml(ml(0,1)=0, 0) = 1.)
@@ -305,8 +300,8 @@ def test_predict_unseen_pair_returns_the_state_itself():
     sc = Script(bank)
     sc.start(2)
     for _n in range(1, 6):
-        sc.step(0, 0.0, 2)       # all transitions (2, 0, 2): the model never left state 2
-    sc.step(1, 0.0, 3)           # n=6: Memorize(s5=2, a2=0, 3)
+        sc.step(0, 0.0, 2)  # all transitions (2, 0, 2): the model never left state 2
+    sc.step(1, 0.0, 3)  # n=6: Memorize(s5=2, a2=0, 3)
     # k=3 memorizes from n=5 on: counts(2,0,2) = 1 (n=5), counts(2,0,3) = 1 (n=6): a tie,
     # so ml(2,0) is the lower index 2
     assert bank.ml[0, 2, 0] == 2
@@ -325,7 +320,7 @@ def _two_episodes(scope):
         sc.step(a, r, s)
     # episode 0: n=2 Predict(1,0) unseen->1 != 2 miss; n=3 Predict(2,0) unseen->2 != 1 miss
     after0 = (int(bank.hits[0]), int(bank.tries[0]))
-    sc.step(0, -1.0, 2, truncated=True)   # n=4: Predict(1,0)=2 == 2 hit (step body still runs)
+    sc.step(0, -1.0, 2, truncated=True)  # n=4: Predict(1,0)=2 == 2 hit (step body still runs)
     end0 = (int(bank.hits[0]), int(bank.tries[0]))
     sc = Script(bank, episode=1)
     p0 = sc.start(1)
@@ -357,14 +352,14 @@ def test_confidence_window_counts_the_last_w_predictions():
             out[w].append(sc.step(0, -1.0, s)[0].confidence)
     # n=2 Predict(1,0) unseen -> 1 != 2 miss; n=3 Predict(2,0) unseen -> 2 != 1 miss;
     # n=4 Predict(1,0) = 2 hit; n=5 Predict(2,0) = 1 hit
-    assert out[0] == [0.0, 0.0, pytest.approx(1 / 3), 0.5]       # t/T over all
-    assert out[2] == [0.0, 0.0, 0.5, 1.0]                         # hits among the last 2
+    assert out[0] == [0.0, 0.0, pytest.approx(1 / 3), 0.5]  # t/T over all
+    assert out[2] == [0.0, 0.0, 0.5, 1.0]  # hits among the last 2
 
 
 def test_traces_reset_and_q_kept_at_each_episode_start():
     bank, *_ = _two_episodes("episode")
-    assert not bank.e.any()                               # lines 5-6
-    assert bank.Q.any()                                   # Q is initialised once (lines 1-3)
+    assert not bank.e.any()  # lines 5-6
+    assert bank.Q.any()  # Q is initialised once (lines 1-3)
 
 
 # ---------------------------------------------------------------------------------------
@@ -372,14 +367,16 @@ def test_traces_reset_and_q_kept_at_each_episode_start():
 # ---------------------------------------------------------------------------------------
 def test_terminal_update_k0_equals_sarsa_lambda_end_of_episode():
     """4 states, chain 0 -> 1 -> 2 -> 3 (terminal), all actions 1, reward -1."""
+
     def run(terminal_update):
         bank = make_bank([0], n_states=4, terminal_update=terminal_update)
         sc = Script(bank)
         sc.start(0)
         sc.step(1, -1.0, 1)
-        sc.step(1, -1.0, 2)     # n=2: δ = -1 + 0 - 0 -> Q(0,1) = -0.5
+        sc.step(1, -1.0, 2)  # n=2: δ = -1 + 0 - 0 -> Q(0,1) = -0.5
         out = sc.step(1, -1.0, 3, done=True)
         return bank, out
+
     bank, out = run(False)
     assert out == []
     # Algorithm 1 as written: nothing learned at the terminal step N=3
@@ -391,21 +388,22 @@ def test_terminal_update_k0_equals_sarsa_lambda_end_of_episode():
     # final:     e(0,1)=0.0625, e(1,1)=0.25, e(2,1)=1; δ = r3 - Q(2,1) = -1
     #   Q(0,1) = -0.625 - 0.5*0.0625 = -0.65625; Q(1,1) = -0.5 - 0.5*0.25 = -0.625
     #   Q(2,1) = -0.5
-    np.testing.assert_allclose(bank.Q[0], arr([[0, -0.65625], [0, -0.625], [0, -0.5], [0, 0]]),
-                               atol=1e-12)
+    np.testing.assert_allclose(bank.Q[0], arr([[0, -0.65625], [0, -0.625], [0, -0.5], [0, 0]]), atol=1e-12)
 
 
 def test_terminal_update_k1_uses_a_N_minus_k_minus_1():
     """k=1: s = 0,0,1,2,3(terminal); a = 1,1,1,0; r_n = -n."""
+
     def run(terminal_update):
         bank = make_bank([1], n_states=4, terminal_update=terminal_update)
         sc = Script(bank)
         sc.start(0)
         sc.step(1, -1.0, 0)
         sc.step(1, -2.0, 1)
-        sc.step(1, -3.0, 2)     # n=3: e(s1=0, a0=1) = 1; δ = r2 + γQ(1, a1) - Q(0,1) = -2
+        sc.step(1, -3.0, 2)  # n=3: e(s1=0, a0=1) = 1; δ = r2 + γQ(1, a1) - Q(0,1) = -2
         sc.step(0, -4.0, 3, done=True)
         return bank
+
     bank = run(False)
     np.testing.assert_allclose(bank.Q[0], arr([[0, -1], [0, 0], [0, 0], [0, 0]]), atol=1e-12)
     bank = run(True)
@@ -414,8 +412,7 @@ def test_terminal_update_k1_uses_a_N_minus_k_minus_1():
     # final: e(0,1)=0.0625, e(1,1)=0.25, e(s3=2, a_{N-k-1}=a2=1)=1; δ = r4 - Q(2,1) = -4
     #   Q(0,1) = -1.375 - 2*0.0625 = -1.5, Q(1,1) = -1.5 - 2*0.25 = -2, Q(2,1) = -2
     #   (a3 = 0 was still in flight: Q(2,0) must stay 0)
-    np.testing.assert_allclose(bank.Q[0], arr([[0, -1.5], [0, -2], [0, -2], [0, 0]]),
-                               atol=1e-12)
+    np.testing.assert_allclose(bank.Q[0], arr([[0, -1.5], [0, -2], [0, -2], [0, 0]]), atol=1e-12)
 
 
 def test_terminal_update_bootstraps_on_nothing_after_a_revisit():
@@ -436,8 +433,7 @@ def test_terminal_update_bootstraps_on_nothing_after_a_revisit():
     # final: e(0,1)=0.25, e(1,1) <- 1; δ = -1 - (-0.70703125) = -0.29296875
     #      αδ = -0.146484375: Q(0,1) = -0.984375 - 0.146484375*0.25 = -1.02099609375
     #      Q(1,1) = -0.70703125 - 0.146484375 = -0.853515625
-    np.testing.assert_allclose(bank.Q[0], arr([[0, -1.02099609375], [0, -0.853515625], [0, 0]]),
-                               atol=1e-12)
+    np.testing.assert_allclose(bank.Q[0], arr([[0, -1.02099609375], [0, -0.853515625], [0, 0]]), atol=1e-12)
 
 
 def test_truncation_runs_the_step_body_but_no_terminal_bootstrap_cut():
@@ -448,8 +444,7 @@ def test_truncation_runs_the_step_body_but_no_terminal_bootstrap_cut():
     sc.step(1, -1.0, 2)
     sc.step(1, -1.0, 3, truncated=True)
     # as the terminal case up to the step-3 body, without the final δ = r3 - Q(2,1)
-    np.testing.assert_allclose(bank.Q[0], arr([[0, -0.625], [0, -0.5], [0, 0], [0, 0]]),
-                               atol=1e-12)
+    np.testing.assert_allclose(bank.Q[0], arr([[0, -0.625], [0, -0.5], [0, 0], [0, 0]]), atol=1e-12)
 
 
 # ---------------------------------------------------------------------------------------
@@ -461,7 +456,7 @@ def _learned_k2_model(early):
     sc.start(0)
     for item in K2_SCRIPT:
         sc.step(*item)
-    sc.step(0, -1.0, 1, truncated=True)   # n=7: Memorize(s6=0, a4=0, 1)
+    sc.step(0, -1.0, 1, truncated=True)  # n=7: Memorize(s6=0, a4=0, 1)
     # model: ml(0,0) = 1, ml(1,1) = 2, ml(2,1) = 0; everything else unseen
     return bank, Script(bank, episode=1)
 
@@ -484,14 +479,14 @@ def test_without_early_predict_line_25_acts_on_s_n_until_k_plus_2():
 def test_early_predict_rolls_through_the_actions_sent_so_far():
     bank, sc = _learned_k2_model(True)
     sc.start(2)
-    assert int(bank.predicted_states(0)[0]) == 2            # nothing sent yet
-    sc.step(1, -1.0, 2)                                      # hold: s1 = s0
-    assert int(bank.predicted_states(1)[0]) == 0            # ml(2, a0=1) = 0
+    assert int(bank.predicted_states(0)[0]) == 2  # nothing sent yet
+    sc.step(1, -1.0, 2)  # hold: s1 = s0
+    assert int(bank.predicted_states(1)[0]) == 0  # ml(2, a0=1) = 0
     sc.step(0, -1.0, 2)
-    assert int(bank.predicted_states(2)[0]) == 1            # ml(ml(2,1)=0, a1=0) = 1
-    sc.step(1, -1.0, 0)                                      # a0 applied: 2 -> 0
-    assert int(bank.predicted_states(3)[0]) == 2            # ml(ml(0, a1=0)=1, a2=1) = 2
-    assert bank.tries[0] == 0                               # still no confidence before k+2
+    assert int(bank.predicted_states(2)[0]) == 1  # ml(ml(2,1)=0, a1=0) = 1
+    sc.step(1, -1.0, 0)  # a0 applied: 2 -> 0
+    assert int(bank.predicted_states(3)[0]) == 2  # ml(ml(0, a1=0)=1, a2=1) = 2
+    assert bank.tries[0] == 0  # still no confidence before k+2
 
 
 def test_schuitema_variant_acts_on_s_n_and_does_not_predict():
@@ -500,7 +495,7 @@ def test_schuitema_variant_acts_on_s_n_and_does_not_predict():
     sc.start(0)
     for item in K2_SCRIPT:
         sc.step(*item)
-    assert int(bank.predicted_states(6)[0]) == 0            # s6 itself
+    assert int(bank.predicted_states(6)[0]) == 0  # s6 itself
     assert bank.tries[0] == 0 and not bank.counts.any()
     # the Q updates are the same as with prediction (the trace is the same here)
     np.testing.assert_allclose(bank.Q[0], arr([[-0.875, 0], [0, -0.5], [0, 0]]), atol=1e-12)

@@ -31,16 +31,52 @@ ROLES = ("envsvc", "slave", "master")
 #: (journal writes and reads the run journal's file; master.replay folds one back; the
 #: env's builder reads maze files; the results schema is written to a file; the master's
 #: options name its files.)
-SHELL = {"dsarsa.master.options", "dsarsa.common.transport", "dsarsa.common.control", "dsarsa.common.credentials",
-         "dsarsa.common.journal", "dsarsa.common.fileio", "dsarsa.common.provenance",
-         "dsarsa.master.replay", "dsarsa.master.results", "dsarsa.envsvc.build"}
+SHELL = {
+    "dsarsa.master.options",
+    "dsarsa.common.transport",
+    "dsarsa.common.control",
+    "dsarsa.common.credentials",
+    "dsarsa.common.journal",
+    "dsarsa.common.fileio",
+    "dsarsa.common.provenance",
+    "dsarsa.master.replay",
+    "dsarsa.master.results",
+    "dsarsa.envsvc.build",
+}
 ZENOH_ALLOWED = {"dsarsa.common.transport"}
-IO_MODULES = {"os", "sys", "io", "socket", "subprocess", "threading", "time", "pathlib", "shutil",
-              "select", "selectors", "signal", "multiprocessing", "asyncio", "logging", "tempfile",
-              "stat", "urllib", "http", "importlib", "json", "concurrent", "queue", "zenoh",
-              "datetime", "random", "uuid", "secrets", "builtins", "cryptography"}
-IO_CALLS = {"open", "print", "input", "breakpoint", "__import__", "exec", "eval", "compile",
-            "import_module"}
+IO_MODULES = {
+    "os",
+    "sys",
+    "io",
+    "socket",
+    "subprocess",
+    "threading",
+    "time",
+    "pathlib",
+    "shutil",
+    "select",
+    "selectors",
+    "signal",
+    "multiprocessing",
+    "asyncio",
+    "logging",
+    "tempfile",
+    "stat",
+    "urllib",
+    "http",
+    "importlib",
+    "json",
+    "concurrent",
+    "queue",
+    "zenoh",
+    "datetime",
+    "random",
+    "uuid",
+    "secrets",
+    "builtins",
+    "cryptography",
+}
+IO_CALLS = {"open", "print", "input", "breakpoint", "__import__", "exec", "eval", "compile", "import_module"}
 #: numpy.random names a pure module may use: Generators it is handed or derives, never the global RNG.
 NP_RANDOM_OK = {"Generator", "PCG64", "SeedSequence"}
 
@@ -76,21 +112,25 @@ class Imports(ast.NodeVisitor):
 
     def visit_ImportFrom(self, node: ast.ImportFrom) -> None:
         base = node.module or ""
-        if node.level:                       # relative: resolve against this package
+        if node.level:  # relative: resolve against this package
             pkg = self.name.split(".")[: -node.level]
             base = ".".join([*pkg, base]) if base else ".".join(pkg)
         self.found.append((base, node.lineno, self.depth > 0))
-        for a in node.names:                 # `from dsarsa import slave` imports dsarsa.slave
+        for a in node.names:  # `from dsarsa import slave` imports dsarsa.slave
             self.found.append((f"{base}.{a.name}", node.lineno, self.depth > 0))
 
     def visit_Call(self, node: ast.Call) -> None:
         f = node.func
-        if isinstance(f, ast.Name) and f.id in IO_CALLS or (
-                isinstance(f, ast.Attribute) and f.attr == "import_module"):
+        if isinstance(f, ast.Name) and f.id in IO_CALLS or (isinstance(f, ast.Attribute) and f.attr == "import_module"):
             self.calls.append((f.id if isinstance(f, ast.Name) else f.attr, node.lineno))
-        if (isinstance(f, ast.Attribute) and isinstance(f.value, ast.Attribute) and f.value.attr == "random"
-                and isinstance(f.value.value, ast.Name) and f.value.value.id in ("np", "numpy")
-                and f.attr not in NP_RANDOM_OK):
+        if (
+            isinstance(f, ast.Attribute)
+            and isinstance(f.value, ast.Attribute)
+            and f.value.attr == "random"
+            and isinstance(f.value.value, ast.Name)
+            and f.value.value.id in ("np", "numpy")
+            and f.attr not in NP_RANDOM_OK
+        ):
             self.calls.append((f"np.random.{f.attr}", node.lineno))
         self.generic_visit(node)
 
@@ -111,9 +151,11 @@ def violations(mods: dict[str, Imports]) -> list[str]:
     for name, v in mods.items():
         pkg = name.split(".")[1]
         # `from X import name` is a module import only where X.name is one of ours.
-        found = [(t, line, d) for t, line, d in v.found
-                 if not (t.startswith("dsarsa.") and t.count(".") >= 2 and t not in mods
-                         and t.rsplit(".", 1)[0] in mods)]
+        found = [
+            (t, line, d)
+            for t, line, d in v.found
+            if not (t.startswith("dsarsa.") and t.count(".") >= 2 and t not in mods and t.rsplit(".", 1)[0] in mods)
+        ]
         for target, line, deferred in found:
             top = target.split(".")[0]
             where = f"{name}:{line} imports {target}"
@@ -138,9 +180,11 @@ def violations(mods: dict[str, Imports]) -> list[str]:
 
 def cycles(mods: dict[str, Imports]) -> list[str]:
     """Import cycles among our modules (module-level imports), by depth-first search."""
-    graph = {n: sorted({t for t, _, d in v.found if not d and t in mods and t != n and t != "dsarsa"})
-             for n, v in mods.items()}
-    state: dict[str, int] = {}          # 1: on the current path, 2: done
+    graph = {
+        n: sorted({t for t, _, d in v.found if not d and t in mods and t != n and t != "dsarsa"})
+        for n, v in mods.items()
+    }
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
     found: list[str] = []
 
     def visit(n: str, stack: list[str]) -> None:
@@ -148,7 +192,7 @@ def cycles(mods: dict[str, Imports]) -> list[str]:
         stack.append(n)
         for m in graph[n]:
             if state.get(m) == 1:
-                found.append(" -> ".join(stack[stack.index(m):] + [m]))
+                found.append(" -> ".join(stack[stack.index(m) :] + [m]))
             elif m not in state:
                 visit(m, stack)
         stack.pop()
@@ -166,24 +210,27 @@ def test_the_import_contract_holds():
     assert violations(mods) == []
 
 
-@pytest.mark.parametrize("module, line, rule", [
-    ("envsvc/worlds.py", "import zenoh", "only the role services"),
-    ("slave/bank.py", "import time", "the pure core does no I/O"),
-    ("master/choice.py", "from dsarsa.slave.bank import DSarsaBank", "a role imports only itself"),
-    ("slave/single.py", "from dsarsa.deploy.report import summary", "a role imports only itself"),
-    ("common/wire.py", "from dsarsa.envsvc.core import EnvCore", "common imports no role"),
-    ("common/control.py", "from dsarsa.slave.build import build_learner", "common imports no role"),
-    ("master/core.py", "def f():\n    from dsarsa.master.choice import Master", "no deferred imports"),
-    ("common/errors.py", "from dsarsa.common.config import RunConfig", "import cycle"),
-    ("envsvc/core.py", "def f():\n    print('hi')", "calls print()"),
-    ("master/loop.py", "from dsarsa import slave", "a role imports only itself"),
-    ("common/wire.py", "from dsarsa.common import journal", "the pure core imports no shell module"),
-    ("master/choice.py", "from dsarsa.common.transport import Inbox", "the pure core imports no shell"),
-    ("slave/bank.py", "x = __import__('zenoh')", "calls __import__()"),
-    ("master/core.py", "import importlib\nm = importlib.import_module('dsarsa.slave.bank')", "import_module"),
-    ("envsvc/worlds.py", "import datetime", "the pure core does no I/O"),
-    ("slave/policies.py", "def f():\n    return np.random.rand()", "np.random.rand"),
-])
+@pytest.mark.parametrize(
+    "module, line, rule",
+    [
+        ("envsvc/worlds.py", "import zenoh", "only the role services"),
+        ("slave/bank.py", "import time", "the pure core does no I/O"),
+        ("master/choice.py", "from dsarsa.slave.bank import DSarsaBank", "a role imports only itself"),
+        ("slave/single.py", "from dsarsa.deploy.report import summary", "a role imports only itself"),
+        ("common/wire.py", "from dsarsa.envsvc.core import EnvCore", "common imports no role"),
+        ("common/control.py", "from dsarsa.slave.build import build_learner", "common imports no role"),
+        ("master/core.py", "def f():\n    from dsarsa.master.choice import Master", "no deferred imports"),
+        ("common/errors.py", "from dsarsa.common.config import RunConfig", "import cycle"),
+        ("envsvc/core.py", "def f():\n    print('hi')", "calls print()"),
+        ("master/loop.py", "from dsarsa import slave", "a role imports only itself"),
+        ("common/wire.py", "from dsarsa.common import journal", "the pure core imports no shell module"),
+        ("master/choice.py", "from dsarsa.common.transport import Inbox", "the pure core imports no shell"),
+        ("slave/bank.py", "x = __import__('zenoh')", "calls __import__()"),
+        ("master/core.py", "import importlib\nm = importlib.import_module('dsarsa.slave.bank')", "import_module"),
+        ("envsvc/worlds.py", "import datetime", "the pure core does no I/O"),
+        ("slave/policies.py", "def f():\n    return np.random.rand()", "np.random.rand"),
+    ],
+)
 def test_the_contract_catches_a_forbidden_import(tmp_path, module, line, rule):
     """Copy the tree, add one forbidden line, and the contract names it."""
     for folder in FOLDERS:
@@ -206,31 +253,50 @@ def test_the_wheel_installs_one_dsarsa_namespace(tmp_path):
         shutil.copy(ROOT / name, src / name)
     for folder in FOLDERS:
         shutil.copytree(ROOT / folder, src / folder, ignore=shutil.ignore_patterns("__pycache__"))
-    proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
-                           "-q", "-w", str(tmp_path), str(src)], capture_output=True, text=True,
-                          timeout=240)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(tmp_path),
+            str(src),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     assert proc.returncode == 0, proc.stderr
     (wheel,) = tmp_path.glob("dsarsa-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     tops = {n.split("/")[0] for n in names}
     assert {t for t in tops if not t.endswith(".dist-info")} == {"dsarsa"}
     packages = [p.parent.relative_to(ROOT) for f in FOLDERS for p in (ROOT / f).rglob("__init__.py")]
-    assert len(packages) > len(FOLDERS)                 # subpackages too (deploy/repro, ...)
-    for pkg in packages:                                # every package of the tree is shipped
+    assert len(packages) > len(FOLDERS)  # subpackages too (deploy/repro, ...)
+    for pkg in packages:  # every package of the tree is shipped
         assert f"dsarsa/{pkg.as_posix()}/__init__.py" in names, pkg
     assert "dsarsa/envsvc/data/wmaze.txt" in names
-    assert "dsarsa.deploy.cli:main" in zipfile.ZipFile(wheel).read(
-        next(n for n in names if n.endswith("entry_points.txt"))).decode()
+    assert (
+        "dsarsa.deploy.cli:main"
+        in zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith("entry_points.txt"))).decode()
+    )
 
 
 def test_installed_dsarsa_imports_and_common_does_not(tmp_path):
     """From outside the repository, dsarsa.master imports and a bare `common` does not."""
-    ok = subprocess.run([sys.executable, "-c", "import dsarsa.master, dsarsa.deploy.compose"],
-                        cwd=tmp_path, capture_output=True, text=True)
+    ok = subprocess.run(
+        [sys.executable, "-c", "import dsarsa.master, dsarsa.deploy.compose"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+    )
     assert ok.returncode == 0, ok.stderr
     for generic in ("common", "master", "slave", "envsvc", "deploy"):
-        no = subprocess.run([sys.executable, "-c", f"import {generic}"], cwd=tmp_path,
-                            capture_output=True, text=True)
+        no = subprocess.run([sys.executable, "-c", f"import {generic}"], cwd=tmp_path, capture_output=True, text=True)
         assert no.returncode != 0 and "ModuleNotFoundError" in no.stderr, generic
 
 
@@ -252,8 +318,9 @@ def loaded(tmp_path: Path, *argv: str) -> set[str]:
     (with --help, before it does any work). Imports are never deferred into functions
     (the contract above), so this is the process's whole closure."""
     out = tmp_path / "modules.txt"
-    proc = subprocess.run([sys.executable, "-c", _LOADED, str(out), *argv], capture_output=True,
-                          text=True, cwd=tmp_path, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-c", _LOADED, str(out), *argv], capture_output=True, text=True, cwd=tmp_path, timeout=120
+    )
     assert proc.returncode == 0 and out.is_file(), proc.stderr
     return set(out.read_text().split())
 
@@ -280,8 +347,10 @@ def test_the_master_loads_no_slave_code(tmp_path):
     assert ours(mods, "dsarsa.slave") == []
 
 
-@pytest.mark.parametrize("argv", [("--help",), ("run", "--help"), ("plot", "--help"),
-                                  ("figures", "--help"), ("replay", "--help"), ("--version",)])
+@pytest.mark.parametrize(
+    "argv",
+    [("--help",), ("run", "--help"), ("plot", "--help"), ("figures", "--help"), ("replay", "--help"), ("--version",)],
+)
 def test_the_commands_off_the_bus_never_import_zenoh(tmp_path, argv):
     mods = loaded(tmp_path, *argv)
     assert ours(mods, "zenoh", "dsarsa.common.transport") == []

@@ -19,25 +19,28 @@ def run_cli(args, capsys):
     return rc, out.out, out.err
 
 
-@pytest.mark.parametrize("args, fragment", [
-    (["--kmax", "-1"], "--kmax must be >= 0, got -1"),
-    (["--world", "moon"], "--world must be one of"),
-    (["--algo", "ppo"], "--algo must be one of"),
-    (["--delay", "-3"], "--delay must be >= 0, got -3"),
-    (["--delay", "5@10"], "--delay must start at step 0"),
-    (["--policy", "softmax:x"], "parameter must be a number, got 'x'"),
-    (["--alpha", "0"], "--alpha must be in (0, 1], got 0.0"),
-    (["--algo", "dsarsa-k", "--kmax", "3"], "--kmax applies only to --algo dsarsa-x"),
-    (["--episodes", "5", "--steps", "5"], "--episodes and --steps are exclusive"),
-    (["--prefill", "9"], "--prefill action index must be >= 0 < 4, got 9"),
-    (["--runs", "0"], "--runs must be >= 1, got 0"),
-    (["--kmax", "x"], "invalid int value: 'x'"),
-    (["--algo", "mbs-rmax", "--alpha", "0.5"], "--alpha does not apply to --algo mbs-rmax"),
-    (["--algo", "mbs-rmax", "--lam", "0.9"], "--lam does not apply to --algo mbs-rmax"),
-    (["--algo", "mbs-rmax", "--policy", "softmax:0.2"], "--policy does not apply to --algo mbs-rmax"),
-    (["--algo", "mbs-rmax", "--confidence-scope", "run"], "do not apply to --algo mbs-rmax"),
-    (["--algo", "mbs-rmax", "--confidence-window", "3"], "do not apply to --algo mbs-rmax"),
-])
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["--kmax", "-1"], "--kmax must be >= 0, got -1"),
+        (["--world", "moon"], "--world must be one of"),
+        (["--algo", "ppo"], "--algo must be one of"),
+        (["--delay", "-3"], "--delay must be >= 0, got -3"),
+        (["--delay", "5@10"], "--delay must start at step 0"),
+        (["--policy", "softmax:x"], "parameter must be a number, got 'x'"),
+        (["--alpha", "0"], "--alpha must be in (0, 1], got 0.0"),
+        (["--algo", "dsarsa-k", "--kmax", "3"], "--kmax applies only to --algo dsarsa-x"),
+        (["--episodes", "5", "--steps", "5"], "--episodes and --steps are exclusive"),
+        (["--prefill", "9"], "--prefill action index must be >= 0 < 4, got 9"),
+        (["--runs", "0"], "--runs must be >= 1, got 0"),
+        (["--kmax", "x"], "invalid int value: 'x'"),
+        (["--algo", "mbs-rmax", "--alpha", "0.5"], "--alpha does not apply to --algo mbs-rmax"),
+        (["--algo", "mbs-rmax", "--lam", "0.9"], "--lam does not apply to --algo mbs-rmax"),
+        (["--algo", "mbs-rmax", "--policy", "softmax:0.2"], "--policy does not apply to --algo mbs-rmax"),
+        (["--algo", "mbs-rmax", "--confidence-scope", "run"], "do not apply to --algo mbs-rmax"),
+        (["--algo", "mbs-rmax", "--confidence-window", "3"], "do not apply to --algo mbs-rmax"),
+    ],
+)
 def test_bad_argument_is_one_line_and_exit_2(args, fragment, tmp_path, capsys):
     rc, out, err = run_cli(["run", *args, "--out", str(tmp_path / "r.json")], capsys)
     assert rc == 2
@@ -48,8 +51,24 @@ def test_bad_argument_is_one_line_and_exit_2(args, fragment, tmp_path, capsys):
 def test_mbs_rmax_records_the_policy_it_acts_on(tmp_path, capsys):
     """MBS+R-max acts greedily and has no step size or trace: its config says so."""
     out = tmp_path / "r.json"
-    rc, text, _ = run_cli(["run", "--world", "cliff", "--algo", "mbs-rmax", "--policy", "greedy",
-                           "--steps", "50", "--runs", "1", "--out", str(out)], capsys)
+    rc, text, _ = run_cli(
+        [
+            "run",
+            "--world",
+            "cliff",
+            "--algo",
+            "mbs-rmax",
+            "--policy",
+            "greedy",
+            "--steps",
+            "50",
+            "--runs",
+            "1",
+            "--out",
+            str(out),
+        ],
+        capsys,
+    )
     assert rc == 0 and "α=" not in text and "policy=greedy" in text
     cfg = json.loads(out.read_text())["config"]
     assert (cfg["policy"], cfg["alpha"], cfg["lam"]) == ("greedy", None, None)
@@ -70,8 +89,26 @@ def test_out_folder_must_exist(tmp_path, capsys):
 
 def test_results_schema_for_steps_and_dsarsa_x(tmp_path, capsys):
     out = tmp_path / "r.json"
-    rc, text, _ = run_cli(["run", "--world", "cliff", "--algo", "dsarsa-x", "--kmax", "3", "--steps", "150",
-                           "--runs", "2", "--jobs", "1", "--out", str(out)], capsys)
+    rc, text, _ = run_cli(
+        [
+            "run",
+            "--world",
+            "cliff",
+            "--algo",
+            "dsarsa-x",
+            "--kmax",
+            "3",
+            "--steps",
+            "150",
+            "--runs",
+            "2",
+            "--jobs",
+            "1",
+            "--out",
+            str(out),
+        ],
+        capsys,
+    )
     assert rc == 0 and "predicted delay" in text
     data = json.loads(out.read_text())
     cfg = data["config"]
@@ -101,8 +138,22 @@ def test_same_seed_same_results_whatever_the_number_of_worker_processes(tmp_path
 
 
 def test_console_script_exit_status(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "dsarsa.deploy.cli", "run", "--h", "1", "--world", "cliff",
-                           "--out", str(tmp_path / "r.json")], capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "dsarsa.deploy.cli",
+            "run",
+            "--h",
+            "1",
+            "--world",
+            "cliff",
+            "--out",
+            str(tmp_path / "r.json"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 2 and proc.stderr.strip() == "dsarsa: error: --h must be >= 2, got 1"
 
 
@@ -140,36 +191,42 @@ def test_interrupt_keeps_the_finished_runs(tmp_path, capsys, monkeypatch):
     assert data["incomplete"] is True and [r["seed"] for r in data["runs"]] == [0, 1]
 
 
-@pytest.mark.parametrize("flag, value, fragment", [
-    ("--step-timeout", "0", "--step-timeout must be > 0 and finite, got 0.0"),
-    ("--step-timeout", "nan", "--step-timeout must be > 0 and finite, got nan"),
-    ("--env-timeout", "inf", "--env-timeout must be > 0 and finite, got inf"),
-    ("--ready-timeout", "nan", "--ready-timeout must be > 0 and finite, got nan"),
-    ("--demote-after", "0", "--demote-after must be >= 1, got 0"),
-    ("--progress-every", "0", "--progress-every must be >= 1, got 0"),
-    ("--link-latency-ms", "5:10", "--link-latency-ms needs 0 <= D <= 60000 and 0 <= J <= D, got '5:10'"),
-    ("--link-latency-ms", "inf", "--link-latency-ms needs 0 <= D <= 60000"),
-    ("--link-latency-ms", "1e308", "--link-latency-ms needs 0 <= D <= 60000"),
-    ("--tick-ms", "inf", "--tick-ms must be in [0, 60000], got inf"),
-    ("--tick-ms", "nan", "--tick-ms must be in [0, 60000], got nan"),
-])
+@pytest.mark.parametrize(
+    "flag, value, fragment",
+    [
+        ("--step-timeout", "0", "--step-timeout must be > 0 and finite, got 0.0"),
+        ("--step-timeout", "nan", "--step-timeout must be > 0 and finite, got nan"),
+        ("--env-timeout", "inf", "--env-timeout must be > 0 and finite, got inf"),
+        ("--ready-timeout", "nan", "--ready-timeout must be > 0 and finite, got nan"),
+        ("--demote-after", "0", "--demote-after must be >= 1, got 0"),
+        ("--progress-every", "0", "--progress-every must be >= 1, got 0"),
+        ("--link-latency-ms", "5:10", "--link-latency-ms needs 0 <= D <= 60000 and 0 <= J <= D, got '5:10'"),
+        ("--link-latency-ms", "inf", "--link-latency-ms needs 0 <= D <= 60000"),
+        ("--link-latency-ms", "1e308", "--link-latency-ms needs 0 <= D <= 60000"),
+        ("--tick-ms", "inf", "--tick-ms must be in [0, 60000], got inf"),
+        ("--tick-ms", "nan", "--tick-ms must be in [0, 60000], got nan"),
+    ],
+)
 def test_up_checks_the_masters_flags_before_starting_anything(flag, value, fragment, tmp_path, capsys):
     out = tmp_path / "r.json"
-    rc, _, err = run_cli(["up", "--world", "cliff", "--kmax", "1", "--steps", "10", flag, value,
-                          "--out", str(out)], capsys)
+    rc, _, err = run_cli(
+        ["up", "--world", "cliff", "--kmax", "1", "--steps", "10", flag, value, "--out", str(out)], capsys
+    )
     assert rc == 2 and err.count("\n") == 1 and fragment in err, err
-    assert not out.with_suffix(".run").exists()         # no process was started
+    assert not out.with_suffix(".run").exists()  # no process was started
 
 
-@pytest.mark.parametrize("flags, fragment", [
-    (["--cpus", "1-0"], "--cpus must be like 0,1 or 0-3 (ranges low to high), got '1-0'"),
-    (["--listen", "tls/127.0.0.1:0"], "port 0 makes the router pick one the roles cannot know"),
-    (["--seed", "1180591620717411303424"], "--seed must be in [0, 2**63 - 1 - runs]"),
-])
+@pytest.mark.parametrize(
+    "flags, fragment",
+    [
+        (["--cpus", "1-0"], "--cpus must be like 0,1 or 0-3 (ranges low to high), got '1-0'"),
+        (["--listen", "tls/127.0.0.1:0"], "port 0 makes the router pick one the roles cannot know"),
+        (["--seed", "1180591620717411303424"], "--seed must be in [0, 2**63 - 1 - runs]"),
+    ],
+)
 def test_up_refuses_flags_that_would_fail_after_the_start(flags, fragment, tmp_path, capsys):
     out = tmp_path / "r.json"
-    rc, _, err = run_cli(["up", "--world", "cliff", "--kmax", "1", "--steps", "10", *flags,
-                          "--out", str(out)], capsys)
+    rc, _, err = run_cli(["up", "--world", "cliff", "--kmax", "1", "--steps", "10", *flags, "--out", str(out)], capsys)
     assert rc == 2 and err.count("\n") == 1 and fragment in err, err
     assert not out.with_suffix(".run").exists()
 
@@ -183,24 +240,29 @@ def test_out_and_run_dir_are_checked_before_any_work(tmp_path, capsys):
     assert rc == 2 and "'/proc/r.json' cannot be written" in err, err
     afile = tmp_path / "taken"
     afile.write_text("")
-    rc, _, err = run_cli(["up", "--world", "cliff", "--steps", "10", "--run-dir", str(afile),
-                          "--out", str(tmp_path / "r.json")], capsys)
+    rc, _, err = run_cli(
+        ["up", "--world", "cliff", "--steps", "10", "--run-dir", str(afile), "--out", str(tmp_path / "r.json")], capsys
+    )
     assert rc == 2 and "exists and is not a folder" in err, err
 
 
 def test_the_summary_of_no_finished_run_says_so():
     from dsarsa.deploy.report import summary
+
     text = summary({"config": {"algo": "dsarsa-x", "world": "cliff"}, "runs": []}, 1.0)
     assert text.startswith("dsarsa dsarsa-x on cliff: no run finished") and "-1" not in text
 
 
 def test_version_is_one_line_of_the_code_and_its_versions_and_imports_no_zenoh():
     here = provenance()
-    code = ("import sys\nfrom dsarsa.deploy.cli import main\n"
-            "try:\n    main(['--version'])\nexcept SystemExit as exc:\n    status = exc.code\n"
-            "print('zenoh' in sys.modules, 'dsarsa.deploy.runargs' in sys.modules, status, file=sys.stderr)")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          env={**os.environ, "COLUMNS": "20"})     # argparse would wrap at 20
+    code = (
+        "import sys\nfrom dsarsa.deploy.cli import main\n"
+        "try:\n    main(['--version'])\nexcept SystemExit as exc:\n    status = exc.code\n"
+        "print('zenoh' in sys.modules, 'dsarsa.deploy.runargs' in sys.modules, status, file=sys.stderr)"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, "COLUMNS": "20"}
+    )  # argparse would wrap at 20
     assert proc.stderr.split() == ["False", "False", "0"], proc.stderr
     assert proc.stdout.count("\n") == 1, proc.stdout
     line = proc.stdout.strip()
@@ -208,6 +270,5 @@ def test_version_is_one_line_of_the_code_and_its_versions_and_imports_no_zenoh()
     for part in (f"Python {here['python']}", f"numpy {here['numpy']}", f"zenoh {here['zenoh']}"):
         assert part in line, (part, line)
     assert here["commit"] is None or f"commit {here['commit'][:12]}" in line, line
-    script = subprocess.run([sys.executable, "-m", "dsarsa.deploy.cli", "--version"],
-                            capture_output=True, text=True)
+    script = subprocess.run([sys.executable, "-m", "dsarsa.deploy.cli", "--version"], capture_output=True, text=True)
     assert script.returncode == 0 and script.stdout == proc.stdout and script.stderr == ""

@@ -23,8 +23,13 @@ def definitions(name: str) -> list[str]:
         for path in sorted((ROOT / folder).rglob("*.py")):
             tree = ast.parse(path.read_text(encoding="utf-8"))
             for node in tree.body:
-                targets = node.targets if isinstance(node, ast.Assign) else \
-                    [node.target] if isinstance(node, ast.AnnAssign) else []
+                targets = (
+                    node.targets
+                    if isinstance(node, ast.Assign)
+                    else [node.target]
+                    if isinstance(node, ast.AnnAssign)
+                    else []
+                )
                 if any(isinstance(t, ast.Name) and t.id == name for t in targets):
                     found.append(str(path.relative_to(ROOT)))
     return found
@@ -41,10 +46,13 @@ def literals(text: str) -> list[str]:
     return found
 
 
-@pytest.mark.parametrize("name, home", [
-    ("MAX_REWARD", "common/config.py"),
-    ("EXIT_WORLD", "common/errors.py"),
-])
+@pytest.mark.parametrize(
+    "name, home",
+    [
+        ("MAX_REWARD", "common/config.py"),
+        ("EXIT_WORLD", "common/errors.py"),
+    ],
+)
 def test_a_shared_constant_is_assigned_in_one_module(name, home):
     assert definitions(name) == [home]
 

@@ -114,18 +114,20 @@ def test_the_checker_reports_a_broken_link_and_a_broken_anchor(tmp_path):
     (tmp_path / "other.md").write_text("# Other page\n\n## The `up` flags: all of them\n", encoding="utf-8")
     (tmp_path / "pic.png").write_bytes(b"")
     page = tmp_path / "page.md"
-    text = "\n".join([
-        "# A page",
-        "[fine](other.md) [fine too](other.md#the-up-flags-all-of-them) ![ok](pic.png)",
-        "[here](#a-page) [web](https://example.org/missing) [mail](mailto:x@example.org)",
-        "`[not a link](nowhere.md)`",
-        "```",
-        "[in a code block](nowhere.md)",
-        "```",
-        "[gone](missing.md) and ![gone too](img/missing.png)",
-        "[bad anchor](other.md#no-such-heading) [bad here](#nothing)",
-        "[ref]: absent.md",
-    ])
+    text = "\n".join(
+        [
+            "# A page",
+            "[fine](other.md) [fine too](other.md#the-up-flags-all-of-them) ![ok](pic.png)",
+            "[here](#a-page) [web](https://example.org/missing) [mail](mailto:x@example.org)",
+            "`[not a link](nowhere.md)`",
+            "```",
+            "[in a code block](nowhere.md)",
+            "```",
+            "[gone](missing.md) and ![gone too](img/missing.png)",
+            "[bad anchor](other.md#no-such-heading) [bad here](#nothing)",
+            "[ref]: absent.md",
+        ]
+    )
     page.write_text(text, encoding="utf-8")
     bad = broken_links(page)
     assert bad == [

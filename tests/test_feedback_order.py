@@ -20,16 +20,22 @@ def rng(i: int) -> np.random.Generator:
 
 
 def learners():
-    return {"single": Slave(4, 2, 1, OPT, rng(0)), "bank of one": DSarsaBank(4, 2, [1], OPT, [rng(0)]),
-            "bank": DSarsaBank(4, 2, [0, 1, 2], OPT, [rng(i) for i in range(3)])}
+    return {
+        "single": Slave(4, 2, 1, OPT, rng(0)),
+        "bank of one": DSarsaBank(4, 2, [1], OPT, [rng(0)]),
+        "bank": DSarsaBank(4, 2, [0, 1, 2], OPT, [rng(i) for i in range(3)]),
+    }
 
 
-@pytest.mark.parametrize("bad, expected", [
-    (Feedback(0, 5, 1, -1.0, 2), "episode 0 step 5, expected episode 0 step 4"),       # a step skipped
-    (Feedback(0, 3, 1, -1.0, 2), "episode 0 step 3, expected episode 0 step 4"),       # a repeat
-    (Feedback(1, 4, 1, -1.0, 2), "episode 1 step 4, expected episode 0 step 4"),       # another episode
-    (Feedback(0, 4, NO_ACTION, -1.0, 2), "episode 0 step 4, expected episode 0 step 4"),  # no action
-])
+@pytest.mark.parametrize(
+    "bad, expected",
+    [
+        (Feedback(0, 5, 1, -1.0, 2), "episode 0 step 5, expected episode 0 step 4"),  # a step skipped
+        (Feedback(0, 3, 1, -1.0, 2), "episode 0 step 3, expected episode 0 step 4"),  # a repeat
+        (Feedback(1, 4, 1, -1.0, 2), "episode 1 step 4, expected episode 0 step 4"),  # another episode
+        (Feedback(0, 4, NO_ACTION, -1.0, 2), "episode 0 step 4, expected episode 0 step 4"),  # no action
+    ],
+)
 def test_both_forms_refuse_an_out_of_order_feedback_alike_and_go_on(bad, expected):
     got = {}
     for name, learner in learners().items():
@@ -43,7 +49,7 @@ def test_both_forms_refuse_an_out_of_order_feedback_alike_and_go_on(bad, expecte
         assert [p.step for p in after] == [4] * len(after) and after, name
     assert set(got.values()) == {f"feedback out of order: {expected}"}, got
     single, one = learners()["single"], learners()["bank of one"]
-    for learner in (single, one):               # equal proposals after the same refused stream
+    for learner in (single, one):  # equal proposals after the same refused stream
         learner.observe(Feedback(0, 0, NO_ACTION, 0.0, 0))
         with pytest.raises(ValueError):
             learner.observe(Feedback(0, 2, 1, -1.0, 1))

@@ -19,8 +19,25 @@ from dsarsa.deploy.repro.specs import FIGURES
 def smoke(tmp_path_factory):
     out = tmp_path_factory.mktemp("figures")
     report = out / "REPORT.md"
-    rc = cli_main(["figures", "--out", str(out), "--report", str(report), "--runs", "1",
-                   "--episodes", "2", "--steps", "60", "--max-steps", "150", "--jobs", "2"])
+    rc = cli_main(
+        [
+            "figures",
+            "--out",
+            str(out),
+            "--report",
+            str(report),
+            "--runs",
+            "1",
+            "--episodes",
+            "2",
+            "--steps",
+            "60",
+            "--max-steps",
+            "150",
+            "--jobs",
+            "2",
+        ]
+    )
     assert rc == 0
     return out, report
 
@@ -45,27 +62,30 @@ def test_summary_and_report(smoke):
     out, report = smoke
     summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
     assert set(summary["figures"]) == {f.key for f in FIGURES}
-    for f in FIGURES:                     # curves keyed by id, each with its legend label
+    for f in FIGURES:  # curves keyed by id, each with its legend label
         if f.curves:
-            assert {cid: c["label"] for cid, c in summary["figures"][f.key]["curves"].items()} == \
-                {c.id: c.label for c in f.curves}
+            assert {cid: c["label"] for cid, c in summary["figures"][f.key]["curves"].items()} == {
+                c.id: c.label for c in f.curves
+            }
     assert summary["elapsed_seconds"] > 0 and summary["runs"] == 1
     assert summary["incomplete"] is False
     assert summary["provenance"] == provenance()
-    assert summary["claims"] and all(c["verdict"] in ("reproduced", "partly", "not", "inconclusive")
-                                     for c in summary["claims"])
+    assert summary["claims"] and all(
+        c["verdict"] in ("reproduced", "partly", "not", "inconclusive") for c in summary["claims"]
+    )
     text = report.read_text(encoding="utf-8")
     assert "## Claims of section 5" in text and "fig2.png" in text
 
 
 def test_the_report_quotes_the_settings_not_constants(smoke):
     from dsarsa.deploy.repro.report import render
+
     out, _ = smoke
     summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
     for s in summary["settings"]:
         if s["algo"] == "mbs-rmax":
             s["rmax_t"] = 7
-        if s["figure"] == "fig3":             # as if the world's delay were 3
+        if s["figure"] == "fig3":  # as if the world's delay were 3
             s["delay"] = "3"
             s["k"] = 3 if s["k"] == 5 else s["k"]
     text = render(summary, ".")
@@ -84,15 +104,38 @@ def test_only_and_bad_input(tmp_path, capsys):
 
 def test_the_report_folder_is_made_as_the_out_folder_is(tmp_path, capsys):
     fresh = tmp_path / "fresh"
-    rc = cli_main(["figures", "--out", str(fresh), "--report", str(fresh / "REPORT.md"), "--runs", "1",
-                   "--only", "1,8"])
+    rc = cli_main(
+        ["figures", "--out", str(fresh), "--report", str(fresh / "REPORT.md"), "--runs", "1", "--only", "1,8"]
+    )
     assert rc == 0 and (fresh / "REPORT.md").is_file() and (fresh / "fig1.png").is_file()
-    rc = cli_main(["figures", "--out", str(tmp_path / "figs"), "--report", str(tmp_path / "doc" / "R.md"),
-                   "--runs", "1", "--only", "1"])
+    rc = cli_main(
+        [
+            "figures",
+            "--out",
+            str(tmp_path / "figs"),
+            "--report",
+            str(tmp_path / "doc" / "R.md"),
+            "--runs",
+            "1",
+            "--only",
+            "1",
+        ]
+    )
     assert rc == 0 and "](../figs/fig1.png)" in (tmp_path / "doc" / "R.md").read_text(encoding="utf-8")
     capsys.readouterr()
-    rc = cli_main(["figures", "--out", str(tmp_path / "o"), "--report", str(tmp_path / "no" / "such" / "R.md"),
-                   "--runs", "1", "--only", "1"])
+    rc = cli_main(
+        [
+            "figures",
+            "--out",
+            str(tmp_path / "o"),
+            "--report",
+            str(tmp_path / "no" / "such" / "R.md"),
+            "--runs",
+            "1",
+            "--only",
+            "1",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 2 and err.count("\n") == 1 and f"{str(tmp_path / 'no')!r} does not exist" in err, err
     assert not (tmp_path / "no").exists()
@@ -113,8 +156,13 @@ def test_summary_records_the_code_and_the_csvs_do_not_depend_on_it(tmp_path, mon
         P.provenance.cache_clear()
     a, b = (json.loads((tmp_path / x / "summary.json").read_text(encoding="utf-8")) for x in "ab")
     assert a["provenance"] == P.provenance()
-    assert b["provenance"] == {**P.provenance(), "dsarsa": "9.9.9", "commit": "f" * 40,
-                               "numpy": "9.9.9", "zenoh": "9.9.9"}
+    assert b["provenance"] == {
+        **P.provenance(),
+        "dsarsa": "9.9.9",
+        "commit": "f" * 40,
+        "numpy": "9.9.9",
+        "zenoh": "9.9.9",
+    }
     csvs = sorted(p.name for p in (tmp_path / "a").glob("*.csv"))
     assert csvs == ["fig1.csv", "fig3.csv", "fig8.csv"]
     for name in csvs:
@@ -126,18 +174,18 @@ def test_delay_schedule_is_applied_at_the_steps_it_names():
     cfg = RunConfig(world="cliff", algo="sarsa", delay="5@0,2@40", steps=80, runs=1).resolve()
     lags = np.asarray(run_once(cfg, 0).lags)
     assert lags.size == 80
-    assert (lags[:5] == -1).all()            # the prefill, before the first command arrives
-    assert (lags[5:40] == 5).all()           # k = 5 from step 0
-    assert (lags[40:42] == 5).all()          # sent before step 40, still under k = 5
-    assert (lags[42:] == 2).all()            # sent from step 40 on: k = 2
+    assert (lags[:5] == -1).all()  # the prefill, before the first command arrives
+    assert (lags[5:40] == 5).all()  # k = 5 from step 0
+    assert (lags[40:42] == 5).all()  # sent before step 40, still under k = 5
+    assert (lags[42:] == 2).all()  # sent from step 40 on: k = 2
 
 
 def test_a_growing_delay_takes_the_prefill_for_the_gap():
     cfg = RunConfig(world="cliff", algo="sarsa", delay="2@0,4@30", steps=60, runs=1).resolve()
     lags = np.asarray(run_once(cfg, 0).lags)
     assert (lags[:2] == -1).all() and (lags[2:30] == 2).all()
-    assert (lags[30:32] == 2).all()          # sent at 28, 29 under k = 2
-    assert (lags[32:34] == -1).all()         # nothing was sent for steps 32, 33: prefill
+    assert (lags[30:32] == 2).all()  # sent at 28, 29 under k = 2
+    assert (lags[32:34] == -1).all()  # nothing was sent for steps 32, 33: prefill
     assert (lags[34:] == 4).all()
 
 
@@ -150,15 +198,33 @@ def test_interrupt_writes_the_finished_figures_and_an_incomplete_summary(tmp_pat
     def interrupted_execute(tasks, jobs, on_progress=None, on_result=None):
         def stop_late(i, res):
             seen.append(i)
-            if len(seen) == len(tasks):          # Ctrl-C as the last run comes in
+            if len(seen) == len(tasks):  # Ctrl-C as the last run comes in
                 raise KeyboardInterrupt
             on_result(i, res)
+
         return real(tasks, 1, on_progress, stop_late)
 
     monkeypatch.setattr(running, "execute", interrupted_execute)
     report = tmp_path / "REPORT.md"
-    rc = cli_main(["figures", "--out", str(tmp_path), "--report", str(report), "--runs", "1",
-                   "--only", "1,3,8,10", "--episodes", "2", "--steps", "60", "--max-steps", "150"])
+    rc = cli_main(
+        [
+            "figures",
+            "--out",
+            str(tmp_path),
+            "--report",
+            str(report),
+            "--runs",
+            "1",
+            "--only",
+            "1,3,8,10",
+            "--episodes",
+            "2",
+            "--steps",
+            "60",
+            "--max-steps",
+            "150",
+        ]
+    )
     assert rc == 130
     summary = json.loads((tmp_path / "summary.json").read_text(encoding="utf-8"))
     assert summary["incomplete"] is True

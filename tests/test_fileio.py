@@ -17,7 +17,7 @@ def test_an_atomic_write_replaces_the_file_whole_with_its_mode_and_bytes(tmp_pat
     path = tmp_path / "f.csv"
     path.write_text("old\n")
     atomic_write(path, "a,b\r\n1,2\r\n", 0o600)
-    assert path.read_bytes() == b"a,b\r\n1,2\r\n"              # no newline translation
+    assert path.read_bytes() == b"a,b\r\n1,2\r\n"  # no newline translation
     assert oct(path.stat().st_mode & 0o777) == "0o600"
     atomic_write(path, b"\x89PNG\x00")
     assert path.read_bytes() == b"\x89PNG\x00" and oct(path.stat().st_mode & 0o777) == "0o644"
@@ -52,16 +52,28 @@ def test_a_durable_write_syncs_the_file_and_its_folder(tmp_path, monkeypatch):
 
 
 @pytest.mark.timeout(10)
-@pytest.mark.parametrize("case, fragment", [
-    ("fifo", "not a regular file"), ("device", "not a regular file"),
-    ("folder", "is a folder, not a regular file"), ("missing", "cannot read (No such file or directory)"),
-    ("large", "larger than 8 bytes"), ("nul", "cannot read (embedded null byte)"),
-])
+@pytest.mark.parametrize(
+    "case, fragment",
+    [
+        ("fifo", "not a regular file"),
+        ("device", "not a regular file"),
+        ("folder", "is a folder, not a regular file"),
+        ("missing", "cannot read (No such file or directory)"),
+        ("large", "larger than 8 bytes"),
+        ("nul", "cannot read (embedded null byte)"),
+    ],
+)
 def test_a_bounded_read_refuses_what_is_not_a_small_regular_file_in_one_message(tmp_path, case, fragment):
-    path = {"fifo": tmp_path / "fifo", "device": Path("/dev/zero"), "folder": tmp_path,
-            "missing": tmp_path / "nope", "large": tmp_path / "large", "nul": "a\x00b"}[case]
+    path = {
+        "fifo": tmp_path / "fifo",
+        "device": Path("/dev/zero"),
+        "folder": tmp_path,
+        "missing": tmp_path / "nope",
+        "large": tmp_path / "large",
+        "nul": "a\x00b",
+    }[case]
     if case == "fifo":
-        os.mkfifo(path)                          # no writer: an open that blocked would hang
+        os.mkfifo(path)  # no writer: an open that blocked would hang
     if case == "large":
         path.write_bytes(b"x" * 9)
     with pytest.raises(ConfigError) as info:

@@ -32,33 +32,56 @@ def stream(rng, S, A, lengths):
     for ep, length in enumerate(lengths):
         yield Feedback(ep, 0, NO_ACTION, 0.0, int(rng.integers(S)), length == 0)
         for n in range(1, length + 1):
-            yield Feedback(ep, n, int(rng.integers(A)), float(rng.normal(0, 2)),
-                           int(rng.integers(S)), n == length and ep % 2 == 0,
-                           n == length and ep % 2 == 1)
+            yield Feedback(
+                ep,
+                n,
+                int(rng.integers(A)),
+                float(rng.normal(0, 2)),
+                int(rng.integers(S)),
+                n == length and ep % 2 == 0,
+                n == length and ep % 2 == 1,
+            )
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(ks=st.lists(st.integers(0, 9), min_size=1, max_size=4, unique=True).map(sorted),
-       every=st.sampled_from([1, 2, 3, 7]), seed=st.integers(0, 2**16),
-       policy=st.sampled_from(["greedy", "softmax:0.8", "egreedy:0.2"]),
-       early=st.booleans(), predict=st.booleans(), terminal=st.booleans(),
-       window=st.sampled_from([0, 3]),
-       lengths=st.lists(st.integers(0, 90), min_size=1, max_size=3))
-def test_cutting_the_history_changes_no_bit(ks, every, seed, policy, early, predict,
-                                            terminal, window, lengths):
+@given(
+    ks=st.lists(st.integers(0, 9), min_size=1, max_size=4, unique=True).map(sorted),
+    every=st.sampled_from([1, 2, 3, 7]),
+    seed=st.integers(0, 2**16),
+    policy=st.sampled_from(["greedy", "softmax:0.8", "egreedy:0.2"]),
+    early=st.booleans(),
+    predict=st.booleans(),
+    terminal=st.booleans(),
+    window=st.sampled_from([0, 3]),
+    lengths=st.lists(st.integers(0, 90), min_size=1, max_size=3),
+)
+def test_cutting_the_history_changes_no_bit(ks, every, seed, policy, early, predict, terminal, window, lengths):
     S, A = 5, 3
-    opt = LearnerOptions(alpha=0.4, gamma=0.9, lam=0.7, policy=Policy.parse(policy),
-                         predict=predict, early_predict=early, terminal_update=terminal,
-                         confidence_window=window)
+    opt = LearnerOptions(
+        alpha=0.4,
+        gamma=0.9,
+        lam=0.7,
+        policy=Policy.parse(policy),
+        predict=predict,
+        early_predict=early,
+        terminal_update=terminal,
+        confidence_window=window,
+    )
     k = ks[-1]
     pairs = [
-        (trimming(Slave, every)(S, A, k, opt, generator(seed, "slave", k)),
-         trimming(Slave, NEVER)(S, A, k, opt, generator(seed, "slave", k))),
-        (trimming(DSarsaBank, every)(S, A, ks, opt, [generator(seed, "slave", j) for j in ks]),
-         trimming(DSarsaBank, NEVER)(S, A, ks, opt, [generator(seed, "slave", j) for j in ks])),
+        (
+            trimming(Slave, every)(S, A, k, opt, generator(seed, "slave", k)),
+            trimming(Slave, NEVER)(S, A, k, opt, generator(seed, "slave", k)),
+        ),
+        (
+            trimming(DSarsaBank, every)(S, A, ks, opt, [generator(seed, "slave", j) for j in ks]),
+            trimming(DSarsaBank, NEVER)(S, A, ks, opt, [generator(seed, "slave", j) for j in ks]),
+        ),
     ]
-    mbs = [trimming(MbsRmax, t)(S, A, k, 0.9, 4, 2, 3.0, generator(seed, "slave", k),
-                                early_predict=early) for t in (every, NEVER)]
+    mbs = [
+        trimming(MbsRmax, t)(S, A, k, 0.9, 4, 2, 3.0, generator(seed, "slave", k), early_predict=early)
+        for t in (every, NEVER)
+    ]
     for fb in stream(np.random.default_rng(seed), S, A, lengths):
         for cut, whole in pairs:
             assert cut.observe(fb) == whole.observe(fb)
@@ -75,10 +98,11 @@ def test_one_endless_episode_keeps_a_bounded_history():
     the k+2 (bank: kmax+2) that Algorithm 1 reads."""
     S, A, steps = 10, 3, 20_000
     opt = LearnerOptions(alpha=0.05, gamma=0.2, lam=0.4, policy=Policy.parse("softmax:0.5"))
-    learners = {"slave": (Slave(S, A, 5, opt, generator(0, "slave", 5)), 5),
-                "bank": (DSarsaBank(S, A, list(range(16)), opt,
-                                    [generator(0, "slave", k) for k in range(16)]), 15),
-                "mbs": (MbsRmax(S, A, 5, 0.9, 3, 1, 10.0, generator(0, "slave", 5)), 5)}
+    learners = {
+        "slave": (Slave(S, A, 5, opt, generator(0, "slave", 5)), 5),
+        "bank": (DSarsaBank(S, A, list(range(16)), opt, [generator(0, "slave", k) for k in range(16)]), 15),
+        "mbs": (MbsRmax(S, A, 5, 0.9, 3, 1, 10.0, generator(0, "slave", 5)), 5),
+    }
     rng = np.random.default_rng(1)
     for fb in stream(rng, S, A, [steps]):
         for learner, _ in learners.values():

@@ -48,10 +48,12 @@ def delay_share_after_200(world: str, kmax: int) -> list[float]:
 
 def competitors(world: str) -> dict[str, float]:
     cap = {"max_steps": CAP} if world.startswith("wmaze") else {}
-    return {"k=4": score(world, algo="dsarsa-k", k=4, **cap),
-            "k=6": score(world, algo="dsarsa-k", k=6, **cap),
-            "sarsa": score(world, algo="sarsa"),
-            "dsarsa": score(world, algo="dsarsa")}
+    return {
+        "k=4": score(world, algo="dsarsa-k", k=4, **cap),
+        "k=6": score(world, algo="dsarsa-k", k=6, **cap),
+        "sarsa": score(world, algo="sarsa"),
+        "dsarsa": score(world, algo="dsarsa"),
+    }
 
 
 @pytest.mark.parametrize("world", ["wmaze", "wmaze-noisy"])

@@ -26,9 +26,9 @@ def test_one_episode_is_reset_feedback_proposals_command_then_the_next_episode()
     fb = loop.on_observation(Observation(0, 0, 3, 0.0))
     assert (fb.step, fb.action, fb.state) == (0, -1, 3)
     cmd = loop.on_proposals([Proposal(0, 0, 1, 2, 0.5), Proposal(0, 0, 0, 1, 0.9)])
-    assert cmd == Command(0, 0, 1)                       # line 8: the most confident
+    assert cmd == Command(0, 0, 1)  # line 8: the most confident
     fb = loop.on_observation(Observation(0, 1, 4, -1.0, done=True))
-    assert fb.action == 1 and fb.last                    # line 9 carries a_{n-1}
+    assert fb.action == 1 and fb.last  # line 9 carries a_{n-1}
     assert loop.on_proposals([]) == EpisodeStart(1)
     assert [s[2].k if s[2] else None for s in seen] == [0, None]
     loop.on_observation(Observation(1, 0, 0, 0.0, truncated=True))
@@ -42,7 +42,7 @@ def test_the_step_budget_ends_the_run_mid_episode():
         loop.on_observation(Observation(0, n, 0, 0.0))
         req = loop.on_proposals([Proposal(0, n, 0, 0, 0.0)])
         assert req == Command(0, n, 0)
-    loop.on_observation(Observation(0, 2, 0, 0.0, truncated=True))   # the env truncates at the budget
+    loop.on_observation(Observation(0, 2, 0, 0.0, truncated=True))  # the env truncates at the budget
     assert isinstance(loop.on_proposals([]), Finished)
 
 
@@ -63,16 +63,17 @@ def test_driving_the_loop_by_hand_equals_run_once():
     cfg = RunConfig(world="wmaze", algo="dsarsa-x", kmax=6, episodes=3, runs=1).resolve()
     from dsarsa.envsvc.build import build_env
     from dsarsa.master.build import build_master
+
     env, master = build_env(cfg, 0), build_master(cfg, 0)
     bank = build_learner(cfg, build_world(cfg), 0)
-    slaves = [build_learner(cfg, env.world, 0, [k]) for k in cfg.slave_ks]   # one per k
+    slaves = [build_learner(cfg, env.world, 0, [k]) for k in cfg.slave_ks]  # one per k
     loop = MasterLoop(master, cfg.episodes, cfg.steps)
     req = loop.start()
     while not isinstance(req, Finished):
         obs = env.reset(req.episode) if isinstance(req, EpisodeStart) else env.step(req)
         fb = loop.on_observation(obs)
         props = [p for s in slaves for p in s.observe(fb)]
-        assert props == bank.observe(fb)                    # stacked and separate slaves agree
+        assert props == bank.observe(fb)  # stacked and separate slaves agree
         req = loop.on_proposals(props)
     ref = run_once(cfg, 0).record
     assert master.record == ref and len(ref.episode_lengths) == 3

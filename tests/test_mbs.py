@@ -15,10 +15,10 @@ from dsarsa.common.seeding import generator
 from dsarsa.slave.mbs import MbsRmax
 
 
-def make(k=0, k1=1, r_max=1.0, n_states=3, n_actions=2, horizon=3, gamma=0.5, seed=0,
-         early_predict=False):
-    return MbsRmax(n_states, n_actions, k, gamma, horizon, k1, r_max,
-                   generator(seed, "slave", k), early_predict=early_predict)
+def make(k=0, k1=1, r_max=1.0, n_states=3, n_actions=2, horizon=3, gamma=0.5, seed=0, early_predict=False):
+    return MbsRmax(
+        n_states, n_actions, k, gamma, horizon, k1, r_max, generator(seed, "slave", k), early_predict=early_predict
+    )
 
 
 # k = 0 learns from n = k+2 = 2: the first transition, here (0, 0) -> 0 with r = -5, is
@@ -28,8 +28,14 @@ WARM = (0, -5.0, 0, False)
 
 def model(agent):
     """Everything the model learns from transitions."""
-    return (agent.counts.tolist(), agent.visits.tolist(), agent.reward_sum.tolist(),
-            agent.ml.tolist(), agent.hits, agent.tries)
+    return (
+        agent.counts.tolist(),
+        agent.visits.tolist(),
+        agent.reward_sum.tolist(),
+        agent.ml.tolist(),
+        agent.hits,
+        agent.tries,
+    )
 
 
 def feed(agent, script, episode=0, s0=0):
@@ -45,13 +51,13 @@ def test_unknown_pairs_are_optimistic():
     # 1 + 0.5 + 0.25 = 1.75 everywhere
     np.testing.assert_allclose(agent.Q, np.full((3, 2), 1.75))
     agent = make(r_max=4.0, horizon=2)
-    np.testing.assert_allclose(agent.Q, np.full((3, 2), 6.0))     # 4 + 0.5*4
+    np.testing.assert_allclose(agent.Q, np.full((3, 2), 6.0))  # 4 + 0.5*4
 
 
 def test_value_iteration_on_a_chain_with_a_terminal_state():
     agent = make(k1=1, r_max=1.0)
     feed(agent, [WARM, (1, -1.0, 1, False)])
-    assert agent.visits.sum() == 1 and agent.visits[0, 0] == 0     # WARM was not learned
+    assert agent.visits.sum() == 1 and agent.visits[0, 0] == 0  # WARM was not learned
     # (0,1) -> 1 with r = -1 is known (K1 = 1).
     # iter 1: Q(0,1) = -1 + 0.5*V0(1) = -1 + 0 = -1;        V1 = [1, 1, 1]
     # iter 2: Q(0,1) = -1 + 0.5*1 = -0.5, unknown 1.5;      V2 = [1.5, 1.5, 1.5]
@@ -69,24 +75,29 @@ def test_value_iteration_on_a_chain_with_a_terminal_state():
 
 def test_a_pair_becomes_known_after_k1_visits_and_its_model_is_then_frozen():
     agent = make(k1=2, r_max=1.0)
-    feed(agent, [WARM, (1, -1.0, 1, False)])      # (0,1) -> 1, visit 1 of 2
+    feed(agent, [WARM, (1, -1.0, 1, False)])  # (0,1) -> 1, visit 1 of 2
     assert agent.visits[0, 1] == 1
-    np.testing.assert_allclose(agent.Q, np.full((3, 2), 1.75))    # still unknown
+    np.testing.assert_allclose(agent.Q, np.full((3, 2), 1.75))  # still unknown
     agent = make(k1=2, r_max=1.0)
-    feed(agent, [WARM,
-                 (1, -1.0, 1, False),             # (0,1) -> 1, r = -1
-                 (0, -1.0, 0, False),             # (1,0) -> 0 (visit 1 of 2)
-                 (1, -3.0, 2, False)])            # (0,1) -> 2, r = -3: known now
+    feed(
+        agent,
+        [
+            WARM,
+            (1, -1.0, 1, False),  # (0,1) -> 1, r = -1
+            (0, -1.0, 0, False),  # (1,0) -> 0 (visit 1 of 2)
+            (1, -3.0, 2, False),
+        ],
+    )  # (0,1) -> 2, r = -3: known now
     # P(1|0,1) = P(2|0,1) = 0.5, R(0,1) = (-1 - 3)/2 = -2
     # iter 1: Q(0,1) = -2 + 0 = -2;                  V1 = [1, 1, 1]
     # iter 2: Q(0,1) = -2 + 0.5*(0.5*1 + 0.5*1) = -1.5;   V2 = [1.5]*3
     # iter 3: Q(0,1) = -2 + 0.5*1.5 = -1.25
     expected = [[1.75, -1.25], [1.75, 1.75], [1.75, 1.75]]
     np.testing.assert_allclose(agent.Q, expected)
-    assert agent.ml[0, 1] == 1                     # tie 1:1 -> lowest index
+    assert agent.ml[0, 1] == 1  # tie 1:1 -> lowest index
     # a third visit (with another outcome and reward) changes nothing: R-max freezes it
-    agent.observe(Feedback(0, 5, 0, -1.0, 0))     # (2,0) -> 0
-    agent.observe(Feedback(0, 6, 1, -9.0, 0))     # (0,1) -> 0, r = -9
+    agent.observe(Feedback(0, 5, 0, -1.0, 0))  # (2,0) -> 0
+    agent.observe(Feedback(0, 6, 1, -9.0, 0))  # (0,1) -> 0, r = -9
     assert agent.visits[0, 1] == 2 and list(agent.counts[0, 1]) == [0, 1, 1]
     assert agent.reward_sum[0, 1] == -4.0
     np.testing.assert_allclose(agent.Q, expected)
@@ -138,8 +149,14 @@ def test_action_is_greedy_at_the_state_rolled_through_the_pending_action():
 # 5 :   0       2    (1, a2=1) -> 2
 # 6 :   1       0    (2, a3=1) -> 0
 # 7 :   0       1    (0, a4=0) -> 1, truncated
-K2_SCRIPT = [(0, -1.0, 0, False), (0, -1.0, 0, False), (1, -1.0, 0, False),
-             (1, -1.0, 1, False), (0, -1.0, 2, False), (1, -1.0, 0, False)]
+K2_SCRIPT = [
+    (0, -1.0, 0, False),
+    (0, -1.0, 0, False),
+    (1, -1.0, 0, False),
+    (1, -1.0, 1, False),
+    (0, -1.0, 2, False),
+    (1, -1.0, 0, False),
+]
 
 
 def _k2_model(early_predict):
@@ -171,7 +188,7 @@ def test_default_acts_at_s_n_until_k_plus_2_then_rolls_out():
     seen, changed, after = _episode_1(_k2_model(False))
     # n = 0..3 < k+2: s_n itself; n = 4: ŝ6 = Predict(s4=1, {a2=1, a3=1}) = ml(ml(1,1)=2, 1) = 0
     assert seen == [2, 2, 2, 0, 0]
-    assert not changed and after                 # learning resumes at n = 4: (0, a1=0) -> 1
+    assert not changed and after  # learning resumes at n = 4: (0, a1=0) -> 1
 
 
 def test_early_predict_rolls_out_from_step_0_through_the_actions_sent_so_far():
@@ -179,7 +196,7 @@ def test_early_predict_rolls_out_from_step_0_through_the_actions_sent_so_far():
     # n=0: nothing sent, s0 = 2; n=1: ml(2, a0=1) = 0; n=2: ml(ml(2,1)=0, a1=0) = 1;
     # n=3: {a1=0, a2=1} from s3=0: ml(ml(0,0)=1, 1) = 2; n=4: as the default, 0
     assert seen == [2, 0, 1, 2, 0]
-    assert not changed and after                 # what it learns is the default's
+    assert not changed and after  # what it learns is the default's
 
 
 def test_nothing_is_memorized_before_k_plus_2():
@@ -192,10 +209,10 @@ def test_nothing_is_memorized_before_k_plus_2():
         for n, (a, s) in enumerate([(1, 0), (0, 1), (1, 2), (1, 3)], start=1):
             props = agent.observe(Feedback(0, n, a, -1.0, s))
             assert model(agent) == blank, (early, n)
-            assert props[0].confidence == 0.0 and agent.plans == 1    # no replan either
+            assert props[0].confidence == 0.0 and agent.plans == 1  # no replan either
         agent.observe(Feedback(0, 5, 0, -2.0, 1))
         assert agent.tries == 1 and agent.visits.sum() == 1
-        assert agent.visits[3, 0] == 1 and agent.counts[3, 0, 1] == 1    # (s4=3, a1=0) -> 1
+        assert agent.visits[3, 0] == 1 and agent.counts[3, 0, 1] == 1  # (s4=3, a1=0) -> 1
         assert agent.reward_sum[3, 0] == -2.0
 
 
@@ -209,11 +226,11 @@ def test_without_the_terminal_update_the_last_step_teaches_nothing():
     """--no-terminal-update on equal terms with dSARSA(λ)k: the transition into the
     terminal state and the terminal state itself are not learned; with it (the default)
     both are."""
-    script = [WARM, (1, -1.0, 1, False), (1, -1.0, 2, True)]      # n = 3 ends in s = 2
+    script = [WARM, (1, -1.0, 1, False), (1, -1.0, 2, True)]  # n = 3 ends in s = 2
     on = make(n_states=3)
     off = MbsRmax(3, 2, 0, 0.5, 3, 1, 1.0, generator(0, "slave", 0), terminal_update=False)
     feed(on, script)
     feed(off, script)
-    assert on.visits[1, 1] == 1 and on.terminal[2]                 # learned at the last step
-    assert off.visits[1, 1] == 0 and not off.terminal[2]           # nothing at the last step
-    assert off.visits[0, 1] == 1 and on.visits[0, 1] == 1          # the step before: both
+    assert on.visits[1, 1] == 1 and on.terminal[2]  # learned at the last step
+    assert off.visits[1, 1] == 0 and not off.terminal[2]  # nothing at the last step
+    assert off.visits[0, 1] == 1 and on.visits[0, 1] == 1  # the step before: both

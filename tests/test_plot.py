@@ -53,7 +53,7 @@ def column(rows: list[dict], curve: str, quantity_start: str, name: str) -> np.n
 def trailing_mean(values, w: int) -> np.ndarray:
     """The moving mean written out: step t averages steps max(0, t-w+1)..t."""
     v = np.asarray(values, dtype=float)
-    return np.array([v[max(0, t - w + 1):t + 1].mean() for t in range(len(v))])
+    return np.array([v[max(0, t - w + 1) : t + 1].mean() for t in range(len(v))])
 
 
 def assert_png(path: Path) -> None:
@@ -78,13 +78,11 @@ def test_step_runs_of_two_algorithms(files, tmp_path, capsys):
         smooth = np.array([trailing_mean(r["step_rewards"], 50) for r in data["runs"]])
         assert len(column(rows, label, "reward per step", "mean")) == 300
         assert np.allclose(column(rows, label, "reward per step", "mean"), smooth.mean(axis=0), rtol=1e-5)
-        assert np.allclose(column(rows, label, "reward per step", "q25"),
-                           np.percentile(smooth, 25, axis=0), rtol=1e-5)
-        assert np.allclose(column(rows, label, "reward per step", "q75"),
-                           np.percentile(smooth, 75, axis=0), rtol=1e-5)
+        assert np.allclose(column(rows, label, "reward per step", "q25"), np.percentile(smooth, 25, axis=0), rtol=1e-5)
+        assert np.allclose(column(rows, label, "reward per step", "q75"), np.percentile(smooth, 75, axis=0), rtol=1e-5)
     k = np.array([trailing_mean(r["predicted_delay"], 50) for r in dx["runs"]])
     assert np.allclose(column(rows, lx, "predicted delay", "mean"), k.mean(axis=0), rtol=1e-5)
-    assert not column(rows, ls, "predicted delay", "mean").size      # sarsa predicts nothing
+    assert not column(rows, ls, "predicted delay", "mean").size  # sarsa predicts nothing
     lines = capsys.readouterr().out.splitlines()
     assert len(lines) == 4
     tail = np.mean([np.mean(r["step_rewards"][-50:]) for r in dx["runs"]])
@@ -94,13 +92,15 @@ def test_step_runs_of_two_algorithms(files, tmp_path, capsys):
 
 def test_episode_runs_with_labels_and_unequal_lengths(files, tmp_path, capsys):
     (px, dx), (_pk, dk) = files["maze_x"], files["maze_k"]
-    short = json.loads(json.dumps(dk))            # run 2 ends an episode early: NaN-padded
+    short = json.loads(json.dumps(dk))  # run 2 ends an episode early: NaN-padded
     gone = short["runs"][2]["episode_lengths"].pop()
     short["runs"][2]["episode_returns"].pop()
     write_json(tmp_path / "short.json", short)
     out = tmp_path / "maze.png"
-    assert main(["plot", str(px), str(tmp_path / "short.json"), "--out", str(out),
-                 "--label", "X", "--label", "known k"]) == 0
+    assert (
+        main(["plot", str(px), str(tmp_path / "short.json"), "--out", str(out), "--label", "X", "--label", "known k"])
+        == 0
+    )
     assert gone >= 1
     assert_png(out)
     rows = read_csv(tmp_path / "maze.csv")
@@ -157,25 +157,43 @@ BAD_FILES = {
     "not json": (lambda f: "{not json", "not JSON"),
     "NaN": (lambda f: json.dumps(files_nan(f)), "not JSON"),
     "bad config": (lambda f: _edited(f, "cliff_x", lambda d: d["config"].update(algo="q")), "--algo must be"),
-    "config keys missing": (lambda f: _edited(f, "cliff_x", lambda d: d["config"].pop("kmax")),
-                            "config is missing keys ['kmax']"),
-    "unknown config key": (lambda f: _edited(f, "cliff_x", lambda d: d["config"].update(colour=1)),
-                           "unknown config keys ['colour']"),
-    "incomplete not bool": (lambda f: _edited(f, "cliff_x", lambda d: d.update(incomplete="yes")),
-                            "'incomplete' must be true or false"),
+    "config keys missing": (
+        lambda f: _edited(f, "cliff_x", lambda d: d["config"].pop("kmax")),
+        "config is missing keys ['kmax']",
+    ),
+    "unknown config key": (
+        lambda f: _edited(f, "cliff_x", lambda d: d["config"].update(colour=1)),
+        "unknown config keys ['colour']",
+    ),
+    "incomplete not bool": (
+        lambda f: _edited(f, "cliff_x", lambda d: d.update(incomplete="yes")),
+        "'incomplete' must be true or false",
+    ),
     "run not an object": (lambda f: _edited(f, "cliff_x", lambda d: d["runs"].append(3)), "run 2: must be an object"),
-    "no step rewards": (lambda f: _edited(f, "cliff_x", lambda d: d["runs"][0].pop("step_rewards")),
-                        "run 0: missing ['step_rewards']"),
-    "short step rewards": (lambda f: _edited(f, "cliff_x", lambda d: d["runs"][1]["step_rewards"].pop()),
-                           "step_rewards holds 299 steps"),
-    "string reward": (lambda f: _edited(f, "cliff_sarsa", lambda d: d["runs"][0]["step_rewards"].__setitem__(5, "1")),
-                      "step_rewards must hold only numbers"),
-    "null return": (lambda f: _edited(f, "maze_k", lambda d: d["runs"][0]["episode_returns"].__setitem__(0, None)),
-                    "episode_returns must hold only numbers"),
-    "delay above kmax": (lambda f: _edited(f, "cliff_x", lambda d: d["runs"][0]["predicted_delay"].__setitem__(0, 4)),
-                         "predicted_delay must be in [0, kmax=3]"),
-    "too many episodes": (lambda f: _edited(f, "maze_k", lambda d: d["config"].update(episodes=2)),
-                          "must hold 1 to 2 episodes"),
+    "no step rewards": (
+        lambda f: _edited(f, "cliff_x", lambda d: d["runs"][0].pop("step_rewards")),
+        "run 0: missing ['step_rewards']",
+    ),
+    "short step rewards": (
+        lambda f: _edited(f, "cliff_x", lambda d: d["runs"][1]["step_rewards"].pop()),
+        "step_rewards holds 299 steps",
+    ),
+    "string reward": (
+        lambda f: _edited(f, "cliff_sarsa", lambda d: d["runs"][0]["step_rewards"].__setitem__(5, "1")),
+        "step_rewards must hold only numbers",
+    ),
+    "null return": (
+        lambda f: _edited(f, "maze_k", lambda d: d["runs"][0]["episode_returns"].__setitem__(0, None)),
+        "episode_returns must hold only numbers",
+    ),
+    "delay above kmax": (
+        lambda f: _edited(f, "cliff_x", lambda d: d["runs"][0]["predicted_delay"].__setitem__(0, 4)),
+        "predicted_delay must be in [0, kmax=3]",
+    ),
+    "too many episodes": (
+        lambda f: _edited(f, "maze_k", lambda d: d["config"].update(episodes=2)),
+        "must hold 1 to 2 episodes",
+    ),
 }
 
 
@@ -205,13 +223,21 @@ def test_a_bad_results_file_is_one_line_and_exit_2(case, files, tmp_path, capsys
 @pytest.mark.timeout(10)
 @pytest.mark.parametrize("case", ["missing", "folder", "fifo", "device"])
 def test_what_is_not_a_regular_file_is_refused_without_reading(case, tmp_path, capsys):
-    path = {"missing": tmp_path / "nope.json", "folder": tmp_path, "fifo": tmp_path / "fifo.json",
-            "device": Path("/dev/zero")}[case]
+    path = {
+        "missing": tmp_path / "nope.json",
+        "folder": tmp_path,
+        "fifo": tmp_path / "fifo.json",
+        "device": Path("/dev/zero"),
+    }[case]
     if case == "fifo":
         os.mkfifo(path)
     assert main(["plot", str(path), "--out", str(tmp_path / "fig.png")]) == 2
-    fragment = {"missing": "cannot read (No such file or directory)", "folder": "is a folder",
-                "fifo": "not a regular file", "device": "not a regular file"}[case]
+    fragment = {
+        "missing": "cannot read (No such file or directory)",
+        "folder": "is a folder",
+        "fifo": "not a regular file",
+        "device": "not a regular file",
+    }[case]
     _one_error_line(capsys, repr(str(path)), fragment)
 
 
@@ -221,13 +247,16 @@ def test_an_oversized_file_is_refused(files, tmp_path, capsys, monkeypatch):
     _one_error_line(capsys, "larger than 100 bytes")
 
 
-@pytest.mark.parametrize("flags, fragment", [
-    (["--out", "{tmp}/fig.svg"], "--out must end in .png, got"),
-    (["--out", "{tmp}/no/such/fig.png"], "--out folder"),
-    (["--out", "{tmp}/fig.png", "--label", "only one"], "--label given 1 time(s) for 2 results file(s)"),
-    (["--out", "{tmp}/fig.png", "--label", "a", "--label", "a"], "--label values must differ"),
-    (["--out", "{tmp}/fig.png", "--window", "0"], "--window must be >= 1, got 0"),
-])
+@pytest.mark.parametrize(
+    "flags, fragment",
+    [
+        (["--out", "{tmp}/fig.svg"], "--out must end in .png, got"),
+        (["--out", "{tmp}/no/such/fig.png"], "--out folder"),
+        (["--out", "{tmp}/fig.png", "--label", "only one"], "--label given 1 time(s) for 2 results file(s)"),
+        (["--out", "{tmp}/fig.png", "--label", "a", "--label", "a"], "--label values must differ"),
+        (["--out", "{tmp}/fig.png", "--window", "0"], "--window must be >= 1, got 0"),
+    ],
+)
 def test_a_bad_flag_is_one_line_and_exit_2(flags, fragment, files, tmp_path, capsys):
     argv = ["plot", str(files["cliff_x"][0]), str(files["cliff_sarsa"][0])]
     argv += [f.replace("{tmp}", str(tmp_path)) for f in flags]
@@ -255,8 +284,19 @@ def test_identical_settings_get_labels_told_apart(files, tmp_path, capsys):
 def test_labels_and_names_with_mathtext_are_drawn_as_text(files, tmp_path, capsys):
     odd = tmp_path / "$\\foo$.json"
     odd.write_bytes(files["cliff_x"][0].read_bytes())
-    rc = main(["plot", str(odd), str(files["cliff_sarsa"][0]), "--label", "$\\frac{$",
-               "--label", "b", "--out", str(tmp_path / "m.png")])
+    rc = main(
+        [
+            "plot",
+            str(odd),
+            str(files["cliff_sarsa"][0]),
+            "--label",
+            "$\\frac{$",
+            "--label",
+            "b",
+            "--out",
+            str(tmp_path / "m.png"),
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     assert_png(tmp_path / "m.png")
 

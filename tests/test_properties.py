@@ -35,8 +35,7 @@ from dsarsa.slave.bank import DSarsaBank, LearnerOptions
 from dsarsa.slave.policies import Policy, UniformStream
 from dsarsa.slave.single import Slave
 
-FAST = settings(max_examples=200, deadline=None,
-                suppress_health_check=[HealthCheck.too_slow])
+FAST = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 policies = st.one_of(
     st.just("greedy"),
@@ -53,7 +52,7 @@ def small_worlds(draw):
     cells = [draw(st.sampled_from("..#")) for _ in range(h * w)]
     g = draw(st.integers(0, h * w - 1))
     cells[g] = "G"
-    text = "\n".join("".join(cells[r * w:(r + 1) * w]) for r in range(h))
+    text = "\n".join("".join(cells[r * w : (r + 1) * w]) for r in range(h))
     try:
         maze = parse_maze(text)
     except ConfigError:
@@ -106,9 +105,11 @@ def textbook_sarsa_lambda(world, alpha, gamma, lam, policy, seed, episodes, max_
 
 
 def bank_k0(world, options, seed, episodes, max_steps, single=False):
-    bank = (Slave(world.n_states, world.n_actions, 0, options, generator(seed, "slave", 0))
-            if single else DSarsaBank(world.n_states, world.n_actions, [0], options,
-                                      [generator(seed, "slave", 0)]))
+    bank = (
+        Slave(world.n_states, world.n_actions, 0, options, generator(seed, "slave", 0))
+        if single
+        else DSarsaBank(world.n_states, world.n_actions, [0], options, [generator(seed, "slave", 0)])
+    )
     world_rng = generator(seed, "world")
     actions = []
     for ep in range(episodes):
@@ -128,14 +129,20 @@ def bank_k0(world, options, seed, episodes, max_steps, single=False):
 
 
 @FAST
-@given(world=small_worlds(), alpha=st.floats(0.01, 1.0), gamma=st.floats(0.0, 1.0),
-       lam=st.floats(0.0, 1.0), policy=policies, seed=st.integers(0, 2**16),
-       episodes=st.integers(1, 3), max_steps=st.integers(1, 40))
+@given(
+    world=small_worlds(),
+    alpha=st.floats(0.01, 1.0),
+    gamma=st.floats(0.0, 1.0),
+    lam=st.floats(0.0, 1.0),
+    policy=policies,
+    seed=st.integers(0, 2**16),
+    episodes=st.integers(1, 3),
+    max_steps=st.integers(1, 40),
+)
 def test_k0_is_sarsa_lambda(world, alpha, gamma, lam, policy, seed, episodes, max_steps):
     pol = Policy.parse(policy)
     opt = LearnerOptions(alpha=alpha, gamma=gamma, lam=lam, policy=pol)
-    ref_actions, ref_q = textbook_sarsa_lambda(world, alpha, gamma, lam, pol, seed,
-                                               episodes, max_steps)
+    ref_actions, ref_q = textbook_sarsa_lambda(world, alpha, gamma, lam, pol, seed, episodes, max_steps)
     for single in (False, True):
         got_actions, got_q = bank_k0(world, opt, seed, episodes, max_steps, single)
         assert got_actions == ref_actions
@@ -145,6 +152,7 @@ def test_k0_is_sarsa_lambda(world, alpha, gamma, lam, policy, seed, episodes, ma
 def test_k0_is_sarsa_lambda_on_a_long_noisy_cliff_run():
     """One endless episode past the bank's initial history buffers (paper 5.2.2 settings)."""
     from dsarsa.envsvc.build import make_world
+
     world = make_world("cliff-noisy")
     pol = Policy.parse("softmax:0.5")
     opt = LearnerOptions(alpha=0.05, gamma=0.2, lam=0.4, policy=pol)
@@ -162,17 +170,21 @@ prefills = st.one_of(st.just("hold"), st.just("random"), st.integers(0, 3))
 
 
 @FAST
-@given(k=st.integers(0, 6), prefill=prefills, seed=st.integers(0, 2**16),
-       lengths=st.lists(st.integers(0, 15), min_size=1, max_size=3), data=st.data())
+@given(
+    k=st.integers(0, 6),
+    prefill=prefills,
+    seed=st.integers(0, 2**16),
+    lengths=st.lists(st.integers(0, 15), min_size=1, max_size=3),
+    data=st.data(),
+)
 def test_delay_line_applies_the_action_sent_k_steps_earlier(k, prefill, seed, lengths, data):
     n_actions = 4
     line = DelayLine(DelaySchedule.parse(k), prefill, n_actions, generator(seed, "delay"))
-    replay = generator(seed, "delay")            # what a random prefill must draw, in order
+    replay = generator(seed, "delay")  # what a random prefill must draw, in order
     g = 0
     for length in lengths:
         line.reset()
-        sent = data.draw(st.lists(st.integers(0, n_actions - 1), min_size=length,
-                                  max_size=length))
+        sent = data.draw(st.lists(st.integers(0, n_actions - 1), min_size=length, max_size=length))
         for n, a in enumerate(sent):
             applied, sent_step = line.send(a, n, g)
             g += 1
@@ -207,13 +219,17 @@ def schedules(draw):
 
 
 @FAST
-@given(text=schedules(), prefill=st.one_of(st.just("hold"), st.integers(0, 2)),
-       lengths=st.lists(st.integers(1, 25), min_size=1, max_size=3), data=st.data())
+@given(
+    text=schedules(),
+    prefill=st.one_of(st.just("hold"), st.integers(0, 2)),
+    lengths=st.lists(st.integers(1, 25), min_size=1, max_size=3),
+    data=st.data(),
+)
 def test_delay_schedule_applies_its_k_from_its_step(text, prefill, lengths, data):
     sched = DelaySchedule.parse(text)
     entries = [(int(p.split("@")[1]), int(p.split("@")[0])) for p in text.split(",")]
 
-    def k_at(g):                                  # independent reading of "K@STEP"
+    def k_at(g):  # independent reading of "K@STEP"
         return [k for first, k in entries if first <= g][-1]
 
     line = DelayLine(sched, prefill, 3, generator(0, "delay"))
@@ -237,8 +253,8 @@ def test_delay_schedule_applies_its_k_from_its_step(text, prefill, lengths, data
 
 def test_env_core_measures_each_scheduled_delay():
     from dsarsa.envsvc.worlds import Cliff
-    env = EnvCore(Cliff(h=4), DelaySchedule.parse("3@0,1@6"), "hold",
-                  generator(0, "world"), generator(0, "delay"))
+
+    env = EnvCore(Cliff(h=4), DelaySchedule.parse("3@0,1@6"), "hold", generator(0, "world"), generator(0, "delay"))
     env.reset(0)
     for n in range(10):
         env.step(Command(0, n, 2))
@@ -250,15 +266,15 @@ def test_env_core_measures_each_scheduled_delay():
 # ---------------------------------------------------------------------------------------
 # (d) a run is a function of its seed
 # ---------------------------------------------------------------------------------------
-@pytest.mark.parametrize("algo,extra", [("dsarsa-x", dict(kmax=3)), ("dsarsa-k", {}),
-                                        ("mbs-rmax", {})])
+@pytest.mark.parametrize("algo,extra", [("dsarsa-x", dict(kmax=3)), ("dsarsa-k", {}), ("mbs-rmax", {})])
 def test_run_once_is_deterministic_given_the_seed(algo, extra):
-    cfg = RunConfig(world="wmaze-noisy", delay="2", algo=algo, episodes=3, max_steps=150,
-                    runs=1, seed=11, **extra).resolve()
+    cfg = RunConfig(
+        world="wmaze-noisy", delay="2", algo=algo, episodes=3, max_steps=150, runs=1, seed=11, **extra
+    ).resolve()
     np.random.seed(1)
     random.seed(1)
     a = run_once(cfg, 0)
-    np.random.seed(2)                             # the global RNGs must not matter
+    np.random.seed(2)  # the global RNGs must not matter
     random.seed(2)
     np.random.random(17)
     b = run_once(cfg, 0)
@@ -266,25 +282,39 @@ def test_run_once_is_deterministic_given_the_seed(algo, extra):
     assert a.lags == b.lags
     assert a.record.step_rewards == b.record.step_rewards
     c = run_once(replace(cfg, seed=12), 0)
-    assert (c.as_json(cfg)["episode_lengths"], c.lags) != (a.as_json(cfg)["episode_lengths"],
-                                                           a.lags)
+    assert (c.as_json(cfg)["episode_lengths"], c.lags) != (a.as_json(cfg)["episode_lengths"], a.lags)
 
 
 # ---------------------------------------------------------------------------------------
 # (e) a bank of K+1 slaves is K+1 single slaves
 # ---------------------------------------------------------------------------------------
 @FAST
-@given(K=st.integers(0, 4), policy=policies, seed=st.integers(0, 2**16),
-       scope=st.sampled_from(["episode", "run"]), early=st.booleans(),
-       terminal=st.booleans(), window=st.sampled_from([0, 0, 3]),
-       clear=st.booleans(), warmup=st.sampled_from(["sarsa", "greedy"]), data=st.data())
-def test_stacked_bank_equals_separate_banks(K, policy, seed, scope, early, terminal, window,
-                                            clear, warmup, data):
+@given(
+    K=st.integers(0, 4),
+    policy=policies,
+    seed=st.integers(0, 2**16),
+    scope=st.sampled_from(["episode", "run"]),
+    early=st.booleans(),
+    terminal=st.booleans(),
+    window=st.sampled_from([0, 0, 3]),
+    clear=st.booleans(),
+    warmup=st.sampled_from(["sarsa", "greedy"]),
+    data=st.data(),
+)
+def test_stacked_bank_equals_separate_banks(K, policy, seed, scope, early, terminal, window, clear, warmup, data):
     S, A = 4, 3
-    opt = LearnerOptions(alpha=0.7, gamma=0.6, lam=0.5, policy=Policy.parse(policy),
-                         confidence_scope=scope, confidence_window=window,
-                         early_predict=early, terminal_update=terminal, clear_traces=clear,
-                         warmup_bootstrap=warmup)
+    opt = LearnerOptions(
+        alpha=0.7,
+        gamma=0.6,
+        lam=0.5,
+        policy=Policy.parse(policy),
+        confidence_scope=scope,
+        confidence_window=window,
+        early_predict=early,
+        terminal_update=terminal,
+        clear_traces=clear,
+        warmup_bootstrap=warmup,
+    )
     ks = list(range(K + 1))
     stacked = DSarsaBank(S, A, ks, opt, [generator(seed, "slave", k) for k in ks])
     alone = [Slave(S, A, k, opt, generator(seed, "slave", k)) for k in ks]
@@ -292,14 +322,20 @@ def test_stacked_bank_equals_separate_banks(K, policy, seed, scope, early, termi
     for ep, length in enumerate(episodes):
         end = data.draw(st.sampled_from(["done", "truncated"]))
         s = data.draw(st.integers(0, S - 1))
-        fbs = [Feedback(ep, 0, NO_ACTION, 0.0, s, length == 0 and end == "done",
-                        length == 0 and end == "truncated")]
+        fbs = [Feedback(ep, 0, NO_ACTION, 0.0, s, length == 0 and end == "done", length == 0 and end == "truncated")]
         for n in range(1, length + 1):
             last = n == length
-            fbs.append(Feedback(ep, n, data.draw(st.integers(0, A - 1)),
-                                float(data.draw(st.integers(-3, 3))),
-                                data.draw(st.integers(0, S - 1)),
-                                last and end == "done", last and end == "truncated"))
+            fbs.append(
+                Feedback(
+                    ep,
+                    n,
+                    data.draw(st.integers(0, A - 1)),
+                    float(data.draw(st.integers(-3, 3))),
+                    data.draw(st.integers(0, S - 1)),
+                    last and end == "done",
+                    last and end == "truncated",
+                )
+            )
         for fb in fbs:
             together = stacked.observe(fb)
             apart = [p for b in alone for p in b.observe(fb)]
@@ -313,27 +349,55 @@ def test_stacked_bank_equals_separate_banks(K, policy, seed, scope, early, termi
 
 
 @FAST
-@given(k=st.integers(0, 5), policy=policies, seed=st.integers(0, 2**16),
-       predict=st.booleans(), scope=st.sampled_from(["episode", "run"]), early=st.booleans(),
-       terminal=st.booleans(), clear=st.booleans(), window=st.sampled_from([0, 0, 1, 4]),
-       warmup=st.sampled_from(["sarsa", "greedy"]), data=st.data())
-def test_scalar_slave_equals_a_bank_of_one(k, policy, seed, predict, scope, early, terminal,
-                                           clear, window, warmup, data):
+@given(
+    k=st.integers(0, 5),
+    policy=policies,
+    seed=st.integers(0, 2**16),
+    predict=st.booleans(),
+    scope=st.sampled_from(["episode", "run"]),
+    early=st.booleans(),
+    terminal=st.booleans(),
+    clear=st.booleans(),
+    window=st.sampled_from([0, 0, 1, 4]),
+    warmup=st.sampled_from(["sarsa", "greedy"]),
+    data=st.data(),
+)
+def test_scalar_slave_equals_a_bank_of_one(
+    k, policy, seed, predict, scope, early, terminal, clear, window, warmup, data
+):
     """slave.single.Slave (Python scalars) and DSarsaBank([k]) (numpy) give the same
     proposals and the same tables, bit for bit (float rewards, long episodes)."""
     S, A = 5, 3
-    opt = LearnerOptions(alpha=0.35, gamma=0.9, lam=0.7, policy=Policy.parse(policy),
-                         predict=predict, confidence_scope=scope, early_predict=early,
-                         terminal_update=terminal, clear_traces=clear, confidence_window=window,
-                         warmup_bootstrap=warmup)
+    opt = LearnerOptions(
+        alpha=0.35,
+        gamma=0.9,
+        lam=0.7,
+        policy=Policy.parse(policy),
+        predict=predict,
+        confidence_scope=scope,
+        early_predict=early,
+        terminal_update=terminal,
+        clear_traces=clear,
+        confidence_window=window,
+        warmup_bootstrap=warmup,
+    )
     fast = Slave(S, A, k, opt, generator(seed, "slave", k))
     bank = DSarsaBank(S, A, [k], opt, [generator(seed, "slave", k)])
     rng = np.random.default_rng(seed)
     for ep, length in enumerate(data.draw(st.lists(st.integers(0, 60), min_size=1, max_size=3))):
         fbs = [Feedback(ep, 0, NO_ACTION, 0.0, int(rng.integers(S)), length == 0)]
-        fbs += [Feedback(ep, n, int(rng.integers(A)), float(rng.normal(0, 2)), int(rng.integers(S)),
-                         n == length and ep % 2 == 0, n == length and ep % 2 == 1)
-                for n in range(1, length + 1)]
+        fbs += [
+            Feedback(
+                ep,
+                n,
+                int(rng.integers(A)),
+                float(rng.normal(0, 2)),
+                int(rng.integers(S)),
+                n == length and ep % 2 == 0,
+                n == length and ep % 2 == 1,
+            )
+            for n in range(1, length + 1)
+        ]
         for fb in fbs:
             assert fast.observe(fb) == bank.observe(fb)
             for name in ("Q", "e", "counts", "ml", "hits", "tries", "confidence"):
@@ -355,8 +419,7 @@ def test_scalar_policy_equals_the_vectorised_policy():
 # ---------------------------------------------------------------------------------------
 # (f) the master
 # ---------------------------------------------------------------------------------------
-@given(confs=st.lists(st.sampled_from([0.0, 0.25, 0.5, 1.0]), min_size=1, max_size=8),
-       seed=st.integers(0, 2**16))
+@given(confs=st.lists(st.sampled_from([0.0, 0.25, 0.5, 1.0]), min_size=1, max_size=8), seed=st.integers(0, 2**16))
 @settings(max_examples=80, deadline=None)
 def test_master_picks_a_maximum_confidence_proposal(confs, seed):
     props = [Proposal(0, 3, k, 10 + k, c) for k, c in enumerate(confs)]
@@ -367,19 +430,24 @@ def test_master_picks_a_maximum_confidence_proposal(confs, seed):
 
 def test_master_tie_breaking_is_uniform():
     master = Master(generator(5, "master"))
-    props = [Proposal(0, 0, 0, 0, 0.5), Proposal(0, 0, 1, 1, 0.9), Proposal(0, 0, 2, 2, 0.1),
-             Proposal(0, 0, 3, 3, 0.9), Proposal(0, 0, 4, 4, 0.9)]
+    props = [
+        Proposal(0, 0, 0, 0, 0.5),
+        Proposal(0, 0, 1, 1, 0.9),
+        Proposal(0, 0, 2, 2, 0.1),
+        Proposal(0, 0, 3, 3, 0.9),
+        Proposal(0, 0, 4, 4, 0.9),
+    ]
     draws = 6000
     counts = {1: 0, 3: 0, 4: 0}
     for _ in range(draws):
         counts[master.choose(props).k] += 1
     expected = draws / 3
     chi2 = sum((c - expected) ** 2 / expected for c in counts.values())
-    assert chi2 < 18.4      # chi-square, 2 degrees of freedom, p = 1e-4
+    assert chi2 < 18.4  # chi-square, 2 degrees of freedom, p = 1e-4
 
 
 def test_master_draws_depend_only_on_its_own_generator():
-    props = [Proposal(0, 0, k, k, 1.0 if k % 2 else 0.5) for k in range(6)]   # k=1,3,5 tie
+    props = [Proposal(0, 0, k, k, 1.0 if k % 2 else 0.5) for k in range(6)]  # k=1,3,5 tie
     rng_props = np.random.Generator(np.random.PCG64(99))
 
     def picks(seed_global, master_seed=7):
@@ -389,14 +457,14 @@ def test_master_draws_depend_only_on_its_own_generator():
         out = []
         for _ in range(200):
             order = list(props)
-            rng_props.shuffle(order)              # arrival order must not matter
+            rng_props.shuffle(order)  # arrival order must not matter
             out.append(m.choose(order).k)
         return out
 
     a, b = picks(1), picks(2)
     assert a == b
     assert set(a) == {1, 3, 5}
-    assert picks(1, master_seed=8) != a           # ... and it is that Generator that decides
+    assert picks(1, master_seed=8) != a  # ... and it is that Generator that decides
 
 
 # ---------------------------------------------------------------------------------------
@@ -415,9 +483,10 @@ def _greedy_bootstrap_bank():
                 return super()._learn(n)
             s1, c = self._states[n - 1], int(self._acts[n - k - 1])
             held, best = self.Q[0, s1, c], self.Q[0, s1].max()
-            self.Q[0, s1, c] = best                      # line 18 reads Q(s_{n-1}, a_{n-k-1})
+            self.Q[0, s1, c] = best  # line 18 reads Q(s_{n-1}, a_{n-k-1})
             super()._learn(n)
-            self.Q[0, s1, c] += held - best              # keep the update's own change
+            self.Q[0, s1, c] += held - best  # keep the update's own change
+
     return GreedyBootstrapBank
 
 
@@ -428,17 +497,21 @@ def test_greedy_warmup_bootstrap_equals_the_diagnostic_subclass(k, seed):
     executed: Slave and DSarsaBank with warmup_bootstrap="greedy" give the reference's
     proposals and Q bit for bit, and differ from the paper's rule."""
     from dsarsa.envsvc.build import make_world
-    assert 2 * k + 3 <= DSarsaBank.TRIM_EVERY                # see _greedy_bootstrap_bank
+
+    assert 2 * k + 3 <= DSarsaBank.TRIM_EVERY  # see _greedy_bootstrap_bank
     world = make_world("wmaze")
     S, A = world.n_states, world.n_actions
     paper = LearnerOptions(alpha=1.0, gamma=0.5, lam=0.5, policy=Policy.parse("greedy"))
     greedy = replace(paper, warmup_bootstrap="greedy")
     ref = _greedy_bootstrap_bank()(S, A, [k], paper, [generator(seed, "slave", k)])
-    learners = [Slave(S, A, k, greedy, generator(seed, "slave", k)),
-                DSarsaBank(S, A, [k], greedy, [generator(seed, "slave", k)])]
+    learners = [
+        Slave(S, A, k, greedy, generator(seed, "slave", k)),
+        DSarsaBank(S, A, [k], greedy, [generator(seed, "slave", k)]),
+    ]
     sarsa = Slave(S, A, k, paper, generator(seed, "slave", k))
-    env = EnvCore(world, DelaySchedule.parse(str(k)), "hold", generator(seed, "world"),
-                  generator(seed, "delay"), max_steps=120)
+    env = EnvCore(
+        world, DelaySchedule.parse(str(k)), "hold", generator(seed, "world"), generator(seed, "delay"), max_steps=120
+    )
     differs = False
     for ep in range(25):
         obs = env.reset(ep)
@@ -453,15 +526,13 @@ def test_greedy_warmup_bootstrap_equals_the_diagnostic_subclass(k, seed):
             if not want:
                 break
             obs = env.step(Command(ep, fb.step, want[0].action))
-            fb = Feedback(ep, obs.step, want[0].action, obs.reward, obs.state, obs.done,
-                          obs.truncated)
-    assert differs                                # the window was met: the test has teeth
+            fb = Feedback(ep, obs.step, want[0].action, obs.reward, obs.state, obs.done, obs.truncated)
+    assert differs  # the window was met: the test has teeth
 
 
 def test_warmup_bootstrap_is_validated():
     with pytest.raises(ConfigError, match="warmup_bootstrap.*'sarsa'.*'greedy'.*'max'"):
-        LearnerOptions(alpha=0.5, gamma=0.5, lam=0.5, policy=Policy.parse("greedy"),
-                       warmup_bootstrap="max")
+        LearnerOptions(alpha=0.5, gamma=0.5, lam=0.5, policy=Policy.parse("greedy"), warmup_bootstrap="max")
 
 
 # ---------------------------------------------------------------------------------------
@@ -486,7 +557,7 @@ def test_greedy_breaks_ties_uniformly():
 
 
 def test_softmax_follows_the_boltzmann_distribution():
-    w = np.exp(np.array([0.0, 1.0, 2.0]))                      # β = 1
+    w = np.exp(np.array([0.0, 1.0, 2.0]))  # β = 1
     _close(_policy_frequencies("softmax:1", [0, 1, 2]), w / w.sum())
     w = np.exp(0.5 * np.array([-10.0, -12.0, -10.0, -11.0]))  # β = 0.5
     _close(_policy_frequencies("softmax:0.5", [-10, -12, -10, -11]), w / w.sum())

@@ -68,7 +68,7 @@ class Bus:
     def __init__(self, keys: Keys, loss: float, seed: int, lose=None):
         self.keys, self.loss = keys, loss
         self.rng = np.random.default_rng(seed)
-        self.lose = lose                              # or a predicate (key, n) -> bool
+        self.lose = lose  # or a predicate (key, n) -> bool
         self.step_keys = {keys.cmd, keys.episode, keys.obs, keys.feedback}
         self.to_master: MasterRx | None = None
         self.env: EnvService | None = None
@@ -97,6 +97,7 @@ class Bus:
 
             def close(self):
                 pass
+
         return Out()
 
     def deliver(self, key: str, payload: bytes) -> None:
@@ -117,9 +118,17 @@ def new_env(bus: Bus) -> EnvService:
     return EnvService(bus.keys, bus.outbox(True), EnvRx(), 0.0, Latency())
 
 
-def wire(cfg: RunConfig, loss: float, seed: int = 0, lose=None, resend_ms: float = 250.0,
-         on_slave_loss: str = "wait", journal: Path | None = None, bus: Bus | None = None,
-         resume: bool = False):
+def wire(
+    cfg: RunConfig,
+    loss: float,
+    seed: int = 0,
+    lose=None,
+    resend_ms: float = 250.0,
+    on_slave_loss: str = "wait",
+    journal: Path | None = None,
+    bus: Bus | None = None,
+    resume: bool = False,
+):
     """A master, and (unless `bus` is given: the roles that outlived a master) an env
     service and the slaves, on a fresh bus; with `resume`, the master resumes `journal`."""
     keys = Keys(RID)
@@ -129,10 +138,17 @@ def wire(cfg: RunConfig, loss: float, seed: int = 0, lose=None, resend_ms: float
         bus.env = new_env(bus)
         bus.slaves = [SlaveService(k, keys, bus.outbox(True), log) for k in cfg.slave_ks]
     bus.to_master = rx = MasterRx(clock)
-    opts = MasterOptions(out=journal.with_suffix(".json") if journal else Path("unused.json"),
-                         step_timeout=2.0, env_timeout=10.0,
-                         ready_timeout=10.0, progress_every=10**9, resend_ms=resend_ms,
-                         on_slave_loss=on_slave_loss, journal=journal, resume=resume)
+    opts = MasterOptions(
+        out=journal.with_suffix(".json") if journal else Path("unused.json"),
+        step_timeout=2.0,
+        env_timeout=10.0,
+        ready_timeout=10.0,
+        progress_every=10**9,
+        resend_ms=resend_ms,
+        on_slave_loss=on_slave_loss,
+        journal=journal,
+        resume=resume,
+    )
     if resume:
         writer, folded, outputs, extras = resume_journal(cfg, opts, RID, replay_env)
     else:
@@ -149,15 +165,17 @@ def wire(cfg: RunConfig, loss: float, seed: int = 0, lose=None, resend_ms: float
 
 
 def standard(record) -> tuple:
-    return (record.episode_returns, record.episode_lengths, record.step_rewards,
-            record.predicted_delay)
+    return (record.episode_returns, record.episode_lengths, record.step_rewards, record.predicted_delay)
 
 
-@pytest.mark.parametrize("world, flags", [
-    ("cliff", dict(algo="dsarsa-x", kmax=4, delay="2", steps=400)),
-    ("wmaze", dict(algo="dsarsa-x", kmax=3, delay="2", episodes=3)),
-    ("cliff-noisy", dict(algo="dsarsa-k", delay="3", steps=300)),
-])
+@pytest.mark.parametrize(
+    "world, flags",
+    [
+        ("cliff", dict(algo="dsarsa-x", kmax=4, delay="2", steps=400)),
+        ("wmaze", dict(algo="dsarsa-x", kmax=3, delay="2", episodes=3)),
+        ("cliff-noisy", dict(algo="dsarsa-k", delay="3", steps=300)),
+    ],
+)
 @pytest.mark.parametrize("loss", [0.02, 0.2])
 def test_a_lossy_bus_costs_time_never_results(world, flags, loss):
     cfg = RunConfig(world=world, runs=1, **flags).resolve()
@@ -167,7 +185,7 @@ def test_a_lossy_bus_costs_time_never_results(world, flags, loss):
     assert standard(output.record) == standard(run_once(cfg, 0).record)
     assert output.lags == run_once(cfg, 0).lags
     assert svc.resent > 0 and not extra["slave_faults"]
-    assert clock.now > 0.25                       # it waited for the resends
+    assert clock.now > 0.25  # it waited for the resends
 
 
 @pytest.mark.parametrize("what", ["cmd", "episode", "obs", "feedback", "proposal"])
@@ -175,8 +193,13 @@ def test_each_kind_of_lost_step_message_is_resent(what):
     """Lose the first message of one kind: the step is resent once and the run is exact."""
     cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=30, runs=1).resolve()
     keys = Keys(RID)
-    target = {"cmd": keys.cmd, "episode": keys.episode, "obs": keys.obs,
-              "feedback": keys.feedback, "proposal": keys.proposal(1)}[what]
+    target = {
+        "cmd": keys.cmd,
+        "episode": keys.episode,
+        "obs": keys.obs,
+        "feedback": keys.feedback,
+        "proposal": keys.proposal(1),
+    }[what]
     gone: list[int] = []
 
     def lose(key: str, n: int) -> bool:
@@ -184,6 +207,7 @@ def test_each_kind_of_lost_step_message_is_resent(what):
             gone.append(n)
             return True
         return False
+
     svc, bus, clock = wire(cfg, 0.0, lose=lose)
     output, extra = svc.run_one(0)
     assert bus.lost == 1 and svc.resent == 1
@@ -204,7 +228,7 @@ def test_an_env_that_never_answers_still_ends_the_run_after_env_timeout():
     svc, bus, clock = wire(cfg, 0.0, lose=lambda key, n: key == Keys(RID).obs and n > 20)
     with pytest.raises(Abort, match="env service silent for 10 s"):
         svc.run_one(0)
-    assert 9.9 <= clock.now - 0.0 and svc.resent >= 39     # every 250 ms for 10 s
+    assert 9.9 <= clock.now - 0.0 and svc.resent >= 39  # every 250 ms for 10 s
 
 
 def _silent_slave(keys: Keys, k: int, first: int, count: int):
@@ -216,13 +240,14 @@ def _silent_slave(keys: Keys, k: int, first: int, count: int):
             return False
         seen.append(n)
         return first <= len(seen) < first + count
+
     return lose
 
 
 def test_under_wait_a_silent_slave_is_waited_for_and_the_run_is_exact():
     cfg = RunConfig(world="cliff-noisy", algo="dsarsa-x", kmax=3, delay="2", steps=300, runs=1).resolve()
     keys = Keys(RID)
-    svc, bus, clock = wire(cfg, 0.0, lose=_silent_slave(keys, 2, 100, 30))   # 30 x 250 ms: 7.5 s
+    svc, bus, clock = wire(cfg, 0.0, lose=_silent_slave(keys, 2, 100, 30))  # 30 x 250 ms: 7.5 s
     output, extra = svc.run_one(0)
     assert bus.lost == 30 and clock.now >= 7.5
     assert standard(output.record) == standard(run_once(cfg, 0).record)
@@ -251,18 +276,29 @@ def test_resend_ms_is_checked():
 
 def _learner_state(slave: SlaveService) -> tuple:
     L = slave.learner
-    return (L.Q.tolist(), L.e.tolist(), L.counts.tolist(), L.ml.tolist(), L.hits.tolist(),
-            L.tries.tolist(), L.confidence.tolist(), L.episode, L._n)
+    return (
+        L.Q.tolist(),
+        L.e.tolist(),
+        L.counts.tolist(),
+        L.ml.tolist(),
+        L.hits.tolist(),
+        L.tries.tolist(),
+        L.confidence.tolist(),
+        L.episode,
+        L._n,
+    )
 
 
-@pytest.mark.parametrize("world, flags, kill_at, fresh", [
-    ("cliff-noisy", dict(algo="dsarsa-x", kmax=3, delay="2", steps=600), 250, True),
-    ("wmaze", dict(algo="dsarsa-x", kmax=3, delay="2", episodes=4), 40, True),
-    ("cliff", dict(algo="dsarsa-x", kmax=3, delay="2", steps=2600), 2500, True),  # past REPLAY_PART
-    ("wmaze", dict(algo="dsarsa-x", kmax=3, delay="2", episodes=4), 40, False),   # came back stale
-])
-def test_a_restarted_slave_rejoins_from_the_journal_with_its_exact_state(world, flags, kill_at, fresh,
-                                                                          tmp_path):
+@pytest.mark.parametrize(
+    "world, flags, kill_at, fresh",
+    [
+        ("cliff-noisy", dict(algo="dsarsa-x", kmax=3, delay="2", steps=600), 250, True),
+        ("wmaze", dict(algo="dsarsa-x", kmax=3, delay="2", episodes=4), 40, True),
+        ("cliff", dict(algo="dsarsa-x", kmax=3, delay="2", steps=2600), 2500, True),  # past REPLAY_PART
+        ("wmaze", dict(algo="dsarsa-x", kmax=3, delay="2", episodes=4), 40, False),  # came back stale
+    ],
+)
+def test_a_restarted_slave_rejoins_from_the_journal_with_its_exact_state(world, flags, kill_at, fresh, tmp_path):
     """Slave 2's process dies at the kill_at-th feedback (its token vanishes) and a new one
     starts (its token appears): under wait the master holds the step, Starts the new slave,
     replays the run's feedback from the journal, and takes it back. The runs equal dsarsa
@@ -276,14 +312,15 @@ def test_a_restarted_slave_rejoins_from_the_journal_with_its_exact_state(world, 
     def deliver(key, payload):
         if key == keys.feedback:
             n_fb[0] += 1
-            if n_fb[0] == kill_at:                        # kill slave 2, start a new one
+            if n_fb[0] == kill_at:  # kill slave 2, start a new one
                 bus.to_master.items.append(Received(keys.alive_slave(2), alive=False))
-                if fresh:                                 # (or the old one is back, stale)
+                if fresh:  # (or the old one is back, stale)
                     bus.slaves = [s for s in bus.slaves if s.k != 2]
                     bus.slaves.append(SlaveService(2, keys, bus.outbox(True), log))
                 bus.to_master.items.append(Received(keys.alive_slave(2), alive=True))
-                return                                    # this feedback reached no one
+                return  # this feedback reached no one
         original(key, payload)
+
     bus.deliver = deliver
     output, _ = svc.run_one(0)
     assert n_fb[0] > kill_at
@@ -308,6 +345,7 @@ def _kill(bus: Bus, keys: Keys, k: int, at: int) -> None:
                 bus.slaves = [s for s in bus.slaves if s.k != k]
                 bus.to_master.items.append(Received(keys.alive_slave(k), alive=False))
         original(key, payload)
+
     bus.deliver = deliver
 
 
@@ -344,16 +382,23 @@ def test_a_slave_started_after_the_run_began_joins_it_from_the_journal(tmp_path)
     class EnvRx:
         def set_link(self, *args):
             pass
+
     bus.env = EnvService(keys, bus.outbox(True), EnvRx(), 0.0, Latency())
     bus.slaves = [SlaveService(k, keys, bus.outbox(True), log) for k in (0, 1, 3)]
-    opts = MasterOptions(out=Path("unused.json"), ready_timeout=1.0, progress_every=10**9,
-                         journal=tmp_path / "j.dsj")
-    svc = MasterService(cfg, world_spaces(cfg), keys, bus.outbox(False), rx, opts,
-                        JournalWriter.create(tmp_path / "j.dsj", Header(RID, cfg.to_dict(), cfg.seed)))
+    opts = MasterOptions(out=Path("unused.json"), ready_timeout=1.0, progress_every=10**9, journal=tmp_path / "j.dsj")
+    svc = MasterService(
+        cfg,
+        world_spaces(cfg),
+        keys,
+        bus.outbox(False),
+        rx,
+        opts,
+        JournalWriter.create(tmp_path / "j.dsj", Header(RID, cfg.to_dict(), cfg.seed)),
+    )
     svc.clock, svc.progress_out = clock, False
     for who in [keys.alive_env, *(keys.alive_slave(k) for k in (0, 1, 3))]:
         rx.items.append(Received(who, alive=True))
-    while rx.items:                                   # the tokens (wait_present would wait for 2)
+    while rx.items:  # the tokens (wait_present would wait for 2)
         svc.next_message(0.0)
     n_fb, original = [0], bus.deliver
 
@@ -364,6 +409,7 @@ def test_a_slave_started_after_the_run_began_joins_it_from_the_journal(tmp_path)
             if n_fb[0] == 60:
                 bus.slaves.append(SlaveService(2, keys, bus.outbox(True), log))
                 rx.items.append(Received(keys.alive_slave(2), alive=True))
+
     bus.deliver = deliver
     output, extra = svc.run_one(0)
     parts = extra["participants"]
@@ -372,9 +418,10 @@ def test_a_slave_started_after_the_run_began_joins_it_from_the_journal(tmp_path)
     joined, twin = next(s for s in bus.slaves if s.k == 2), SlaveService(2, keys, bus.outbox(True), log)
     assert 60 <= joined.replayed <= 62
     twin.handle(keys.start, encode(RID, 0, svc.start_message(svc.run_seed)))
-    twin.on_replay(Replay(2, 0, False, [r.feedback for r in read_journal(tmp_path / "j.dsj")
-                                        if type(r).__name__ == "Step"]))
-    assert _learner_state(joined) == _learner_state(twin)     # as if it had been there
+    twin.on_replay(
+        Replay(2, 0, False, [r.feedback for r in read_journal(tmp_path / "j.dsj") if type(r).__name__ == "Step"])
+    )
+    assert _learner_state(joined) == _learner_state(twin)  # as if it had been there
 
 
 def test_under_wait_a_slave_silent_past_slave_timeout_is_taken_out_and_named(tmp_path, capsys):
@@ -394,6 +441,7 @@ def test_under_wait_a_slave_silent_past_slave_timeout_is_taken_out_and_named(tmp
 
 # -- the env service and the master recover too ------------------------------------------------
 
+
 def _replace_env_at(bus: Bus, keys: Keys, at: int, back: bool = True) -> list:
     """The env service's process dies at the at-th command (its token vanishes, the
     command reaches no one) and a new one starts (its token appears), unless not `back`."""
@@ -410,17 +458,20 @@ def _replace_env_at(bus: Bus, keys: Keys, at: int, back: bool = True) -> list:
                     bus.to_master.items.append(Received(keys.alive_env, alive=True))
                 return
         original(key, payload)
+
     bus.deliver = deliver
     return envs
 
 
-@pytest.mark.parametrize("world, flags, at", [
-    ("cliff-noisy", dict(algo="dsarsa-x", kmax=3, delay="3", steps=600), 250),
-    ("wmaze", dict(algo="dsarsa-x", kmax=2, delay="2", episodes=4), 40),
-    ("cliff", dict(algo="dsarsa-k", delay="2", steps=2600), 2300),     # past REPLAY_PART
-])
-def test_a_restarted_env_service_is_rebuilt_from_the_journal_and_the_run_is_exact(world, flags, at,
-                                                                                   tmp_path):
+@pytest.mark.parametrize(
+    "world, flags, at",
+    [
+        ("cliff-noisy", dict(algo="dsarsa-x", kmax=3, delay="3", steps=600), 250),
+        ("wmaze", dict(algo="dsarsa-x", kmax=2, delay="2", episodes=4), 40),
+        ("cliff", dict(algo="dsarsa-k", delay="2", steps=2600), 2300),  # past REPLAY_PART
+    ],
+)
+def test_a_restarted_env_service_is_rebuilt_from_the_journal_and_the_run_is_exact(world, flags, at, tmp_path):
     """The env service dies mid-run and a new one starts: under wait the master holds the
     step, Starts it and replays the run's requests from the journal; the new env's world
     and delay-line generators, queue and episode are the old one's, so the runs, and the
@@ -435,7 +486,7 @@ def test_a_restarted_env_service_is_rebuilt_from_the_journal_and_the_run_is_exac
     assert standard(output.record) == standard(twin.record)
     assert extra["env_lags"] == twin.lags
     assert any("env service rejoined: replayed" in e for e in svc.events), svc.events
-    twin_svc, twin_bus, _ = wire(cfg, 0.0, journal=tmp_path / "twin.dsj")   # no fault
+    twin_svc, twin_bus, _ = wire(cfg, 0.0, journal=tmp_path / "twin.dsj")  # no fault
     twin_svc.run_one(0)
     assert _env_state(envs[1]) == _env_state(twin_bus.env)
 
@@ -444,9 +495,18 @@ def _env_state(svc: EnvService) -> tuple:
     """The env service's state: its world's and delay line's generators, the line's
     queue, the episode and step, and what it measured."""
     e = svc.env
-    return (e.rng.bit_generator.state, e.line.rng.bit_generator.state, dict(e.line._pending),
-            e.episode, e.step_index, e.global_step, e.state, e.lags, svc.command_steps,
-            svc.applied_steps)
+    return (
+        e.rng.bit_generator.state,
+        e.line.rng.bit_generator.state,
+        dict(e.line._pending),
+        e.episode,
+        e.step_index,
+        e.global_step,
+        e.state,
+        e.lags,
+        svc.command_steps,
+        svc.applied_steps,
+    )
 
 
 def test_a_lost_env_replay_is_sent_again(tmp_path):
@@ -458,9 +518,10 @@ def test_a_lost_env_replay_is_sent_again(tmp_path):
 
     def deliver(key, payload):
         if key == keys.env_replay and dropped[0] == 0:
-            dropped[0] += 1                                   # the first replay is lost
+            dropped[0] += 1  # the first replay is lost
             return
         original(key, payload)
+
     bus.deliver = deliver
     output, _ = svc.run_one(0)
     assert dropped[0] == 1
@@ -498,6 +559,7 @@ def _kill_master_at(bus: Bus, keys: Keys, at: int) -> None:
             if n[0] == at:
                 raise Killed
         original(key, payload)
+
     bus.deliver = deliver
 
 
@@ -506,7 +568,7 @@ def _batch(svc: MasterService, cfg: RunConfig, first: int = 0, outputs=None, res
     for run in range(first, cfg.runs):
         rebuilt = resumed if resumed is not None and resumed.loop is not None and resumed.run == run else None
         out = svc.run_one(run, rebuilt)[0]
-        svc.journal.end(run, svc.core.steps, len(out.record.episode_lengths))   # as serve() does
+        svc.journal.end(run, svc.core.steps, len(out.record.episode_lengths))  # as serve() does
         outputs.append(out)
     return outputs
 
@@ -527,7 +589,7 @@ def test_a_killed_master_resumes_from_the_journal_and_the_batch_is_exact(survivo
     svc.journal.abandon()
     if torn:
         with open(journal, "ab") as f:
-            f.write(b"\x40\x00\x00\x00garbage")           # a record cut short by the kill
+            f.write(b"\x40\x00\x00\x00garbage")  # a record cut short by the kill
     bus.deliver = Bus.deliver.__get__(bus)
     if not survivors:
         bus.env = new_env(bus)
@@ -550,11 +612,9 @@ def test_resume_refuses_a_journal_of_another_config(tmp_path):
     JournalWriter.create(journal, Header(RID, cfg.to_dict(), cfg.seed)).close()
     other = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="2", steps=100, runs=1).resolve()
     with pytest.raises(ConfigError, match="the journal's config is not this run's"):
-        resume_journal(other, MasterOptions(out=tmp_path / "x.json", journal=journal, resume=True), RID,
-                       replay_env)
+        resume_journal(other, MasterOptions(out=tmp_path / "x.json", journal=journal, resume=True), RID, replay_env)
     with pytest.raises(ConfigError, match="the journal is of run"):
-        resume_journal(cfg, MasterOptions(out=tmp_path / "x.json", journal=journal, resume=True), "other",
-                       replay_env)
+        resume_journal(cfg, MasterOptions(out=tmp_path / "x.json", journal=journal, resume=True), "other", replay_env)
 
 
 def test_without_a_journal_the_routers_death_is_named_as_such():
@@ -574,6 +634,7 @@ def test_without_a_journal_the_routers_death_is_named_as_such():
                     bus.to_master.items.append(Received(who, alive=False))
                 return
         original(key, payload)
+
     bus.deliver = deliver
     with pytest.raises(Abort, match="the router is gone"):
         svc.run_one(0)
@@ -588,9 +649,10 @@ def test_a_lost_stop_is_sent_again_until_every_role_has_reported():
 
     def deliver(key, payload):
         if key == keys.stop and lost[0] == 0:
-            lost[0] += 1                                      # the first Stop reaches no one
+            lost[0] += 1  # the first Stop reaches no one
             return
         original(key, payload)
+
     bus.deliver = deliver
     svc.stop("done")
     assert lost[0] == 1

@@ -66,25 +66,30 @@ def test_up_json_holds_absolute_paths(tmp_path, monkeypatch):
     assert flags["journal"] == str(tmp_path / "rel.run" / "journal.dsj")
 
 
-@pytest.mark.parametrize("flags, named", [
-    (["--delay", "3"], "--delay '3' contradicts the run's up.json (delay '5')"),
-    (["--kmax", "4"], "--kmax 4 contradicts the run's up.json (kmax 5)"),
-    (["--out", "{tmp}/other.json"], "--out '{tmp}/other.json' contradicts the run's up.json (out '{tmp}/out.json')"),
-    (["--insecure"], "--insecure contradicts the run's up.json (insecure False)"),
-    (["--no-terminal-update"], "--no-terminal-update contradicts the run's up.json (terminal_update True)"),
-    (["--run-dir", "{tmp}/elsewhere.run"], "--run-dir '{tmp}/elsewhere.run' contradicts --resume"),
-])
+@pytest.mark.parametrize(
+    "flags, named",
+    [
+        (["--delay", "3"], "--delay '3' contradicts the run's up.json (delay '5')"),
+        (["--kmax", "4"], "--kmax 4 contradicts the run's up.json (kmax 5)"),
+        (
+            ["--out", "{tmp}/other.json"],
+            "--out '{tmp}/other.json' contradicts the run's up.json (out '{tmp}/out.json')",
+        ),
+        (["--insecure"], "--insecure contradicts the run's up.json (insecure False)"),
+        (["--no-terminal-update"], "--no-terminal-update contradicts the run's up.json (terminal_update True)"),
+        (["--run-dir", "{tmp}/elsewhere.run"], "--run-dir '{tmp}/elsewhere.run' contradicts --resume"),
+    ],
+)
 def test_resume_refuses_a_flag_that_contradicts_up_json(tmp_path, capsys, flags, named):
     run_dir, _ = saved_run(tmp_path)
     flags = [f.format(tmp=tmp_path) for f in flags]
     assert main(["up", "--resume", str(run_dir), *flags]) == 2
     err = one_error(capsys)
     assert named.format(tmp=tmp_path) in err, err
-    assert sorted(p.name for p in run_dir.iterdir()) == ["journal.dsj", UP_FILE]    # nothing started
+    assert sorted(p.name for p in run_dir.iterdir()) == ["journal.dsj", UP_FILE]  # nothing started
 
 
-def test_resume_takes_a_flag_equal_to_up_json_and_then_every_flag_from_there(tmp_path, capsys,
-                                                                            monkeypatch):
+def test_resume_takes_a_flag_equal_to_up_json_and_then_every_flag_from_there(tmp_path, capsys, monkeypatch):
     """The saved --cpus is broken on purpose: the error after loading shows that the flags
     given (equal to the run's, --out as a relative path) passed and up.json's were used."""
     run_dir, out = saved_run(tmp_path, "--cpus", "1-0")
@@ -94,6 +99,7 @@ def test_resume_takes_a_flag_equal_to_up_json_and_then_every_flag_from_there(tmp
 
 
 # -- a whole tree killed, then `dsarsa up --resume RUN_DIR` alone ---------------------------
+
 
 def alive(pid: int) -> bool:
     try:
@@ -128,20 +134,25 @@ def dump(text: str, run_dir: Path) -> str:
 @pytest.mark.distributed
 @pytest.mark.timeout(240)
 def test_a_whole_tree_killed_mid_run_resumes_with_resume_alone_and_equals_run(tmp_path):
-    first = tmp_path / "first"                   # up runs here with a relative --out ...
+    first = tmp_path / "first"  # up runs here with a relative --out ...
     first.mkdir()
     run_dir = first / "out.run"
     cmd = [sys.executable, "-m", "dsarsa.deploy.cli", "up"]
-    up = subprocess.Popen([*cmd, *FAULT, "--progress-every", "250", "--out", "out.json"], cwd=first,
-                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                          start_new_session=True)
+    up = subprocess.Popen(
+        [*cmd, *FAULT, "--progress-every", "250", "--out", "out.json"],
+        cwd=first,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
     procs, lines = [up], []
     try:
         while (line := up.stdout.readline()) and "run 0 step 500 " not in line:
             lines.append(line)
         assert line, dump("".join(lines), run_dir)
         tree = pids(run_dir)
-        for p in [up.pid, *tree.values()]:       # every process of the run at once, up included
+        for p in [up.pid, *tree.values()]:  # every process of the run at once, up included
             os.kill(p, signal.SIGKILL)
         up.wait(10)
         deadline = time.monotonic() + 10
@@ -149,9 +160,14 @@ def test_a_whole_tree_killed_mid_run_resumes_with_resume_alone_and_equals_run(tm
             time.sleep(0.1)
         assert not (first / "out.json").exists() or "runs" in json.loads((first / "out.json").read_text())
 
-        again = subprocess.Popen([*cmd, "--resume", str(run_dir)], cwd=ROOT,     # ... resumed from here
-                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                 start_new_session=True)
+        again = subprocess.Popen(
+            [*cmd, "--resume", str(run_dir)],
+            cwd=ROOT,  # ... resumed from here
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            start_new_session=True,
+        )
         procs.append(again)
         text, _ = again.communicate(timeout=180)
     finally:

@@ -34,16 +34,16 @@ TABLES = ("Q", "e", "counts", "ml", "hits", "tries", "confidence")
 
 
 class DenseBank(DSarsaBank):
-    SPARSE_TRACES = 1 << 62                  # always the dense traces
+    SPARSE_TRACES = 1 << 62  # always the dense traces
 
 
 class SparseBank(DSarsaBank):
-    SPARSE_TRACES = -1                       # always the live traces ...
-    LIVE_START = 1                           # ... in a list that fills up (and is cut) often
+    SPARSE_TRACES = -1  # always the live traces ...
+    LIVE_START = 1  # ... in a list that fills up (and is cut) often
 
 
 class PurgingSlave(Slave):
-    TRIM_EVERY = 2                           # cuts its history and its 0.0 traces often
+    TRIM_EVERY = 2  # cuts its history and its 0.0 traces often
 
 
 class DenseModel:
@@ -54,7 +54,7 @@ class DenseModel:
 
     def ml(self, s: int, a: int) -> int:
         row = self.counts[s, a]
-        return s if not row.any() else int(np.argmax(row))     # argmax: the lowest of ties
+        return s if not row.any() else int(np.argmax(row))  # argmax: the lowest of ties
 
     def memorize(self, s: int, a: int, s2: int) -> None:
         self.counts[s, a, s2] += 1
@@ -76,14 +76,24 @@ def feedbacks(draw, S: int, A: int, episodes: int, max_len: int, ties: bool):
         length = draw(st.integers(0, max_len))
         end = draw(st.sampled_from(["done", "truncated"]))
         s = draw(st.integers(0, S - 1))
-        out.append(Feedback(ep, 0, NO_ACTION, 0.0, s, length == 0 and end == "done",
-                            length == 0 and end == "truncated"))
+        out.append(
+            Feedback(ep, 0, NO_ACTION, 0.0, s, length == 0 and end == "done", length == 0 and end == "truncated")
+        )
         for n in range(1, length + 1):
             a = draw(st.integers(0, A - 1))
             s = (s + draw(st.integers(0, 1))) % S if ties else draw(st.integers(0, S - 1))
             last = n == length
-            out.append(Feedback(ep, n, a, float(draw(st.integers(-4, 4))) / 2, s,
-                                last and end == "done", last and end == "truncated"))
+            out.append(
+                Feedback(
+                    ep,
+                    n,
+                    a,
+                    float(draw(st.integers(-4, 4))) / 2,
+                    s,
+                    last and end == "done",
+                    last and end == "truncated",
+                )
+            )
     return out
 
 
@@ -97,16 +107,25 @@ def options(**kw) -> LearnerOptions:
 # Memorize and Predict against the dense reference
 # ---------------------------------------------------------------------------------------
 @SETTINGS
-@given(ks=st.lists(st.integers(0, 6), min_size=1, max_size=4, unique=True).map(sorted),
-       S=st.integers(1, 6), A=st.integers(1, 3), ties=st.booleans(), early=st.booleans(),
-       terminal=st.booleans(), seed=st.integers(0, 2**16), data=st.data())
+@given(
+    ks=st.lists(st.integers(0, 6), min_size=1, max_size=4, unique=True).map(sorted),
+    S=st.integers(1, 6),
+    A=st.integers(1, 3),
+    ties=st.booleans(),
+    early=st.booleans(),
+    terminal=st.booleans(),
+    seed=st.integers(0, 2**16),
+    data=st.data(),
+)
 def test_memorize_and_predict_equal_a_dense_count_table(ks, S, A, ties, early, terminal, seed, data):
     """After every feedback, each slave's ml is the dense table's arg-max (unseen: s
     itself; ties: the lowest state), its counts are the dense counts, its hits and tries
     count the dense Predict's hits, and its predicted state is the dense rollout."""
     opt = options(early_predict=early, terminal_update=terminal)
-    learners = [DenseBank(S, A, ks, opt, [generator(seed, "slave", k) for k in ks]),
-                SparseBank(S, A, ks, opt, [generator(seed, "slave", k) for k in ks])]
+    learners = [
+        DenseBank(S, A, ks, opt, [generator(seed, "slave", k) for k in ks]),
+        SparseBank(S, A, ks, opt, [generator(seed, "slave", k) for k in ks]),
+    ]
     slaves = [Slave(S, A, k, opt, generator(seed, "slave", k)) for k in ks]
     ref = [DenseModel(S, A) for _ in ks]
     hits, tries = [0] * len(ks), [0] * len(ks)
@@ -121,7 +140,7 @@ def test_memorize_and_predict_equal_a_dense_count_table(ks, S, A, ties, early, t
             actions.append(fb.action)
         learns = not fb.last or terminal
         for i, k in enumerate(ks):
-            if learns and n >= k + 2:          # line 21: Memorize(s_{n-1}, a_{n-k-1}, s_n)
+            if learns and n >= k + 2:  # line 21: Memorize(s_{n-1}, a_{n-k-1}, s_n)
                 s1, a = states[n - 1], actions[n - k - 1]
                 hits[i] += ref[i].ml(s1, a) == states[n]
                 tries[i] += 1
@@ -137,8 +156,8 @@ def test_memorize_and_predict_equal_a_dense_count_table(ks, S, A, ties, early, t
                 np.testing.assert_array_equal(ml, ref[i].table())
                 np.testing.assert_array_equal(counts, ref[i].counts)
                 assert (t, T) == (hits[i], tries[i])
-            if not fb.last:                    # line 22 (line 25 before the slave predicts)
-                pending = actions[max(0, n - k):] if k else []
+            if not fb.last:  # line 22 (line 25 before the slave predicts)
+                pending = actions[max(0, n - k) :] if k else []
                 want = ref[i].predict(states[n], pending) if k and (n >= k + 2 or early) else states[n]
                 assert [int(b.predicted_states(n)[i]) for b in learners] == [want, want]
                 assert slaves[i].predicted_state(n) == want
@@ -171,21 +190,40 @@ def test_the_model_holds_only_what_was_seen():
 # learner against learner: dense bank = sparse bank = one Slave per k
 # ---------------------------------------------------------------------------------------
 @SETTINGS
-@given(ks=st.lists(st.integers(0, 5), min_size=1, max_size=4, unique=True).map(sorted),
-       S=st.integers(1, 7), A=st.integers(1, 3), ties=st.booleans(), seed=st.integers(0, 2**16),
-       gl=st.sampled_from([(0.9, 0.8), (0.5, 0.0), (0.0, 0.7), (1e-120, 1e-120), (1.0, 1.0)]),
-       policy=st.sampled_from(["greedy", "softmax:0.8", "egreedy:0.2"]),
-       clear=st.booleans(), early=st.booleans(), terminal=st.booleans(), predict=st.booleans(),
-       scope=st.sampled_from(["episode", "run"]), window=st.sampled_from([0, 3]),
-       warmup=st.sampled_from(["sarsa", "greedy"]), data=st.data())
-def test_dense_and_sparse_learners_are_the_same_slaves(ks, S, A, ties, seed, gl, policy, clear,
-                                                        early, terminal, predict, scope, window,
-                                                        warmup, data):
+@given(
+    ks=st.lists(st.integers(0, 5), min_size=1, max_size=4, unique=True).map(sorted),
+    S=st.integers(1, 7),
+    A=st.integers(1, 3),
+    ties=st.booleans(),
+    seed=st.integers(0, 2**16),
+    gl=st.sampled_from([(0.9, 0.8), (0.5, 0.0), (0.0, 0.7), (1e-120, 1e-120), (1.0, 1.0)]),
+    policy=st.sampled_from(["greedy", "softmax:0.8", "egreedy:0.2"]),
+    clear=st.booleans(),
+    early=st.booleans(),
+    terminal=st.booleans(),
+    predict=st.booleans(),
+    scope=st.sampled_from(["episode", "run"]),
+    window=st.sampled_from([0, 3]),
+    warmup=st.sampled_from(["sarsa", "greedy"]),
+    data=st.data(),
+)
+def test_dense_and_sparse_learners_are_the_same_slaves(
+    ks, S, A, ties, seed, gl, policy, clear, early, terminal, predict, scope, window, warmup, data
+):
     """Proposals and every table after every feedback, with traces that vanish at once
     (γλ = 0), underflow at the second step (γλ = 1e-240) or never decay (γλ = 1)."""
-    opt = options(gamma=gl[0], lam=gl[1], policy=Policy.parse(policy), clear_traces=clear,
-                  early_predict=early, terminal_update=terminal, predict=predict,
-                  confidence_scope=scope, confidence_window=window, warmup_bootstrap=warmup)
+    opt = options(
+        gamma=gl[0],
+        lam=gl[1],
+        policy=Policy.parse(policy),
+        clear_traces=clear,
+        early_predict=early,
+        terminal_update=terminal,
+        predict=predict,
+        confidence_scope=scope,
+        confidence_window=window,
+        warmup_bootstrap=warmup,
+    )
     dense = DenseBank(S, A, ks, opt, [generator(seed, "slave", k) for k in ks])
     sparse = SparseBank(S, A, ks, opt, [generator(seed, "slave", k) for k in ks])
     alone = [PurgingSlave(S, A, k, opt, generator(seed, "slave", k)) for k in ks]
@@ -197,8 +235,7 @@ def test_dense_and_sparse_learners_are_the_same_slaves(ks, S, A, ties, seed, gl,
         for name in TABLES:
             ref = getattr(dense, name)
             np.testing.assert_array_equal(getattr(sparse, name), ref, err_msg=name)
-            np.testing.assert_array_equal(np.concatenate([getattr(s, name) for s in alone]), ref,
-                                          err_msg=name)
+            np.testing.assert_array_equal(np.concatenate([getattr(s, name) for s in alone]), ref, err_msg=name)
 
 
 @pytest.mark.parametrize("world, kmax", [("wmaze", 15), ("wmaze-noisy", 5), ("cliff", 15)])
@@ -259,7 +296,7 @@ def test_the_live_traces_stay_few_on_one_long_episode():
         slave.observe(fb)
         fb = Feedback(0, n + 1, int(rng.integers(A)), -1.0, int(rng.integers(S)))
     assert len(slave._e) <= 538 + slave.TRIM_EVERY
-    nonzero = int(np.count_nonzero(bank._lv[:bank._nlive]))
+    nonzero = int(np.count_nonzero(bank._lv[: bank._nlive]))
     assert nonzero <= len(ks) * 538 and bank._live.size <= 2 * (nonzero + 2 * len(ks) * 538)
     np.testing.assert_array_equal(bank.e[3], slave.e[0])
 
@@ -295,9 +332,8 @@ def test_a_10000_cell_maze_is_accepted_and_built_small(tmp_path):
     assert isinstance(bank, DSarsaBank) and bank.sparse_traces and isinstance(slave, Slave)
     for learner in (bank, slave):
         for name, value in vars(learner).items():
-            size = value.size if isinstance(value, np.ndarray) else len(value) if isinstance(
-                value, (list, dict)) else 0
-            assert size < S * S, name                  # no (K x) S x A x S table
+            size = value.size if isinstance(value, np.ndarray) else len(value) if isinstance(value, (list, dict)) else 0
+            assert size < S * S, name  # no (K x) S x A x S table
     assert run_once(cfg, 0).record.predicted_delay
 
 
@@ -309,9 +345,15 @@ def test_the_size_check_counts_the_tables_built_up_front(tmp_path):
     cfg = RunConfig(world=f"maze:{path}", algo="dsarsa-x", kmax=15, steps=10, runs=1).resolve()
     assert 16 * 10_000 * 4 * 3 * 8 <= MODEL_LIMIT
     check_config(cfg)
-    with pytest.raises(ConfigError, match=r"model too large: 1 slave\(s\) x 10000 states x 4 "
-                                          r"actions x 10000 states needs .* MiB up front"):
+    with pytest.raises(
+        ConfigError,
+        match=r"model too large: 1 slave\(s\) x 10000 states x 4 "
+        r"actions x 10000 states needs .* MiB up front",
+    ):
         check_config(RunConfig(world=cfg.world, algo="mbs-rmax", k=5, steps=10).resolve())
-    with pytest.raises(ConfigError, match=r"model too large: 16 slave\(s\) x 2000000 states x 3 "
-                                          r"actions needs 2,197 MiB up front"):
+    with pytest.raises(
+        ConfigError,
+        match=r"model too large: 16 slave\(s\) x 2000000 states x 3 "
+        r"actions needs 2,197 MiB up front",
+    ):
         check_config(RunConfig(world="cliff", algo="dsarsa-x", h=2_000_000).resolve())

@@ -44,7 +44,7 @@ nat = st.integers(0, 2**31)
 reward = st.floats(-MAX_REWARD, MAX_REWARD, allow_nan=False, width=64)
 state = st.integers(0, LIM.n_states - 1)
 action = st.integers(0, LIM.n_actions - 1)
-scalar = st.one_of(st.none(), st.booleans(), st.integers(-2**40, 2**40), reward, st.text(max_size=20))
+scalar = st.one_of(st.none(), st.booleans(), st.integers(-(2**40), 2**40), reward, st.text(max_size=20))
 ints = st.lists(st.integers(-1, 10**6), max_size=30)
 drops = st.dictionaries(st.sampled_from(["malformed", "stale", "range"]), nat, max_size=3)
 
@@ -61,22 +61,47 @@ bodies = st.one_of(
     feedback(),
     st.builds(Proposal, nat, nat, st.integers(0, LIM.kmax), action, st.floats(0.0, 1.0)),
     st.builds(Command, nat, nat, action),
-    st.builds(Start, nat, st.dictionaries(st.text(max_size=10), scalar, max_size=8),
-              st.tuples(st.integers(1, 2**40), st.integers(1, 2**20),
-                        st.one_of(st.none(), st.floats(-MAX_REWARD, MAX_REWARD)))),
+    st.builds(
+        Start,
+        nat,
+        st.dictionaries(st.text(max_size=10), scalar, max_size=8),
+        st.tuples(
+            st.integers(1, 2**40), st.integers(1, 2**20), st.one_of(st.none(), st.floats(-MAX_REWARD, MAX_REWARD))
+        ),
+    ),
     st.builds(Ready, st.sampled_from(["env", "slave"]), st.integers(0, 64)),
     st.builds(EpisodeStart, nat),
     st.builds(End, nat),
     st.builds(Stop, st.text(max_size=100)),
-    st.builds(lambda parts, lags, d: EnvReport(parts - 1, parts, lags, [max(x, -1) for x in lags],
-                                               [max(x, 0) for x in lags], d),
-              st.integers(1, 5), ints, drops),
+    st.builds(
+        lambda parts, lags, d: EnvReport(
+            parts - 1, parts, lags, [max(x, -1) for x in lags], [max(x, 0) for x in lags], d
+        ),
+        st.integers(1, 5),
+        ints,
+        drops,
+    ),
     st.builds(DropReport, st.sampled_from(["env", "slave"]), st.integers(0, 64), drops),
     st.builds(Ack, nat, nat, st.integers(0, LIM.kmax)),
-    st.builds(Replay, st.integers(0, LIM.kmax), nat, st.booleans(),
-              st.lists(st.builds(Feedback, nat, st.just(0), st.just(NO_ACTION), st.floats(-1e3, 1e3),
-                                 st.integers(0, LIM.n_states - 1), st.booleans(), st.booleans()),
-                       max_size=5)),
+    st.builds(
+        Replay,
+        st.integers(0, LIM.kmax),
+        nat,
+        st.booleans(),
+        st.lists(
+            st.builds(
+                Feedback,
+                nat,
+                st.just(0),
+                st.just(NO_ACTION),
+                st.floats(-1e3, 1e3),
+                st.integers(0, LIM.n_states - 1),
+                st.booleans(),
+                st.booleans(),
+            ),
+            max_size=5,
+        ),
+    ),
 )
 
 
@@ -85,12 +110,22 @@ def test_round_trip_every_kind(run, body):
     assert decode(encode(RID, run, body), RID, LIM) == Message(run, body)
 
 
-ONE_OF_EACH = [Observation(0, 1, 2, -1.0), Feedback(0, 1, 2, -1.0, 3), Proposal(0, 1, 2, 3, 0.5),
-               Command(0, 1, 2), Start(1, {"world": "wmaze"}, (14, 4, None)), Ready("slave", 3), EpisodeStart(2),
-               End(10), Stop("done"), EnvReport(0, 1, [-1, 5], [0, 1], [0, 1], {"stale": 1}),
-               DropReport("env", 0, {}), Ack(0, 7, 2),
-               Replay(2, 0, True, [Feedback(0, 0, NO_ACTION, 0.0, 3), Feedback(0, 1, 1, -1.0, 4)]),
-               EnvReplay(0, True, [EpisodeStart(0), Command(0, 0, 1), Command(0, 1, 2)])]
+ONE_OF_EACH = [
+    Observation(0, 1, 2, -1.0),
+    Feedback(0, 1, 2, -1.0, 3),
+    Proposal(0, 1, 2, 3, 0.5),
+    Command(0, 1, 2),
+    Start(1, {"world": "wmaze"}, (14, 4, None)),
+    Ready("slave", 3),
+    EpisodeStart(2),
+    End(10),
+    Stop("done"),
+    EnvReport(0, 1, [-1, 5], [0, 1], [0, 1], {"stale": 1}),
+    DropReport("env", 0, {}),
+    Ack(0, 7, 2),
+    Replay(2, 0, True, [Feedback(0, 0, NO_ACTION, 0.0, 3), Feedback(0, 1, 1, -1.0, 4)]),
+    EnvReplay(0, True, [EpisodeStart(0), Command(0, 0, 1), Command(0, 1, 2)]),
+]
 
 
 def test_one_of_each_kind_round_trips():
@@ -121,30 +156,33 @@ def _raw(code, *fields, schema=SCHEMA, rid=RID, run=0):
 OBS, FB, PROP, CMD = (KINDS.index(c) for c in (Observation, Feedback, Proposal, Command))
 
 
-@pytest.mark.parametrize("data, reason", [
-    (b"", "malformed"),
-    (b"\xc1", "malformed"),
-    (msgpack.packb({"a": 1}), "malformed"),
-    (_raw(CMD, 0, 1, 2) + b"\x00", "malformed"),
-    (_raw(CMD, 0, 1, 2, schema=SCHEMA + 1), "schema"),
-    (_raw(CMD, 0, 1, 2, rid="other"), "run-id"),
-    (_raw(99, 0, 1, 2), "kind"),
-    (_raw(CMD, 0, 1), "malformed"),
-    (_raw(CMD, 0, 1, 4), "range"),                       # action >= n_actions
-    (_raw(CMD, 0, 1, -1), "range"),
-    (_raw(CMD, 0, 1, True), "type"),
-    (_raw(CMD, 0, 1, 2, run=-1), "range"),
-    (_raw(OBS, 0, 1, 40, 0.0, False, False), "range"),    # state >= n_states
-    (_raw(OBS, 0, 1, 3, math.inf, False, False), "range"),
-    (_raw(OBS, 0, 1, 3, 0.0, 1, False), "type"),
-    (_raw(FB, 0, 3, NO_ACTION, 0.0, 1, False, False), "range"),   # NO_ACTION after step 0
-    (_raw(FB, 0, 0, 2, 0.0, 1, False, False), "range"),           # an action at step 0
-    (_raw(PROP, 0, 1, 16, 2, 0.5), "range"),             # k > kmax
-    (_raw(PROP, 0, 1, 3, 2, 1.5), "range"),              # confidence > 1
-    (_raw(PROP, 0, 1, 3, 2, math.nan), "range"),
-    (_raw(PROP, 0, 1, 3, 2, "high"), "type"),
-    (b"\x00" * (MAX_MESSAGE + 1), "malformed"),
-])
+@pytest.mark.parametrize(
+    "data, reason",
+    [
+        (b"", "malformed"),
+        (b"\xc1", "malformed"),
+        (msgpack.packb({"a": 1}), "malformed"),
+        (_raw(CMD, 0, 1, 2) + b"\x00", "malformed"),
+        (_raw(CMD, 0, 1, 2, schema=SCHEMA + 1), "schema"),
+        (_raw(CMD, 0, 1, 2, rid="other"), "run-id"),
+        (_raw(99, 0, 1, 2), "kind"),
+        (_raw(CMD, 0, 1), "malformed"),
+        (_raw(CMD, 0, 1, 4), "range"),  # action >= n_actions
+        (_raw(CMD, 0, 1, -1), "range"),
+        (_raw(CMD, 0, 1, True), "type"),
+        (_raw(CMD, 0, 1, 2, run=-1), "range"),
+        (_raw(OBS, 0, 1, 40, 0.0, False, False), "range"),  # state >= n_states
+        (_raw(OBS, 0, 1, 3, math.inf, False, False), "range"),
+        (_raw(OBS, 0, 1, 3, 0.0, 1, False), "type"),
+        (_raw(FB, 0, 3, NO_ACTION, 0.0, 1, False, False), "range"),  # NO_ACTION after step 0
+        (_raw(FB, 0, 0, 2, 0.0, 1, False, False), "range"),  # an action at step 0
+        (_raw(PROP, 0, 1, 16, 2, 0.5), "range"),  # k > kmax
+        (_raw(PROP, 0, 1, 3, 2, 1.5), "range"),  # confidence > 1
+        (_raw(PROP, 0, 1, 3, 2, math.nan), "range"),
+        (_raw(PROP, 0, 1, 3, 2, "high"), "type"),
+        (b"\x00" * (MAX_MESSAGE + 1), "malformed"),
+    ],
+)
 def test_bad_messages_are_dropped_with_their_reason(data, reason):
     got = decode(data, RID, LIM)
     assert isinstance(got, Drop) and got.reason == reason, got
@@ -166,6 +204,7 @@ def test_report_parts_rejoin():
 def test_drop_counter_counts_every_drop_and_rate_limits_logs():
     now = [0.0]
     from dsarsa.common.transport import DropCounter
+
     c = DropCounter(interval=5.0, clock=lambda: now[0])
     assert c.add("stale") is True
     assert c.add("stale") is False
@@ -187,6 +226,7 @@ def test_keys_are_under_the_run_namespace():
 
 def test_link_latency_parse_and_ordered_intake():
     from dsarsa.common.link import DelayedIntake, Latency
+
     assert Latency.parse("30:5") == Latency(30.0, 5.0) and not Latency.parse(None).active
     for bad in ("x", "5:9", "-1"):
         with pytest.raises(ConfigError):
@@ -200,14 +240,18 @@ def test_link_latency_parse_and_ordered_intake():
         t += 0.001
         while (x := intake.pop(t)) is not None:
             out.append(x)
-    assert out == list(range(50))                      # jitter never reorders
+    assert out == list(range(50))  # jitter never reorders
     assert intake.next_release() is None
 
 
 # -- the step messages' fast path ------------------------------------------------------
-edge = st.one_of(st.integers(-3, 45), st.sampled_from([True, False, None, 2**70, -1]),
-                 st.floats(allow_nan=True, allow_infinity=True, width=64), st.text(max_size=2),
-                 st.sampled_from([0.0, 1.0, -0.0, 1.0000001, -1e-300, math.inf, -math.inf, math.nan]))
+edge = st.one_of(
+    st.integers(-3, 45),
+    st.sampled_from([True, False, None, 2**70, -1]),
+    st.floats(allow_nan=True, allow_infinity=True, width=64),
+    st.text(max_size=2),
+    st.sampled_from([0.0, 1.0, -0.0, 1.0000001, -1e-300, math.inf, -math.inf, math.nan]),
+)
 
 
 step_bodies = bodies.filter(lambda b: isinstance(b, (Observation, Feedback, Proposal, Command)))
@@ -229,6 +273,7 @@ def test_fast_step_path_accepts_only_what_the_full_check_accepts(message):
     """_step_body (one exact-type test) never accepts what _body refuses, and gives the
     same message when both accept; everything it declines goes to _body for a reason."""
     from dsarsa.common.wire import _body, _Invalid, _step_body
+
     code, fields = message
     fast = _step_body(code, list(fields), LIM)
     try:
@@ -242,6 +287,7 @@ def test_fast_step_path_accepts_only_what_the_full_check_accepts(message):
 @given(step_bodies)
 def test_fast_step_path_takes_every_well_formed_step_message(body):
     from dsarsa.common.wire import _step_body
+
     f = msgpack.unpackb(encode(RID, 0, body))[4:]
     assert _step_body(KINDS.index(type(body)), f, LIM) == body
 
@@ -265,13 +311,20 @@ def _roles():
 
     from dsarsa.envsvc.service import EnvService
     from dsarsa.slave.service import SlaveService
+
     keys, log = Keys(RID), logging.getLogger("test-control")
     slave_out, env_out = _Out(), _Out()
-    roles = [(SlaveService(3, keys, slave_out, log), slave_out, "slave/3", ("slave", 3)),
-             (EnvService(keys, env_out, _Rx(), 0.0, __import__("dsarsa.common.link").common.link.Latency()),
-              env_out, "env", ("env", 0))]
+    roles = [
+        (SlaveService(3, keys, slave_out, log), slave_out, "slave/3", ("slave", 3)),
+        (
+            EnvService(keys, env_out, _Rx(), 0.0, __import__("dsarsa.common.link").common.link.Latency()),
+            env_out,
+            "env",
+            ("env", 0),
+        ),
+    ]
     for role, *_ in roles:
-        role.drop.log = log                   # drop warnings where caplog sees them
+        role.drop.log = log  # drop warnings where caplog sees them
     return keys, roles
 
 
@@ -281,14 +334,15 @@ CLIFF = (10, 3, 10.0)
 
 def test_start_builds_once_and_a_resent_start_is_answered_again():
     from dsarsa.common.config import RunConfig
+
     keys, roles = _roles()
     cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=5, steps=10).to_dict()
     for role, out, member, (name, k) in roles:
         start = encode(RID, 0, Start(7, cfg, CLIFF))
         role.handle(keys.start, start)
         built = role.learner if name == "slave" else role.env
-        role.handle(keys.start, start)                              # the master resent it
-        assert (role.learner if name == "slave" else role.env) is built   # not rebuilt
+        role.handle(keys.start, start)  # the master resent it
+        assert (role.learner if name == "slave" else role.env) is built  # not rebuilt
         assert [key for key, _ in out.sent] == [keys.ready(member)] * 2
         assert all(m.body == Ready(name, k) for _, m in out.sent)
 
@@ -311,24 +365,35 @@ def test_a_start_naming_an_unreadable_maze_is_dropped_without_reading_it(world):
     assert role.drop.counts == {"config": 1} and out.sent == [] and role.run == -1
 
 
-@pytest.mark.parametrize("config, spaces, rule, who", [
-    ({"world": "cliff", "algo": "dsarsa-x", "kmax": 10**12}, CLIFF, "--kmax must be <=", "env slave"),
-    ({"world": "cliff", "algo": "dsarsa-x"}, (10**9, 3, 10.0), "model too large", "slave"),
-    ({"world": "cliff", "algo": "mbs-rmax", "k": 3}, (10, 3, None), "needs R_max", "slave"),
-    ({"world": "cliff", "algo": "dsarsa-k", "k": 3, "prefill": "7"}, CLIFF, "prefill", "env"),
-    ({"world": "nowhere", "algo": "dsarsa-x"}, CLIFF, "--world", "env"),
-    ({"world": None, "algo": "dsarsa-x"}, CLIFF, "config world must be str", "env slave"),
-    ({"world": "cliff", "algo": "dsarsa-x", "h": 10.5}, CLIFF, "config h must be int", "env slave"),
-    ({"world": "cliff", "algo": "dsarsa-k", "k": True}, CLIFF, "config k must be int", "env slave"),
-    ({"world": "cliff", "algo": "dsarsa-x", "prefill": "\u00b2"}, CLIFF, "--prefill must be", "env slave"),
-    ({"world": "maze:a\x00b", "algo": "dsarsa-x"}, CLIFF, "cannot read", "env"),
-    ({"world": "cliff", "algo": "dsarsa-x", "confidence_window": 2**63}, CLIFF,
-     "--confidence-window must be <=", "env slave"),
-    ({"world": "cliff", "algo": "mbs-rmax", "k": 5, "rmax_t": 10**12}, CLIFF, "--rmax-t must be <=", "env slave"),
-    ({"world": "cliff", "algo": "dsarsa-x", "delay": "0," * 500_000 + "0"}, CLIFF, "at most 1000 entries",
-     "env slave"),
-    ({"world": "cliff", "algo": "dsarsa-x", "delay": "5@0,\u00b2@9"}, CLIFF, "--delay must be K", "env slave"),
-])
+@pytest.mark.parametrize(
+    "config, spaces, rule, who",
+    [
+        ({"world": "cliff", "algo": "dsarsa-x", "kmax": 10**12}, CLIFF, "--kmax must be <=", "env slave"),
+        ({"world": "cliff", "algo": "dsarsa-x"}, (10**9, 3, 10.0), "model too large", "slave"),
+        ({"world": "cliff", "algo": "mbs-rmax", "k": 3}, (10, 3, None), "needs R_max", "slave"),
+        ({"world": "cliff", "algo": "dsarsa-k", "k": 3, "prefill": "7"}, CLIFF, "prefill", "env"),
+        ({"world": "nowhere", "algo": "dsarsa-x"}, CLIFF, "--world", "env"),
+        ({"world": None, "algo": "dsarsa-x"}, CLIFF, "config world must be str", "env slave"),
+        ({"world": "cliff", "algo": "dsarsa-x", "h": 10.5}, CLIFF, "config h must be int", "env slave"),
+        ({"world": "cliff", "algo": "dsarsa-k", "k": True}, CLIFF, "config k must be int", "env slave"),
+        ({"world": "cliff", "algo": "dsarsa-x", "prefill": "\u00b2"}, CLIFF, "--prefill must be", "env slave"),
+        ({"world": "maze:a\x00b", "algo": "dsarsa-x"}, CLIFF, "cannot read", "env"),
+        (
+            {"world": "cliff", "algo": "dsarsa-x", "confidence_window": 2**63},
+            CLIFF,
+            "--confidence-window must be <=",
+            "env slave",
+        ),
+        ({"world": "cliff", "algo": "mbs-rmax", "k": 5, "rmax_t": 10**12}, CLIFF, "--rmax-t must be <=", "env slave"),
+        (
+            {"world": "cliff", "algo": "dsarsa-x", "delay": "0," * 500_000 + "0"},
+            CLIFF,
+            "at most 1000 entries",
+            "env slave",
+        ),
+        ({"world": "cliff", "algo": "dsarsa-x", "delay": "5@0,\u00b2@9"}, CLIFF, "--delay must be K", "env slave"),
+    ],
+)
 def test_a_start_fails_the_checks_of_the_role_it_reaches(config, spaces, rule, who, caplog):
     """Env and slaves check a Start's config before building anything (kmax 10**12 must be
     refused without making a list of 10**12 slaves): both resolve it as the CLI does; the
@@ -345,13 +410,23 @@ def test_a_start_fails_the_checks_of_the_role_it_reaches(config, spaces, rule, w
             assert role.drop.counts == {} and role.run == 0, name
 
 
-@pytest.mark.parametrize("spaces, reason", [
-    ([10, 3], "type"), ("10,3,1", "type"), ([0, 3, 1.0], "range"), ([10, 0, None], "range"),
-    ([10, 3, float("inf")], "range"), ([10, 3, 1e300], "range"), ([10.0, 3, None], "type"),
-    ([True, 3, None], "type"), ([10, 3, "1"], "type"),
-])
+@pytest.mark.parametrize(
+    "spaces, reason",
+    [
+        ([10, 3], "type"),
+        ("10,3,1", "type"),
+        ([0, 3, 1.0], "range"),
+        ([10, 0, None], "range"),
+        ([10, 3, float("inf")], "range"),
+        ([10, 3, 1e300], "range"),
+        ([10.0, 3, None], "type"),
+        ([True, 3, None], "type"),
+        ([10, 3, "1"], "type"),
+    ],
+)
 def test_a_start_with_bad_spaces_is_dropped(spaces, reason):
     import msgpack
+
     payload = msgpack.packb([SCHEMA, RID, KINDS.index(Start), 0, 7, {"world": "cliff"}, spaces])
     got = decode(payload, RID)
     assert isinstance(got, Drop) and got.reason == reason, got
@@ -367,6 +442,7 @@ def test_a_reward_beyond_the_bound_is_a_range_drop():
 
 def test_select_one_on_a_nan_row_picks_what_select_picks():
     from dsarsa.slave.policies import Policy
+
     q = np.array([[np.nan, 1.0, 2.0]])
     for text in ("greedy", "egreedy:0.1", "softmax:0.5"):
         p = Policy.parse(text)
@@ -394,8 +470,9 @@ def _master(items):
             pass
 
     cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=3, steps=10, runs=1).resolve()
-    opts = MasterOptions(out=Path("unused.json"), step_timeout=0.01, env_timeout=0.01,
-                         ready_timeout=0.01, progress_every=10**9)
+    opts = MasterOptions(
+        out=Path("unused.json"), step_timeout=0.01, env_timeout=0.01, ready_timeout=0.01, progress_every=10**9
+    )
     svc = MasterService(cfg, world_spaces(cfg), Keys(RID), _Out(), Rx(), opts)
     svc.run = 0
     return svc
@@ -404,27 +481,34 @@ def _master(items):
 def test_the_master_assembles_an_env_report_only_from_consistent_parts():
     from dsarsa.common.transport import Received
     from dsarsa.master.service import Abort
+
     keys = Keys(RID)
     key = keys.report("env")
-    junk = [EnvReport(0, 2, [1], [1], [1]), EnvReport(5, 6, [1], [1], [1]),
-            EnvReport(1, 3, [1], [1], [1]), EnvReport(0, 1, [1, 2], [1], [1])]
+    junk = [
+        EnvReport(0, 2, [1], [1], [1]),
+        EnvReport(5, 6, [1], [1], [1]),
+        EnvReport(1, 3, [1], [1], [1]),
+        EnvReport(0, 1, [1, 2], [1], [1]),
+    ]
     real = EnvReport(0, 1, [5, 5], [0, 1], [0, 1])
-    svc = _master([Received(key, encode(RID, 0, b)) for b in junk[1:]]
-                  + [Received(key, encode(RID, 0, real))])
+    svc = _master([Received(key, encode(RID, 0, b)) for b in junk[1:]] + [Received(key, encode(RID, 0, real))])
     rep = svc.env_report(2)
-    assert rep.lags == [5, 5] and svc.drop.counts == {"range": 1}     # the unequal lists
+    assert rep.lags == [5, 5] and svc.drop.counts == {"range": 1}  # the unequal lists
     svc = _master([Received(key, encode(RID, 0, b)) for b in junk])
-    with pytest.raises(Abort):                  # never complete: an Abort, not a KeyError
+    with pytest.raises(Abort):  # never complete: an Abort, not a KeyError
         svc.env_report(2)
 
 
 def test_the_master_keeps_drop_reports_only_from_its_roles_on_their_keys():
     from dsarsa.common.transport import Received
+
     keys = Keys(RID)
     svc = _master([])
-    for key, body in [(keys.report("x"), DropReport("slave", 2, {"stale": 1})),
-                      (keys.report("slave/99"), DropReport("slave", 99, {"stale": 1})),
-                      (keys.report("slave/2"), DropReport("slave", 2, {"stale": 4}))]:
+    for key, body in [
+        (keys.report("x"), DropReport("slave", 2, {"stale": 1})),
+        (keys.report("slave/99"), DropReport("slave", 99, {"stale": 1})),
+        (keys.report("slave/2"), DropReport("slave", 2, {"stale": 4})),
+    ]:
         svc.rx.items.append(Received(key, encode(RID, 5, body)))
         good = svc.next_message(0.0)
     assert good == ("report", None) and svc.reports == {"slave2": {"stale": 4}}
@@ -433,6 +517,7 @@ def test_the_master_keeps_drop_reports_only_from_its_roles_on_their_keys():
 
 def _started(name: str):
     from dsarsa.common.config import RunConfig
+
     keys, roles = _roles()
     role, out, member, _ = next(r for r in roles if r[3][0] == name)
     cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=5, steps=10).to_dict()
@@ -446,17 +531,17 @@ def test_the_env_answers_a_resent_step_again_and_never_applies_it_twice():
     keys, env, out = _started("env")
     start = encode(RID, 0, EpisodeStart(0))
     env.handle(keys.episode, start)
-    env.handle(keys.episode, start)                                 # resent start
+    env.handle(keys.episode, start)  # resent start
     assert [m.body for _, m in out.sent] == [out.sent[0][1].body] * 2 and env.env.step_index == 0
     out.sent.clear()
     cmd = encode(RID, 0, Command(0, 0, 2))
     env.handle(keys.cmd, cmd)
     before = (env.env.global_step, list(env.command_steps), env.env.state)
-    env.handle(keys.cmd, cmd)                                       # resent command
+    env.handle(keys.cmd, cmd)  # resent command
     assert (env.env.global_step, env.command_steps, env.env.state) == before
     assert len(out.sent) == 2 and out.sent[0][1].body == out.sent[1][1].body
     assert out.sent[1][1].body.step == 1 and env.drop.counts == {}
-    env.handle(keys.cmd, encode(RID, 0, Command(0, 0, 0)))          # the same step, another action
+    env.handle(keys.cmd, encode(RID, 0, Command(0, 0, 0)))  # the same step, another action
     assert env.drop.counts == {"stale": 1} and len(out.sent) == 2 and env.env.global_step == 1
 
 
@@ -466,20 +551,23 @@ def test_a_slave_answers_a_resent_feedback_with_its_proposal_and_learns_it_once(
     slave.handle(keys.feedback, encode(RID, 0, fb0))
     slave.handle(keys.feedback, encode(RID, 0, fb1))
     q, n = slave.learner.Q.copy(), slave.learner._n
-    slave.handle(keys.feedback, encode(RID, 0, fb1))                # resent
+    slave.handle(keys.feedback, encode(RID, 0, fb1))  # resent
     assert slave.learner._n == n and (slave.learner.Q == q).all()
     assert [m.body for _, m in out.sent[1:]] == [out.sent[1][1].body] * 2
-    slave.handle(keys.feedback, encode(RID, 0, Feedback(0, 1, 0, 1.0, 1)))   # not the same step
+    slave.handle(keys.feedback, encode(RID, 0, Feedback(0, 1, 0, 1.0, 1)))  # not the same step
     assert slave.drop.counts == {"stale": 1} and len(out.sent) == 3
 
 
-@pytest.mark.parametrize("entries, reason", [
-    ([[0, 1]], "malformed"),                       # neither [episode] nor [episode, step, action]
-    ([[0, 1, 9]], "range"),                        # an action the world does not have
-    ([[-1]], "range"),
-    ("not a list", "malformed"),
-    ([[0]] * (REPLAY_PART + 1), "malformed"),
-])
+@pytest.mark.parametrize(
+    "entries, reason",
+    [
+        ([[0, 1]], "malformed"),  # neither [episode] nor [episode, step, action]
+        ([[0, 1, 9]], "range"),  # an action the world does not have
+        ([[-1]], "range"),
+        ("not a list", "malformed"),
+        ([[0]] * (REPLAY_PART + 1), "malformed"),
+    ],
+)
 def test_an_env_replay_with_a_bad_entry_is_dropped_with_its_reason(entries, reason):
     data = msgpack.packb([SCHEMA, "r", KINDS.index(EnvReplay), 0, 0, True, entries])
     got = decode(data, "r", Limits(10, 4, 3))

@@ -22,7 +22,7 @@ def matrix(rows: Sequence[Sequence[float]], length: int | None = None) -> np.nda
     m = np.full((len(rows), n), np.nan)
     for i, r in enumerate(rows):
         r = list(r)[:n]
-        m[i, :len(r)] = r
+        m[i, : len(r)] = r
     return m
 
 
@@ -32,8 +32,13 @@ def stats(values) -> dict:
     a = a[np.isfinite(a)]
     if not a.size:
         return {"mean": None, "sd": None, "n": 0}
-    return {"mean": float(a.mean()), "sd": float(a.std(ddof=1)) if a.size > 1 else 0.0,
-            "n": int(a.size), "min": float(a.min()), "max": float(a.max())}
+    return {
+        "mean": float(a.mean()),
+        "sd": float(a.std(ddof=1)) if a.size > 1 else 0.0,
+        "n": int(a.size),
+        "min": float(a.min()),
+        "max": float(a.max()),
+    }
 
 
 def warmup_mask(lengths: Sequence[int], warmup: int) -> np.ndarray:
@@ -47,7 +52,7 @@ def settle_step(pred: Sequence[int] | np.ndarray, lengths: Sequence[int], true_k
     true slave makes no prediction before n = k + 2, and its confidence is reset each
     episode under the paper's scope). None if it is still wrong at step limit - 1."""
     p = np.asarray(pred[:limit])
-    ok = (p == true_k) | ~warmup_mask(lengths, true_k + 2)[:p.size]
+    ok = (p == true_k) | ~warmup_mask(lengths, true_k + 2)[: p.size]
     bad = np.flatnonzero(~ok)
     if not bad.size:
         return 0
@@ -55,8 +60,9 @@ def settle_step(pred: Sequence[int] | np.ndarray, lengths: Sequence[int], true_k
     return g if g < p.size else None
 
 
-def curve_metrics(cfg: RunConfig, recs: Sequence[RunRecord], settle_episodes: int = 10,
-                  early_episodes: int = 3) -> dict:
+def curve_metrics(
+    cfg: RunConfig, recs: Sequence[RunRecord], settle_episodes: int = 10, early_episodes: int = 3
+) -> dict:
     """A curve's numbers: returns (maze) or rewards (cliff); for dsarsa-x also how often
     and from when on the master chooses the true k. On the maze, 'settled' is judged up
     to the end of episode `settle_episodes`, and counted within the first episode and
@@ -83,7 +89,7 @@ def curve_metrics(cfg: RunConfig, recs: Sequence[RunRecord], settle_episodes: in
     hits, settles, in_first, in_early, ep1 = [], [], [], [], []
     for r in recs:
         p = np.asarray(r.predicted_delay)
-        keep = warmup_mask(r.episode_lengths, true_k + 2)[:p.size]
+        keep = warmup_mask(r.episode_lengths, true_k + 2)[: p.size]
         hits.append(float(np.mean(p[keep] == true_k)) if keep.any() else np.nan)
         ends = np.cumsum(r.episode_lengths)
         limit = int(ends[min(settle_episodes - 1, len(ends) - 1)]) if maze else p.size
@@ -108,8 +114,7 @@ def curve_metrics(cfg: RunConfig, recs: Sequence[RunRecord], settle_episodes: in
     return m
 
 
-def mean_curve_settle(recs: Sequence[RunRecord], every: int, horizon: int, true_k: int,
-                      tol: float) -> int | None:
+def mean_curve_settle(recs: Sequence[RunRecord], every: int, horizon: int, true_k: int, tol: float) -> int | None:
     """The Figure-4 reading: the first plotted step (every `every` steps) from which the
     mean predicted delay over runs stays within `tol` of true_k up to `horizon`."""
     m = matrix([r.predicted_delay for r in recs], horizon)
@@ -131,8 +136,9 @@ def steps_to_switch(pred: Sequence[int], at: int, new_k: int) -> int | None:
     return None if g >= after.size else g
 
 
-def switch_metrics(switched: Sequence[RunRecord], constant: Sequence[RunRecord], at: int,
-                   old_k: int, new_k: int) -> dict:
+def switch_metrics(
+    switched: Sequence[RunRecord], constant: Sequence[RunRecord], at: int, old_k: int, new_k: int
+) -> dict:
     """The delay change old_k -> new_k at step `at`: steps until the choice is new_k for
     good, its share and the reward after the change; and, with the delay constant at
     old_k, the share of old_k (after the first old_k + 2 steps) and the reward."""
@@ -146,26 +152,30 @@ def switch_metrics(switched: Sequence[RunRecord], constant: Sequence[RunRecord],
     const_share, const_reward = [], []
     for r in constant:
         p = np.asarray(r.predicted_delay)
-        const_share.append(float(np.mean(p[old_k + 2:] == old_k)))
+        const_share.append(float(np.mean(p[old_k + 2 :] == old_k)))
         const_reward.append(float(np.mean(r.step_rewards)))
-    return {"switch_at": at, "delay_before": old_k, "delay_after": new_k,
-            "steps_to_switch": stats(delays),
-            "never_switched_runs": int(np.sum(~np.isfinite(np.asarray(delays, float)))),
-            "share_new_k_after_switch": stats(share_after),
-            "reward_after_switch": stats(rewards_after),
-            "constant_share_true_k": stats(const_share),
-            "constant_reward": stats(const_reward)}
+    return {
+        "switch_at": at,
+        "delay_before": old_k,
+        "delay_after": new_k,
+        "steps_to_switch": stats(delays),
+        "never_switched_runs": int(np.sum(~np.isfinite(np.asarray(delays, float)))),
+        "share_new_k_after_switch": stats(share_after),
+        "reward_after_switch": stats(rewards_after),
+        "constant_share_true_k": stats(const_share),
+        "constant_reward": stats(const_reward),
+    }
 
 
 # -- over what the diagnostics observed ----------------------------------------------------
 
-def tie_counts(choices: Iterable[tuple[int, int, int, Mapping[int, float]]], true_k: int,
-               early: int) -> dict:
+
+def tie_counts(choices: Iterable[tuple[int, int, int, Mapping[int, float]]], true_k: int, early: int) -> dict:
     """Of the master's choices (episode, step, chosen k, each slave's confidence) after
     warm-up (step >= true_k + 2) that are not slave true_k: how many, and how many were an
     exact confidence tie with slave true_k (broken at random, Algorithm 2 line 8); over
     all episodes ('all') and over the first `early` episodes ('early')."""
-    count = {"all": [0, 0], "early": [0, 0]}       # [wrong choices, ties]
+    count = {"all": [0, 0], "early": [0, 0]}  # [wrong choices, ties]
     for episode, step, chosen, conf in choices:
         if step < true_k + 2 or chosen == true_k:
             continue
@@ -173,21 +183,30 @@ def tie_counts(choices: Iterable[tuple[int, int, int, Mapping[int, float]]], tru
         for scope in ("all", "early") if episode < early else ("all",):
             count[scope][0] += 1
             count[scope][1] += tie
-    return {"early_episodes": early, **{
-        f"{scope}_{name}": v for scope, (w, t) in count.items()
-        for name, v in (("wrong_choices", w), ("ties", t), ("tie_share", t / w if w else None))}}
+    return {
+        "early_episodes": early,
+        **{
+            f"{scope}_{name}": v
+            for scope, (w, t) in count.items()
+            for name, v in (("wrong_choices", w), ("ties", t), ("tie_share", t / w if w else None))
+        },
+    }
 
 
-def warmup_excess(lengths: Sequence[int], start_distances: Sequence[int], k: int,
-                  last: int = 10) -> list[int]:
+def warmup_excess(lengths: Sequence[int], start_distances: Sequence[int], k: int, last: int = 10) -> list[int]:
     """Steps above the hold optimum (k held steps + the shortest path from the episode's
     start state) of each of the last `last` episodes."""
     n = len(lengths)
     return [int(lengths[e]) - k - int(start_distances[e]) for e in range(max(0, n - last), n)]
 
 
-def warmup_summary(recs: Sequence[RunRecord], start_distances: Sequence[Sequence[int]], k: int,
-                   max_start_distance: int, long_factor: int = 4) -> dict:
+def warmup_summary(
+    recs: Sequence[RunRecord],
+    start_distances: Sequence[Sequence[int]],
+    k: int,
+    max_start_distance: int,
+    long_factor: int = 4,
+) -> dict:
     """One variant of the warm-up diagnostic over its runs: returns, the last 10 episodes'
     excess steps (`warmup_excess`), and their long tail: the runs whose longest late
     episode takes at least long_factor x (k + the longest shortest path) steps."""
@@ -199,8 +218,13 @@ def warmup_summary(recs: Sequence[RunRecord], start_distances: Sequence[Sequence
         longest.append(max(r.episode_lengths[-10:]))
     long_at = long_factor * (k + max_start_distance)
     ex = np.asarray(excess, float)
-    return {"return_all": stats(rets), "return_last10": stats(last10),
-            "excess_last10_median": float(np.median(ex)), "excess_last10_mean": float(ex.mean()),
-            "excess_last10_zero_share": float(np.mean(ex == 0)),
-            "longest_last10": int(max(longest)), "long_at": long_at,
-            "runs_with_long_last10": int(sum(x >= long_at for x in longest))}
+    return {
+        "return_all": stats(rets),
+        "return_last10": stats(last10),
+        "excess_last10_median": float(np.median(ex)),
+        "excess_last10_mean": float(ex.mean()),
+        "excess_last10_zero_share": float(np.mean(ex == 0)),
+        "longest_last10": int(max(longest)),
+        "long_at": long_at,
+        "runs_with_long_last10": int(sum(x >= long_at for x in longest)),
+    }

@@ -23,8 +23,10 @@ from dsarsa.master.core import RunRecord
 
 def _plt():
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     return plt
 
 
@@ -32,7 +34,7 @@ def _band(ax, x, m: np.ndarray, label: str, color=None):
     """The mean over runs as a line, the 25-75 percentile band over runs shaded."""
     mean = np.nanmean(m, axis=0)
     q25, q75 = np.nanpercentile(m, 25, axis=0), np.nanpercentile(m, 75, axis=0)
-    line, = ax.plot(x, mean, label=label, lw=1.6, color=color)
+    (line,) = ax.plot(x, mean, label=label, lw=1.6, color=color)
     ax.fill_between(x, q25, q75, color=line.get_color(), alpha=0.15, lw=0)
     return mean, q25, q75
 
@@ -90,28 +92,42 @@ def draw_curves(spec: Figure, curves: Sequence[tuple[str, Sequence[RunRecord]]],
         mean, q25, q75 = _band(ax, x, m, shown)
         sd = np.nanstd(m, axis=0, ddof=1) if m.shape[0] > 1 else np.zeros_like(mean)
         lo, hi = np.nanmin(m, axis=0), np.nanmax(m, axis=0)
-        rows += [(label, int(xi), *(f"{v:.4f}" for v in vals), m.shape[0])
-                 for xi, *vals in zip(x, mean, sd, q25, q75, lo, hi)]
+        rows += [
+            (label, int(xi), *(f"{v:.4f}" for v in vals), m.shape[0])
+            for xi, *vals in zip(x, mean, sd, q25, q75, lo, hi)
+        ]
     if episodic:
         ax.set_xlabel("Number of episodes")
         ax.set_ylabel("Average reward (return of the episode)")
         if spec.ylim:
             ax.set_ylim(*spec.ylim)
-            ax.text(1.01, 0.0, f"y clipped at {spec.ylim[0]:g};\nfull data in the CSV",
-                    transform=ax.transAxes, fontsize=8, color="0.3", va="bottom")
+            ax.text(
+                1.01,
+                0.0,
+                f"y clipped at {spec.ylim[0]:g};\nfull data in the CSV",
+                transform=ax.transAxes,
+                fontsize=8,
+                color="0.3",
+                va="bottom",
+            )
     else:
         ax.set_xlabel("Number of steps")
         ax.set_ylabel(f"Average reward per step (moving mean over {spec.smooth} steps)")
     runs = len(curves[0][1]) if curves else 0
-    _finish(fig, ax, out / f"{spec.key}.png",
-            f"{spec.title}\n(line: mean over {runs} runs; band: 25-75 percentile over runs)")
-    write_csv(out / f"{spec.key}.csv",
-              ("curve", "episode" if episodic else "step", "mean", "sd", "q25", "q75", "min", "max",
-               "runs"), rows)
+    _finish(
+        fig,
+        ax,
+        out / f"{spec.key}.png",
+        f"{spec.title}\n(line: mean over {runs} runs; band: 25-75 percentile over runs)",
+    )
+    write_csv(
+        out / f"{spec.key}.csv",
+        ("curve", "episode" if episodic else "step", "mean", "sd", "q25", "q75", "min", "max", "runs"),
+        rows,
+    )
 
 
-def draw_delay(spec: Figure, curves: Sequence[tuple[str, Sequence[RunRecord]]], true_k: int,
-               out: Path) -> None:
+def draw_delay(spec: Figure, curves: Sequence[tuple[str, Sequence[RunRecord]]], true_k: int, out: Path) -> None:
     """The predicted delay, mean ± sd over runs every `every` steps, and the true k."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(10.5, 5))
@@ -123,7 +139,7 @@ def draw_delay(spec: Figure, curves: Sequence[tuple[str, Sequence[RunRecord]]], 
         idx = np.arange(0, m.shape[1], every)
         mean = np.nanmean(m[:, idx], axis=0)
         sd = np.nanstd(m[:, idx], axis=0, ddof=1) if m.shape[0] > 1 else np.zeros_like(mean)
-        shift = (i - 1) * every * 0.15           # keep the error bars of the curves apart
+        shift = (i - 1) * every * 0.15  # keep the error bars of the curves apart
         ax.errorbar(idx + shift, mean, yerr=sd, label=label, capsize=2, lw=1.2, marker="o", ms=3)
         rows += [(label, int(x), f"{a:.4f}", f"{b:.4f}", m.shape[0]) for x, a, b in zip(idx, mean, sd)]
         if recs[0].episode_lengths and maze:
@@ -135,13 +151,13 @@ def draw_delay(spec: Figure, curves: Sequence[tuple[str, Sequence[RunRecord]]], 
     ax.set_xlim(-every, h)
     extra = "; dotted: mean end of episode 1" if maze else ""
     runs = len(curves[0][1])
-    _finish(fig, ax, out / f"{spec.key}.png",
-            f"{spec.title}\n(mean ± sd over {runs} runs, every {every} steps{extra})")
+    _finish(fig, ax, out / f"{spec.key}.png", f"{spec.title}\n(mean ± sd over {runs} runs, every {every} steps{extra})")
     write_csv(out / f"{spec.key}.csv", ("curve", "step", "mean", "sd", "runs"), rows)
 
 
-def draw_switch(spec: Figure, curves: Sequence[tuple[str, str, Sequence[RunRecord]]], at: int,
-                old_k: int, new_k: int, out: Path) -> None:
+def draw_switch(
+    spec: Figure, curves: Sequence[tuple[str, str, Sequence[RunRecord]]], at: int, old_k: int, new_k: int, out: Path
+) -> None:
     """The delay-change ablation: per world (a column), the smoothed predicted delay and
     reward per step of each (label, world, switched runs) curve."""
     plt = _plt()
@@ -168,12 +184,10 @@ def draw_switch(spec: Figure, curves: Sequence[tuple[str, str, Sequence[RunRecor
         axes[1, col].set_ylabel(f"Reward per step\n(moving mean, {spec.smooth} steps)")
         axes[1, col].set_xlabel(f"Number of steps (true delay {old_k}, then {new_k} from step {at})")
         axes[0, col].legend(fontsize=8, loc="center left")
-    fig.suptitle(f"{spec.title}\n(line: mean over {runs} runs; band: 25-75 percentile over runs)",
-                 fontsize=11)
+    fig.suptitle(f"{spec.title}\n(line: mean over {runs} runs; band: 25-75 percentile over runs)", fontsize=11)
     fig.tight_layout()
     save_png(fig, out / f"{spec.key}.png")
-    write_csv(out / f"{spec.key}.csv",
-              ("curve", "step", "predicted_delay_mean", "reward_mean", "runs"), rows)
+    write_csv(out / f"{spec.key}.csv", ("curve", "step", "predicted_delay_mean", "reward_mean", "runs"), rows)
 
 
 def draw_world(spec: Figure, out: Path, h: int) -> dict:
@@ -201,15 +215,22 @@ def draw_world(spec: Figure, out: Path, h: int) -> dict:
         ax.set_ylim(0, n_rows)
         ax.set_aspect("equal")
         ax.axis("off")
-        ax.set_title("Figure 1: W-maze (our reconstruction)\n"
-                     "cell: state, shortest steps to GOAL; start uniform over free cells", fontsize=9)
+        ax.set_title(
+            "Figure 1: W-maze (our reconstruction)\ncell: state, shortest steps to GOAL; start uniform over free cells",
+            fontsize=9,
+        )
         fig.tight_layout()
         save_png(fig, out / "fig1.png")
         write_csv(out / "fig1.csv", ("row", "col", "cell", "state", "steps_to_goal"), rows)
         starts = list(maze.starts)
-        return {"cells": maze.n_states, "rows": n_rows, "cols": n_cols, "actions": maze.n_actions,
-                "mean_steps_to_goal": float(np.mean(dist[starts])),
-                "max_steps_to_goal": int(dist[starts].max())}
+        return {
+            "cells": maze.n_states,
+            "rows": n_rows,
+            "cols": n_cols,
+            "actions": maze.n_actions,
+            "mean_steps_to_goal": float(np.mean(dist[starts])),
+            "max_steps_to_goal": int(dist[starts].max()),
+        }
     cliff = Cliff(h=h)
     fig, ax = plt.subplots(figsize=(1.0 * h + 1, 2.4))
     rows = []
@@ -218,8 +239,12 @@ def draw_world(spec: Figure, out: Path, h: int) -> dict:
         ax.text(i + 0.5, 0.62, f"s{i + 1}", ha="center", fontsize=10)
         ax.text(i + 0.5, 0.25, f"+{cliff.reward(i, 1, i):g}", ha="center", fontsize=9, color="0.25")
         rows.append((i + 1, cliff.reward(i, 1, i), "start" if i == 0 else ""))
-    ax.annotate("", xy=(0.5, 1.05), xytext=(h - 0.5, 1.05),
-                arrowprops=dict(arrowstyle="->", connectionstyle="arc3,rad=0.12", color="firebrick"))
+    ax.annotate(
+        "",
+        xy=(0.5, 1.05),
+        xytext=(h - 0.5, 1.05),
+        arrowprops=dict(arrowstyle="->", connectionstyle="arc3,rad=0.12", color="firebrick"),
+    )
     ax.text(h / 2, 1.25, f"RIGHT at s{h}: fall, back to s1", ha="center", color="firebrick", fontsize=9)
     ax.set_xlim(-0.2, h + 0.2)
     ax.set_ylim(-0.2, 2.4)

@@ -18,8 +18,7 @@ from dsarsa.deploy.repro.rules import PAPER_BAND, PAPER_FIRST_EPISODE, PAPER_SET
 from dsarsa.deploy.repro.specs import ALGO_NAMES, WORLD_NAMES, WORLD_SHORT, initial_delay, switch_id
 
 #: Per world, the paper's figures: comparison, true and wrong k, predicted delay.
-_WORLDS = (("fig2", "fig3", "fig4"), ("fig5", "fig6", "fig7"),
-           ("fig9", "fig10", "fig11"), ("fig12", "fig13", "fig14"))
+_WORLDS = (("fig2", "fig3", "fig4"), ("fig5", "fig6", "fig7"), ("fig9", "fig10", "fig11"), ("fig12", "fig13", "fig14"))
 
 
 def _m(st: dict | None, nd: int = 1) -> str:
@@ -74,8 +73,9 @@ class _View:
 
     def find(self, fig: str, **match) -> str | None:
         """The first curve of `fig` whose settings have every value in `match`."""
-        return next((cid for cid in self.ids(fig)
-                     if all(self.setting(fig, cid)[k] == v for k, v in match.items())), None)
+        return next(
+            (cid for cid in self.ids(fig) if all(self.setting(fig, cid)[k] == v for k, v in match.items())), None
+        )
 
     def true_k(self, fig: str, cid: str) -> int:
         """The delay the world applies from step 0: the curve's true k."""
@@ -92,14 +92,19 @@ class _View:
 
     def first(self, key: str, default="n/a", **match):
         """Setting `key` of the first curve of any figure whose settings match."""
-        return next((st[key] for st in self.s["settings"]
-                     if all(st[k] == v for k, v in match.items())), default)
+        return next((st[key] for st in self.s["settings"] if all(st[k] == v for k, v in match.items())), default)
 
 
 def _roles(v: _View, fig: str) -> dict:
     """The curves of a comparison figure by their part in the claims."""
-    return {"ideal": "sarsa-no-delay", "sarsa": "sarsa", "mbs": "mbs-rmax", "k": "dsarsa-k", "x": "dsarsa-x",
-            "dsarsa": [cid for cid in v.ids(fig) if v.setting(fig, cid)["algo"] == "dsarsa"]}
+    return {
+        "ideal": "sarsa-no-delay",
+        "sarsa": "sarsa",
+        "mbs": "mbs-rmax",
+        "k": "dsarsa-k",
+        "x": "dsarsa-x",
+        "dsarsa": [cid for cid in v.ids(fig) if v.setting(fig, cid)["algo"] == "dsarsa"],
+    }
 
 
 def _early(v: _View, cmp_: str) -> dict | None:
@@ -108,18 +113,29 @@ def _early(v: _View, cmp_: str) -> dict | None:
     return None if cid is None else v.c("early", cid)
 
 
-def _ideal_reason(v: _View, cmp_: str, name: str, k: dict, ref: dict, ideal_c: dict,
-                  held: int, order: bool, verdict: str, hold_opt: float | None) -> str:
+def _ideal_reason(
+    v: _View,
+    cmp_: str,
+    name: str,
+    k: dict,
+    ref: dict,
+    ideal_c: dict,
+    held: int,
+    order: bool,
+    verdict: str,
+    hold_opt: float | None,
+) -> str:
     maze = v.f[cmp_]["kind"] == "episodes"
     gap, tol = ref["mean"] - k["mean"], rules.tolerance(k, ref)
     if verdict == "reproduced":
         return "dSARSA(λ)k is within the rule of the reference; Sarsa(λ) and dSARSA(λ) are not."
     if not order:
         return "The ordering does not hold: see the numbers."
-    head = (f"Measured: the ordering holds, but dSARSA(λ)k is {gap:.2f} below the reference "
-            f"(rule's tolerance {tol:.2f})")
-    noisy_reason = ("Hypothesis (not measured): with noise each of the k pending actions may slip, "
-                    "so the predicted state ŝ_(n+k) is often wrong.")
+    head = f"Measured: the ordering holds, but dSARSA(λ)k is {gap:.2f} below the reference (rule's tolerance {tol:.2f})"
+    noisy_reason = (
+        "Hypothesis (not measured): with noise each of the k pending actions may slip, "
+        "so the predicted state ŝ_(n+k) is often wrong."
+    )
     if not maze:
         return head + (". " + noisy_reason if "noisy" in name else ".")
     ks = v.setting(cmp_, "dsarsa-k")
@@ -136,8 +152,13 @@ def _ideal_reason(v: _View, cmp_: str, name: str, k: dict, ref: dict, ideal_c: d
             f"{'the same as without, within the rule' if same else 'different from ' + _m(k) + ' without'}) "
             f"and {_m(e['return_last10'], 2)} over the last 10 ({'within' if last_ok else 'outside'} the rule "
             f"of the reference's last 10 minus {held}, {ref10['mean']:.2f}"
-            + (f"; hold optimum {-(hold_opt + held):.2f} = {held} held steps + mean shortest path "
-               f"{hold_opt:.2f}" if hold_opt is not None and "noisy" not in name else "") + ").")
+            + (
+                f"; hold optimum {-(hold_opt + held):.2f} = {held} held steps + mean shortest path {hold_opt:.2f}"
+                if hold_opt is not None and "noisy" not in name
+                else ""
+            )
+            + ")."
+        )
         if same:
             parts.append("So the warm-up does not explain this gap. " + noisy_reason)
     d = v.d.get(f"warmup_{cmp_}")
@@ -153,7 +174,8 @@ def _ideal_reason(v: _View, cmp_: str, name: str, k: dict, ref: dict, ideal_c: d
             f"{_m(g['return_all'])}, last 10 {_m(g['return_last10'], 2)}, {g['runs_with_long_last10']} runs with "
             f"an episode ≥ {g['long_at']} (longest {g['longest_last10']}), median excess "
             f"{g['excess_last10_median']:.0f}. With --early-predict: median excess {ep['excess_last10_median']:.0f}, "
-            f"longest {ep['longest_last10']}.")
+            f"longest {ep['longest_last10']}."
+        )
         if rules.counterfactual_explains(p, g):
             parts.append(
                 f"So, by this counterfactual: those Sarsa targets (Algorithm 1 line 18 reads Q(s_(n−1), a_(n−k−1)) "
@@ -163,10 +185,13 @@ def _ideal_reason(v: _View, cmp_: str, name: str, k: dict, ref: dict, ideal_c: d
                 f"{g['excess_last10_median']:.0f} steps per late episode, which early predict removes. "
                 f"Hypothesis (not traced step by step): with α = {ks['alpha']:g} one such target overwrites a good "
                 f"pair's value, and {ks['policy'].partition(':')[0]} Sarsa(λ) (γ = {ks['gamma']:g}, so values of "
-                "nearby states differ little) then prefers a worse action and can cycle until the cycle's values fall.")
+                "nearby states differ little) then prefers a worse action and can cycle until the cycle's values fall."
+            )
         else:
-            parts.append("Hypothesis (not supported by the counterfactual above): the misdirected warm-up "
-                         "actions as Sarsa targets cause the gap.")
+            parts.append(
+                "Hypothesis (not supported by the counterfactual above): the misdirected warm-up "
+                "actions as Sarsa targets cause the gap."
+            )
     return " ".join(parts)
 
 
@@ -177,24 +202,36 @@ def _comparison_claims(v: _View, cmp_: str, wrong: str, delay: str, hold_opt: fl
     ks = v.setting(cmp_, R["k"])
     name = WORLD_NAMES[ks["world"]]
     true_k = v.true_k(cmp_, R["k"])
-    what = (f"mean return over the {ks['episodes']} episodes" if maze else
-            f"mean reward per step over the {ks['steps']} steps")
+    what = (
+        f"mean return over the {ks['episodes']} episodes"
+        if maze
+        else f"mean reward per step over the {ks['steps']} steps"
+    )
     kc, ideal_c = v.c(cmp_, R["k"]), v.c(cmp_, R["ideal"])
     ideal, k = ideal_c[met], kc[met]
     held = v.held(cmp_, R["k"]) if maze else 0
-    ref = rules.shift(ideal, -held)          # the hold prefill: k steps of every maze episode are lost
+    ref = rules.shift(ideal, -held)  # the hold prefill: k steps of every maze episode are lost
     base = {cid: v.c(cmp_, cid)[met] for cid in [R["sarsa"], *R["dsarsa"]]}
     verdict = rules.ideal_verdict(k, ref, list(base.values()))
     order = rules.ordering_holds(k, list(base.values()))
-    ours = (f"{what}: Sarsa(λ) no delay {_m(ideal)}"
-            + (f" (minus the {held} held steps: {ref['mean']:.1f})" if held else "")
-            + f"; dSARSA(λ)k {_m(k)}; "
-            + "; ".join(f"{v.label(cmp_, cid)} {_m(st)}" for cid, st in base.items()))
-    out.append(dict(id=f"{cmp_}-ideal", figure=cmp_, world=name,
-                    paper="dSARSA(λ)k with the true k is as good as Sarsa(λ) with no delay, "
-                          "while dSARSA(λ) and Sarsa(λ) are not (5.1.1; 5.2: same tendency).",
-                    ours=ours, verdict=verdict,
-                    reason=_ideal_reason(v, cmp_, name, k, ref, ideal_c, held, order, verdict, hold_opt)))
+    ours = (
+        f"{what}: Sarsa(λ) no delay {_m(ideal)}"
+        + (f" (minus the {held} held steps: {ref['mean']:.1f})" if held else "")
+        + f"; dSARSA(λ)k {_m(k)}; "
+        + "; ".join(f"{v.label(cmp_, cid)} {_m(st)}" for cid, st in base.items())
+    )
+    out.append(
+        dict(
+            id=f"{cmp_}-ideal",
+            figure=cmp_,
+            world=name,
+            paper="dSARSA(λ)k with the true k is as good as Sarsa(λ) with no delay, "
+            "while dSARSA(λ) and Sarsa(λ) are not (5.1.1; 5.2: same tendency).",
+            ours=ours,
+            verdict=verdict,
+            reason=_ideal_reason(v, cmp_, name, k, ref, ideal_c, held, order, verdict, hold_opt),
+        )
+    )
 
     if v.has(wrong):
         by_k = v.by(wrong, "k")
@@ -205,15 +242,24 @@ def _comparison_claims(v: _View, cmp_: str, wrong: str, delay: str, hold_opt: fl
         if maze:
             ours += "; episodes cut at the cap: " + ", ".join(f"k={kk} {W[kk]['truncated_episodes']}" for kk in W)
         close = [kk for kk, w in worse.items() if not w]
-        reason = (f"{'Both' if len(worse) == 2 else 'All'} wrong delays are worse than k = {wk} beyond the "
-                  "rule's tolerance." if not close else
-                  f"Measured: k = {' and '.join(map(str, close))} is within the rule of k = {wk} here. "
-                  "Not investigated further.")
-        out.append(dict(id=f"{wrong}-wrongk", figure=wrong, world=name,
-                        paper=f"dSARSA(λ)k with a wrong k ({', '.join(map(str, worse))}) converges very "
-                              f"slowly compared to the true k = {wk} (5.1.1).",
-                        ours=ours, verdict=rules.wrong_k_verdict({kk: m[met] for kk, m in W.items()}, wk),
-                        reason=reason))
+        reason = (
+            f"{'Both' if len(worse) == 2 else 'All'} wrong delays are worse than k = {wk} beyond the rule's tolerance."
+            if not close
+            else f"Measured: k = {' and '.join(map(str, close))} is within the rule of k = {wk} here. "
+            "Not investigated further."
+        )
+        out.append(
+            dict(
+                id=f"{wrong}-wrongk",
+                figure=wrong,
+                world=name,
+                paper=f"dSARSA(λ)k with a wrong k ({', '.join(map(str, worse))}) converges very "
+                f"slowly compared to the true k = {wk} (5.1.1).",
+                ours=ours,
+                verdict=rules.wrong_k_verdict({kk: m[met] for kk, m in W.items()}, wk),
+                reason=reason,
+            )
+        )
 
     x = v.c(cmp_, R["x"])
     kmax = v.setting(cmp_, R["x"])["kmax"]
@@ -229,58 +275,94 @@ def _comparison_claims(v: _View, cmp_: str, wrong: str, delay: str, hold_opt: fl
     share = x["true_k_share"]["mean"]
     tie_id = v.find(delay, kmax=kmax)
     ties = v.d.get(f"ties_{delay}", {}).get(tie_id)
-    tie_txt = (f" Of its other choices after warm-up, {_pct(ties['all_tie_share'])} "
-               f"({ties['all_ties']} of {ties['all_wrong_choices']}, all runs) were exact confidence ties "
-               f"with slave {true_k} broken at random; the rest were slaves with a higher confidence."
-               if ties else "")
+    tie_txt = (
+        f" Of its other choices after warm-up, {_pct(ties['all_tie_share'])} "
+        f"({ties['all_ties']} of {ties['all_wrong_choices']}, all runs) were exact confidence ties "
+        f"with slave {true_k} broken at random; the rest were slaves with a higher confidence."
+        if ties
+        else ""
+    )
     if verdict == "reproduced":
-        reason = (f"Measured: the master chooses slave {true_k} on {share:.0%} of the steps after warm-up, and "
-                  "the return is within the rule of dSARSA(λ)k." + tie_txt)
+        reason = (
+            f"Measured: the master chooses slave {true_k} on {share:.0%} of the steps after warm-up, and "
+            "the return is within the rule of dSARSA(λ)k." + tie_txt
+        )
     else:
         facts = [f"over all {'episodes' if maze else 'steps'}: {'within' if ok else 'outside'} the rule"]
         if ok10 is not None:
             facts.append(f"last 10 episodes: {'within' if ok10 else 'outside'} the rule")
-        reason = (f"Measured: dSARSA(λ)X against dSARSA(λ)k, {'; '.join(facts)}. The master chooses "
-                  f"slave {true_k} on {share:.0%} of the steps after warm-up." + tie_txt
-                  + (" Under the episode scope the confidences restart every episode (see the scope "
-                     "ablation)." if maze else ""))
-    out.append(dict(id=f"{cmp_}-x", figure=cmp_, world=name,
-                    paper=f"dSARSA(λ)X (kmax={kmax}) learns as quickly as dSARSA(λ)k with the true k.",
-                    ours=f"{what}: dSARSA(λ)X {_m(x[met])}, dSARSA(λ)k {_m(k)}{extra}; "
-                         f"true k chosen on {_m(x['true_k_share'], 2)} of the steps (warm-up left out)",
-                    verdict=verdict, reason=reason))
+        reason = (
+            f"Measured: dSARSA(λ)X against dSARSA(λ)k, {'; '.join(facts)}. The master chooses "
+            f"slave {true_k} on {share:.0%} of the steps after warm-up."
+            + tie_txt
+            + (
+                " Under the episode scope the confidences restart every episode (see the scope ablation)."
+                if maze
+                else ""
+            )
+        )
+    out.append(
+        dict(
+            id=f"{cmp_}-x",
+            figure=cmp_,
+            world=name,
+            paper=f"dSARSA(λ)X (kmax={kmax}) learns as quickly as dSARSA(λ)k with the true k.",
+            ours=f"{what}: dSARSA(λ)X {_m(x[met])}, dSARSA(λ)k {_m(k)}{extra}; "
+            f"true k chosen on {_m(x['true_k_share'], 2)} of the steps (warm-up left out)",
+            verdict=verdict,
+            reason=reason,
+        )
+    )
 
     mbs = v.c(cmp_, R["mbs"])[met]
     verdict = rules.mbs_verdict(mbs, k)
-    gates = (f"gates: MBS+R-max ≥ dSARSA(λ)k − {rules.tolerance(mbs, k):.2f} "
-             f"{'yes' if as_good(mbs, k) else 'no'}; dSARSA(λ)k ≥ MBS+R-max − {rules.tolerance(k, mbs):.2f} "
-             f"{'yes' if as_good(k, mbs) else 'no'}")
+    gates = (
+        f"gates: MBS+R-max ≥ dSARSA(λ)k − {rules.tolerance(mbs, k):.2f} "
+        f"{'yes' if as_good(mbs, k) else 'no'}; dSARSA(λ)k ≥ MBS+R-max − {rules.tolerance(k, mbs):.2f} "
+        f"{'yes' if as_good(k, mbs) else 'no'}"
+    )
     if verdict == "reproduced":
         reason = "Equal within the rule."
     elif verdict == "not":
         reason = "Measured: MBS+R-max is worse than dSARSA(λ)k beyond the rule's tolerance."
     else:
         ideal_ok = as_good(ideal, mbs)
-        parts = [f"Measured: MBS+R-max is better beyond the rule's tolerance; Sarsa(λ) with no delay "
-                 f"({_m(ideal)}) is {'as good as' if ideal_ok else 'also below'} MBS+R-max."]
+        parts = [
+            f"Measured: MBS+R-max is better beyond the rule's tolerance; Sarsa(λ) with no delay "
+            f"({_m(ideal)}) is {'as good as' if ideal_ok else 'also below'} MBS+R-max."
+        ]
         e = _early(v, cmp_) if maze else None
         if e is not None:
             closes = as_good(e["return_all"], mbs)
             same = rules.compare(e["return_all"], k) == "the same within the rule"
-            parts.append(f"With --early-predict dSARSA(λ)k gets {_m(e['return_all'])}, "
-                         + ("as good as MBS+R-max: the warm-up explains the gap." if closes else
-                            "the same as without within the rule: the warm-up does not explain the gap."
-                            if same else "better than without but still below MBS+R-max: the warm-up "
-                            "explains part of the gap."))
-        parts.append("Hypothesis (not measured): MBS+R-max plans with the model it has after K1 visits per "
-                     f"pair (T = {v.setting(cmp_, R['mbs'])['rmax_t']} value-iteration steps), while dSARSA(λ)k "
-                     "learns values by " + _learns_by(ks["policy"]))
+            parts.append(
+                f"With --early-predict dSARSA(λ)k gets {_m(e['return_all'])}, "
+                + (
+                    "as good as MBS+R-max: the warm-up explains the gap."
+                    if closes
+                    else "the same as without within the rule: the warm-up does not explain the gap."
+                    if same
+                    else "better than without but still below MBS+R-max: the warm-up explains part of the gap."
+                )
+            )
+        parts.append(
+            "Hypothesis (not measured): MBS+R-max plans with the model it has after K1 visits per "
+            f"pair (T = {v.setting(cmp_, R['mbs'])['rmax_t']} value-iteration steps), while dSARSA(λ)k "
+            "learns values by " + _learns_by(ks["policy"])
+        )
         reason = " ".join(parts)
-    out.append(dict(id=f"{cmp_}-mbs", figure=cmp_, world=name,
-                    paper="MBS+R-max is as good as dSARSA(λ)k (5.1.1, 6: \"dSARSA(λ)k performs as "
-                          "accurate as MBS+R-max\"); not run on the cliff by the paper.",
-                    ours=f"{what}: MBS+R-max {_m(mbs)}, dSARSA(λ)k {_m(k)}; {gates}",
-                    verdict=verdict, reason=reason))
+    out.append(
+        dict(
+            id=f"{cmp_}-mbs",
+            figure=cmp_,
+            world=name,
+            paper='MBS+R-max is as good as dSARSA(λ)k (5.1.1, 6: "dSARSA(λ)k performs as '
+            'accurate as MBS+R-max"); not run on the cliff by the paper.',
+            ours=f"{what}: MBS+R-max {_m(mbs)}, dSARSA(λ)k {_m(k)}; {gates}",
+            verdict=verdict,
+            reason=reason,
+        )
+    )
 
     if v.has(delay):
         out += _delay_claims(v, cmp_, delay, name, maze)
@@ -297,19 +379,30 @@ def _known_delay_claim(v: _View) -> dict:
     above = rules.at_or_above(ideal, {**others, "dSARSA(λ)k": k})
     won = [lb for lb, b in beats.items() if b]
     lost = [lb for lb, b in beats.items() if not b]
-    reason = (f"Measured: dSARSA(λ)k is better, beyond the rule's tolerance, than {', '.join(won) or 'none'}"
-              + (f"; not than {', '.join(lost)}" if lost else "")
-              + (f". As good as or above Sarsa(λ) with no delay, within the rule: {', '.join(above)}."
-                 if above else ". All stay below Sarsa(λ) with no delay."))
-    return dict(id="fig5-known", figure="fig5", world=WORLD_NAMES[v.setting("fig5", R["k"])["world"]],
-                paper="With known delay, dSARSA(λ)k is more efficient than the other algorithms; "
-                      "all stay below Sarsa(λ) with no delay (5.1.2).",
-                ours=f"mean return over the {v.setting('fig5', R['k'])['episodes']} episodes: dSARSA(λ)k {_m(k)}; "
-                     + "; ".join(f"{lb} {_m(st)}" for lb, st in others.items())
-                     + f"; no delay {_m(ideal)}; gates: dSARSA(λ)k better than each other, beyond the "
-                     + "tolerance: " + ", ".join(f"{lb} {'yes' if b else 'no'}" for lb, b in beats.items())
-                     + f"; all below no delay: {'no' if above else 'yes'}",
-                verdict=rules.known_delay_verdict(k, others, ideal), reason=reason)
+    reason = (
+        f"Measured: dSARSA(λ)k is better, beyond the rule's tolerance, than {', '.join(won) or 'none'}"
+        + (f"; not than {', '.join(lost)}" if lost else "")
+        + (
+            f". As good as or above Sarsa(λ) with no delay, within the rule: {', '.join(above)}."
+            if above
+            else ". All stay below Sarsa(λ) with no delay."
+        )
+    )
+    return dict(
+        id="fig5-known",
+        figure="fig5",
+        world=WORLD_NAMES[v.setting("fig5", R["k"])["world"]],
+        paper="With known delay, dSARSA(λ)k is more efficient than the other algorithms; "
+        "all stay below Sarsa(λ) with no delay (5.1.2).",
+        ours=f"mean return over the {v.setting('fig5', R['k'])['episodes']} episodes: dSARSA(λ)k {_m(k)}; "
+        + "; ".join(f"{lb} {_m(st)}" for lb, st in others.items())
+        + f"; no delay {_m(ideal)}; gates: dSARSA(λ)k better than each other, beyond the "
+        + "tolerance: "
+        + ", ".join(f"{lb} {'yes' if b else 'no'}" for lb, b in beats.items())
+        + f"; all below no delay: {'no' if above else 'yes'}",
+        verdict=rules.known_delay_verdict(k, others, ideal),
+        reason=reason,
+    )
 
 
 def _timing_claim(v: _View, t: dict) -> dict:
@@ -317,17 +410,24 @@ def _timing_claim(v: _View, t: dict) -> dict:
     mbs_s, k_s = t["mbs-rmax"]["seconds"], t["dsarsa-k"]["seconds"]
     ratio = mbs_s / k_s if mbs_s and k_s else None
     h = v.setting("fig9", "mbs-rmax")["h"]
-    return dict(id="fig9-mbs-time", figure="fig9", world=WORLD_NAMES[v.setting("fig9", "mbs-rmax")["world"]],
-                paper="MBS+R-max \"was very slow so that it could not be executed for cliff edge "
-                      "problem\" (5).",
-                ours="one run of " + f"{v.s['timing']['cliff_steps_per_run']} steps, alone in one "
-                     "process: " + "; ".join(f"{x['label']} {x['seconds']:.2f} s" for x in t.values()),
-                verdict=rules.slow_verdict(ratio),
-                reason=(f"Measured: one MBS+R-max run takes {ratio:.2f}× the time of a dSARSA(λ)k run "
-                        f"(rule: very slow at ≥ {rules.SLOW_RATIO:g}×). " if ratio is not None else "")
-                + f"Our MBS+R-max plans over the {h} undelayed states only (the delayed actions are "
-                  "simulated, not added to the state) and replans only when a pair becomes known; the "
-                  "paper does not describe its implementation, so why it was slow there is not known.")
+    return dict(
+        id="fig9-mbs-time",
+        figure="fig9",
+        world=WORLD_NAMES[v.setting("fig9", "mbs-rmax")["world"]],
+        paper='MBS+R-max "was very slow so that it could not be executed for cliff edge problem" (5).',
+        ours="one run of " + f"{v.s['timing']['cliff_steps_per_run']} steps, alone in one "
+        "process: " + "; ".join(f"{x['label']} {x['seconds']:.2f} s" for x in t.values()),
+        verdict=rules.slow_verdict(ratio),
+        reason=(
+            f"Measured: one MBS+R-max run takes {ratio:.2f}× the time of a dSARSA(λ)k run "
+            f"(rule: very slow at ≥ {rules.SLOW_RATIO:g}×). "
+            if ratio is not None
+            else ""
+        )
+        + f"Our MBS+R-max plans over the {h} undelayed states only (the delayed actions are "
+        "simulated, not added to the state) and replans only when a pair becomes known; the "
+        "paper does not describe its implementation, so why it was slow there is not known.",
+    )
 
 
 def claims(summary: dict) -> list[dict]:
@@ -358,33 +458,41 @@ def _delay_claims(v: _View, cmp_: str, delay: str, name: str, maze: bool) -> lis
     tt = [ties.get(by_kmax[m_]) for m_ in kmaxes] if ties else []
     tie_line = ""
     if tt and all(tt):
-        tie_line = (f"share of the wrong choices after warm-up that were exact confidence ties with slave {true_k} "
-                    f"(kmax {ordered}; re-run with the core objects): all episodes "
-                    + " / ".join(_pct(t_["all_tie_share"]) for t_ in tt)
-                    + f", first {tt[0]['early_episodes']} episodes "
-                    + " / ".join(_pct(t_["early_tie_share"]) for t_ in tt))
+        tie_line = (
+            f"share of the wrong choices after warm-up that were exact confidence ties with slave {true_k} "
+            f"(kmax {ordered}; re-run with the core objects): all episodes "
+            + " / ".join(_pct(t_["all_tie_share"]) for t_ in tt)
+            + f", first {tt[0]['early_episodes']} episodes "
+            + " / ".join(_pct(t_["early_tie_share"]) for t_ in tt)
+        )
     world = v.setting(delay, by_kmax[kmaxes[0]])["world"]
     run_id = v.find("scope", world=world, confidence_scope="run")
     ep_id = v.find("scope", world=world, confidence_scope="episode")
     scope_txt = ""
     if run_id and ep_id:
         run_c, ep_c = v.c("scope", run_id), v.c("scope", ep_id)
-        scope_txt = (f" With the run scope (ablation, kmax {v.setting('scope', run_id)['kmax']}) the "
-                     f"true k share after warm-up is {_m(run_c['true_k_share'], 2)}, against "
-                     f"{_m(ep_c['true_k_share'], 2)} with the episode scope.")
+        scope_txt = (
+            f" With the run scope (ablation, kmax {v.setting('scope', run_id)['kmax']}) the "
+            f"true k share after warm-up is {_m(run_c['true_k_share'], 2)}, against "
+            f"{_m(ep_c['true_k_share'], 2)} with the episode scope."
+        )
 
     def tie_reason() -> str:
         if not tt or not all(tt):
             return " The wrong choices were not broken down into ties (diagnostic not run)."
 
         def most(key: str) -> str:
-            return {"ties": f"most are exact confidence ties with slave {true_k} that the master's random "
-                            "tie-break gave to another slave",
-                    "not ties": f"most are not ties: another slave had a strictly higher confidence than "
-                                f"slave {true_k}",
-                    "half": "ties are about half"}[rules.tie_majority([t_[key] for t_ in tt])]
-        return (f" Measured, of the wrong choices after warm-up: over all episodes {most('all_tie_share')}; "
-                f"in the first {tt[0]['early_episodes']} episodes {most('early_tie_share')}.")
+            return {
+                "ties": f"most are exact confidence ties with slave {true_k} that the master's random "
+                "tie-break gave to another slave",
+                "not ties": f"most are not ties: another slave had a strictly higher confidence than slave {true_k}",
+                "half": "ties are about half",
+            }[rules.tie_majority([t_[key] for t_ in tt])]
+
+        return (
+            f" Measured, of the wrong choices after warm-up: over all episodes {most('all_tie_share')}; "
+            f"in the first {tt[0]['early_episodes']} episodes {most('early_tie_share')}."
+        )
 
     shares = " / ".join(_m(curves[m_]["true_k_share"], 2) for m_ in kmaxes)
     if maze and cmp_ == "fig2":
@@ -395,42 +503,63 @@ def _delay_claims(v: _View, cmp_: str, delay: str, name: str, maze: bool) -> lis
         near = [str(m_) for m_, _, vv in rows if vv == "reproduced"]
         bits = []
         if inc:
-            bits.append(f"kmax {', '.join(inc)}: the spread over runs is at least the mean, so the comparison "
-                        "is inconclusive")
+            bits.append(
+                f"kmax {', '.join(inc)}: the spread over runs is at least the mean, so the comparison is inconclusive"
+            )
         if far:
             bits.append(f"kmax {', '.join(far)}: our mean is outside the paper's ±{PAPER_BAND:.0%}")
         if near:
             bits.append(f"kmax {', '.join(near)}: within ±{PAPER_BAND:.0%}")
-        out = [dict(id="fig4-first", figure=delay, world=name,
-                    paper="dSARSA(λ)X's first episode takes "
-                          + " / ".join(f"{x:.1f}" for x in PAPER_FIRST_EPISODE.values()) + " steps for kmax "
-                          + " / ".join(map(str, PAPER_FIRST_EPISODE)) + " (5.1.1).",
-                    ours="; ".join(f"kmax {m_}: {_m(st)} "
-                                   f"({'inconclusive (spread ≥ mean)' if vv == 'inconclusive' else vv})"
-                                   for m_, st, vv in rows),
-                    verdict=rules.combine(list(verdicts.values())),
-                    reason="Measured: " + "; ".join(bits) + ". The first episode is an untrained greedy "
-                           "walk from a random start, and our W-maze is a reconstruction (Readings), so "
-                           "absolute lengths need not agree.")]
+        out = [
+            dict(
+                id="fig4-first",
+                figure=delay,
+                world=name,
+                paper="dSARSA(λ)X's first episode takes "
+                + " / ".join(f"{x:.1f}" for x in PAPER_FIRST_EPISODE.values())
+                + " steps for kmax "
+                + " / ".join(map(str, PAPER_FIRST_EPISODE))
+                + " (5.1.1).",
+                ours="; ".join(
+                    f"kmax {m_}: {_m(st)} ({'inconclusive (spread ≥ mean)' if vv == 'inconclusive' else vv})"
+                    for m_, st, vv in rows
+                ),
+                verdict=rules.combine(list(verdicts.values())),
+                reason="Measured: " + "; ".join(bits) + ". The first episode is an untrained greedy "
+                "walk from a random start, and our W-maze is a reconstruction (Readings), so "
+                "absolute lengths need not agree.",
+            )
+        ]
         at = [settle.get(by_kmax[m_]) for m_ in kmaxes]
         ep1 = [curves[m_]["settled_within_episode1_runs"] for m_ in kmaxes]
         late = [str(m_) for m_, s_ in zip(kmaxes, at) if s_ is None or s_ > PAPER_SETTLE_STEPS]
-        out.append(dict(id="fig4-settle", figure=delay, world=name,
-                        paper=f"The predicted delay converges to {true_k} before {PAPER_SETTLE_STEPS} steps for "
-                              f"kmax {', '.join(map(str, kmaxes))}, so the estimate is done before the first "
-                              "episode ends (5.1.1).",
-                        ours=f"mean curve within {D['settle_tol']:g} of {true_k} from step (kmax {ordered}): "
-                             + " / ".join("never" if s_ is None else str(s_) for s_ in at)
-                             + f" (plot horizon {D['horizon']}); runs whose choice is {true_k} on every "
-                               "step after warm-up to the end of episode 1: "
-                             + " / ".join(f"{n_} of {curves[m_]['runs']}" for n_, m_ in zip(ep1, kmaxes))
-                             + "; true k share after warm-up: " + shares
-                             + (f"; {tie_line}" if tie_line else ""),
-                        verdict=rules.settle_verdict(at, ep1),
-                        reason=(f"Measured: the mean curve settles after step {PAPER_SETTLE_STEPS} for kmax "
-                                f"{', '.join(late)}. " if late else "")
-                        + "Under the paper's episode scope every episode restarts the estimate."
-                        + tie_reason() + scope_txt))
+        out.append(
+            dict(
+                id="fig4-settle",
+                figure=delay,
+                world=name,
+                paper=f"The predicted delay converges to {true_k} before {PAPER_SETTLE_STEPS} steps for "
+                f"kmax {', '.join(map(str, kmaxes))}, so the estimate is done before the first "
+                "episode ends (5.1.1).",
+                ours=f"mean curve within {D['settle_tol']:g} of {true_k} from step (kmax {ordered}): "
+                + " / ".join("never" if s_ is None else str(s_) for s_ in at)
+                + f" (plot horizon {D['horizon']}); runs whose choice is {true_k} on every "
+                "step after warm-up to the end of episode 1: "
+                + " / ".join(f"{n_} of {curves[m_]['runs']}" for n_, m_ in zip(ep1, kmaxes))
+                + "; true k share after warm-up: "
+                + shares
+                + (f"; {tie_line}" if tie_line else ""),
+                verdict=rules.settle_verdict(at, ep1),
+                reason=(
+                    f"Measured: the mean curve settles after step {PAPER_SETTLE_STEPS} for kmax {', '.join(late)}. "
+                    if late
+                    else ""
+                )
+                + "Under the paper's episode scope every episode restarts the estimate."
+                + tie_reason()
+                + scope_txt,
+            )
+        )
         return out
     if maze:
         c0 = curves[kmaxes[0]]
@@ -439,34 +568,52 @@ def _delay_claims(v: _View, cmp_: str, delay: str, name: str, maze: bool) -> lis
         scope = ""
         if run_id:
             sc = v.c("scope", run_id)
-            scope = (f"; with the run scope (kmax {v.setting('scope', run_id)['kmax']}): "
-                     f"{sc['settled_in_early_episodes']} of {sc['runs']} runs, true k share "
-                     f"{_m(sc['true_k_share'], 2)}")
+            scope = (
+                f"; with the run scope (kmax {v.setting('scope', run_id)['kmax']}): "
+                f"{sc['settled_in_early_episodes']} of {sc['runs']} runs, true k share "
+                f"{_m(sc['true_k_share'], 2)}"
+            )
         slip = v.setting(delay, by_kmax[kmaxes[0]])["slip"]
-        return [dict(id=f"{delay}-settle", figure=delay, world=name,
-                     paper="In the noisy W-maze the estimate is finished before the first three "
-                           "episodes end (5.1.2).",
-                     ours=f"runs whose choice is {true_k} on every step after warm-up from before the end "
-                          f"of episode {early} through episode {last} (kmax {ordered}): "
-                          + " / ".join(f"{n_} of {runs}" for n_ in settled)
-                          + "; true k share after warm-up: " + shares
-                          + scope + (f"; {tie_line}" if tie_line else ""),
-                     verdict=rules.early_settle_verdict(settled, runs),
-                     reason=f"Rule: reproduced if at least {rules.SETTLED_RUNS:.0%} of the runs settle for good "
-                            f"before episode {early} ends. The estimate is restarted every episode (episode scope)."
-                            + tie_reason() + scope_txt
-                            + f" Hypothesis (not measured): with slip {slip:g} slave {true_k}'s own predictions "
-                              "miss, so another slave can lead it for a while.")]
+        return [
+            dict(
+                id=f"{delay}-settle",
+                figure=delay,
+                world=name,
+                paper="In the noisy W-maze the estimate is finished before the first three episodes end (5.1.2).",
+                ours=f"runs whose choice is {true_k} on every step after warm-up from before the end "
+                f"of episode {early} through episode {last} (kmax {ordered}): "
+                + " / ".join(f"{n_} of {runs}" for n_ in settled)
+                + "; true k share after warm-up: "
+                + shares
+                + scope
+                + (f"; {tie_line}" if tie_line else ""),
+                verdict=rules.early_settle_verdict(settled, runs),
+                reason=f"Rule: reproduced if at least {rules.SETTLED_RUNS:.0%} of the runs settle for good "
+                f"before episode {early} ends. The estimate is restarted every episode (episode scope)."
+                + tie_reason()
+                + scope_txt
+                + f" Hypothesis (not measured): with slip {slip:g} slave {true_k}'s own predictions "
+                "miss, so another slave can lead it for a while.",
+            )
+        ]
     kc = v.c(cmp_, "dsarsa-k")
     steps = kc["total_steps"] / max(kc["runs"], 1)
     sts = [curves[m_]["settle_step"] for m_ in kmaxes]
-    return [dict(id=f"{delay}-settle", figure=delay, world=name,
-                 paper="For unknown k, dSARSA(λ)X converges to the real value quickly (5.2.1, 5.2.2).",
-                 ours=f"step after which the choice is {true_k} for the rest of the run (kmax {ordered}): "
-                      + " / ".join(_m(st) for st in sts) + f" of {steps:.0f}; true k share: " + shares,
-                 verdict=rules.quick_verdict(sts, [curves[m_]["settle_unsettled_runs"] for m_ in kmaxes], steps),
-                 reason=f"Rule: settled for good within {rules.QUICK_SHARE:.0%} of the run in every run. "
-                        "The cliff is one endless episode, so the confidence is never reset.")]
+    return [
+        dict(
+            id=f"{delay}-settle",
+            figure=delay,
+            world=name,
+            paper="For unknown k, dSARSA(λ)X converges to the real value quickly (5.2.1, 5.2.2).",
+            ours=f"step after which the choice is {true_k} for the rest of the run (kmax {ordered}): "
+            + " / ".join(_m(st) for st in sts)
+            + f" of {steps:.0f}; true k share: "
+            + shares,
+            verdict=rules.quick_verdict(sts, [curves[m_]["settle_unsettled_runs"] for m_ in kmaxes], steps),
+            reason=f"Rule: settled for good within {rules.QUICK_SHARE:.0%} of the run in every run. "
+            "The cliff is one endless episode, so the confidence is never reset.",
+        )
+    ]
 
 
 _READINGS = """\
@@ -530,28 +677,41 @@ def _readings(v: _View) -> str:
     held = v.first("delay", algo="dsarsa-k", world="wmaze", prefill="hold")
     dsarsa_maze, dsarsa_noisy = (v.first("policy", algo="dsarsa", world=w) for w in ("wmaze", "wmaze-noisy"))
     return _READINGS.format(
-        cells=maze["cells"], rows=maze["rows"], cols=maze["cols"], mean_dist=maze["mean_steps_to_goal"],
-        max_dist=maze["max_steps_to_goal"], h=cliff.get("h", v.first("h", world="cliff")),
+        cells=maze["cells"],
+        rows=maze["rows"],
+        cols=maze["cols"],
+        mean_dist=maze["mean_steps_to_goal"],
+        max_dist=maze["max_steps_to_goal"],
+        h=cliff.get("h", v.first("h", world="cliff")),
         held="n/a" if held == "n/a" else initial_delay(held),
         dsarsa_maze="n/a" if dsarsa_maze == "n/a" else _policy(dsarsa_maze),
         dsarsa_noisy="n/a" if dsarsa_noisy == "n/a" else _policy(dsarsa_noisy),
         gamma_maze=g(v.first("gamma", algo="mbs-rmax", world="wmaze")),
         gamma_cliff=g(v.first("gamma", algo="mbs-rmax", world="cliff")),
-        rmax_t=v.first("rmax_t", algo="mbs-rmax"), mbs_policy=v.first("policy", algo="mbs-rmax"),
+        rmax_t=v.first("rmax_t", algo="mbs-rmax"),
+        mbs_policy=v.first("policy", algo="mbs-rmax"),
         k1=v.first("rmax_k1", algo="mbs-rmax", world="wmaze"),
         k1_noisy=v.first("rmax_k1", algo="mbs-rmax", world="wmaze-noisy"),
-        slip_maze=g(v.first("slip", world="wmaze-noisy")), each_maze=each("wmaze-noisy", maze.get("actions")),
-        slip_cliff=g(v.first("slip", world="cliff-noisy")), each_cliff=each("cliff-noisy", cliff.get("actions")),
+        slip_maze=g(v.first("slip", world="wmaze-noisy")),
+        each_maze=each("wmaze-noisy", maze.get("actions")),
+        slip_cliff=g(v.first("slip", world="cliff-noisy")),
+        each_cliff=each("cliff-noisy", cliff.get("actions")),
         max_steps=next((s["max_steps"] for s in v.s["settings"] if s["max_steps"]), "n/a"),
         cliff_steps=next((s["steps"] for s in v.s["settings"] if s["steps"]), "n/a"),
-        horizons=" / ".join(f"{v.f[k]['horizon']} (Figure {k[3:]})" for k in ("fig4", "fig7", "fig11", "fig14")
-                            if k in v.f) or "n/a",
-        warm="n/a" if isinstance(true_k, str) else true_k + 2, true_k=true_k)
+        horizons=" / ".join(
+            f"{v.f[k]['horizon']} (Figure {k[3:]})" for k in ("fig4", "fig7", "fig11", "fig14") if k in v.f
+        )
+        or "n/a",
+        warm="n/a" if isinstance(true_k, str) else true_k + 2,
+        true_k=true_k,
+    )
 
 
 def _settings_table(summary: dict) -> str:
-    head = ("| figure | curve | world | delay | algo | k / kmax | α | γ | λ | policy | T, K1 | "
-            "episodes / steps | max steps | runs | extras |")
+    head = (
+        "| figure | curve | world | delay | algo | k / kmax | α | γ | λ | policy | T, K1 | "
+        "episodes / steps | max steps | runs | extras |"
+    )
     lines = [head, "|" + "---|" * 15]
     for s in summary["settings"]:
         kk = f"kmax {s['kmax']}" if s["algo"] == "dsarsa-x" else f"k {s['k']}"
@@ -567,9 +727,11 @@ def _settings_table(summary: dict) -> str:
         if s["prefill"] != "hold":
             extras.append(f"prefill {s['prefill']}")
         a, g, lam = ("" if s[x] is None else f"{s[x]:g}" for x in ("alpha", "gamma", "lam"))  # None: not used
-        lines.append(f"| {s['figure']} | {s['label']} | {s['world']} (slip {s['slip']:g}) | {s['delay']} | "
-                     f"{s['algo']} | {kk} | {a} | {g} | {lam} | {s['policy']} | "
-                     f"{tk} | {budget} | {s['max_steps'] or ''} | {s['runs']} | {', '.join(extras)} |")
+        lines.append(
+            f"| {s['figure']} | {s['label']} | {s['world']} (slip {s['slip']:g}) | {s['delay']} | "
+            f"{s['algo']} | {kk} | {a} | {g} | {lam} | {s['policy']} | "
+            f"{tk} | {budget} | {s['max_steps'] or ''} | {s['runs']} | {', '.join(extras)} |"
+        )
     return "\n".join(lines)
 
 
@@ -586,23 +748,51 @@ def _worlds(v: _View, fig: str) -> list[str]:
 
 def _scope(v: _View, rel: str) -> str:
     c = v.f["scope"]["curves"]
-    rows = [(m["label"], _m(m["true_k_share"], 2), _m(m["settle_step"]), str(m["settle_unsettled_runs"]),
-             _m(m["return_all"]), _m(m["return_last10"])) for m in c.values()]
-    pairs = [(w, c[v.find("scope", world=w, confidence_scope="run")],
-              c[v.find("scope", world=w, confidence_scope="episode")]) for w in _worlds(v, "scope")]
+    rows = [
+        (
+            m["label"],
+            _m(m["true_k_share"], 2),
+            _m(m["settle_step"]),
+            str(m["settle_unsettled_runs"]),
+            _m(m["return_all"]),
+            _m(m["return_last10"]),
+        )
+        for m in c.values()
+    ]
+    pairs = [
+        (
+            w,
+            c[v.find("scope", world=w, confidence_scope="run")],
+            c[v.find("scope", world=w, confidence_scope="episode")],
+        )
+        for w in _worlds(v, "scope")
+    ]
     verdicts = "; ".join(
         f"{WORLD_NAMES[w]}: the run scope is {rules.compare(run['return_all'], ep['return_all'])} in mean return, "
-        f"and settles at step {_m(run['settle_step'])} instead of {_m(ep['settle_step'])}" for w, run, ep in pairs)
+        f"and settles at step {_m(run['settle_step'])} instead of {_m(ep['settle_step'])}"
+        for w, run, ep in pairs
+    )
     first = next(iter(c.values()))
-    return ("### Confidence scope: episode (paper) vs run\n\n"
-            f"![scope]({rel}/scope.png)\n\n"
-            "dSARSA(λ)X with each slave's t and T kept for the whole run instead of reset every episode. "
-            f"'Settled' is the first step after which the choice is {first['true_k']} on every step (leaving out "
-            f"each episode's k+2 warm-up steps) to the {first['settle_limit']}.\n\n"
-            + _table(("curve", "true k share after warm-up", "settled at step", "runs never settled",
-                      "mean return, all episodes", "last 10 episodes"), rows)
-            + f"\n\n{verdicts}. Keeping the evidence across episodes ends the per-episode re-estimation; "
-              "what it does to the return is in the table.\n")
+    return (
+        "### Confidence scope: episode (paper) vs run\n\n"
+        f"![scope]({rel}/scope.png)\n\n"
+        "dSARSA(λ)X with each slave's t and T kept for the whole run instead of reset every episode. "
+        f"'Settled' is the first step after which the choice is {first['true_k']} on every step (leaving out "
+        f"each episode's k+2 warm-up steps) to the {first['settle_limit']}.\n\n"
+        + _table(
+            (
+                "curve",
+                "true k share after warm-up",
+                "settled at step",
+                "runs never settled",
+                "mean return, all episodes",
+                "last 10 episodes",
+            ),
+            rows,
+        )
+        + f"\n\n{verdicts}. Keeping the evidence across episodes ends the per-episode re-estimation; "
+        "what it does to the return is in the table.\n"
+    )
 
 
 EPISODE_COLUMNS = ("curve", "mean return, all episodes", "last 10 episodes", "first episode, steps")
@@ -610,8 +800,9 @@ EPISODE_COLUMNS = ("curve", "mean return, all episodes", "last 10 episodes", "fi
 
 def _episode_rows(curves: dict) -> list[tuple]:
     """One table row per maze curve: its label and its episode metrics."""
-    return [(m["label"], _m(m["return_all"]), _m(m["return_last10"]), _m(m["first_episode_steps"]))
-            for m in curves.values()]
+    return [
+        (m["label"], _m(m["return_all"]), _m(m["return_last10"]), _m(m["first_episode_steps"])) for m in curves.values()
+    ]
 
 
 def _early_predict(v: _View, rel: str) -> str:
@@ -623,31 +814,41 @@ def _early_predict(v: _View, rel: str) -> str:
         off = v.find("early", algo=s["algo"], world=s["world"], early_predict=False)
         if s["early_predict"] and off is not None:
             pairs.append((c[cid], c[off], f"{WORLD_NAMES[s['world']]}, {ALGO_NAMES[s['algo']]}"))
-    verdicts = "; ".join(f"{name}: early predict is {rules.compare(a['return_all'], b['return_all'])} in "
-                         f"mean return and {rules.compare(a['return_last10'], b['return_last10'])} over "
-                         "the last 10 episodes" for a, b, name in pairs)
-    return ("### --early-predict off (paper) vs on\n\n"
-            f"![early]({rel}/early.png)\n\n"
-            "With the hold prefill the pending actions are known from step 0, so a slave can predict "
-            "ŝ_(n+k) at once instead of acting on Q(s_n) until n ≥ k+2 (Algorithm 1 lines 10, 25).\n\n"
-            + _table(EPISODE_COLUMNS, rows)
-            + f"\n\n{verdicts}.\n")
+    verdicts = "; ".join(
+        f"{name}: early predict is {rules.compare(a['return_all'], b['return_all'])} in "
+        f"mean return and {rules.compare(a['return_last10'], b['return_last10'])} over "
+        "the last 10 episodes"
+        for a, b, name in pairs
+    )
+    return (
+        "### --early-predict off (paper) vs on\n\n"
+        f"![early]({rel}/early.png)\n\n"
+        "With the hold prefill the pending actions are known from step 0, so a slave can predict "
+        "ŝ_(n+k) at once instead of acting on Q(s_n) until n ≥ k+2 (Algorithm 1 lines 10, 25).\n\n"
+        + _table(EPISODE_COLUMNS, rows)
+        + f"\n\n{verdicts}.\n"
+    )
 
 
 def _prefill(v: _View, rel: str) -> str:
     c = v.f["prefill"]["curves"]
     rows = _episode_rows(c)
     algos = list(dict.fromkeys(v.setting("prefill", cid)["algo"] for cid in v.ids("prefill")))
-    pairs = [(a, c[v.find("prefill", algo=a, prefill="random")], c[v.find("prefill", algo=a, prefill="hold")])
-             for a in algos]
-    verdicts = "; ".join(f"{ALGO_NAMES[a]}: random is {rules.compare(rnd['return_all'], hold['return_all'])} "
-                         "in mean return" for a, rnd, hold in pairs)
-    return ("### Prefill: hold vs random\n\n"
-            f"![prefill]({rel}/prefill.png)\n\n"
-            "Before the first command arrives (k steps each episode) the world either holds (ours) or "
-            "applies seeded random actions, which the learner does not see.\n\n"
-            + _table(EPISODE_COLUMNS, rows)
-            + f"\n\n{verdicts}.\n")
+    pairs = [
+        (a, c[v.find("prefill", algo=a, prefill="random")], c[v.find("prefill", algo=a, prefill="hold")]) for a in algos
+    ]
+    verdicts = "; ".join(
+        f"{ALGO_NAMES[a]}: random is {rules.compare(rnd['return_all'], hold['return_all'])} in mean return"
+        for a, rnd, hold in pairs
+    )
+    return (
+        "### Prefill: hold vs random\n\n"
+        f"![prefill]({rel}/prefill.png)\n\n"
+        "Before the first command arrives (k steps each episode) the world either holds (ours) or "
+        "applies seeded random actions, which the learner does not see.\n\n"
+        + _table(EPISODE_COLUMNS, rows)
+        + f"\n\n{verdicts}.\n"
+    )
 
 
 def _switch(v: _View, rel: str) -> str:
@@ -655,25 +856,46 @@ def _switch(v: _View, rel: str) -> str:
     cid0 = next(iter(c))
     m0 = c[cid0]
     at, old, new = m0["switch_at"], m0["delay_before"], m0["delay_after"]
-    rows = [(m["label"], _m(m["steps_to_switch"]),
-             f"{m['never_switched_runs']} of {m['steps_to_switch']['n'] + m['never_switched_runs']}",
-             _m(m["share_new_k_after_switch"], 2), _m(m["reward_after_switch"], 2),
-             _m(m["constant_reward"], 2), _m(m["constant_share_true_k"], 3)) for m in c.values()]
+    rows = [
+        (
+            m["label"],
+            _m(m["steps_to_switch"]),
+            f"{m['never_switched_runs']} of {m['steps_to_switch']['n'] + m['never_switched_runs']}",
+            _m(m["share_new_k_after_switch"], 2),
+            _m(m["reward_after_switch"], 2),
+            _m(m["constant_reward"], 2),
+            _m(m["constant_share_true_k"], 3),
+        )
+        for m in c.values()
+    ]
     s0 = v.setting("switch", switch_id(cid0))
-    return (f"### Delay change {old} → {new} at step {at}, confidence window W\n\n"
-            f"![switch]({rel}/switch.png)\n\n"
-            "This ablation runs only on the cliff edge, which is one endless episode: there the episode "
-            "and run confidence scopes are the same thing (t and T are never reset), so its result holds "
-            "for either confidence scope in that one case only; on the maze the episode scope would "
-            "reset the counts every episode and the question would differ.\n\n"
-            f"{ALGO_NAMES[s0['algo']]} (kmax {s0['kmax']}) on the cliff edge with `--delay {s0['delay']}`, and the "
-            f"same learner with a constant delay {old} for the cost of forgetting. 'Steps to switch' counts the "
-            f"steps after the change until the choice is {new} on every later step (runs that never get there "
-            "are counted apart).\n\n"
-            + _table(("curve", "steps to switch", "runs never switched", f"share of k={new} after the change",
-                      "reward/step after the change", "constant delay: reward/step",
-                      "constant delay: true k share"), rows)
-            + "\n\n" + _switch_text(v) + "\n")
+    return (
+        f"### Delay change {old} → {new} at step {at}, confidence window W\n\n"
+        f"![switch]({rel}/switch.png)\n\n"
+        "This ablation runs only on the cliff edge, which is one endless episode: there the episode "
+        "and run confidence scopes are the same thing (t and T are never reset), so its result holds "
+        "for either confidence scope in that one case only; on the maze the episode scope would "
+        "reset the counts every episode and the question would differ.\n\n"
+        f"{ALGO_NAMES[s0['algo']]} (kmax {s0['kmax']}) on the cliff edge with `--delay {s0['delay']}`, and the "
+        f"same learner with a constant delay {old} for the cost of forgetting. 'Steps to switch' counts the "
+        f"steps after the change until the choice is {new} on every later step (runs that never get there "
+        "are counted apart).\n\n"
+        + _table(
+            (
+                "curve",
+                "steps to switch",
+                "runs never switched",
+                f"share of k={new} after the change",
+                "reward/step after the change",
+                "constant delay: reward/step",
+                "constant delay: true k share",
+            ),
+            rows,
+        )
+        + "\n\n"
+        + _switch_text(v)
+        + "\n"
+    )
 
 
 def _switch_text(v: _View) -> str:
@@ -681,8 +903,11 @@ def _switch_text(v: _View) -> str:
     c = v.f["switch"]["curves"]
     out = []
     for world in _worlds(v, "switch"):
-        rows = {v.setting("switch", cid)["confidence_window"]: m for cid, m in c.items()
-                if v.setting("switch", cid)["world"] == world}
+        rows = {
+            v.setting("switch", cid)["confidence_window"]: m
+            for cid, m in c.items()
+            if v.setting("switch", cid)["world"] == world
+        }
         if 0 not in rows:
             continue
         base = rows[0]
@@ -692,16 +917,24 @@ def _switch_text(v: _View) -> str:
         out.append(
             f"{WORLD_SHORT[world]}: with every prediction counted (W = 0, the paper) {base['never_switched_runs']} "
             f"of {n} runs never switch to k = {base['delay_after']} for good; "
-            + (f"a window switches in more runs for W = {', '.join(map(str, wins))}"
-               if wins else "no window switches in more runs")
+            + (
+                f"a window switches in more runs for W = {', '.join(map(str, wins))}"
+                if wins
+                else "no window switches in more runs"
+            )
             + "; with a constant delay the window changes the reward per step by "
-            + ", ".join(f"{d:+.2f} (W = {w})" for w, d in cost.items()) + ".")
+            + ", ".join(f"{d:+.2f} (W = {w})" for w, d in cost.items())
+            + "."
+        )
     return " ".join(out)
 
 
 def _ablations(v: _View, rel: str) -> str:
-    parts = [draw(v, rel) for key, draw in (("scope", _scope), ("early", _early_predict),
-                                            ("prefill", _prefill), ("switch", _switch)) if v.has(key)]
+    parts = [
+        draw(v, rel)
+        for key, draw in (("scope", _scope), ("early", _early_predict), ("prefill", _prefill), ("switch", _switch))
+        if v.has(key)
+    ]
     return "\n".join(parts)
 
 
@@ -712,34 +945,55 @@ def render(summary: dict, rel: str) -> str:
     rows = claims(summary)
     summary["claims"] = rows
     t = summary.get("timing", {})
-    out = ["# Reproducing Saito, Narisawa & Shinohara (ICAART 2012), section 5", "",
-           "Generated by `dsarsa figures` from its `summary.json`; every number below comes from it. "
-           f"{summary['runs']} runs per curve, seeds {summary['seed']}..{summary['seed'] + summary['runs'] - 1} "
-           "(run r of every curve uses seed + r). **A ± B is the mean ± sd over those runs** (the "
-           "seed-to-seed spread); plots show the mean and the 25-75 percentile band.", "",
-           f"Regenerate: `dsarsa figures --out docs/figures --report docs/REPRODUCTION.md --runs "
-           f"{summary['runs']} --seed {summary['seed']}`.", "",
-           f"Elapsed: {summary['elapsed_seconds']:.1f} s in all ({t.get('pool_seconds', 0):.1f} s for "
-           f"{t.get('tasks', 0)} runs, {t.get('total_steps', 0):,} steps, on {summary['jobs']} processes); "
-           "the machine was shared, so timings are noisy.", ""]
+    out = [
+        "# Reproducing Saito, Narisawa & Shinohara (ICAART 2012), section 5",
+        "",
+        "Generated by `dsarsa figures` from its `summary.json`; every number below comes from it. "
+        f"{summary['runs']} runs per curve, seeds {summary['seed']}..{summary['seed'] + summary['runs'] - 1} "
+        "(run r of every curve uses seed + r). **A ± B is the mean ± sd over those runs** (the "
+        "seed-to-seed spread); plots show the mean and the 25-75 percentile band.",
+        "",
+        f"Regenerate: `dsarsa figures --out docs/figures --report docs/REPRODUCTION.md --runs "
+        f"{summary['runs']} --seed {summary['seed']}`.",
+        "",
+        f"Elapsed: {summary['elapsed_seconds']:.1f} s in all ({t.get('pool_seconds', 0):.1f} s for "
+        f"{t.get('tasks', 0)} runs, {t.get('total_steps', 0):,} steps, on {summary['jobs']} processes); "
+        "the machine was shared, so timings are noisy.",
+        "",
+    ]
     if isinstance(summary.get("provenance"), dict):
         out += [f"Code: {describe(summary['provenance'])}.", ""]
     if "cells" in v.f.get("fig1", {}).get("world", {}):
         out += ["## Readings", "", _readings(v)]
     if rows:
         counts = {x: sum(r["verdict"] == x for r in rows) for x in rules.VERDICTS}
-        out += ["## Claims of section 5, side by side", "", rules.RULES, "",
-                ", ".join(f"{n} {x}" for x, n in counts.items()) + ".", "",
-                "| # | figure | world | paper | ours | verdict | reason |", "|---|---|---|---|---|---|---|"]
+        out += [
+            "## Claims of section 5, side by side",
+            "",
+            rules.RULES,
+            "",
+            ", ".join(f"{n} {x}" for x, n in counts.items()) + ".",
+            "",
+            "| # | figure | world | paper | ours | verdict | reason |",
+            "|---|---|---|---|---|---|---|",
+        ]
         for i, r in enumerate(rows, 1):
-            out.append(f"| {i} | {r['figure']} | {r['world']} | {r['paper']} | {r['ours']} | "
-                       f"**{r['verdict']}** | {r['reason']} |")
+            out.append(
+                f"| {i} | {r['figure']} | {r['world']} | {r['paper']} | {r['ours']} | "
+                f"**{r['verdict']}** | {r['reason']} |"
+            )
         out.append("")
     out += ["## Figures", ""]
     for key, f in v.f.items():
         if f["kind"] in ("drawing", "episodes", "steps", "delay") and key.startswith("fig"):
-            out += [f"### {f['title']}", "", f"![{key}]({rel}/{f['png']})", "",
-                    f"Data: `{f['csv']}` beside the PNG (written by the command).", ""]
+            out += [
+                f"### {f['title']}",
+                "",
+                f"![{key}]({rel}/{f['png']})",
+                "",
+                f"Data: `{f['csv']}` beside the PNG (written by the command).",
+                "",
+            ]
     abl = _ablations(v, rel)
     if abl:
         out += ["## Ablations the paper did not run", "", abl]

@@ -10,13 +10,13 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 
-PAPER_FIRST_EPISODE = {15: 51.3, 10: 43.7, 5: 52.0}     # section 5.1.1
-PAPER_SETTLE_STEPS = 60                                  # section 5.1.1: "before 60 steps"
-QUICK_SHARE = 0.05                                       # "quickly": within 5% of the run
-PAPER_BAND = 0.25                                        # a stated number: within ±25%
-SAME_REL = 0.10                                          # "as good as": within 10% of |mean(B)|
-SLOW_RATIO = 10.0                                        # "very slow": >= 10x dSARSA(λ)k's time
-SETTLED_RUNS = 0.8                                       # "finished before ...": 80% of the runs
+PAPER_FIRST_EPISODE = {15: 51.3, 10: 43.7, 5: 52.0}  # section 5.1.1
+PAPER_SETTLE_STEPS = 60  # section 5.1.1: "before 60 steps"
+QUICK_SHARE = 0.05  # "quickly": within 5% of the run
+PAPER_BAND = 0.25  # a stated number: within ±25%
+SAME_REL = 0.10  # "as good as": within 10% of |mean(B)|
+SLOW_RATIO = 10.0  # "very slow": >= 10x dSARSA(λ)k's time
+SETTLED_RUNS = 0.8  # "finished before ...": 80% of the runs
 VERDICTS = ("reproduced", "partly", "not", "inconclusive")
 
 RULES = f"""\
@@ -36,6 +36,7 @@ Verdict rules (higher is better for returns and rewards; A ± B is mean ± sd ov
 
 
 # -- the rules of RULES ------------------------------------------------------------------
+
 
 def _se(st: Mapping) -> float:
     return st["sd"] / math.sqrt(st["n"]) if st["n"] > 1 else 0.0
@@ -85,6 +86,7 @@ def slow_verdict(ratio: float | None) -> str:
 
 # -- one function per claim --------------------------------------------------------------
 
+
 def shift(st: Mapping, by: float) -> dict:
     """A stat with its mean moved by `by` (the reference minus the held steps)."""
     return {**st, "mean": st["mean"] + by}
@@ -116,8 +118,7 @@ def wrong_k_verdict(by_k: Mapping[int, Mapping], true_k: int) -> str:
     return "reproduced" if all(worse) else "partly" if any(worse) else "not"
 
 
-def x_verdict(x: Mapping, k: Mapping, x_last10: Mapping | None = None,
-              k_last10: Mapping | None = None) -> str:
+def x_verdict(x: Mapping, k: Mapping, x_last10: Mapping | None = None, k_last10: Mapping | None = None) -> str:
     """dSARSA(λ)X as good as dSARSA(λ)k over the run and (maze) over the last 10 episodes."""
     ok = as_good(x, k)
     if x_last10 is None:
@@ -157,8 +158,9 @@ def early_settle_verdict(settled_runs: Sequence[int], runs: int) -> str:
 
 def quick_verdict(settle: Sequence[Mapping], unsettled_runs: Sequence[int], steps: float) -> str:
     """'Converges quickly' (cliff): every run settles for good within QUICK_SHARE of the run."""
-    quick = all(st["mean"] is not None and st["mean"] <= QUICK_SHARE * steps and u == 0
-                for st, u in zip(settle, unsettled_runs))
+    quick = all(
+        st["mean"] is not None and st["mean"] <= QUICK_SHARE * steps and u == 0 for st, u in zip(settle, unsettled_runs)
+    )
     return "reproduced" if quick else "partly"
 
 

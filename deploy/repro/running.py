@@ -25,8 +25,12 @@ from dsarsa.master.results import RunOutput
 from dsarsa.slave.build import learner_options
 
 
-def run_pool(tasks: Sequence[tuple[RunConfig, int]], jobs: int, on_progress: Callable[[int], None],
-             on_result: Callable[[int, RunOutput], None]) -> None:
+def run_pool(
+    tasks: Sequence[tuple[RunConfig, int]],
+    jobs: int,
+    on_progress: Callable[[int], None],
+    on_result: Callable[[int, RunOutput], None],
+) -> None:
     """Run every (config, run) task on `jobs` processes (Ctrl-C keeps what finished)."""
     if tasks:
         execute(tasks, min(jobs, len(tasks)), on_progress, on_result)
@@ -40,6 +44,7 @@ def time_one_run(cfg: RunConfig) -> float:
 
 
 # -- observers on run_once's loop ---------------------------------------------------------
+
 
 class Choices:
     """Observer: each decision as (episode, step, chosen k, {k: confidence of slave k})."""
@@ -87,8 +92,11 @@ def warmup_diagnostic(cfg: RunConfig, runs: int) -> dict:
     max_start = int(dist[list(world.starts)].max())
     greedy = replace(learner_options(cfg), warmup_bootstrap="greedy")
     out: dict = {"k": cfg.k, "runs": runs}
-    for name, vcfg, options in (("paper", cfg, None), ("greedy_bootstrap", cfg, greedy),
-                                ("early_predict", replace(cfg, early_predict=True), None)):
+    for name, vcfg, options in (
+        ("paper", cfg, None),
+        ("greedy_bootstrap", cfg, greedy),
+        ("early_predict", replace(cfg, early_predict=True), None),
+    ):
         recs, start_dist = [], []
         for r in range(runs):
             starts = Starts()
@@ -99,6 +107,7 @@ def warmup_diagnostic(cfg: RunConfig, runs: int) -> dict:
 
 
 # -- the diagnostics' tasks ------------------------------------------------------------------
+
 
 def diagnostic_tasks(per_fig: dict[str, dict[str, CurveRun]], runs: int) -> list[tuple]:
     """(summary key, curve id or None, function, config, runs) for the selected figures:
@@ -122,6 +131,7 @@ def diagnostics(tasks: Sequence[tuple], jobs: int) -> dict:
     else:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
+
         with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
             futures = [pool.submit(fn, cfg, runs) for _, _, fn, cfg, runs in tasks]
             try:

@@ -14,13 +14,21 @@ from dsarsa.common.config import DelaySchedule, RunConfig
 from dsarsa.common.errors import require
 
 #: The worlds' names in prose and titles, and in the switch ablation's legend.
-WORLD_NAMES = {"wmaze": "W-maze", "wmaze-noisy": "noisy W-maze", "cliff": "cliff edge",
-               "cliff-noisy": "noisy cliff edge"}
-WORLD_SHORT = {"wmaze": "W-maze", "wmaze-noisy": "noisy W-maze", "cliff": "cliff",
-               "cliff-noisy": "noisy cliff"}
+WORLD_NAMES = {
+    "wmaze": "W-maze",
+    "wmaze-noisy": "noisy W-maze",
+    "cliff": "cliff edge",
+    "cliff-noisy": "noisy cliff edge",
+}
+WORLD_SHORT = {"wmaze": "W-maze", "wmaze-noisy": "noisy W-maze", "cliff": "cliff", "cliff-noisy": "noisy cliff"}
 #: The learners' names in prose.
-ALGO_NAMES = {"sarsa": "Sarsa(λ)", "dsarsa": "dSARSA(λ)", "dsarsa-k": "dSARSA(λ)k",
-              "dsarsa-x": "dSARSA(λ)X", "mbs-rmax": "MBS+R-max"}
+ALGO_NAMES = {
+    "sarsa": "Sarsa(λ)",
+    "dsarsa": "dSARSA(λ)",
+    "dsarsa-k": "dSARSA(λ)k",
+    "dsarsa-x": "dSARSA(λ)X",
+    "mbs-rmax": "MBS+R-max",
+}
 
 
 @dataclass(frozen=True)
@@ -48,24 +56,24 @@ class Figure:
     world: str
     kind: str
     curves: tuple[Curve, ...] = ()
-    every: int = 5             # delay plots: one point every `every` steps
-    horizon: int = 200         # delay plots: steps shown
-    settle_tol: float = 0.5    # delay plots: the mean curve has settled within this of the true k
-    smooth: int = 50           # step plots: moving-average window (steps)
+    every: int = 5  # delay plots: one point every `every` steps
+    horizon: int = 200  # delay plots: steps shown
+    settle_tol: float = 0.5  # delay plots: the mean curve has settled within this of the true k
+    smooth: int = 50  # step plots: moving-average window (steps)
     ylim: tuple[float, float] | None = None
-    max_steps: int | None = None   # per-figure episode cap (None: the config's 10000)
-    switch_to: int | None = None   # switch: the delay from half the run on
+    max_steps: int | None = None  # per-figure episode cap (None: the config's 10000)
+    switch_to: int | None = None  # switch: the delay from half the run on
 
 
 def _comparison(noisy: bool, cliff: bool) -> tuple[Curve, ...]:
     """Figures 2, 5, 9, 12: the reference, the baselines (with their extra α) and ours."""
     if cliff:
-        extra = 0.005 if noisy else 0.03        # 5.2.1 / 5.2.2: "also ... α = 0.03 / 0.005"
+        extra = 0.005 if noisy else 0.03  # 5.2.1 / 5.2.2: "also ... α = 0.03 / 0.005"
         main = 0.05 if noisy else 0.3
     else:
-        extra = 0.01 if noisy else 0.1          # 5.1.1 / 5.1.2: "also ... α = 0.1 / 0.01"
+        extra = 0.01 if noisy else 0.1  # 5.1.1 / 5.1.2: "also ... α = 0.1 / 0.01"
         main = 0.1 if noisy else 1.0
-    kmax = 5 if (noisy and not cliff) else 15   # 5.1.2: "kmax = 5 for dSARSA(λ)X"
+    kmax = 5 if (noisy and not cliff) else 15  # 5.1.2: "kmax = 5 for dSARSA(λ)X"
     return (
         Curve("sarsa-no-delay", "Sarsa(λ) with no delay", {"algo": "sarsa", "delay": "0"}),
         Curve("sarsa", "Sarsa(λ)", {"algo": "sarsa"}),
@@ -84,8 +92,7 @@ def _wrong_k() -> tuple[Curve, ...]:
 
 def _kmax() -> tuple[Curve, ...]:
     """Figures 4, 7, 11, 14: dSARSA(λ)X with kmax 5, 10, 15."""
-    return tuple(Curve(f"kmax{m}", f"dSARSA(λ)X (kmax={m})", {"algo": "dsarsa-x", "kmax": m})
-                 for m in (5, 10, 15))
+    return tuple(Curve(f"kmax{m}", f"dSARSA(λ)X (kmax={m})", {"algo": "dsarsa-x", "kmax": m}) for m in (5, 10, 15))
 
 
 def _figure_table() -> tuple[Figure, ...]:
@@ -97,23 +104,47 @@ def _figure_table() -> tuple[Figure, ...]:
         w = "wmaze-noisy" if noisy else "wmaze"
         name = WORLD_NAMES[w]
         figs += [
-            Figure(f"fig{a}", f"Figure {a}: comparison on the {name}", w, "episodes",
-                   _comparison(noisy, cliff=False), ylim=(-300 if noisy else -200, 0)),
-            Figure(f"fig{b}", f"Figure {b}: dSARSA(λ)k with true and wrong k on the {name}", w,
-                   "episodes", _wrong_k(), ylim=(-300 if noisy else -200, 0)),
-            Figure(f"fig{c}", f"Figure {c}: predicted delay of dSARSA(λ)X on the {name}", w,
-                   "delay", _kmax(), every=10 if noisy else 5, horizon=600 if noisy else 150),
+            Figure(
+                f"fig{a}",
+                f"Figure {a}: comparison on the {name}",
+                w,
+                "episodes",
+                _comparison(noisy, cliff=False),
+                ylim=(-300 if noisy else -200, 0),
+            ),
+            Figure(
+                f"fig{b}",
+                f"Figure {b}: dSARSA(λ)k with true and wrong k on the {name}",
+                w,
+                "episodes",
+                _wrong_k(),
+                ylim=(-300 if noisy else -200, 0),
+            ),
+            Figure(
+                f"fig{c}",
+                f"Figure {c}: predicted delay of dSARSA(λ)X on the {name}",
+                w,
+                "delay",
+                _kmax(),
+                every=10 if noisy else 5,
+                horizon=600 if noisy else 150,
+            ),
         ]
     for noisy, (a, b, c) in ((False, (9, 10, 11)), (True, (12, 13, 14))):
         w = "cliff-noisy" if noisy else "cliff"
         name = WORLD_NAMES[w]
         figs += [
-            Figure(f"fig{a}", f"Figure {a}: comparison on the {name}", w, "steps",
-                   _comparison(noisy, cliff=True)),
-            Figure(f"fig{b}", f"Figure {b}: dSARSA(λ)k with true and wrong k on the {name}", w,
-                   "steps", _wrong_k()),
-            Figure(f"fig{c}", f"Figure {c}: predicted delay of dSARSA(λ)X on the {name}", w,
-                   "delay", _kmax(), every=5, horizon=300),
+            Figure(f"fig{a}", f"Figure {a}: comparison on the {name}", w, "steps", _comparison(noisy, cliff=True)),
+            Figure(f"fig{b}", f"Figure {b}: dSARSA(λ)k with true and wrong k on the {name}", w, "steps", _wrong_k()),
+            Figure(
+                f"fig{c}",
+                f"Figure {c}: predicted delay of dSARSA(λ)X on the {name}",
+                w,
+                "delay",
+                _kmax(),
+                every=5,
+                horizon=300,
+            ),
         ]
     x = {"algo": "dsarsa-x"}
     k = {"algo": "dsarsa-k"}
@@ -121,34 +152,72 @@ def _figure_table() -> tuple[Figure, ...]:
     wait = "wait until n ≥ k+2"
     switch_to = 2
     figs += [
-        Figure("scope", "Ablation: confidence scope, episode (paper) vs run", "wmaze", "episodes", (
-            Curve("wmaze-episode", "W-maze, scope episode", {**x, "confidence_scope": "episode"}),
-            Curve("wmaze-run", "W-maze, scope run", {**x, "confidence_scope": "run"}),
-            Curve("wmaze-noisy-episode", "noisy W-maze, scope episode",
-                  {**x, **noisy_maze, "confidence_scope": "episode"}),
-            Curve("wmaze-noisy-run", "noisy W-maze, scope run", {**x, **noisy_maze, "confidence_scope": "run"}),
-        ), ylim=(-300, 0)),
-        Figure("early", "Ablation: --early-predict off (paper) vs on", "wmaze", "episodes", (
-            Curve("k-wait", f"dSARSA(λ)k, {wait}", k),
-            Curve("k-early", "dSARSA(λ)k, early predict", {**k, "early_predict": True}),
-            Curve("x-wait", f"dSARSA(λ)X, {wait}", x),
-            Curve("x-early", "dSARSA(λ)X, early predict", {**x, "early_predict": True}),
-            Curve("noisy-k-wait", f"noisy W-maze, dSARSA(λ)k, {wait}", {**k, **noisy_maze}),
-            Curve("noisy-k-early", "noisy W-maze, dSARSA(λ)k, early predict",
-                  {**k, **noisy_maze, "early_predict": True}),
-        ), ylim=(-200, 0)),
-        Figure("prefill", "Ablation: prefill hold (ours) vs random", "wmaze", "episodes", (
-            Curve("k-hold", "dSARSA(λ)k, hold", k),
-            Curve("k-random", "dSARSA(λ)k, random", {**k, "prefill": "random"}),
-            Curve("x-hold", "dSARSA(λ)X, hold", x),
-            Curve("x-random", "dSARSA(λ)X, random", {**x, "prefill": "random"}),
-        ), ylim=(-200, 0)),
-        Figure("switch", f"Ablation: delay {RunConfig().delay} → {switch_to} mid-run, confidence window W",
-               "cliff", "switch",
-               tuple(Curve(f"{world}-w{w}", f"{WORLD_SHORT[world]}, W={w}" + ("" if w else " (all, the paper)"),
-                           {**x, "world": world, "confidence_window": w})
-                     for world in ("cliff", "cliff-noisy") for w in (0, 50, 200)),
-               smooth=50, switch_to=switch_to),
+        Figure(
+            "scope",
+            "Ablation: confidence scope, episode (paper) vs run",
+            "wmaze",
+            "episodes",
+            (
+                Curve("wmaze-episode", "W-maze, scope episode", {**x, "confidence_scope": "episode"}),
+                Curve("wmaze-run", "W-maze, scope run", {**x, "confidence_scope": "run"}),
+                Curve(
+                    "wmaze-noisy-episode",
+                    "noisy W-maze, scope episode",
+                    {**x, **noisy_maze, "confidence_scope": "episode"},
+                ),
+                Curve("wmaze-noisy-run", "noisy W-maze, scope run", {**x, **noisy_maze, "confidence_scope": "run"}),
+            ),
+            ylim=(-300, 0),
+        ),
+        Figure(
+            "early",
+            "Ablation: --early-predict off (paper) vs on",
+            "wmaze",
+            "episodes",
+            (
+                Curve("k-wait", f"dSARSA(λ)k, {wait}", k),
+                Curve("k-early", "dSARSA(λ)k, early predict", {**k, "early_predict": True}),
+                Curve("x-wait", f"dSARSA(λ)X, {wait}", x),
+                Curve("x-early", "dSARSA(λ)X, early predict", {**x, "early_predict": True}),
+                Curve("noisy-k-wait", f"noisy W-maze, dSARSA(λ)k, {wait}", {**k, **noisy_maze}),
+                Curve(
+                    "noisy-k-early",
+                    "noisy W-maze, dSARSA(λ)k, early predict",
+                    {**k, **noisy_maze, "early_predict": True},
+                ),
+            ),
+            ylim=(-200, 0),
+        ),
+        Figure(
+            "prefill",
+            "Ablation: prefill hold (ours) vs random",
+            "wmaze",
+            "episodes",
+            (
+                Curve("k-hold", "dSARSA(λ)k, hold", k),
+                Curve("k-random", "dSARSA(λ)k, random", {**k, "prefill": "random"}),
+                Curve("x-hold", "dSARSA(λ)X, hold", x),
+                Curve("x-random", "dSARSA(λ)X, random", {**x, "prefill": "random"}),
+            ),
+            ylim=(-200, 0),
+        ),
+        Figure(
+            "switch",
+            f"Ablation: delay {RunConfig().delay} → {switch_to} mid-run, confidence window W",
+            "cliff",
+            "switch",
+            tuple(
+                Curve(
+                    f"{world}-w{w}",
+                    f"{WORLD_SHORT[world]}, W={w}" + ("" if w else " (all, the paper)"),
+                    {**x, "world": world, "confidence_window": w},
+                )
+                for world in ("cliff", "cliff-noisy")
+                for w in (0, 50, 200)
+            ),
+            smooth=50,
+            switch_to=switch_to,
+        ),
     ]
     return tuple(figs)
 
@@ -172,15 +241,16 @@ def parse_only(text: str | None) -> list[Figure]:
 
 # -- budgets and configs -----------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class Budget:
     """The user's scale: runs, seed, and optional overrides of the paper's budgets."""
 
     runs: int = 10
     seed: int = 0
-    episodes: int | None = None      # maze episodes per run (paper: 100)
-    steps: int | None = None         # cliff steps per run (paper: 3000)
-    max_steps: int | None = None     # cap on a maze episode (default: 10000, or the figure's)
+    episodes: int | None = None  # maze episodes per run (paper: 100)
+    steps: int | None = None  # cliff steps per run (paper: 3000)
+    max_steps: int | None = None  # cap on a maze episode (default: 10000, or the figure's)
 
 
 def initial_delay(delay: str) -> int:
@@ -232,8 +302,9 @@ def figure_runs(fig: Figure, budget: Budget) -> dict[str, CurveRun]:
             assert base.steps is not None, "a switch figure's world (the cliff) runs a step budget"
             at = switch_step(base.steps)
             delay = f"{initial_delay(base.delay)}@0,{fig.switch_to}@{at}"
-            out[switch_id(c.id)] = CurveRun(switch_id(c.id), f"{c.label} | switch",
-                                            curve_config(fig, c, budget, delay=delay))
+            out[switch_id(c.id)] = CurveRun(
+                switch_id(c.id), f"{c.label} | switch", curve_config(fig, c, budget, delay=delay)
+            )
     return out
 
 

@@ -64,10 +64,9 @@ def drive(n: int, endpoint: str, steps: int) -> None:
     with open_session(Link("client", (endpoint,))) as s:
         back = s.declare_subscriber("bench/back/**", zenoh.handlers.FifoChannel(256))
         tokens: queue.SimpleQueue = queue.SimpleQueue()
-        alive = s.liveliness().declare_subscriber("bench/alive/**", (lambda x: tokens.put(x), tokens),
-                                                  history=True)
+        alive = s.liveliness().declare_subscriber("bench/alive/**", (lambda x: tokens.put(x), tokens), history=True)
         seen = 0
-        while seen < n + 1:                                   # readiness: every token, 30 s at most
+        while seen < n + 1:  # readiness: every token, 30 s at most
             if tokens.get(timeout=30).kind == zenoh.SampleKind.PUT:
                 seen += 1
         env, fan = s.declare_publisher("bench/env"), s.declare_publisher("bench/fan")
@@ -85,19 +84,25 @@ def drive(n: int, endpoint: str, steps: int) -> None:
         env.put(b"stop")
         fan.put(b"stop")
         lat.sort()
-        print(json.dumps([steps / elapsed, lat[len(lat) // 2] * 1e3, lat[int(len(lat) * 0.99)] * 1e3]),
-              flush=True)
+        print(json.dumps([steps / elapsed, lat[len(lat) // 2] * 1e3, lat[int(len(lat) * 0.99)] * 1e3]), flush=True)
         alive.undeclare()
 
 
 def floor(n: int, endpoint: str, steps: int, callback: bool = False) -> tuple[float, float, float]:
     """Every floor process is a child with its own group, killed at the end whatever happens."""
     extra = ["--callback"] if callback else []
-    procs = [subprocess.Popen([sys.executable, __file__, "--echo", str(k), "--connect", endpoint, *extra],
-                              start_new_session=True) for k in range(-1, n)]
-    driver = subprocess.Popen([sys.executable, __file__, "--drive", str(n), "--connect", endpoint,
-                               "--steps", str(steps)], stdout=subprocess.PIPE, text=True,
-                              start_new_session=True)
+    procs = [
+        subprocess.Popen(
+            [sys.executable, __file__, "--echo", str(k), "--connect", endpoint, *extra], start_new_session=True
+        )
+        for k in range(-1, n)
+    ]
+    driver = subprocess.Popen(
+        [sys.executable, __file__, "--drive", str(n), "--connect", endpoint, "--steps", str(steps)],
+        stdout=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
         out, _ = driver.communicate(timeout=60 + steps / 50)
         return tuple(json.loads(out.strip().splitlines()[-1]))
@@ -108,22 +113,42 @@ def floor(n: int, endpoint: str, steps: int, callback: bool = False) -> tuple[fl
             p.wait()
 
 
-def distributed(kmax: int, steps: int, folder: Path, secure: bool,
-                journal: bool = True) -> tuple[float, float, float]:
+def distributed(kmax: int, steps: int, folder: Path, secure: bool, journal: bool = True) -> tuple[float, float, float]:
     """One `dsarsa up`: secure (mutual TLS, credentials, access control) or --insecure (plain
     TCP); with its run journal (the default) or --no-journal."""
     mode = ("secure" if secure else "insecure") + ("" if journal else "-nojournal")
-    out = Path(tempfile.mkdtemp(prefix=f"up-k{kmax}-{mode}-", dir=folder)) / "up.json"   # fresh: no stale result
+    out = Path(tempfile.mkdtemp(prefix=f"up-k{kmax}-{mode}-", dir=folder)) / "up.json"  # fresh: no stale result
     flags = ["--listen", free_endpoint("tls")] if secure else ["--insecure", "--listen", free_endpoint("tcp")]
     flags += [] if journal else ["--no-journal"]
-    up = subprocess.Popen([sys.executable, "-m", "dsarsa.deploy.cli", "up", "--world", "cliff", "--algo", "dsarsa-x",
-                           "--kmax", str(kmax), "--steps", str(steps), "--runs", "1", *flags,
-                           "--progress-every", str(10**9), "--out", str(out)],
-                          cwd=ROOT, stdout=subprocess.DEVNULL)
+    up = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "dsarsa.deploy.cli",
+            "up",
+            "--world",
+            "cliff",
+            "--algo",
+            "dsarsa-x",
+            "--kmax",
+            str(kmax),
+            "--steps",
+            str(steps),
+            "--runs",
+            "1",
+            *flags,
+            "--progress-every",
+            str(10**9),
+            "--out",
+            str(out),
+        ],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+    )
     try:
         up.wait(timeout=120 + steps / 20)
     except subprocess.TimeoutExpired:
-        up.terminate()                  # SIGTERM: dsarsa up stops every role it started
+        up.terminate()  # SIGTERM: dsarsa up stops every role it started
         up.wait(30)
         raise RuntimeError(f"dsarsa up ({mode}) at kmax {kmax} took longer than {120 + steps / 20:.0f} s") from None
     data = json.loads(out.read_text()) if out.exists() else {}
@@ -131,8 +156,10 @@ def distributed(kmax: int, steps: int, folder: Path, secure: bool,
         kept = Path(tempfile.mkdtemp(prefix=f"dsarsa-bench-k{kmax}-{mode}-"))
         if out.with_suffix(".run").exists():
             shutil.copytree(out.with_suffix(".run"), kept / "logs")
-        raise RuntimeError(f"dsarsa up ({mode}) failed at kmax {kmax} with status {up.returncode}: "
-                           f"{data.get('distributed', {}).get('error')} (every role's log kept in {kept}/logs)")
+        raise RuntimeError(
+            f"dsarsa up ({mode}) failed at kmax {kmax} with status {up.returncode}: "
+            f"{data.get('distributed', {}).get('error')} (every role's log kept in {kept}/logs)"
+        )
     run = data["runs"][0]
     return run["steps_per_s"], run["decision_ms"]["p50"], run["decision_ms"]["p99"]
 
@@ -140,12 +167,15 @@ def distributed(kmax: int, steps: int, folder: Path, secure: bool,
 def floor_once(kmax: int, steps: int, callback: bool) -> tuple[float, float, float]:
     """The floor at one kmax, behind a router of its own (as `dsarsa up` has), on plain TCP."""
     endpoint = free_endpoint("tcp")
-    router = subprocess.Popen([sys.executable, "-m", "dsarsa.deploy.cli", "router", "--listen", endpoint,
-                               "--insecure"],
-                              cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-                              start_new_session=True)
+    router = subprocess.Popen(
+        [sys.executable, "-m", "dsarsa.deploy.cli", "router", "--listen", endpoint, "--insecure"],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     try:
-        router.stdout.readline()                          # "ready ..."
+        router.stdout.readline()  # "ready ..."
         return floor(kmax + 1, endpoint, steps, callback)
     finally:
         os.killpg(router.pid, signal.SIGTERM)
@@ -178,19 +208,30 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--kmax", default="0,5,15,31")
-    p.add_argument("--repeat", type=int, default=3,
-                   help="repeats per kmax, each a floor run then each service run; medians are printed "
-                        "(default 3)")
+    p.add_argument(
+        "--repeat",
+        type=int,
+        default=3,
+        help="repeats per kmax, each a floor run then each service run; medians are printed (default 3)",
+    )
     p.add_argument("--floor-only", action="store_true", help="measure the floor only")
-    p.add_argument("--keep-going", action="store_true",
-                   help="drop a repeat in which a run fails (it is reported) instead of the kmax")
-    p.add_argument("--no-floor", action="store_true",
-                   help="skip the floor (e.g. for the journal's A/B pairs alone)")
-    p.add_argument("--secure", action="store_true",
-                   help="also a secure (mutual TLS) service run each repeat, against the insecure one")
-    p.add_argument("--journal", action="store_true",
-                   help="also an insecure service run with --no-journal each repeat, and the journal's "
-                        "cost: steps/s with the journal over steps/s without")
+    p.add_argument(
+        "--keep-going",
+        action="store_true",
+        help="drop a repeat in which a run fails (it is reported) instead of the kmax",
+    )
+    p.add_argument("--no-floor", action="store_true", help="skip the floor (e.g. for the journal's A/B pairs alone)")
+    p.add_argument(
+        "--secure",
+        action="store_true",
+        help="also a secure (mutual TLS) service run each repeat, against the insecure one",
+    )
+    p.add_argument(
+        "--journal",
+        action="store_true",
+        help="also an insecure service run with --no-journal each repeat, and the journal's "
+        "cost: steps/s with the journal over steps/s without",
+    )
     p.add_argument("--echo", type=int, help=argparse.SUPPRESS)
     p.add_argument("--drive", type=int, help=argparse.SUPPRESS)
     p.add_argument("--callback", action="store_true", help="floor echoes receive through a queue callback")
@@ -200,16 +241,19 @@ def main() -> int:
         drive(args.drive, args.connect, args.steps)
         return 0
     if args.echo is not None:
-        echo(args.echo, args.connect, args.callback)     # SIGTERM keeps its default: it kills
+        echo(args.echo, args.connect, args.callback)  # SIGTERM keeps its default: it kills
         return 0
     signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(143))
     modes = [] if args.floor_only else [False, True] if args.secure else [False]
-    names = "/".join(["floor", "insecure", "secure"][:len(modes) + 1])
+    names = "/".join(["floor", "insecure", "secure"][: len(modes) + 1])
     if args.journal and modes:
         modes.append("nojournal")
         names += "/no-journal"
-    print(f"median of {args.repeat} alternated {names} runs of {args.steps} steps each "
-          "(ratios: steps/s, median and range over repeats)", flush=True)
+    print(
+        f"median of {args.repeat} alternated {names} runs of {args.steps} steps each "
+        "(ratios: steps/s, median and range over repeats)",
+        flush=True,
+    )
     head = f"{'kmax':>4} {'floor steps/s':>13} {'p50 ms':>7} {'p99 ms':>7}"
     if modes:
         head += f" | {'insecure steps/s':>16} {'p50 ms':>7} {'p99 ms':>7} | {'/floor':<16}"
@@ -227,26 +271,34 @@ def main() -> int:
                 for i in range(args.repeat):
                     try:
                         got = [] if args.no_floor else [floor_once(kmax, args.steps, args.callback)]
-                        order = modes if i % 2 == 0 or "nojournal" not in modes else \
-                            ["nojournal", *[m for m in modes if m != "nojournal"]]
-                        runs = {mode: distributed(kmax, args.steps, Path(tmp), mode is True,
-                                                  journal=mode != "nojournal") for mode in order}
+                        order = (
+                            modes
+                            if i % 2 == 0 or "nojournal" not in modes
+                            else ["nojournal", *[m for m in modes if m != "nojournal"]]
+                        )
+                        runs = {
+                            mode: distributed(kmax, args.steps, Path(tmp), mode is True, journal=mode != "nojournal")
+                            for mode in order
+                        }
                     except Exception as exc:
                         if not args.keep_going:
                             raise
-                        dropped += 1          # the whole repeat, so that the pairs stay pairs
+                        dropped += 1  # the whole repeat, so that the pairs stay pairs
                         print(f"{kmax:>4} repeat {i} dropped: {type(exc).__name__}: {exc}", flush=True)
                         continue
                     fl += got
                     for mode, r in runs.items():
                         sv[mode].append(r)
-            except Exception as exc:      # report it and go on with the next kmax
+            except Exception as exc:  # report it and go on with the next kmax
                 print(f"{kmax:>4} failed: {type(exc).__name__}: {exc}", flush=True)
                 failed = True
                 continue
             if dropped:
-                print(f"{kmax:>4} {dropped} of {args.repeat} repeats dropped; medians of the other "
-                      f"{args.repeat - dropped}", flush=True)
+                print(
+                    f"{kmax:>4} {dropped} of {args.repeat} repeats dropped; medians of the other "
+                    f"{args.repeat - dropped}",
+                    flush=True,
+                )
             line = f"{kmax:>4} {medians(fl, 13)}"
             if modes:
                 line += f" | {medians(sv[False], 16)} | {ratio(sv[False], fl):<16}"

@@ -35,9 +35,13 @@ def standard(data: dict) -> list[dict]:
 
 
 def up(args: list[str], out: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "dsarsa.deploy.cli", "up", *args, "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "dsarsa.deploy.cli", "up", *args, "--out", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
 
 
 def pids(out: Path) -> dict[str, int]:
@@ -53,7 +57,7 @@ def follow(proc: subprocess.Popen, kills, out: Path, log: list[str]) -> None:
             name, step = todo.pop(0)
             target = proc.pid if name == "up" else pids(out)[name]
             print(f"    SIGKILL {name} (pid {target}) at step {step}", flush=True)
-            if name == "up":                     # the whole tree, at once
+            if name == "up":  # the whole tree, at once
                 for p in [proc.pid, *pids(out).values()]:
                     try:
                         os.kill(p, signal.SIGKILL)
@@ -70,8 +74,20 @@ def main() -> int:
     p.add_argument("--runs", type=int, default=1)
     p.add_argument("--out-dir", help="keep the run folders here (default: a temporary folder)")
     a = p.parse_args()
-    flags = ["--world", "cliff", "--delay", "5", "--algo", "dsarsa-x", "--kmax", "7",
-             "--steps", "6000", "--runs", str(a.runs)]
+    flags = [
+        "--world",
+        "cliff",
+        "--delay",
+        "5",
+        "--algo",
+        "dsarsa-x",
+        "--kmax",
+        "7",
+        "--steps",
+        "6000",
+        "--runs",
+        str(a.runs),
+    ]
     rp = ArgumentParser()
     add_run_arguments(rp)
     cfg = config_from_args(rp.parse_args([*flags, "--out", "unused.json"]))
@@ -97,8 +113,10 @@ def main() -> int:
     data = json.loads(out.read_text())
     equal = standard(data) == standard(ref)
     events = [e for e in data["distributed"]["events"] if "rejoin" in e or "lost" in e or "resumed" in e]
-    print(f"  rc {proc.returncode}, {took:.1f} s ({took - base:+.1f} s against no fault); "
-          f"runs equal dsarsa run's: {equal}")
+    print(
+        f"  rc {proc.returncode}, {took:.1f} s ({took - base:+.1f} s against no fault); "
+        f"runs equal dsarsa run's: {equal}"
+    )
     for e in events:
         print(f"    event: {e}")
 
@@ -117,8 +135,11 @@ def main() -> int:
     for e in data["distributed"]["events"]:
         if "resumed" in e or "rejoined" in e:
             print(f"    event: {e}")
-    check = subprocess.run([sys.executable, "-m", "dsarsa.deploy.cli", "replay", str(out.with_suffix(".run"))],
-                           capture_output=True, text=True)
+    check = subprocess.run(
+        [sys.executable, "-m", "dsarsa.deploy.cli", "replay", str(out.with_suffix(".run"))],
+        capture_output=True,
+        text=True,
+    )
     print(f"  dsarsa replay: rc {check.returncode}: {check.stdout.strip().splitlines()[-1]}")
     print(f"  run folders: {folder}")
     return 0 if equal and equal2 and proc.returncode != 0 and resume.returncode == 0 else 1

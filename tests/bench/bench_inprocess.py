@@ -35,8 +35,7 @@ def main() -> None:
     for name, cfg in cases.items():
         cfg = cfg.resolve()
         rates = [measure(cfg) for _ in range(a.repeats)]
-        print(f"  {name:18s} median {statistics.median(rates):9,.0f}   "
-              f"runs: {', '.join(f'{r:,.0f}' for r in rates)}")
+        print(f"  {name:18s} median {statistics.median(rates):9,.0f}   runs: {', '.join(f'{r:,.0f}' for r in rates)}")
 
 
 if __name__ == "__main__":

@@ -49,17 +49,18 @@ def worker(learner: str, steps: int, every: int, old: str | None) -> list[tuple[
 
     world = worlds.Cliff(h=10)
     S, A, seed = world.n_states, world.n_actions, 0
-    env = core.EnvCore(world, delayline.DelaySchedule.parse(str(DELAY)), "hold",
-                       gen(seed, "world"), gen(seed, "delay"))
-    opt = bank.LearnerOptions(alpha=CLIFF["alpha"], gamma=CLIFF["gamma"], lam=CLIFF["lam"],
-                              policy=policies.Policy.parse(CLIFF["policy"]))
+    env = core.EnvCore(world, delayline.DelaySchedule.parse(str(DELAY)), "hold", gen(seed, "world"), gen(seed, "delay"))
+    opt = bank.LearnerOptions(
+        alpha=CLIFF["alpha"], gamma=CLIFF["gamma"], lam=CLIFF["lam"], policy=policies.Policy.parse(CLIFF["policy"])
+    )
     if learner == "slave-k5":
         agent = single.Slave(S, A, 5, opt, gen(seed, "slave", 5))
     elif learner == "bank-kmax15":
         agent = bank.DSarsaBank(S, A, list(range(16)), opt, [gen(seed, "slave", k) for k in range(16)])
     else:
-        agent = mbs.MbsRmax(S, A, 5, CLIFF["gamma"], CLIFF["rmax_t"], CLIFF["rmax_k1"],
-                            world.r_max, gen(seed, "slave", 5))
+        agent = mbs.MbsRmax(
+            S, A, 5, CLIFF["gamma"], CLIFF["rmax_t"], CLIFF["rmax_k1"], world.r_max, gen(seed, "slave", 5)
+        )
 
     obs = env.reset(0)
     fb = Feedback(0, 0, messages.NO_ACTION, 0.0, obs.state)
@@ -80,9 +81,12 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=200_000)
     ap.add_argument("--every", type=int, default=20_000, help="sample RSS every this many steps")
     ap.add_argument("--python", default=sys.executable, help="interpreter for the learner processes")
-    ap.add_argument("--old", metavar="ROOT", default=None,
-                    help="an older checkout at ROOT, whose folders import at top level "
-                         "(slave.single, not dsarsa.slave.single)")
+    ap.add_argument(
+        "--old",
+        metavar="ROOT",
+        default=None,
+        help="an older checkout at ROOT, whose folders import at top level (slave.single, not dsarsa.slave.single)",
+    )
     ap.add_argument("--learners", default=",".join(LEARNERS), help=f"comma-separated, of {', '.join(LEARNERS)}")
     ap.add_argument("--worker", choices=LEARNERS, help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -97,23 +101,32 @@ def main() -> None:
             ap.error(f"--learners: {name!r} is not one of {', '.join(LEARNERS)}")
     results = {}
     for name in learners:
-        cmd = [a.python, os.path.abspath(__file__), "--worker", name, "--steps", str(a.steps),
-               "--every", str(a.every)] + (["--old", a.old] if a.old else [])
+        cmd = [
+            a.python,
+            os.path.abspath(__file__),
+            "--worker",
+            name,
+            "--steps",
+            str(a.steps),
+            "--every",
+            str(a.every),
+        ] + (["--old", a.old] if a.old else [])
         out = subprocess.run(cmd, capture_output=True, text=True)
         if out.returncode != 0:
             sys.exit(f"{name} failed (exit {out.returncode}):\n{out.stderr}")
         results[name] = json.loads(out.stdout)
     code = f"old checkout {a.old}" if a.old else "this checkout"
-    print(f"RSS (KiB) on the cliff (h=10, delay {DELAY}), one episode of {a.steps} steps; "
-          f"{code}; python {a.python}")
+    print(f"RSS (KiB) on the cliff (h=10, delay {DELAY}), one episode of {a.steps} steps; {code}; python {a.python}")
     print(f"{'step':>8} " + " ".join(f"{n:>14}" for n in learners))
     for i, (step, _) in enumerate(results[learners[0]]):
         print(f"{step:>8} " + " ".join(f"{results[n][i][1]:>14}" for n in learners))
     for name in learners:
         (s0, r0), (s1, r1) = results[name][0], results[name][-1]
         growth = r1 - r0
-        print(f"{name}: {growth:+d} KiB from step {s0} to step {s1} "
-              f"({growth * 1024 / (s1 - s0) if s1 > s0 else 0:.1f} bytes/step)")
+        print(
+            f"{name}: {growth:+d} KiB from step {s0} to step {s1} "
+            f"({growth * 1024 / (s1 - s0) if s1 > s0 else 0:.1f} bytes/step)"
+        )
 
 
 if __name__ == "__main__":

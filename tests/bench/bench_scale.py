@@ -70,6 +70,7 @@ def worker(case: str, steps: int, repeats: int, kmax: int, old: str | None, fold
         from dsarsa.common.config import RunConfig  # noqa: E402
         from dsarsa.deploy.compose import run_once  # noqa: E402
         from dsarsa.envsvc.build import build_world  # noqa: E402
+
         if case.startswith("gym:"):
             try:
                 import gymnasium  # noqa: F401
@@ -77,10 +78,11 @@ def worker(case: str, steps: int, repeats: int, kmax: int, old: str | None, fold
                 return {"skip": f"no Gymnasium here ({exc})"}
     base = vm_hwm_kib()
     try:
-        cfg = RunConfig(world=world_spec(case, folder), algo="dsarsa-x", kmax=kmax, delay="5",
-                        steps=steps, runs=1).resolve()
+        cfg = RunConfig(
+            world=world_spec(case, folder), algo="dsarsa-x", kmax=kmax, delay="5", steps=steps, runs=1
+        ).resolve()
         world = build_world(cfg)
-    except Exception as exc:        # a refused size, or a world this checkout does not have
+    except Exception as exc:  # a refused size, or a world this checkout does not have
         return {"skip": f"refused: {str(exc)[:150]}"}
     rates, walls = [], []
     for _ in range(repeats):
@@ -89,8 +91,14 @@ def worker(case: str, steps: int, repeats: int, kmax: int, old: str | None, fold
         steps = len(out.record.step_rewards)
         rates.append(steps / (time.process_time() - c0))
         walls.append(steps / (time.perf_counter() - t0))
-    return {"S": world.n_states, "A": world.n_actions, "rates": rates, "walls": walls,
-            "base_kib": base, "peak_kib": vm_hwm_kib()}
+    return {
+        "S": world.n_states,
+        "A": world.n_actions,
+        "rates": rates,
+        "walls": walls,
+        "base_kib": base,
+        "peak_kib": vm_hwm_kib(),
+    }
 
 
 def crossover(steps: int, repeats: int, kmax: int, folder: str) -> None:
@@ -99,14 +107,17 @@ def crossover(steps: int, repeats: int, kmax: int, folder: str) -> None:
     from dsarsa.deploy.compose import run_once
     from dsarsa.envsvc.build import build_world
     from dsarsa.slave.bank import DSarsaBank
-    print(f"bank traces, dense vs sparse, dsarsa-x kmax {kmax}, {steps} steps, median of {repeats} "
-          "(steps per CPU second)")
+
+    print(
+        f"bank traces, dense vs sparse, dsarsa-x kmax {kmax}, {steps} steps, median of {repeats} (steps per CPU second)"
+    )
     print(f"{'world':>8} {'S':>6} {'K*S*A':>8} {'dense':>8} {'sparse':>8}")
     held = DSarsaBank.SPARSE_TRACES
     try:
         for case in ("wmaze", "maze8", "maze12", "maze16", "maze20", "maze24", "maze32", "maze50", "maze100"):
-            cfg = RunConfig(world=world_spec(case, folder), algo="dsarsa-x", kmax=kmax, delay="5",
-                            steps=steps, runs=1).resolve()
+            cfg = RunConfig(
+                world=world_spec(case, folder), algo="dsarsa-x", kmax=kmax, delay="5", steps=steps, runs=1
+            ).resolve()
             world = build_world(cfg)
             rates, records = {}, []
             for form, limit in (("dense", 1 << 62), ("sparse", -1)):
@@ -118,7 +129,7 @@ def crossover(steps: int, repeats: int, kmax: int, folder: str) -> None:
                     r.append(len(out.record.step_rewards) / (time.process_time() - c0))
                 rates[form] = statistics.median(r)
                 records.append(out.record)
-            assert records[0] == records[1], case            # the two forms are one learner
+            assert records[0] == records[1], case  # the two forms are one learner
             ksa = cfg.n_slaves * world.n_states * world.n_actions
             print(f"{case:>8} {world.n_states:>6} {ksa:>8} {rates['dense']:>8,.0f} {rates['sparse']:>8,.0f}")
     finally:
@@ -133,8 +144,9 @@ def main() -> None:
     ap.add_argument("--kmax", type=int, default=15)
     ap.add_argument("--cases", default=",".join(CASES), help=f"comma-separated, of {', '.join(CASES)}")
     ap.add_argument("--python", default=sys.executable, help="interpreter for the case processes")
-    ap.add_argument("--old", metavar="ROOT", default=None,
-                    help="an older checkout at ROOT, whose folders import at top level")
+    ap.add_argument(
+        "--old", metavar="ROOT", default=None, help="an older checkout at ROOT, whose folders import at top level"
+    )
     ap.add_argument("--crossover", action="store_true", help="time dense vs sparse bank traces instead")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("--folder", help=argparse.SUPPRESS)
@@ -150,8 +162,20 @@ def main() -> None:
         for case in a.cases.split(","):
             if case not in CASES:
                 ap.error(f"--cases: {case!r} is not one of {', '.join(CASES)}")
-            cmd = [a.python, os.path.abspath(__file__), "--worker", case, "--steps", str(a.steps),
-                   "--repeats", str(a.repeats), "--kmax", str(a.kmax), "--folder", folder]
+            cmd = [
+                a.python,
+                os.path.abspath(__file__),
+                "--worker",
+                case,
+                "--steps",
+                str(a.steps),
+                "--repeats",
+                str(a.repeats),
+                "--kmax",
+                str(a.kmax),
+                "--folder",
+                folder,
+            ]
             cmd += ["--old", a.old] if a.old else []
             out = subprocess.run(cmd, capture_output=True, text=True)
             if out.returncode != 0:
@@ -159,10 +183,14 @@ def main() -> None:
             else:
                 results[case] = json.loads(out.stdout)
     code = f"old checkout {a.old}" if a.old else "this checkout"
-    print(f"dsarsa-x kmax {a.kmax}, delay 5, {a.steps} steps, median of {a.repeats}; {code}; "
-          f"each case in a fresh process ({a.python})")
-    print(f"{'world':>12} {'S':>6} {'A':>2} {'steps/s':>8} {'wall':>8} {'us/step':>8} {'peak RSS MB':>11} "
-          f"{'base MB':>7} {'S/S_w':>6} {'us/us_w':>7} {'RSS/RSS_w':>9}")
+    print(
+        f"dsarsa-x kmax {a.kmax}, delay 5, {a.steps} steps, median of {a.repeats}; {code}; "
+        f"each case in a fresh process ({a.python})"
+    )
+    print(
+        f"{'world':>12} {'S':>6} {'A':>2} {'steps/s':>8} {'wall':>8} {'us/step':>8} {'peak RSS MB':>11} "
+        f"{'base MB':>7} {'S/S_w':>6} {'us/us_w':>7} {'RSS/RSS_w':>9}"
+    )
     ref = results.get("wmaze")
     ref = None if ref is None or "skip" in ref else ref
     for case, r in results.items():
@@ -171,12 +199,17 @@ def main() -> None:
             continue
         rate = statistics.median(r["rates"])
         us, peak, base = 1e6 / rate, r["peak_kib"] / 1024, r["base_kib"] / 1024
-        growth = ("" if ref is None else
-                  f" {r['S'] / ref['S']:>6.0f} {us * statistics.median(ref['rates']) / 1e6:>7.2f} "
-                  f"{r['peak_kib'] / ref['peak_kib']:>9.2f}")
+        growth = (
+            ""
+            if ref is None
+            else f" {r['S'] / ref['S']:>6.0f} {us * statistics.median(ref['rates']) / 1e6:>7.2f} "
+            f"{r['peak_kib'] / ref['peak_kib']:>9.2f}"
+        )
         wall = statistics.median(r["walls"])
-        print(f"{case:>12} {r['S']:>6} {r['A']:>2} {rate:>8,.0f} {wall:>8,.0f} {us:>8.0f} {peak:>11.1f} "
-              f"{base:>7.1f}{growth}")
+        print(
+            f"{case:>12} {r['S']:>6} {r['A']:>2} {rate:>8,.0f} {wall:>8,.0f} {us:>8.0f} {peak:>11.1f} "
+            f"{base:>7.1f}{growth}"
+        )
 
 
 if __name__ == "__main__":

@@ -51,9 +51,29 @@ def percentile(values: list[float], q: float) -> float | None:
 
 def one_run(args: argparse.Namespace, folder: Path, seed: int) -> dict:
     out = folder / f"run_{seed}.json"
-    cmd = [args.python, "-m", "dsarsa.deploy.cli", "up", "--world", "cliff", "--delay", "5",
-           "--algo", "dsarsa-x", "--kmax", str(args.kmax), "--steps", str(args.steps),
-           "--runs", "1", "--seed", str(seed), "--out", str(out), *args.extra]
+    cmd = [
+        args.python,
+        "-m",
+        "dsarsa.deploy.cli",
+        "up",
+        "--world",
+        "cliff",
+        "--delay",
+        "5",
+        "--algo",
+        "dsarsa-x",
+        "--kmax",
+        str(args.kmax),
+        "--steps",
+        str(args.steps),
+        "--runs",
+        "1",
+        "--seed",
+        str(seed),
+        "--out",
+        str(out),
+        *args.extra,
+    ]
     if args.insecure:
         cmd.append("--insecure")
     log = folder / f"run_{seed}.up.log"
@@ -66,7 +86,7 @@ def one_run(args: argparse.Namespace, folder: Path, seed: int) -> dict:
             timed_out = False
         except subprocess.TimeoutExpired:
             timed_out = True
-            up.terminate()                  # SIGTERM: dsarsa up stops every role it started
+            up.terminate()  # SIGTERM: dsarsa up stops every role it started
             try:
                 up.wait(timeout=15)
             except subprocess.TimeoutExpired:
@@ -74,8 +94,16 @@ def one_run(args: argparse.Namespace, folder: Path, seed: int) -> dict:
                 up.wait()
             rc = up.returncode
     wall = time.perf_counter() - t0
-    row = {"seed": seed, "rc": rc, "wall_s": wall, "steps_per_s": None, "resent": None,
-           "stall_events": [], "error": None, "out": str(out)}
+    row = {
+        "seed": seed,
+        "rc": rc,
+        "wall_s": wall,
+        "steps_per_s": None,
+        "resent": None,
+        "stall_events": [],
+        "error": None,
+        "out": str(out),
+    }
     try:
         data = json.loads(out.read_text())
     except (OSError, ValueError):
@@ -108,9 +136,12 @@ def fmt(v, spec: str) -> str:
 def print_row(row: dict) -> None:
     events = len(row["stall_events"])
     status = "FAIL" if row["failed"] else "ok"
-    print(f"{row['seed']:>4}  {status:>4}  {row['rc']:>3}  {row['wall_s']:7.1f}  "
-          f"{fmt(row['steps_per_s'], '8.1f'):>8}  {fmt(row['resent'], 'd'):>6}  {events:>6}  "
-          f"{row['error'] or ''}", flush=True)
+    print(
+        f"{row['seed']:>4}  {status:>4}  {row['rc']:>3}  {row['wall_s']:7.1f}  "
+        f"{fmt(row['steps_per_s'], '8.1f'):>8}  {fmt(row['resent'], 'd'):>6}  {events:>6}  "
+        f"{row['error'] or ''}",
+        flush=True,
+    )
     for e in row["stall_events"][:3]:
         print(f"{'':>6}event: {e}", flush=True)
 
@@ -118,14 +149,17 @@ def print_row(row: dict) -> None:
 def summarize(rows: list[dict], total: float) -> dict:
     ok = [r["steps_per_s"] for r in rows if not r["failed"] and r["steps_per_s"] is not None]
     resent = [r["resent"] for r in rows if r["resent"] is not None]
-    return {"runs": len(rows), "failures": sum(r["failed"] for r in rows),
-            "median_steps_per_s": statistics.median(ok) if ok else None,
-            "p10_steps_per_s": percentile(ok, 10),
-            "max_resent": max(resent) if resent else None,
-            "runs_with_resends": sum(1 for r in resent if r),
-            "stall_events": sum(len(r["stall_events"]) for r in rows),
-            "runs_with_stall": sum(1 for r in rows if r["stall_events"]),
-            "total_s": total}
+    return {
+        "runs": len(rows),
+        "failures": sum(r["failed"] for r in rows),
+        "median_steps_per_s": statistics.median(ok) if ok else None,
+        "p10_steps_per_s": percentile(ok, 10),
+        "max_resent": max(resent) if resent else None,
+        "runs_with_resends": sum(1 for r in resent if r),
+        "stall_events": sum(len(r["stall_events"]) for r in rows),
+        "runs_with_stall": sum(1 for r in rows if r["stall_events"]),
+        "total_s": total,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -135,11 +169,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--kmax", type=int, default=31, help="dsarsa-x kmax (default %(default)s)")
     p.add_argument("--first-seed", type=int, default=0, help="seed of the first run (default %(default)s)")
     p.add_argument("--insecure", action="store_true", help="plain TCP (default: mutual TLS, as `dsarsa up`)")
-    p.add_argument("--python", default=sys.executable,
-                   help="interpreter whose dsarsa package runs `dsarsa up` (default: this one)")
+    p.add_argument(
+        "--python", default=sys.executable, help="interpreter whose dsarsa package runs `dsarsa up` (default: this one)"
+    )
     p.add_argument("--keep-going", action="store_true", help="do not stop at the first failure")
-    p.add_argument("--run-timeout", type=float, default=900.0,
-                   help="seconds after which a run is stopped and counted failed (default %(default)s)")
+    p.add_argument(
+        "--run-timeout",
+        type=float,
+        default=900.0,
+        help="seconds after which a run is stopped and counted failed (default %(default)s)",
+    )
     p.add_argument("--dir", help="folder for the runs (default: a new temporary folder, kept)")
     p.add_argument("--json", help="write the rows and the summary to this file")
     p.add_argument("--label", default="", help="a name for this series in the summary")
@@ -149,11 +188,16 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--runs and --steps must be at least 1, --kmax at least 0, --run-timeout positive")
     folder = Path(args.dir) if args.dir else Path(tempfile.mkdtemp(prefix="bench_stall_"))
     folder.mkdir(parents=True, exist_ok=True)
-    print(f"bench_stall{' ' + args.label if args.label else ''}: {args.runs} x dsarsa up --kmax "
-          f"{args.kmax} --steps {args.steps} ({'insecure' if args.insecure else 'secure'}) "
-          f"with {args.python}, in {folder}", flush=True)
-    print(f"{'seed':>4}  {'':>4}  {'rc':>3}  {'wall s':>7}  {'steps/s':>8}  {'resent':>6}  "
-          f"{'stalls':>6}  error", flush=True)
+    print(
+        f"bench_stall{' ' + args.label if args.label else ''}: {args.runs} x dsarsa up --kmax "
+        f"{args.kmax} --steps {args.steps} ({'insecure' if args.insecure else 'secure'}) "
+        f"with {args.python}, in {folder}",
+        flush=True,
+    )
+    print(
+        f"{'seed':>4}  {'':>4}  {'rc':>3}  {'wall s':>7}  {'steps/s':>8}  {'resent':>6}  {'stalls':>6}  error",
+        flush=True,
+    )
     rows: list[dict] = []
     t0 = time.perf_counter()
     for i in range(args.runs):
@@ -164,14 +208,18 @@ def main(argv: list[str] | None = None) -> int:
             print(f"stopped at the first failure (seed {row['seed']}); --keep-going runs on", flush=True)
             break
     s = summarize(rows, time.perf_counter() - t0)
-    print(f"summary{' ' + args.label if args.label else ''}: {s['runs']} run(s), {s['failures']} failed; "
-          f"steps/s median {fmt(s['median_steps_per_s'], '.1f')}, p10 {fmt(s['p10_steps_per_s'], '.1f')}; "
-          f"resends max {fmt(s['max_resent'], 'd')} ({s['runs_with_resends']} run(s) with any); "
-          f"stall events {s['stall_events']} in {s['runs_with_stall']} run(s); "
-          f"total {s['total_s']:.0f} s", flush=True)
+    print(
+        f"summary{' ' + args.label if args.label else ''}: {s['runs']} run(s), {s['failures']} failed; "
+        f"steps/s median {fmt(s['median_steps_per_s'], '.1f')}, p10 {fmt(s['p10_steps_per_s'], '.1f')}; "
+        f"resends max {fmt(s['max_resent'], 'd')} ({s['runs_with_resends']} run(s) with any); "
+        f"stall events {s['stall_events']} in {s['runs_with_stall']} run(s); "
+        f"total {s['total_s']:.0f} s",
+        flush=True,
+    )
     if args.json:
-        Path(args.json).write_text(json.dumps({"label": args.label, "args": vars(args),
-                                               "summary": s, "rows": rows}, indent=1))
+        Path(args.json).write_text(
+            json.dumps({"label": args.label, "args": vars(args), "summary": s, "rows": rows}, indent=1)
+        )
     return 1 if s["failures"] else 0
 
 
