@@ -7,8 +7,10 @@ in-process engine where it should be equal, and checks that no process of the ru
 from __future__ import annotations
 
 import collections
+import contextlib
 import json
 import os
+import select
 import shutil
 import signal
 import socket
@@ -22,12 +24,16 @@ import numpy as np
 import pytest
 
 from dsarsa.common.errors import ConfigError
+from dsarsa.common.transport import CONNECT_S
 from dsarsa.deploy.cli import main
 from dsarsa.deploy.runargs import ArgumentParser, add_run_arguments, config_from_args
 from dsarsa.common.compose import results as payload, run_once
 from dsarsa.deploy.up import free_endpoint, parse_external
+from tests.conftest import (GRACE, HANG_CAP, Output, cpu_seconds, describe, left_behind, running,
+                            tree_bytes, wait_for)
 
-pytestmark = [pytest.mark.distributed, pytest.mark.timeout(120)]
+# Every wait in these tests gives up on a stall (tests/conftest.py); the cap is for a hang elsewhere.
+pytestmark = [pytest.mark.distributed, pytest.mark.timeout(HANG_CAP)]
 ROOT = Path(__file__).resolve().parents[1]
 STANDARD = ("seed", "episode_returns", "episode_lengths", "step_rewards", "predicted_delay")
 
@@ -48,16 +54,12 @@ def standard(data: dict) -> list[dict]:
     return [{k: r[k] for k in STANDARD if k in r} for r in data["runs"]]
 
 
-def alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    return True
-
-
 class Up:
-    """One `dsarsa up` in its own process group; logs dumped on failure."""
+    """One `dsarsa up` in its own process group; logs dumped on failure. Its waits give up
+    when neither its output nor its run folder nor its results file has grown for a stall."""
+
+    UP_STOP = 60.0
+    """Seconds `dsarsa up` gets to stop on SIGTERM (it SIGKILLs its roles 2 x 5 s after)."""
 
     def __init__(self, tmp: Path, *flags: str, env: dict | None = None):
         self.out = tmp / "out.json"
@@ -66,26 +68,30 @@ class Up:
             [sys.executable, "-m", "dsarsa.deploy.cli", "up", *flags, "--out", str(self.out)],
             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
             start_new_session=True, env=None if env is None else {**os.environ, **env})
-        self.lines: list[str] = []
+        self.output = Output(self.proc.stdout)
+        self.lines = self.output.lines
+        self.seen = 0                     # lines before this one are behind the last wait_for
 
-    def readline(self) -> str:
-        line = self.proc.stdout.readline()
-        self.lines.append(line)
-        return line
+    def progress(self) -> tuple[int, int]:
+        return self.output.chars, tree_bytes(self.run_dir, self.out)
 
     def wait_for(self, text: str) -> str:
-        while line := self.readline():
-            if text in line:
-                return line
-        raise AssertionError(f"`dsarsa up` ended before printing {text!r}:\n{self.dump()}")
+        """The first line printed after the last one found so far that holds `text`,
+        however long the run takes to get there."""
+        def found() -> str | None:
+            done = self.output.done       # before reading the lines: each is in before it is set
+            for i in range(self.seen, len(self.lines)):
+                if text in self.lines[i]:
+                    self.seen = i + 1
+                    return self.lines[i]
+            if done:
+                raise AssertionError(f"`dsarsa up` ended before printing {text!r}:\n{self.dump()}")
+            return None
+        return wait_for(found, self.progress, what=f"`dsarsa up` to print {text!r}", dump=self.dump)
 
-    def finish(self, timeout: float = 90) -> tuple[int, dict | None]:
-        try:
-            rest, _ = self.proc.communicate(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            os.killpg(self.proc.pid, signal.SIGTERM)
-            rest, _ = self.proc.communicate(timeout=20)
-        self.lines.append(rest)
+    def finish(self) -> tuple[int, dict | None]:
+        wait_for(lambda: self.proc.poll() is not None and self.output.done, self.progress,
+                 what="`dsarsa up` to end", dump=self.dump)
         data = json.loads(self.out.read_text()) if self.out.exists() else None
         return self.proc.returncode, data
 
@@ -101,13 +107,23 @@ class Up:
             for p in logs)
 
     def close(self) -> None:
+        """Stop up if it runs, give its processes GRACE s to exit (after up, they end on
+        their parent-death signal), then fail naming any still running (SIGKILLed)."""
+        stuck = ""
         if self.proc.poll() is None:
             os.killpg(self.proc.pid, signal.SIGTERM)
-            self.proc.wait(20)
-        left = {n: p for n, p in self.pids().items() if alive(p)}
+            try:
+                self.proc.wait(self.UP_STOP)
+            except subprocess.TimeoutExpired:
+                stuck = f"`dsarsa up` did not stop within {self.UP_STOP:g} s of SIGTERM\n"
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait()
+        left = left_behind(self.pids())
         for p in left.values():
-            os.killpg(p, signal.SIGKILL)
-        assert not left, f"processes left behind: {left}\n{self.dump()}"
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p, signal.SIGKILL)
+        assert not stuck and not left, \
+            f"{stuck}processes left behind after {GRACE:g} s: {describe(left)}\n{self.dump()}"
 
 
 @pytest.fixture
@@ -120,8 +136,52 @@ def up(tmp_path):
         return u
 
     yield start
-    for u in started:
-        u.close()
+    failures = []
+    for u in started:              # each one stopped and checked, whatever the others did
+        try:
+            u.close()
+        except AssertionError as exc:
+            failures.append(exc)
+    if failures:
+        raise failures[0]
+
+
+CHILDREN = r"""
+import signal, subprocess, sys
+from dsarsa.deploy.up import _die_with_parent
+child = ("import signal, sys, time\n"
+         "signal.signal(signal.SIGTERM, {})\n"
+         "print('ready', flush=True)\n"
+         "time.sleep(120)\n")
+procs = [subprocess.Popen([sys.executable, "-c", child.format(handler)], stdout=subprocess.PIPE, text=True,
+                          preexec_fn=_die_with_parent)
+         for handler in ("lambda *_: (time.sleep(1.0), sys.exit(0))", "signal.SIG_IGN")]
+for p in procs:
+    p.stdout.readline()
+print(*(p.pid for p in procs), flush=True)
+signal.pause()
+"""
+
+
+def test_the_left_behind_check_waits_for_exiting_children_and_names_one_that_stays():
+    """Two children with up's parent-death signal: one takes a second to exit on it, one
+    ignores it. Once their parent is SIGKILLed, the check waits for the first (which then
+    stays a zombie, as up's children do) and names the second."""
+    parent = subprocess.Popen([sys.executable, "-c", CHILDREN], cwd=ROOT, stdout=subprocess.PIPE, text=True,
+                              start_new_session=True)
+    said = Output(parent.stdout)
+    wait_for(lambda: said.lines or said.done, lambda: cpu_seconds(parent.pid), what="the children to start")
+    slow, stray = map(int, said.lines[0].split())
+    try:
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait()
+        assert left_behind({"slow": slow, "stray": stray}, grace=0) == {"slow": slow, "stray": stray}
+        assert left_behind({"slow": slow, "stray": stray}, grace=3.0) == {"stray": stray}
+        assert not running(slow) and running(stray)
+    finally:
+        for pid in (slow, stray):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
 
 
 def run_equal(up, *flags: str) -> dict:
@@ -288,8 +348,11 @@ def test_hostile_publisher_leaves_results_identical_and_counts_drops(up, tmp_pat
     bundle = u.run_dir / "credentials" / "slave-1.json"
     hostile = subprocess.Popen([sys.executable, "-c", HOSTILE, endpoint, "hostile-test", str(bundle)],
                                cwd=ROOT, stdout=subprocess.PIPE, text=True, start_new_session=True)
+    said = Output(hostile.stdout)
     try:
-        assert "hostile ready" in hostile.stdout.readline()
+        wait_for(lambda: said.lines or said.done, lambda: cpu_seconds(hostile.pid),
+                 what="the hostile publisher to connect")
+        assert said.lines[:1] == ["hostile ready\n"], said.text()
         rc, data = u.finish()
     finally:
         os.killpg(hostile.pid, signal.SIGKILL)
@@ -304,7 +367,7 @@ def test_hostile_publisher_leaves_results_identical_and_counts_drops(up, tmp_pat
 
 def test_without_a_journal_a_lost_env_ends_the_run_at_once_and_fails_clearly(up):
     u = up("--world", "cliff", "--kmax", "3", "--steps", "5000", "--runs", "1", "--no-journal",
-           "--progress-every", "200", "--env-timeout", "60")
+           "--progress-every", "200", "--env-timeout", "120")
     u.wait_for("step 200 ")
     os.killpg(u.pids()["env"], signal.SIGKILL)
     t0 = time.monotonic()
@@ -316,7 +379,7 @@ def test_without_a_journal_a_lost_env_ends_the_run_at_once_and_fails_clearly(up)
     assert data["incomplete"] is True and len(part["predicted_delay"]) >= 199
     assert len(part["predicted_delay"]) == len(part["step_rewards"])
     assert "the env service is gone" in "".join(u.lines)
-    assert time.monotonic() - t0 < 30, "the master waited out --env-timeout"
+    assert time.monotonic() - t0 < 60, "the master waited out --env-timeout"   # half of it
 
 
 FAULT = ("--world", "cliff", "--delay", "5", "--kmax", "5", "--steps", "1000", "--runs", "2")
@@ -374,10 +437,9 @@ def test_a_whole_tree_killed_mid_run_is_resumed_and_the_runs_equal_run(up, tmp_p
     pids = u.pids()
     for p in [u.proc.pid, *pids.values()]:
         os.kill(p, signal.SIGKILL)
-    u.proc.wait(10)
-    deadline = time.monotonic() + 10
-    while any(alive(p) for p in pids.values()) and time.monotonic() < deadline:
-        time.sleep(0.1)
+    u.proc.wait()
+    left = left_behind(pids)
+    assert not left, f"SIGKILLed processes still running after {GRACE:g} s: {describe(left)}"
     with open(u.run_dir / "journal.dsj", "ab") as f:
         f.write(b"\x40\x00\x00\x00torn")
     r = up("--resume", str(u.run_dir))
@@ -465,9 +527,10 @@ class Hosts:
         for proc in self.procs:
             if proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGTERM)
+        deadline = time.monotonic() + GRACE
         for proc in self.procs:
             try:
-                proc.wait(10)
+                proc.wait(max(deadline - time.monotonic(), 0.01))
             except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait(5)
@@ -522,17 +585,19 @@ def test_slaves_in_network_namespaces_join_through_connect(up, hosts, tmp_path):
     logs = {k: tmp_path / f"h{h + 1}-slave{k}.log" for h, k in ((0, 1), (1, 3))}
     remote = {k: net.start(h, ["slave", "--k", str(k), "--run-id", "multihost", "--connect", endpoint,
                                "--credentials", str(bundles[k])], logs[k]) for h, k in ((0, 1), (1, 3))}
-    rc, data = u.finish(timeout=60)
-    slave_logs = "".join(f"\n--- {p.name}\n{p.read_text()}" for p in logs.values())
-    assert rc == 0, u.dump() + slave_logs
-    assert {k: p.wait(10) for k, p in remote.items()} == {1: 0, 3: 0}, slave_logs
+    rc, data = u.finish()
+    slave_logs = lambda: "".join(f"\n--- {p.name}\n{p.read_text()}" for p in logs.values())
+    assert rc == 0, u.dump() + slave_logs()
+    wait_for(lambda: all(p.poll() is not None for p in remote.values()), lambda: tree_bytes(*logs.values()),
+             stall=GRACE, what="the remote slaves to end on Stop", dump=slave_logs)
+    assert {k: p.returncode for k, p in remote.items()} == {1: 0, 3: 0}, slave_logs()
     assert standard(data) == standard(reference(*MULTIHOST))
     run = data["runs"][0]
     assert run["participants"] == [[0, len(run["predicted_delay"]), [0, 1, 2, 3]]]
     assert "env and 4 slave(s) present" in (u.run_dir / "master.log").read_text()
     for k, p in logs.items():   # each remote slave learned run 0 and saw the stop
         text = p.read_text()
-        assert f"run 0: seed 11, dsarsa-x k={k}" in text and "stop:" in text, slave_logs
+        assert f"run 0: seed 11, dsarsa-x k={k}" in text and "stop:" in text, slave_logs()
     assert not (u.run_dir / "slave1.log").exists() and not (u.run_dir / "slave3.log").exists()
 
 
@@ -582,7 +647,8 @@ def test_a_paused_slave_is_demoted_then_taken_back_and_costs_only_its_deadlines(
     it, so the run goes on at full speed; after SIGCONT it catches up and is waited for
     again. Its fault record is counts and spans, not one entry per step."""
     u = up(*PAUSABLE, "--steps", "4000")
-    # 300 steps at 0.5 s each would take 150 s: the test's timeout fails it long before.
+    # Were it still waited for, each of those 300 steps would wait out its 0.5 s deadline,
+    # and the line at step 800 would not say it is not waited for.
     line = pause_slave(u, 2, "step 500 ", "step 800 ")
     assert "slaves 4 (1 not waited for)" in line, line
     rc, data = u.finish()
@@ -636,12 +702,13 @@ def test_sigkill_of_up_takes_every_role_with_it_and_the_master_writes_what_it_ha
     u.wait_for("step 400 ")
     pids = u.pids()
     os.kill(u.proc.pid, signal.SIGKILL)           # up alone, not its process group
-    u.proc.wait(10)
-    deadline = time.monotonic() + 30
-    while any(alive(p) for p in pids.values()) and time.monotonic() < deadline:
-        time.sleep(0.2)
-    left = {n: p for n, p in pids.items() if alive(p)}
-    assert not left, f"roles outlived dsarsa up: {left}\n{u.dump()}"
+    u.proc.wait()
+    # The roles stop as on SIGTERM (the master writes its results): waited for while one
+    # more of them ends or their files grow at least every GRACE s; any still running is named.
+    left = lambda: {n: p for n, p in pids.items() if running(p)}
+    wait_for(lambda: not left(), lambda: (len(left()), u.progress()), stall=GRACE,
+             what="every role to end on its parent-death signal",
+             dump=lambda: f"roles outlived dsarsa up: {describe(left())}\n{u.dump()}")
     data = json.loads(u.out.read_text())
     assert data["distributed"]["error"] == "interrupted (SIGINT/SIGTERM)", data["distributed"]
     part = data["partial_run"]     # one entry per step whose reward came (the 400th's may not have)
@@ -666,18 +733,34 @@ def test_up_never_shows_an_older_results_file_as_this_runs(up):
 
 
 def test_a_master_still_dialling_its_router_ends_at_once_on_sigterm(tmp_path):
-    """zenoh.open blocks for up to a minute while no router answers; the master must end
-    on SIGTERM meanwhile (it waits for the session in short joins of a helper thread)."""
-    proc = subprocess.Popen([sys.executable, "-m", "dsarsa.deploy.cli", "master", "--world", "cliff",
-                             "--steps", "10", "--runs", "1", "--run-id", "dial", "--insecure",
-                             "--connect", free_endpoint("tcp"), "--out", str(tmp_path / "o.json")],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    time.sleep(3.0)
-    assert proc.poll() is None, proc.communicate()[0]
-    proc.send_signal(signal.SIGTERM)
-    t0 = time.monotonic()
-    rc = proc.wait(30)
-    assert rc == 130 and time.monotonic() - t0 < 10
+    """zenoh.open blocks for up to CONNECT_S while no router answers; the master must end
+    on SIGTERM meanwhile (it waits for the session in short joins of a helper thread).
+    Its "router" here takes the connection and never answers: once the master has
+    connected, it is dialling."""
+    with socket.socket() as silent:
+        silent.bind(("127.0.0.1", 0))
+        silent.listen()
+        proc = subprocess.Popen([sys.executable, "-m", "dsarsa.deploy.cli", "master", "--world", "cliff",
+                                 "--steps", "10", "--runs", "1", "--run-id", "dial", "--insecure", "--connect",
+                                 f"tcp/127.0.0.1:{silent.getsockname()[1]}", "--out", str(tmp_path / "o.json")],
+                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                start_new_session=True)
+        said = Output(proc.stdout)
+        try:
+            wait_for(lambda: select.select([silent], [], [], 0)[0] or proc.poll() is not None,
+                     lambda: cpu_seconds(proc.pid), what="the master to dial", dump=said.text)
+            assert proc.poll() is None, said.text()
+            proc.send_signal(signal.SIGTERM)
+            t0 = time.monotonic()
+            wait_for(lambda: proc.poll() is not None, lambda: cpu_seconds(proc.pid),
+                     what="the master to end on SIGTERM", dump=said.text)
+            took = time.monotonic() - t0
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+    # A dial that SIGTERM cannot cut short lasts CONNECT_S; half of it is "at once" on any machine.
+    assert proc.returncode == 130 and took < CONNECT_S / 2, (proc.returncode, took, said.text())
 
 
 def test_a_clean_run_stops_every_role_on_stop_without_signals(up):
