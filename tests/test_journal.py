@@ -8,6 +8,7 @@ real `dsarsa up`), and a doctored journal or results file is caught with exit st
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -29,6 +30,7 @@ from dsarsa.common.messages import NO_ACTION, Command, Feedback, Proposal
 from dsarsa.common.seeding import run_seed
 from dsarsa.deploy.cli import main
 from dsarsa.deploy.runargs import ArgumentParser, add_run_arguments, config_from_args
+from tests.conftest import GRACE, HANG_CAP, Output, describe, left_behind, stop, tree_bytes, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 STANDARD = ("seed", "episode_returns", "episode_lengths", "step_rewards", "predicted_delay")
@@ -336,32 +338,28 @@ def test_a_bad_journal_flag_is_refused_before_any_process_starts(tmp_path, capsy
 
 # -- with a real `dsarsa up` ----------------------------------------------------------------
 
-def alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    return True
-
-
 @pytest.mark.distributed
-@pytest.mark.timeout(180)
+@pytest.mark.timeout(HANG_CAP)   # its wait gives up on a stall (tests/conftest.py); this is for a hang elsewhere
 def test_up_writes_a_journal_that_replays_to_its_results_and_to_run(tmp_path, capsys):
     out, run_dir = tmp_path / "out.json", tmp_path / "out.run"
     proc = subprocess.Popen([sys.executable, "-m", "dsarsa.deploy.cli", "up", *CLIFF, "--out", str(out)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=True)
+    said = Output(proc.stdout)
     try:
-        text, _ = proc.communicate(timeout=120)
+        wait_for(lambda: proc.poll() is not None and said.done, lambda: (said.chars, tree_bytes(run_dir, out)),
+                 what="`dsarsa up` to end", dump=said.text)
     finally:
         if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+            stop(proc)
         pids = json.loads((run_dir / "pids.json").read_text()) if (run_dir / "pids.json").exists() else {}
-        left = {n: p for n, p in pids.items() if alive(p)}
+        left = left_behind(pids)
         for p in left.values():
-            os.killpg(p, signal.SIGKILL)
-    assert proc.returncode == 0 and not left, text
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p, signal.SIGKILL)
+    text = said.text()
+    assert proc.returncode == 0, text
+    assert not left, f"processes left behind after {GRACE:g} s: {describe(left)}\n{text}"
     assert f"journal: {run_dir / J.FILE_NAME}" in text
 
     rc = main(["replay", str(run_dir), "--out", str(tmp_path / "back.json")])
