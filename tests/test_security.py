@@ -6,6 +6,7 @@ secure `dsarsa up` on loopback as an outsider and as a compromised slave would.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import json
 import os
@@ -21,6 +22,8 @@ from dsarsa.common.credentials import Authority, Bundle, role_name
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.wire import Keys
 from dsarsa.deploy.cli import main
+from tests.conftest import (GRACE, HANG_CAP, Output, describe, left_behind, run, stop, tree_bytes,
+                            wait_for)
 
 ROOT = Path(__file__).resolve().parents[1]
 NOW = dt.datetime.now(dt.timezone.utc)
@@ -137,7 +140,9 @@ endpoint, run_id, mode = sys.argv[1], sys.argv[2], sys.argv[3]
 conf = zenoh.Config()
 conf.insert_json5("mode", '"client"')
 conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-conf.insert_json5("connect/timeout_ms", "3000")
+# A process the router must refuse retries until this ends: short for those, long for the one
+# with valid credentials, whose handshake must succeed however busy the machine is.
+conf.insert_json5("connect/timeout_ms", "60000" if mode == "attack" else "3000")
 conf.insert_json5("scouting/multicast/enabled", "false")
 if mode != "none":
     b = json.load(open(sys.argv[4]))
@@ -176,13 +181,14 @@ s.close()
 def attack(endpoint: str, run_id: str, mode: str, bundle: Path | None = None,
            seconds: float = 3.0) -> str:
     argv = [sys.executable, "-c", ATTACK, endpoint, run_id, mode, str(bundle or ""), str(seconds)]
-    proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=60)
+    proc = run(argv, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return proc.stdout
 
 
 class SecureUp:
-    """A secure `dsarsa up` with a long enough run to attack; stopped and checked on close."""
+    """A secure `dsarsa up` with a long enough run to attack; stopped and checked on close.
+    Its waits give up when neither its output nor its files have grown for a stall."""
 
     def __init__(self, tmp: Path, *flags: str):
         self.out = tmp / "out.json"
@@ -190,21 +196,31 @@ class SecureUp:
         self.proc = subprocess.Popen([sys.executable, "-m", "dsarsa.deploy.cli", "up", *flags,
                                       "--out", str(self.out)], cwd=ROOT, stdout=subprocess.PIPE,
                                      stderr=subprocess.STDOUT, text=True, start_new_session=True)
-        first = self.proc.stdout.readline()
+        self.output = Output(self.proc.stdout)
+        self.lines = self.output.lines
+        first = wait_for(lambda: self.lines[:1] or self.output.done, self.progress,
+                         what="`dsarsa up` to start", dump=self.output.text)[0]
         assert first.startswith("dsarsa up: run "), first
         self.run_id = first.split()[3].rstrip(",")
         self.endpoint = first.split("router ")[1].split(",")[0]
-        self.lines = [first]
 
-    def finish(self, timeout: float = 90) -> tuple[int, dict]:
-        rest, _ = self.proc.communicate(timeout=timeout)
-        self.lines.append(rest)
+    def progress(self) -> tuple[int, int]:
+        return self.output.chars, tree_bytes(self.run_dir, self.out)
+
+    def finish(self) -> tuple[int, dict]:
+        wait_for(lambda: self.proc.poll() is not None and self.output.done, self.progress,
+                 what="`dsarsa up` to end", dump=self.output.text)
         return self.proc.returncode, json.loads(self.out.read_text())
 
     def close(self) -> None:
         if self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGTERM)
-            self.proc.wait(20)
+            stop(self.proc, grace=60.0)     # up SIGKILLs its roles 2 x 5 s after its SIGTERM
+        path = self.run_dir / "pids.json"
+        left = left_behind(json.loads(path.read_text()) if path.exists() else {})
+        for p in left.values():
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p, signal.SIGKILL)
+        assert not left, f"processes left behind after {GRACE:g} s: {describe(left)}\n{self.output.text()}"
 
 
 @pytest.fixture
@@ -223,7 +239,7 @@ RUN = ("--world", "cliff", "--kmax", "3", "--steps", "12000", "--runs", "1", "--
 
 
 @pytest.mark.distributed
-@pytest.mark.timeout(180)
+@pytest.mark.timeout(HANG_CAP)   # its waits give up on a stall (tests/conftest.py); this is for a hang elsewhere
 def test_outsiders_are_refused_and_a_slave_cannot_speak_for_another(secure, tmp_path):
     u = secure(*RUN)
     # A valid slave-1 certificate: it connects, but subscribing to ** shows it nothing,
@@ -257,9 +273,8 @@ def test_an_expired_or_not_yet_valid_certificate_is_a_clear_one_line_error(tmp_p
         path = tmp_path / f"{name}.json"
         a.issue("slave-1", not_before=NOW + dt.timedelta(days=window[0]),
                 not_after=NOW + dt.timedelta(days=window[1])).save(path)
-        proc = subprocess.run([sys.executable, "-m", "dsarsa.deploy.cli", "slave", "--k", "1",
-                               "--run-id", "r", "--connect", "tls/127.0.0.1:9", "--credentials", str(path)],
-                              cwd=ROOT, capture_output=True, text=True, timeout=60)
+        proc = run([sys.executable, "-m", "dsarsa.deploy.cli", "slave", "--k", "1",
+                    "--run-id", "r", "--connect", "tls/127.0.0.1:9", "--credentials", str(path)], cwd=ROOT)
         assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
         assert ("expired at" if name == "expired" else "not valid before") in proc.stderr, proc.stderr
 
@@ -314,9 +329,9 @@ def test_credentials_issue_never_replaces_a_device_or_fifo(tmp_path, capsys):
 
 @pytest.mark.distributed
 def test_insecure_says_so_on_its_first_line(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "dsarsa.deploy.cli", "up", "--insecure", "--world", "cliff",
-                           "--kmax", "1", "--steps", "50", "--runs", "1", "--out", str(tmp_path / "o.json")],
-                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    proc = run([sys.executable, "-m", "dsarsa.deploy.cli", "up", "--insecure", "--world", "cliff",
+                "--kmax", "1", "--steps", "50", "--runs", "1", "--out", str(tmp_path / "o.json")],
+               cwd=ROOT, watch=[tmp_path])
     assert proc.returncode == 0, proc.stdout + proc.stderr
     first = proc.stdout.splitlines()[0]
     assert first.startswith("dsarsa up: INSECURE"), first
