@@ -40,11 +40,12 @@ def wait_for(predicate: Callable[[], T], progress: Callable[[], object], *, stal
     """Poll `predicate` until it returns a true value, which is returned. AssertionError
     (naming `what`, then `dump()`) when `progress()` has returned the same value for `stall`
     seconds, or after `cap` seconds in all."""
+    every = min(PROGRESS_EVERY, stall / 4)
     start = last = looked = time.monotonic()
     seen = progress()
     while not (got := predicate()):
         now = time.monotonic()
-        if now - looked >= PROGRESS_EVERY:
+        if now - looked >= every:
             looked, mark = now, progress()
             if mark != seen:
                 seen, last = mark, now

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import itertools
 import json
 import os
 import select
@@ -144,6 +145,16 @@ def up(tmp_path):
             failures.append(exc)
     if failures:
         raise failures[0]
+
+
+def test_a_wait_gives_up_on_a_stall_of_progress_or_at_its_cap_and_not_while_progressing():
+    ticks = itertools.count()
+    t0 = time.monotonic()
+    assert wait_for(lambda: time.monotonic() - t0 > 0.6, lambda: next(ticks), stall=0.2)
+    with pytest.raises(AssertionError, match="no progress for 0.2 s while waiting for nothing\nstate"):
+        wait_for(lambda: False, lambda: 0, stall=0.2, what="nothing", dump=lambda: "state")
+    with pytest.raises(AssertionError, match="still waiting for nothing after 0.4 s, though progressing"):
+        wait_for(lambda: False, lambda: next(ticks), stall=0.2, cap=0.4, what="nothing")
 
 
 CHILDREN = r"""
