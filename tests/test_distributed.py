@@ -372,6 +372,7 @@ def test_hostile_publisher_leaves_results_identical_and_counts_drops(up, tmp_pat
     assert standard(data) == standard(reference(*CLIFF_NOISY))
     drops = data["distributed"]["drops"]
     assert sum(drops["master"].values()) > 0                # slave 1's keys: validation drops
+    assert "env" in drops, f"the env's drop report did not reach the master: {sorted(drops)}"
     assert sum(drops["env"].values()) == 0                  # the router denied the rest
     assert sum(sum(d.values()) for r, d in drops.items() if r.startswith("slave")) == 0
 
