@@ -1,14 +1,17 @@
 """The distributed service with real processes on Zenoh over loopback (`dsarsa up`).
 
 Each test starts one `dsarsa up` (its own router on a free port), compares with the
-in-process engine where it should be equal, and checks that no process of the run is left.
+in-process runner (`dsarsa run`) where it should be equal, and checks that no process of the run is left.
 """
 
 from __future__ import annotations
 
 import collections
+import contextlib
+import itertools
 import json
 import os
+import select
 import shutil
 import signal
 import socket
@@ -22,13 +25,16 @@ import numpy as np
 import pytest
 
 from dsarsa.common.errors import ConfigError
+from dsarsa.common.transport import CONNECT_S
 from dsarsa.deploy.cli import main
 from dsarsa.deploy.compose import run_once
 from dsarsa.deploy.runargs import ArgumentParser, add_run_arguments, config_from_args
 from dsarsa.deploy.up import free_endpoint, parse_external
 from dsarsa.master.results import results as payload
+from tests.conftest import GRACE, HANG_CAP, Output, cpu_seconds, describe, left_behind, running, tree_bytes, wait_for
 
-pytestmark = [pytest.mark.distributed, pytest.mark.timeout(120)]
+# Every wait in these tests gives up on a stall (tests/conftest.py); the cap is for a hang elsewhere.
+pytestmark = [pytest.mark.distributed, pytest.mark.timeout(HANG_CAP)]
 ROOT = Path(__file__).resolve().parents[1]
 STANDARD = ("seed", "episode_returns", "episode_lengths", "step_rewards", "predicted_delay")
 
@@ -49,44 +55,55 @@ def standard(data: dict) -> list[dict]:
     return [{k: r[k] for k in STANDARD if k in r} for r in data["runs"]]
 
 
-def alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    return True
-
-
 class Up:
-    """One `dsarsa up` in its own process group; logs dumped on failure."""
+    """One `dsarsa up` in its own process group; logs dumped on failure. Its waits give up
+    when neither its output nor its run folder nor its results file has grown for a stall."""
+
+    UP_STOP = 60.0
+    """Seconds `dsarsa up` gets to stop on SIGTERM (it SIGKILLs its roles 2 x 5 s after)."""
 
     def __init__(self, tmp: Path, *flags: str, env: dict | None = None):
         self.out = tmp / "out.json"
         self.run_dir = tmp / "out.run"
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "dsarsa.deploy.cli", "up", *flags, "--out", str(self.out)],
-            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-            start_new_session=True, env=None if env is None else {**os.environ, **env})
-        self.lines: list[str] = []
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            start_new_session=True,
+            env=None if env is None else {**os.environ, **env},
+        )
+        self.output = Output(self.proc.stdout)
+        self.lines = self.output.lines
+        self.seen = 0  # lines before this one are behind the last wait_for
 
-    def readline(self) -> str:
-        line = self.proc.stdout.readline()
-        self.lines.append(line)
-        return line
+    def progress(self) -> tuple[int, int]:
+        return self.output.chars, tree_bytes(self.run_dir, self.out)
 
     def wait_for(self, text: str) -> str:
-        while line := self.readline():
-            if text in line:
-                return line
-        raise AssertionError(f"`dsarsa up` ended before printing {text!r}:\n{self.dump()}")
+        """The first line printed after the last one found so far that holds `text`,
+        however long the run takes to get there."""
 
-    def finish(self, timeout: float = 90) -> tuple[int, dict | None]:
-        try:
-            rest, _ = self.proc.communicate(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            os.killpg(self.proc.pid, signal.SIGTERM)
-            rest, _ = self.proc.communicate(timeout=20)
-        self.lines.append(rest)
+        def found() -> str | None:
+            done = self.output.done  # before reading the lines: each is in before it is set
+            for i in range(self.seen, len(self.lines)):
+                if text in self.lines[i]:
+                    self.seen = i + 1
+                    return self.lines[i]
+            if done:
+                raise AssertionError(f"`dsarsa up` ended before printing {text!r}:\n{self.dump()}")
+            return None
+
+        return wait_for(found, self.progress, what=f"`dsarsa up` to print {text!r}", dump=self.dump)
+
+    def finish(self) -> tuple[int, dict | None]:
+        wait_for(
+            lambda: self.proc.poll() is not None and self.output.done,
+            self.progress,
+            what="`dsarsa up` to end",
+            dump=self.dump,
+        )
         data = json.loads(self.out.read_text()) if self.out.exists() else None
         return self.proc.returncode, data
 
@@ -98,17 +115,28 @@ class Up:
         """up's output, then the logs: master, env and router in full, slaves' tails."""
         logs = sorted(self.run_dir.glob("*.log"), key=lambda p: (p.name.startswith("slave"), p.name))
         return "".join(self.lines) + "".join(
-            f"\n--- {p.name}\n{p.read_text()[-(800 if p.name.startswith('slave') else 6000):]}"
-            for p in logs)
+            f"\n--- {p.name}\n{p.read_text()[-(800 if p.name.startswith('slave') else 6000) :]}" for p in logs
+        )
 
     def close(self) -> None:
+        """Stop up if it runs, give its processes GRACE s to exit (after up, they end on
+        their parent-death signal), then fail naming any still running (SIGKILLed)."""
+        stuck = ""
         if self.proc.poll() is None:
             os.killpg(self.proc.pid, signal.SIGTERM)
-            self.proc.wait(20)
-        left = {n: p for n, p in self.pids().items() if alive(p)}
+            try:
+                self.proc.wait(self.UP_STOP)
+            except subprocess.TimeoutExpired:
+                stuck = f"`dsarsa up` did not stop within {self.UP_STOP:g} s of SIGTERM\n"
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait()
+        left = left_behind(self.pids())
         for p in left.values():
-            os.killpg(p, signal.SIGKILL)
-        assert not left, f"processes left behind: {left}\n{self.dump()}"
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p, signal.SIGKILL)
+        assert not stuck and not left, (
+            f"{stuck}processes left behind after {GRACE:g} s: {describe(left)}\n{self.dump()}"
+        )
 
 
 @pytest.fixture
@@ -121,8 +149,63 @@ def up(tmp_path):
         return u
 
     yield start
-    for u in started:
-        u.close()
+    failures = []
+    for u in started:  # each one stopped and checked, whatever the others did
+        try:
+            u.close()
+        except AssertionError as exc:
+            failures.append(exc)
+    if failures:
+        raise failures[0]
+
+
+def test_a_wait_gives_up_on_a_stall_of_progress_or_at_its_cap_and_not_while_progressing():
+    ticks = itertools.count()
+    t0 = time.monotonic()
+    assert wait_for(lambda: time.monotonic() - t0 > 0.6, lambda: next(ticks), stall=0.2)
+    with pytest.raises(AssertionError, match="no progress for 0.2 s while waiting for nothing\nstate"):
+        wait_for(lambda: False, lambda: 0, stall=0.2, what="nothing", dump=lambda: "state")
+    with pytest.raises(AssertionError, match="still waiting for nothing after 0.4 s, though progressing"):
+        wait_for(lambda: False, lambda: next(ticks), stall=0.2, cap=0.4, what="nothing")
+
+
+CHILDREN = r"""
+import signal, subprocess, sys
+from dsarsa.deploy.up import _die_with_parent
+child = ("import signal, sys, time\n"
+         "signal.signal(signal.SIGTERM, {})\n"
+         "print('ready', flush=True)\n"
+         "time.sleep(120)\n")
+procs = [subprocess.Popen([sys.executable, "-c", child.format(handler)], stdout=subprocess.PIPE, text=True,
+                          preexec_fn=_die_with_parent)
+         for handler in ("lambda *_: (time.sleep(1.0), sys.exit(0))", "signal.SIG_IGN")]
+for p in procs:
+    p.stdout.readline()
+print(*(p.pid for p in procs), flush=True)
+signal.pause()
+"""
+
+
+def test_the_left_behind_check_waits_for_exiting_children_and_names_one_that_stays():
+    """Two children with up's parent-death signal: one takes a second to exit on it, one
+    ignores it. Once their parent is SIGKILLed, the check waits for the first (which then
+    stays a zombie, as up's children do) and names the second."""
+    parent = subprocess.Popen(
+        [sys.executable, "-c", CHILDREN], cwd=ROOT, stdout=subprocess.PIPE, text=True, start_new_session=True
+    )
+    said = Output(parent.stdout)
+    wait_for(lambda: said.lines or said.done, lambda: cpu_seconds(parent.pid), what="the children to start")
+    slow, stray = map(int, said.lines[0].split())
+    try:
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait()
+        assert left_behind({"slow": slow, "stray": stray}, grace=0) == {"slow": slow, "stray": stray}
+        assert left_behind({"slow": slow, "stray": stray}, grace=3.0) == {"stray": stray}
+        assert not running(slow) and running(stray)
+    finally:
+        for pid in (slow, stray):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
 
 
 def run_equal(up, *flags: str) -> dict:
@@ -156,8 +239,19 @@ def test_dsarsa_x_kmax15_cliff_noisy_equals_run_and_identifies_delay_5(up):
 
 def test_a_gymnasium_world_behind_the_env_service_equals_run(up):
     pytest.importorskip("gymnasium")
-    data = run_equal(up, "--world", "gym:FrozenLake-v1:map_name=8x8,is_slippery=false",
-                     "--delay", "2", "--kmax", "4", "--episodes", "15", "--runs", "1")
+    data = run_equal(
+        up,
+        "--world",
+        "gym:FrozenLake-v1:map_name=8x8,is_slippery=false",
+        "--delay",
+        "2",
+        "--kmax",
+        "4",
+        "--episodes",
+        "15",
+        "--runs",
+        "1",
+    )
     assert collections.Counter(data["runs"][0]["env_lags"][100:]).most_common(1)[0][0] == 2
 
 
@@ -166,14 +260,28 @@ def test_single_learner_two_runs_equals_run(up):
 
 
 def test_realtime_dsarsa_x_settles_on_the_measured_delay(up):
-    u = up("--world", "cliff", "--delay", "0", "--kmax", "15", "--steps", "500", "--runs", "1",
-           "--tick-ms", "10", "--link-latency-ms", "30")
+    u = up(
+        "--world",
+        "cliff",
+        "--delay",
+        "0",
+        "--kmax",
+        "15",
+        "--steps",
+        "500",
+        "--runs",
+        "1",
+        "--tick-ms",
+        "10",
+        "--link-latency-ms",
+        "30",
+    )
     rc, data = u.finish()
     assert rc == 0, u.dump()
     run = data["runs"][0]
     measured = collections.Counter(run["experienced_delay"][200:]).most_common(1)[0][0]
     chosen = collections.Counter(run["predicted_delay"][300:]).most_common(1)[0][0]
-    assert measured >= 6                     # 2 x 30 ms on the link, 10 ms ticks
+    assert measured >= 6  # 2 x 30 ms on the link, 10 ms ticks
     assert chosen == measured, (measured, collections.Counter(run["predicted_delay"][300:]))
 
 
@@ -220,8 +328,16 @@ def test_a_slave_that_stops_reading_its_subscriber_costs_time_and_the_runs_equal
     restarts it, and it rejoins. The runs equal dsarsa run's."""
     flags = ("--world", "cliff", "--kmax", "3", "--steps", "1500", "--runs", "1")
     marker = tmp_path / "stalled"
-    u = up(*flags, "--progress-every", "100", "--step-timeout", "0.5", "--slave-timeout", "2",
-           env={"DSARSA_FAULT_STOP_READING": f"2:300:{marker}"})
+    u = up(
+        *flags,
+        "--progress-every",
+        "100",
+        "--step-timeout",
+        "0.5",
+        "--slave-timeout",
+        "2",
+        env={"DSARSA_FAULT_STOP_READING": f"2:300:{marker}"},
+    )
     rc, data = u.finish()
     assert rc == 0, u.dump()
     assert marker.exists(), "the fault was not injected"
@@ -233,12 +349,26 @@ def test_a_slave_that_stops_reading_its_subscriber_costs_time_and_the_runs_equal
 
 
 def test_with_no_restarts_a_killed_slave_is_left_out_and_up_says_so(up):
-    u = up("--world", "cliff", "--kmax", "5", "--steps", "1200", "--runs", "1", "--progress-every",
-           "200", "--max-restarts", "0", "--rejoin-timeout", "2")
+    u = up(
+        "--world",
+        "cliff",
+        "--kmax",
+        "5",
+        "--steps",
+        "1200",
+        "--runs",
+        "1",
+        "--progress-every",
+        "200",
+        "--max-restarts",
+        "0",
+        "--rejoin-timeout",
+        "2",
+    )
     u.wait_for("step 200 ")
     os.kill(u.pids()["slave3"], signal.SIGKILL)
     rc, data = u.finish()
-    assert rc == 1, u.dump()                  # a role failed, and up says so
+    assert rc == 1, u.dump()  # a role failed, and up says so
     assert "slave3 exited with status -9 (log:" in "".join(u.lines)
     run = data["runs"][0]
     assert len(run["predicted_delay"]) == 1200 and data["distributed"]["error"] is None
@@ -287,10 +417,19 @@ def test_hostile_publisher_leaves_results_identical_and_counts_drops(up, tmp_pat
     u = up(*flags)
     u.wait_for("dsarsa up: run")
     bundle = u.run_dir / "credentials" / "slave-1.json"
-    hostile = subprocess.Popen([sys.executable, "-c", HOSTILE, endpoint, "hostile-test", str(bundle)],
-                               cwd=ROOT, stdout=subprocess.PIPE, text=True, start_new_session=True)
+    hostile = subprocess.Popen(
+        [sys.executable, "-c", HOSTILE, endpoint, "hostile-test", str(bundle)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    said = Output(hostile.stdout)
     try:
-        assert "hostile ready" in hostile.stdout.readline()
+        wait_for(
+            lambda: said.lines or said.done, lambda: cpu_seconds(hostile.pid), what="the hostile publisher to connect"
+        )
+        assert said.lines[:1] == ["hostile ready\n"], said.text()
         rc, data = u.finish()
     finally:
         os.killpg(hostile.pid, signal.SIGKILL)
@@ -298,14 +437,28 @@ def test_hostile_publisher_leaves_results_identical_and_counts_drops(up, tmp_pat
     assert rc == 0, u.dump()
     assert standard(data) == standard(reference(*CLIFF_NOISY))
     drops = data["distributed"]["drops"]
-    assert sum(drops["master"].values()) > 0                # slave 1's keys: validation drops
-    assert sum(drops["env"].values()) == 0                  # the router denied the rest
+    assert sum(drops["master"].values()) > 0  # slave 1's keys: validation drops
+    assert "env" in drops, f"the env's drop report did not reach the master: {sorted(drops)}"
+    assert sum(drops["env"].values()) == 0  # the router denied the rest
     assert sum(sum(d.values()) for r, d in drops.items() if r.startswith("slave")) == 0
 
 
 def test_without_a_journal_a_lost_env_ends_the_run_at_once_and_fails_clearly(up):
-    u = up("--world", "cliff", "--kmax", "3", "--steps", "5000", "--runs", "1", "--no-journal",
-           "--progress-every", "200", "--env-timeout", "60")
+    u = up(
+        "--world",
+        "cliff",
+        "--kmax",
+        "3",
+        "--steps",
+        "5000",
+        "--runs",
+        "1",
+        "--no-journal",
+        "--progress-every",
+        "200",
+        "--env-timeout",
+        "120",
+    )
     u.wait_for("step 200 ")
     os.killpg(u.pids()["env"], signal.SIGKILL)
     t0 = time.monotonic()
@@ -313,11 +466,11 @@ def test_without_a_journal_a_lost_env_ends_the_run_at_once_and_fails_clearly(up)
     assert rc == 1
     # Its token vanishes with its link, so the master need not wait out --env-timeout.
     assert "the env service is gone" in data["distributed"]["error"]
-    part = data["partial_run"]     # one entry per step whose reward came (the 200th's may not have)
+    part = data["partial_run"]  # one entry per step whose reward came (the 200th's may not have)
     assert data["incomplete"] is True and len(part["predicted_delay"]) >= 199
     assert len(part["predicted_delay"]) == len(part["step_rewards"])
     assert "the env service is gone" in "".join(u.lines)
-    assert time.monotonic() - t0 < 30, "the master waited out --env-timeout"
+    assert time.monotonic() - t0 < 60, "the master waited out --env-timeout"  # half of it
 
 
 FAULT = ("--world", "cliff", "--delay", "5", "--kmax", "5", "--steps", "1000", "--runs", "2")
@@ -375,10 +528,9 @@ def test_a_whole_tree_killed_mid_run_is_resumed_and_the_runs_equal_run(up, tmp_p
     pids = u.pids()
     for p in [u.proc.pid, *pids.values()]:
         os.kill(p, signal.SIGKILL)
-    u.proc.wait(10)
-    deadline = time.monotonic() + 10
-    while any(alive(p) for p in pids.values()) and time.monotonic() < deadline:
-        time.sleep(0.1)
+    u.proc.wait()
+    left = left_behind(pids)
+    assert not left, f"SIGKILLed processes still running after {GRACE:g} s: {describe(left)}"
     with open(u.run_dir / "journal.dsj", "ab") as f:
         f.write(b"\x40\x00\x00\x00torn")
     r = up("--resume", str(u.run_dir))
@@ -388,8 +540,9 @@ def test_a_whole_tree_killed_mid_run_is_resumed_and_the_runs_equal_run(up, tmp_p
     assert "resuming run" in text, text
     assert standard(data) == standard(reference(*FAULT)), r.dump()
     assert "torn tail of 8 byte(s)" in (u.run_dir / "master.log").read_text()
-    check = subprocess.run([sys.executable, "-m", "dsarsa.deploy.cli", "replay", str(u.run_dir)],
-                           capture_output=True, text=True, cwd=ROOT)
+    check = subprocess.run(
+        [sys.executable, "-m", "dsarsa.deploy.cli", "replay", str(u.run_dir)], capture_output=True, text=True, cwd=ROOT
+    )
     assert check.returncode == 0, check.stdout + check.stderr
 
 
@@ -409,10 +562,13 @@ class Hosts:
         self.router_ip = ""
         if shutil.which("ip") is None:
             pytest.skip("multi-host test needs iproute2's `ip` (not found on PATH)")
-        used = {line.split()[3].split("/")[0].rsplit(".", 1)[0]     # 10.213.X of each address
-                for line in self.ip("-4", "-o", "addr").splitlines()}
-        subnets = (f"10.213.{x}" for x in (
-            (os.getpid() * 7 + i) % 250 + 1 for i in range(250)) if f"10.213.{x}" not in used)
+        used = {
+            line.split()[3].split("/")[0].rsplit(".", 1)[0]  # 10.213.X of each address
+            for line in self.ip("-4", "-o", "addr").splitlines()
+        }
+        subnets = (
+            f"10.213.{x}" for x in ((os.getpid() * 7 + i) % 250 + 1 for i in range(250)) if f"10.213.{x}" not in used
+        )
         try:
             for h in range(1, count + 1):
                 ns, link, net = f"dsarsa-h{h}-{os.getpid()}", f"dsv{os.getpid()}h{h}", next(subnets)
@@ -442,8 +598,9 @@ class Hosts:
         """One setup command; a refusal by the machine skips the test with its message."""
         r = subprocess.run(argv, capture_output=True, text=True)
         if r.returncode != 0:
-            pytest.skip(f"this machine refuses network namespaces: `{' '.join(argv)}` failed: "
-                        f"{(r.stderr or r.stdout).strip()}")
+            pytest.skip(
+                f"this machine refuses network namespaces: `{' '.join(argv)}` failed: {(r.stderr or r.stdout).strip()}"
+            )
 
     def free_endpoint(self) -> str:
         with socket.socket() as s:
@@ -453,9 +610,14 @@ class Hosts:
     def start(self, host: int, argv: list[str], log: Path) -> subprocess.Popen:
         """argv (a `dsarsa` role) inside namespace `host` (0-based), its stderr into log."""
         with open(log, "wb") as f:
-            proc = subprocess.Popen(["ip", "netns", "exec", self.names[host], sys.executable, "-m",
-                                     "dsarsa.deploy.cli", *argv], cwd=ROOT, stdin=subprocess.DEVNULL,
-                                    stdout=subprocess.DEVNULL, stderr=f, start_new_session=True)
+            proc = subprocess.Popen(
+                ["ip", "netns", "exec", self.names[host], sys.executable, "-m", "dsarsa.deploy.cli", *argv],
+                cwd=ROOT,
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                stderr=f,
+                start_new_session=True,
+            )
         self.procs.append(proc)
         return proc
 
@@ -466,9 +628,10 @@ class Hosts:
         for proc in self.procs:
             if proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGTERM)
+        deadline = time.monotonic() + GRACE
         for proc in self.procs:
             try:
-                proc.wait(10)
+                proc.wait(max(deadline - time.monotonic(), 0.01))
             except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait(5)
@@ -478,7 +641,7 @@ class Hosts:
                 os.kill(pid, signal.SIGKILL)
         for ns in self.names:
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
-        for link in self.links:   # gone with its namespace's end; deleted here if not
+        for link in self.links:  # gone with its namespace's end; deleted here if not
             subprocess.run(["ip", "link", "del", link], capture_output=True)
         remaining = [ns for ns in self.names if ns in self.ip("netns", "list")]
         links = self.ip("-o", "link")
@@ -508,32 +671,63 @@ def test_slaves_in_network_namespaces_join_through_connect(up, hosts, tmp_path):
     """Slaves k=1 and k=3 run on two other hosts (network namespaces) and join through
     --connect to the router on this host's veth address; k=0 and 2 run here."""
     net = hosts(2)
-    for h in range(2):   # a host of its own: only loopback and its veth end
+    for h in range(2):  # a host of its own: only loopback and its veth end
         addrs = [line.split()[3] for line in net.ip("-n", net.names[h], "-4", "-o", "addr").splitlines()]
         assert addrs == ["127.0.0.1/8", f"{net.subnets[h]}.2/24"], addrs
     endpoint = net.free_endpoint()
     u = up(*MULTIHOST, "--run-id", "multihost", "--listen", endpoint, "--external-slaves", "1,3")
     u.wait_for("waiting for external slave(s) k=1,3")
     bundles = {}
-    for k in (1, 3):   # what the README says a remote host does
+    for k in (1, 3):  # what the README says a remote host does
         bundles[k] = tmp_path / f"slave-{k}.json"
-        assert main(["credentials", "issue", "--run", str(u.run_dir), "--role", "slave", "--k", str(k),
-                     "--out", str(bundles[k])]) == 0
+        assert (
+            main(
+                [
+                    "credentials",
+                    "issue",
+                    "--run",
+                    str(u.run_dir),
+                    "--role",
+                    "slave",
+                    "--k",
+                    str(k),
+                    "--out",
+                    str(bundles[k]),
+                ]
+            )
+            == 0
+        )
         assert oct(bundles[k].stat().st_mode & 0o777) == "0o600"
     logs = {k: tmp_path / f"h{h + 1}-slave{k}.log" for h, k in ((0, 1), (1, 3))}
-    remote = {k: net.start(h, ["slave", "--k", str(k), "--run-id", "multihost", "--connect", endpoint,
-                               "--credentials", str(bundles[k])], logs[k]) for h, k in ((0, 1), (1, 3))}
-    rc, data = u.finish(timeout=60)
-    slave_logs = "".join(f"\n--- {p.name}\n{p.read_text()}" for p in logs.values())
-    assert rc == 0, u.dump() + slave_logs
-    assert {k: p.wait(10) for k, p in remote.items()} == {1: 0, 3: 0}, slave_logs
+    remote = {
+        k: net.start(
+            h,
+            ["slave", "--k", str(k), "--run-id", "multihost", "--connect", endpoint, "--credentials", str(bundles[k])],
+            logs[k],
+        )
+        for h, k in ((0, 1), (1, 3))
+    }
+    rc, data = u.finish()
+
+    def slave_logs():
+        return "".join(f"\n--- {p.name}\n{p.read_text()}" for p in logs.values())
+
+    assert rc == 0, u.dump() + slave_logs()
+    wait_for(
+        lambda: all(p.poll() is not None for p in remote.values()),
+        lambda: tree_bytes(*logs.values()),
+        stall=GRACE,
+        what="the remote slaves to end on Stop",
+        dump=slave_logs,
+    )
+    assert {k: p.returncode for k, p in remote.items()} == {1: 0, 3: 0}, slave_logs()
     assert standard(data) == standard(reference(*MULTIHOST))
     run = data["runs"][0]
     assert run["participants"] == [[0, len(run["predicted_delay"]), [0, 1, 2, 3]]]
     assert "env and 4 slave(s) present" in (u.run_dir / "master.log").read_text()
-    for k, p in logs.items():   # each remote slave learned run 0 and saw the stop
+    for k, p in logs.items():  # each remote slave learned run 0 and saw the stop
         text = p.read_text()
-        assert f"run 0: seed 11, dsarsa-x k={k}" in text and "stop:" in text, slave_logs
+        assert f"run 0: seed 11, dsarsa-x k={k}" in text and "stop:" in text, slave_logs()
     assert not (u.run_dir / "slave1.log").exists() and not (u.run_dir / "slave3.log").exists()
 
 
@@ -545,8 +739,22 @@ def test_external_slaves_must_be_slaves_of_the_run():
         parse_external("1;3", [0, 1, 2, 3])
 
 
-PAUSABLE = ("--world", "cliff", "--kmax", "3", "--runs", "1", "--progress-every", "100",
-            "--step-timeout", "0.5", "--demote-after", "3", "--on-slave-loss", "skip")
+PAUSABLE = (
+    "--world",
+    "cliff",
+    "--kmax",
+    "3",
+    "--runs",
+    "1",
+    "--progress-every",
+    "100",
+    "--step-timeout",
+    "0.5",
+    "--demote-after",
+    "3",
+    "--on-slave-loss",
+    "skip",
+)
 
 
 def test_under_wait_a_paused_slave_costs_time_and_the_runs_equal_run(up):
@@ -583,15 +791,16 @@ def test_a_paused_slave_is_demoted_then_taken_back_and_costs_only_its_deadlines(
     it, so the run goes on at full speed; after SIGCONT it catches up and is waited for
     again. Its fault record is counts and spans, not one entry per step."""
     u = up(*PAUSABLE, "--steps", "4000")
-    # 300 steps at 0.5 s each would take 150 s: the test's timeout fails it long before.
+    # Were it still waited for, each of those 300 steps would wait out its 0.5 s deadline,
+    # and the line at step 800 would not say it is not waited for.
     line = pause_slave(u, 2, "step 500 ", "step 800 ")
     assert "slaves 4 (1 not waited for)" in line, line
     rc, data = u.finish()
     assert rc == 0, u.dump()
     run = data["runs"][0]
     faults = run["slave_faults"]["2"]
-    assert faults["missed"] == 3, faults          # only the deadlines before it was demoted
-    (first, last), = faults["demoted_spans"]
+    assert faults["missed"] == 3, faults  # only the deadlines before it was demoted
+    ((first, last),) = faults["demoted_spans"]
     assert 500 <= first < last < 4000 and last - first >= 250, faults
     assert set(run["slave_faults"]) == {"2"}
     parts = run["participants"]
@@ -603,8 +812,7 @@ def test_a_paused_slave_is_demoted_then_taken_back_and_costs_only_its_deadlines(
     assert sum(n for _, n in without) in (3 + last - first, 3 + last - first + 1), (parts, faults)
     assert sum(n for _, n, _ in parts) == 4000
     events = data["distributed"]["events"]
-    assert any(f"slave 2 missed 3 deadlines in a row: not waited for from step {first}" in e
-               for e in events), events
+    assert any(f"slave 2 missed 3 deadlines in a row: not waited for from step {first}" in e for e in events), events
     assert any(f"slave 2 answers in time again: waited for from step {last + 1}" in e for e in events), events
     assert len(events) < 10, events
 
@@ -616,7 +824,7 @@ def test_a_slave_paused_past_its_lease_is_lost_then_rejoins_from_the_journal(up)
     comes back: the master sends it Start and the run's feedback from the journal, its
     learner starts over on it, and it takes part again."""
     u = up(*PAUSABLE, "--steps", "3000")
-    pause_slave(u, 2, "step 300 ", "step 1000 ")    # past the lease: going on without slave 2
+    pause_slave(u, 2, "step 300 ", "step 1000 ")  # past the lease: going on without slave 2
     rc, data = u.finish()
     assert data["distributed"]["error"] is None, u.dump()
     run = data["runs"][0]
@@ -636,16 +844,24 @@ def test_sigkill_of_up_takes_every_role_with_it_and_the_master_writes_what_it_ha
     u = up("--world", "cliff", "--kmax", "3", "--steps", "200000", "--runs", "1", "--progress-every", "200")
     u.wait_for("step 400 ")
     pids = u.pids()
-    os.kill(u.proc.pid, signal.SIGKILL)           # up alone, not its process group
-    u.proc.wait(10)
-    deadline = time.monotonic() + 30
-    while any(alive(p) for p in pids.values()) and time.monotonic() < deadline:
-        time.sleep(0.2)
-    left = {n: p for n, p in pids.items() if alive(p)}
-    assert not left, f"roles outlived dsarsa up: {left}\n{u.dump()}"
+    os.kill(u.proc.pid, signal.SIGKILL)  # up alone, not its process group
+    u.proc.wait()
+
+    # The roles stop as on SIGTERM (the master writes its results): waited for while one
+    # more of them ends or their files grow at least every GRACE s; any still running is named.
+    def left():
+        return {n: p for n, p in pids.items() if running(p)}
+
+    wait_for(
+        lambda: not left(),
+        lambda: (len(left()), u.progress()),
+        stall=GRACE,
+        what="every role to end on its parent-death signal",
+        dump=lambda: f"roles outlived dsarsa up: {describe(left())}\n{u.dump()}",
+    )
     data = json.loads(u.out.read_text())
     assert data["distributed"]["error"] == "interrupted (SIGINT/SIGTERM)", data["distributed"]
-    part = data["partial_run"]     # one entry per step whose reward came (the 400th's may not have)
+    part = data["partial_run"]  # one entry per step whose reward came (the 400th's may not have)
     assert len(part["predicted_delay"]) >= 399 and len(part["predicted_delay"]) == len(part["step_rewards"])
     assert "BrokenPipeError" not in (u.run_dir / "master.log").read_text()
 
@@ -653,10 +869,21 @@ def test_sigkill_of_up_takes_every_role_with_it_and_the_master_writes_what_it_ha
 def test_up_never_shows_an_older_results_file_as_this_runs(up):
     """--out names a results file of another run; the master is killed before it writes:
     up says that this run wrote nothing, and does not print the old file's summary."""
-    u = up("--world", "cliff", "--kmax", "1", "--steps", "200000", "--runs", "1", "--progress-every", "200",
-           "--max-restarts", "0")
-    old = {"config": {"algo": "sarsa", "world": "wmaze"}, "runs": [],
-           "distributed": {"run_id": "an-older-run"}}
+    u = up(
+        "--world",
+        "cliff",
+        "--kmax",
+        "1",
+        "--steps",
+        "200000",
+        "--runs",
+        "1",
+        "--progress-every",
+        "200",
+        "--max-restarts",
+        "0",
+    )
+    old = {"config": {"algo": "sarsa", "world": "wmaze"}, "runs": [], "distributed": {"run_id": "an-older-run"}}
     u.wait_for("step 200 ")
     u.out.write_text(json.dumps(old))
     os.kill(u.pids()["master"], signal.SIGKILL)
@@ -667,18 +894,63 @@ def test_up_never_shows_an_older_results_file_as_this_runs(up):
 
 
 def test_a_master_still_dialling_its_router_ends_at_once_on_sigterm(tmp_path):
-    """zenoh.open blocks for up to a minute while no router answers; the master must end
-    on SIGTERM meanwhile (it waits for the session in short joins of a helper thread)."""
-    proc = subprocess.Popen([sys.executable, "-m", "dsarsa.deploy.cli", "master", "--world", "cliff",
-                             "--steps", "10", "--runs", "1", "--run-id", "dial", "--insecure",
-                             "--connect", free_endpoint("tcp"), "--out", str(tmp_path / "o.json")],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    time.sleep(3.0)
-    assert proc.poll() is None, proc.communicate()[0]
-    proc.send_signal(signal.SIGTERM)
-    t0 = time.monotonic()
-    rc = proc.wait(30)
-    assert rc == 130 and time.monotonic() - t0 < 10
+    """zenoh.open blocks for up to CONNECT_S while no router answers; the master must end
+    on SIGTERM meanwhile (it waits for the session in short joins of a helper thread).
+    Its "router" here takes the connection and never answers: once the master has
+    connected, it is dialling."""
+    with socket.socket() as silent:
+        silent.bind(("127.0.0.1", 0))
+        silent.listen()
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "dsarsa.deploy.cli",
+                "master",
+                "--world",
+                "cliff",
+                "--steps",
+                "10",
+                "--runs",
+                "1",
+                "--run-id",
+                "dial",
+                "--insecure",
+                "--connect",
+                f"tcp/127.0.0.1:{silent.getsockname()[1]}",
+                "--out",
+                str(tmp_path / "o.json"),
+            ],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            start_new_session=True,
+        )
+        said = Output(proc.stdout)
+        try:
+            wait_for(
+                lambda: select.select([silent], [], [], 0)[0] or proc.poll() is not None,
+                lambda: cpu_seconds(proc.pid),
+                what="the master to dial",
+                dump=said.text,
+            )
+            assert proc.poll() is None, said.text()
+            proc.send_signal(signal.SIGTERM)
+            t0 = time.monotonic()
+            wait_for(
+                lambda: proc.poll() is not None,
+                lambda: cpu_seconds(proc.pid),
+                what="the master to end on SIGTERM",
+                dump=said.text,
+            )
+            took = time.monotonic() - t0
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+    # A dial that SIGTERM cannot cut short lasts CONNECT_S; half of it is "at once" on any machine.
+    assert proc.returncode == 130 and took < CONNECT_S / 2, (proc.returncode, took, said.text())
 
 
 def test_a_clean_run_stops_every_role_on_stop_without_signals(up):

@@ -8,6 +8,7 @@ real `dsarsa up`), and a doctored journal or results file is caught with exit st
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -32,6 +33,7 @@ from dsarsa.deploy.cli import main
 from dsarsa.deploy.compose import run_once
 from dsarsa.deploy.runargs import ArgumentParser, add_run_arguments, config_from_args
 from dsarsa.master.results import results, write_json
+from tests.conftest import GRACE, HANG_CAP, Output, describe, left_behind, stop, tree_bytes, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 STANDARD = ("seed", "episode_returns", "episode_lengths", "step_rewards", "predicted_delay")
@@ -61,7 +63,7 @@ def frames(data: bytes) -> list[tuple[int, bytes]]:
     out, off = [], 0
     while off + 8 <= len(data):
         length, _ = struct.unpack_from("<II", data, off)
-        out.append((off, data[off + 8:off + 8 + length]))
+        out.append((off, data[off + 8 : off + 8 + length]))
         off += 8 + length
     return out
 
@@ -77,14 +79,22 @@ def small_journal(path: Path, steps: int = 4) -> list[J.Record]:
 
 # -- the format --------------------------------------------------------------------------
 
+
 def test_every_record_round_trips_and_the_observer_writes_step_records(tmp_path):
     path = tmp_path / "j.dsj"
-    recs = [header("/x/r.json", {"world": "cliff", "kmax": 3}), J.RunBegin(0, 5), J.EpisodeBegin(0),
-            step(0), step(1), step(2, last=True), J.RunEnd(0, 2, 1)]
+    recs = [
+        header("/x/r.json", {"world": "cliff", "kmax": 3}),
+        J.RunBegin(0, 5),
+        J.EpisodeBegin(0),
+        step(0),
+        step(1),
+        step(2, last=True),
+        J.RunEnd(0, 2, 1),
+    ]
     w = J.JournalWriter.create(path, recs[0])
     for r in recs[1:3]:
         w.write(r)
-    for s in recs[3:6]:          # as MasterLoop's observer: (fb, proposals, chosen proposal)
+    for s in recs[3:6]:  # as MasterLoop's observer: (fb, proposals, chosen proposal)
         chosen = next((p for p in s.proposals if p.k == s.chosen), None)
         w.step(s.feedback, s.proposals, chosen)
     w.end(0, 2, 1)
@@ -100,11 +110,20 @@ def test_every_record_round_trips_and_the_observer_writes_step_records(tmp_path)
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.lists(st.tuples(st.integers(-1, 2**31), st.floats(allow_nan=False), st.integers(0, 2**40),
-                          st.booleans(), st.booleans(),
-                          st.lists(st.tuples(st.integers(0, 1024), st.integers(0, 50),
-                                             st.floats(0, 1)), max_size=20)),
-                min_size=1, max_size=5))
+@given(
+    st.lists(
+        st.tuples(
+            st.integers(-1, 2**31),
+            st.floats(allow_nan=False),
+            st.integers(0, 2**40),
+            st.booleans(),
+            st.booleans(),
+            st.lists(st.tuples(st.integers(0, 1024), st.integers(0, 50), st.floats(0, 1)), max_size=20),
+        ),
+        min_size=1,
+        max_size=5,
+    )
+)
 def test_step_records_round_trip_any_values(tmp_path_factory, steps):
     path = tmp_path_factory.mktemp("rt") / "j.dsj"
     w = J.JournalWriter.create(path, header())
@@ -114,8 +133,7 @@ def test_step_records_round_trip_any_values(tmp_path_factory, steps):
         ps = [Proposal(1, n, k, a, c) for k, a, c in props]
         chosen = ps[0] if ps else None
         w.step(fb, ps, chosen)
-        want.append(J.Step(fb, ps, Command(1, n, chosen.action) if chosen else None,
-                           chosen.k if chosen else None))
+        want.append(J.Step(fb, ps, Command(1, n, chosen.action) if chosen else None, chosen.k if chosen else None))
     w.close()
     got, _ = J.read_all(path)
     assert got[1:-1] == want
@@ -125,11 +143,11 @@ def test_a_torn_tail_is_cut_back_to_the_last_whole_record_at_every_offset(tmp_pa
     whole = tmp_path / "whole.dsj"
     recs = small_journal(whole)
     data = whole.read_bytes()
-    start = frames(data)[-1][0]                 # the last record (the close)
+    start = frames(data)[-1][0]  # the last record (the close)
     path = tmp_path / "j.dsj"
     for cut in range(start + 1, len(data)):
         path.write_bytes(data[:cut])
-        got, scan = J.read_all(path)            # reading reports and does not touch the file
+        got, scan = J.read_all(path)  # reading reports and does not touch the file
         assert got == recs[:-1] and (scan.end, scan.torn) == (start, cut - start), cut
         assert path.stat().st_size == cut
         w, rec = J.JournalWriter.open_append(path)
@@ -150,7 +168,7 @@ def test_a_bad_checksum_on_the_last_record_or_a_zero_filled_tail_is_a_torn_tail(
     w.close()
     assert rec.cut == len(data) - start and "bad checksum" in rec.note
     assert J.read_all(path)[0] == recs
-    path.write_bytes(data + bytes(4096))           # a power cut's unwritten, zero-filled end
+    path.write_bytes(data + bytes(4096))  # a power cut's unwritten, zero-filled end
     w, rec = J.JournalWriter.open_append(path)
     w.close()
     assert rec.cut == 4096 and J.read_all(path)[0] == recs + [J.Close(None)]
@@ -161,7 +179,7 @@ def test_more_than_a_record_of_data_after_a_bad_record_is_not_a_torn_tail(tmp_pa
     small_journal(path)
     data = path.read_bytes()
     start = frames(data)[-1][0]
-    with open(path, "r+b") as f:                 # bad last checksum, then zeros, then a byte
+    with open(path, "r+b") as f:  # bad last checksum, then zeros, then a byte
         f.seek(len(data) - 1)
         f.write(bytes([data[-1] ^ 0xFF]))
         f.truncate(start + 8 + J.MAX_RECORD + 64)
@@ -176,7 +194,7 @@ def test_a_corrupt_middle_is_refused_with_its_offset_and_left_as_it_is(tmp_path,
     path = tmp_path / "j.dsj"
     small_journal(path)
     data = bytearray(path.read_bytes())
-    off, payload = frames(bytes(data))[3]          # the first step record
+    off, payload = frames(bytes(data))[3]  # the first step record
     data[off + 8 + len(payload) // 2] ^= 0x01
     path.write_bytes(bytes(data))
     with pytest.raises(ConfigError, match=f"corrupt record at offset {off} \\(bad checksum\\)"):
@@ -217,7 +235,7 @@ def test_a_failed_write_leaves_no_torn_record_behind(tmp_path, monkeypatch):
     def half_then_full(fd, data):
         if fd != w.fd:
             return real(fd, data)
-        real(fd, bytes(data)[:len(data) // 2])
+        real(fd, bytes(data)[: len(data) // 2])
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(J.os, "write", half_then_full)
@@ -235,25 +253,38 @@ def test_the_header_records_the_code_and_a_journal_without_it_still_reads(tmp_pa
     path = tmp_path / "j.dsj"
     J.JournalWriter.create(path, J.Header("new", {}, 0)).close()
     got = J.read_all(path)[0][0]
-    assert got.provenance == provenance() and set(got.provenance) >= {"dsarsa", "commit", "python",
-                                                                       "numpy", "zenoh"}
+    assert got.provenance == provenance() and set(got.provenance) >= {"dsarsa", "commit", "python", "numpy", "zenoh"}
     assert oct(path.stat().st_mode & 0o777) == "0o600"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["j.dsj"]        # no temporary file left
-    old = {"type": "header", "format": J.FORMAT, "run_id": "old", "config": {"world": "cliff"},
-           "seed": 7, "results": None, "created": "2025-01-01T00:00:00Z"}  # written before the key
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["j.dsj"]  # no temporary file left
+    old = {
+        "type": "header",
+        "format": J.FORMAT,
+        "run_id": "old",
+        "config": {"world": "cliff"},
+        "seed": 7,
+        "results": None,
+        "created": "2025-01-01T00:00:00Z",
+    }  # written before the key
     path.write_bytes(J.frame(msgpack.packb(old)) + J.pack(J.RunBegin(0, 7)) + J.pack(J.Close(None)))
     recs, scan = J.read_all(path)
-    assert recs == [J.Header("old", {"world": "cliff"}, 7, None, "2025-01-01T00:00:00Z", None),
-                    J.RunBegin(0, 7), J.Close(None)] and scan.torn == 0
+    assert (
+        recs
+        == [J.Header("old", {"world": "cliff"}, 7, None, "2025-01-01T00:00:00Z", None), J.RunBegin(0, 7), J.Close(None)]
+        and scan.torn == 0
+    )
     path.write_bytes(J.frame(msgpack.packb({**old, "provenance": ["dsarsa", "0.1.0"]})))
     with pytest.raises(ConfigError, match="offset 0 is whole but malformed .*provenance"):
         J.read_all(path)
 
 
 def test_a_file_that_is_not_a_journal_is_one_line_and_exit_2(tmp_path, capsys):
-    cases = {"missing": None, "empty": b"", "text": b"hello, world\n" * 10,
-             "other format": J.frame(msgpack.packb({"type": "header", "format": "dsarsa-journal/9"})),
-             "no header": J.pack(J.RunBegin(0, 0)) + J.pack(J.RunBegin(1, 1))}
+    cases = {
+        "missing": None,
+        "empty": b"",
+        "text": b"hello, world\n" * 10,
+        "other format": J.frame(msgpack.packb({"type": "header", "format": "dsarsa-journal/9"})),
+        "no header": J.pack(J.RunBegin(0, 0)) + J.pack(J.RunBegin(1, 1)),
+    }
     for name, data in cases.items():
         path = tmp_path / f"{name}.dsj"
         if data is not None:
@@ -267,6 +298,7 @@ def test_a_file_that_is_not_a_journal_is_one_line_and_exit_2(tmp_path, capsys):
 
 
 # -- replay ------------------------------------------------------------------------------
+
 
 def journal_in_process(cfg, folder: Path, finish: bool = True):
     """What the master service journals, from the in-process runner's loop: the run
@@ -282,6 +314,7 @@ def journal_in_process(cfg, folder: Path, finish: bool = True):
             if fb.step == 0:
                 w.episode(fb.episode)
             w.step(fb, proposals, chosen)
+
         outputs.append(run_once(cfg, r, observers=[watch]))
         if finish:
             w.end(r, len(outputs[-1].record.predicted_delay), len(outputs[-1].record.episode_lengths))
@@ -301,7 +334,7 @@ def doctor_a_proposal(journal: Path) -> int:
             i, p = next((i, p) for i, p in enumerate(rec["proposals"]) if p[0] != chosen)
             rec["proposals"][i][1] = (p[1] + 1) % 2
             new = J.frame(msgpack.packb(rec))
-            journal.write_bytes(data[:off] + new + data[off + 8 + len(payload):])
+            journal.write_bytes(data[:off] + new + data[off + 8 + len(payload) :])
             return p[0]
     raise AssertionError("no step to doctor")
 
@@ -330,7 +363,7 @@ def test_replay_finds_a_doctored_proposal_and_a_doctored_results_file(tmp_path, 
     rc = main(["replay", str(tmp_path / "c.run")])
     text = capsys.readouterr().out
     assert rc == 1 and "MISMATCH: run 0 episode 0 step " in text and f"slave {k} proposed" in text, text
-    assert "results: equal" in text                # the master took what the journal says it took
+    assert "results: equal" in text  # the master took what the journal says it took
 
 
 def test_replay_warns_once_per_file_made_by_other_code_and_keeps_its_status(tmp_path, capsys):
@@ -341,11 +374,14 @@ def test_replay_warns_once_per_file_made_by_other_code_and_keeps_its_status(tmp_
     _, payload = frames(data)[0]
     head = msgpack.unpackb(payload)
     head["provenance"] = {**head["provenance"], "numpy": "0.0.1", "commit": "abc"}
-    journal.write_bytes(J.frame(msgpack.packb(head)) + data[8 + len(payload):])
+    journal.write_bytes(J.frame(msgpack.packb(head)) + data[8 + len(payload) :])
     here = provenance()
     results_data = json.loads(out.read_text())
-    for recorded, want in [(here, None), (None, "(no code version recorded)"),
-                           ({**here, "zenoh": "0.9"}, f"(zenoh 0.9 recorded, {here['zenoh']} here)")]:
+    for recorded, want in [
+        (here, None),
+        (None, "(no code version recorded)"),
+        ({**here, "zenoh": "0.9"}, f"(zenoh 0.9 recorded, {here['zenoh']} here)"),
+    ]:
         results_data.pop("provenance", None)
         if recorded is not None:
             results_data["provenance"] = recorded
@@ -354,11 +390,14 @@ def test_replay_warns_once_per_file_made_by_other_code_and_keeps_its_status(tmp_
         said = capsys.readouterr()
         assert rc == 0 and "results: equal to" in said.out, said
         lines = said.err.splitlines()
-        assert lines[0] == (f"warning: journal {journal}: other code than this replay's (commit abc "
-                            f"recorded, {here['commit']} here; numpy 0.0.1 recorded, {here['numpy']} here)")
-        assert lines[1:] == ([] if want is None else
-                             [f"warning: results file {out}: other code than this replay's {want}"]), lines
-    results_data["runs"][0]["step_rewards"][5] += 1                 # a difference still exits 1
+        assert lines[0] == (
+            f"warning: journal {journal}: other code than this replay's (commit abc "
+            f"recorded, {here['commit']} here; numpy 0.0.1 recorded, {here['numpy']} here)"
+        )
+        assert lines[1:] == (
+            [] if want is None else [f"warning: results file {out}: other code than this replay's {want}"]
+        ), lines
+    results_data["runs"][0]["step_rewards"][5] += 1  # a difference still exits 1
     out.write_text(json.dumps(results_data))
     assert main(["replay", str(tmp_path / "c.run")]) == 1
     assert capsys.readouterr().err.count("warning: ") == 2
@@ -389,32 +428,38 @@ def test_a_bad_journal_flag_is_refused_before_any_process_starts(tmp_path, capsy
 
 # -- with a real `dsarsa up` ----------------------------------------------------------------
 
-def alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    return True
-
 
 @pytest.mark.distributed
-@pytest.mark.timeout(180)
+@pytest.mark.timeout(HANG_CAP)  # its wait gives up on a stall (tests/conftest.py); this is for a hang elsewhere
 def test_up_writes_a_journal_that_replays_to_its_results_and_to_run(tmp_path, capsys):
     out, run_dir = tmp_path / "out.json", tmp_path / "out.run"
-    proc = subprocess.Popen([sys.executable, "-m", "dsarsa.deploy.cli", "up", *CLIFF, "--out", str(out)],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dsarsa.deploy.cli", "up", *CLIFF, "--out", str(out)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
+    said = Output(proc.stdout)
     try:
-        text, _ = proc.communicate(timeout=120)
+        wait_for(
+            lambda: proc.poll() is not None and said.done,
+            lambda: (said.chars, tree_bytes(run_dir, out)),
+            what="`dsarsa up` to end",
+            dump=said.text,
+        )
     finally:
         if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+            stop(proc)
         pids = json.loads((run_dir / "pids.json").read_text()) if (run_dir / "pids.json").exists() else {}
-        left = {n: p for n, p in pids.items() if alive(p)}
+        left = left_behind(pids)
         for p in left.values():
-            os.killpg(p, signal.SIGKILL)
-    assert proc.returncode == 0 and not left, text
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p, signal.SIGKILL)
+    text = said.text()
+    assert proc.returncode == 0, text
+    assert not left, f"processes left behind after {GRACE:g} s: {describe(left)}\n{text}"
     assert f"journal: {run_dir / J.FILE_NAME}" in text
 
     rc = main(["replay", str(run_dir), "--out", str(tmp_path / "back.json")])
@@ -423,7 +468,7 @@ def test_up_writes_a_journal_that_replays_to_its_results_and_to_run(tmp_path, ca
     cfg = config(*CLIFF)
     back = json.loads((tmp_path / "back.json").read_text())
     want = results(cfg, [run_once(cfg, 0)])
-    assert back == want                          # what `dsarsa run` writes, value for value
+    assert back == want  # what `dsarsa run` writes, value for value
     assert [{k: r[k] for k in STANDARD if k in r} for r in json.loads(out.read_text())["runs"]] == want["runs"]
 
     k = doctor_a_proposal(run_dir / J.FILE_NAME)

@@ -6,6 +6,7 @@ secure `dsarsa up` on loopback as an outsider and as a compromised slave would.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import json
 import os
@@ -21,12 +22,14 @@ from dsarsa.common.credentials import Authority, Bundle, role_name
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.wire import Keys
 from dsarsa.deploy.cli import main
+from tests.conftest import GRACE, HANG_CAP, Output, describe, left_behind, run, stop, tree_bytes, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 NOW = dt.datetime.now(dt.UTC)
 
 
 # -- credentials ------------------------------------------------------------------------
+
 
 def test_a_run_folder_gets_one_ca_and_reuses_it(tmp_path):
     a = Authority.open(tmp_path)
@@ -35,7 +38,7 @@ def test_a_run_folder_gets_one_ca_and_reuses_it(tmp_path):
     assert oct(path.stat().st_mode & 0o777) == "0o600"
     before = path.read_bytes()
     again = Authority.open(tmp_path)
-    assert again.cert == a.cert and again.bundle("slave-2").read_bytes() == before   # reused
+    assert again.cert == a.cert and again.bundle("slave-2").read_bytes() == before  # reused
     Bundle.load(path).check("slave-2")
 
 
@@ -44,14 +47,12 @@ def test_a_bundle_is_refused_with_its_reason(tmp_path):
     other = Authority.open(tmp_path / "other")
     good = a.issue("slave-1")
     cases = {
-        "expired at": a.issue("slave-1", not_before=NOW - dt.timedelta(days=10),
-                              not_after=NOW - dt.timedelta(days=1)),
-        "not valid before": a.issue("slave-1", not_before=NOW + dt.timedelta(days=1),
-                                    not_after=NOW + dt.timedelta(days=10)),
-        "not issued by the bundle's CA": Bundle("slave-1", good.ca, other.issue("slave-1").cert,
-                                                good.key),
-        "the key is not the certificate's": Bundle("slave-1", good.ca, good.cert,
-                                                   a.issue("slave-1").key),
+        "expired at": a.issue("slave-1", not_before=NOW - dt.timedelta(days=10), not_after=NOW - dt.timedelta(days=1)),
+        "not valid before": a.issue(
+            "slave-1", not_before=NOW + dt.timedelta(days=1), not_after=NOW + dt.timedelta(days=10)
+        ),
+        "not issued by the bundle's CA": Bundle("slave-1", good.ca, other.issue("slave-1").cert, good.key),
+        "the key is not the certificate's": Bundle("slave-1", good.ca, good.cert, a.issue("slave-1").key),
         "this role is 'slave-3'": good,
     }
     for reason, bundle in cases.items():
@@ -65,9 +66,12 @@ def test_a_bundle_is_refused_with_its_reason(tmp_path):
 
 
 def test_a_bundle_file_that_is_not_one_is_a_one_line_error(tmp_path):
-    for text, reason in (("{", "not a bundle"), ("[" * 30000 + "]" * 30000, "not a bundle"),
-                         ('{"format": "x"}', "not a dsarsa-credentials/1"),
-                         ('{"format": "dsarsa-credentials/1", "role": 1}', "needs the strings")):
+    for text, reason in (
+        ("{", "not a bundle"),
+        ("[" * 30000 + "]" * 30000, "not a bundle"),
+        ('{"format": "x"}', "not a dsarsa-credentials/1"),
+        ('{"format": "dsarsa-credentials/1", "role": 1}', "needs the strings"),
+    ):
         p = tmp_path / "b.json"
         p.write_text(text)
         with pytest.raises(ConfigError, match=reason):
@@ -76,7 +80,7 @@ def test_a_bundle_file_that_is_not_one_is_a_one_line_error(tmp_path):
         Bundle.load(tmp_path / "missing.json")
     fifo = tmp_path / "fifo"
     os.mkfifo(fifo)
-    for odd in (fifo, tmp_path, Path("/dev/zero")):     # never opened, so nothing hangs
+    for odd in (fifo, tmp_path, Path("/dev/zero")):  # never opened, so nothing hangs
         with pytest.raises(ConfigError, match="not a regular file"):
             Bundle.load(odd)
 
@@ -95,7 +99,7 @@ def test_a_planted_or_readable_credentials_folder_is_refused(tmp_path):
 def test_a_private_key_is_never_written_through_a_planted_file(tmp_path):
     loot = tmp_path / "loot"
     loot.write_text("")
-    (tmp_path / "b.json.tmp").symlink_to(loot)          # a link planted at a guessable temporary name
+    (tmp_path / "b.json.tmp").symlink_to(loot)  # a link planted at a guessable temporary name
     Authority.open(tmp_path / "run").issue("slave-1").save(tmp_path / "b.json")
     assert loot.read_text() == "" and not (tmp_path / "b.json").is_symlink()
     assert oct((tmp_path / "b.json").stat().st_mode & 0o777) == "0o600"
@@ -103,28 +107,40 @@ def test_a_private_key_is_never_written_through_a_planted_file(tmp_path):
 
 def test_role_names_follow_the_rules():
     assert role_name("slave", 3) == "slave-3" and role_name("env") == "env"
-    for role, k, reason in (("slave", None, "--k goes with --role slave"), ("env", 2, "--k goes with"),
-                            ("slave", -1, "--k must be in \\[0, 1024\\]"),
-                            ("slave", 10**20, "--k must be in"), ("spy", None, "--role must be")):
+    for role, k, reason in (
+        ("slave", None, "--k goes with --role slave"),
+        ("env", 2, "--k goes with"),
+        ("slave", -1, "--k must be in \\[0, 1024\\]"),
+        ("slave", 10**20, "--k must be in"),
+        ("spy", None, "--role must be"),
+    ):
         with pytest.raises(ConfigError, match=reason):
             role_name(role, k)
 
 
 # -- the policy ---------------------------------------------------------------------------
 
+
 def test_the_policy_grants_each_role_exactly_its_own_keys():
     keys = Keys("r1")
     acl = access_control(keys, [0, 1])
     assert acl["default_permission"] == "deny"
     assert [s["cert_common_names"] for s in acl["subjects"]] == [["env"], ["master"], ["slave-0"], ["slave-1"]]
-    puts = {r["id"]: r["key_exprs"] for r in acl["rules"] if r["messages"] == ["put"]
-            and r["flows"] == ["ingress"]}
+    puts = {r["id"]: r["key_exprs"] for r in acl["rules"] if r["messages"] == ["put"] and r["flows"] == ["ingress"]}
     assert puts["slave-1-put"] == [keys.proposal(1), keys.ready("slave/1"), keys.report("slave/1")]
     assert puts["env-put"] == [keys.obs, keys.ready("env"), keys.report("env")]
-    assert set(puts["master-put"]) == {keys.cmd, keys.episode, keys.env_replay, keys.feedback, keys.replays, keys.start,
-                                      keys.end, keys.stop}
+    assert set(puts["master-put"]) == {
+        keys.cmd,
+        keys.episode,
+        keys.env_replay,
+        keys.feedback,
+        keys.replays,
+        keys.start,
+        keys.end,
+        keys.stop,
+    }
     assert role_grants(keys, "slave-1")["subscribe"] == [keys.to_slaves, keys.to_all]
-    for p in acl["policies"]:       # a policy's rules are its own role's
+    for p in acl["policies"]:  # a policy's rules are its own role's
         assert all(r.startswith(p["id"] + "-") for r in p["rules"]) and p["subjects"] == [p["id"]]
 
 
@@ -138,7 +154,9 @@ endpoint, run_id, mode = sys.argv[1], sys.argv[2], sys.argv[3]
 conf = zenoh.Config()
 conf.insert_json5("mode", '"client"')
 conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-conf.insert_json5("connect/timeout_ms", "3000")
+# A process the router must refuse retries until this ends: short for those, long for the one
+# with valid credentials, whose handshake must succeed however busy the machine is.
+conf.insert_json5("connect/timeout_ms", "60000" if mode == "attack" else "3000")
 conf.insert_json5("scouting/multicast/enabled", "false")
 if mode != "none":
     b = json.load(open(sys.argv[4]))
@@ -174,38 +192,61 @@ s.close()
 """
 
 
-def attack(endpoint: str, run_id: str, mode: str, bundle: Path | None = None,
-           seconds: float = 3.0) -> str:
+def attack(endpoint: str, run_id: str, mode: str, bundle: Path | None = None, seconds: float = 3.0) -> str:
     argv = [sys.executable, "-c", ATTACK, endpoint, run_id, mode, str(bundle or ""), str(seconds)]
-    proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=60)
+    proc = run(argv, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return proc.stdout
 
 
 class SecureUp:
-    """A secure `dsarsa up` with a long enough run to attack; stopped and checked on close."""
+    """A secure `dsarsa up` with a long enough run to attack; stopped and checked on close.
+    Its waits give up when neither its output nor its files have grown for a stall."""
 
     def __init__(self, tmp: Path, *flags: str):
         self.out = tmp / "out.json"
         self.run_dir = tmp / "out.run"
-        self.proc = subprocess.Popen([sys.executable, "-m", "dsarsa.deploy.cli", "up", *flags,
-                                      "--out", str(self.out)], cwd=ROOT, stdout=subprocess.PIPE,
-                                     stderr=subprocess.STDOUT, text=True, start_new_session=True)
-        first = self.proc.stdout.readline()
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "dsarsa.deploy.cli", "up", *flags, "--out", str(self.out)],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            start_new_session=True,
+        )
+        self.output = Output(self.proc.stdout)
+        self.lines = self.output.lines
+        first = wait_for(
+            lambda: self.lines[:1] or self.output.done,
+            self.progress,
+            what="`dsarsa up` to start",
+            dump=self.output.text,
+        )[0]
         assert first.startswith("dsarsa up: run "), first
         self.run_id = first.split()[3].rstrip(",")
         self.endpoint = first.split("router ")[1].split(",")[0]
-        self.lines = [first]
 
-    def finish(self, timeout: float = 90) -> tuple[int, dict]:
-        rest, _ = self.proc.communicate(timeout=timeout)
-        self.lines.append(rest)
+    def progress(self) -> tuple[int, int]:
+        return self.output.chars, tree_bytes(self.run_dir, self.out)
+
+    def finish(self) -> tuple[int, dict]:
+        wait_for(
+            lambda: self.proc.poll() is not None and self.output.done,
+            self.progress,
+            what="`dsarsa up` to end",
+            dump=self.output.text,
+        )
         return self.proc.returncode, json.loads(self.out.read_text())
 
     def close(self) -> None:
         if self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGTERM)
-            self.proc.wait(20)
+            stop(self.proc, grace=60.0)  # up SIGKILLs its roles 2 x 5 s after its SIGTERM
+        path = self.run_dir / "pids.json"
+        left = left_behind(json.loads(path.read_text()) if path.exists() else {})
+        for p in left.values():
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p, signal.SIGKILL)
+        assert not left, f"processes left behind after {GRACE:g} s: {describe(left)}\n{self.output.text()}"
 
 
 @pytest.fixture
@@ -215,6 +256,7 @@ def secure(tmp_path):
     def start(*flags: str) -> SecureUp:
         started.append(SecureUp(tmp_path, *flags))
         return started[-1]
+
     yield start
     for u in started:
         u.close()
@@ -224,7 +266,7 @@ RUN = ("--world", "cliff", "--kmax", "3", "--steps", "12000", "--runs", "1", "--
 
 
 @pytest.mark.distributed
-@pytest.mark.timeout(180)
+@pytest.mark.timeout(HANG_CAP)  # its waits give up on a stall (tests/conftest.py); this is for a hang elsewhere
 def test_outsiders_are_refused_and_a_slave_cannot_speak_for_another(secure, tmp_path):
     u = secure(*RUN)
     # A valid slave-1 certificate: it connects, but subscribing to ** shows it nothing,
@@ -244,7 +286,7 @@ def test_outsiders_are_refused_and_a_slave_cannot_speak_for_another(secure, tmp_
     assert rc == 0, "".join(u.lines)
     assert data["distributed"]["error"] is None
     drops = data["distributed"]["drops"]
-    assert all(not d for d in drops.values()), drops      # nothing forged even reached a role
+    assert all(not d for d in drops.values()), drops  # nothing forged even reached a role
     ref = tmp_path / "ref.json"
     assert main(["run", *RUN, "--out", str(ref)]) == 0
     ours, theirs = data["runs"][0], json.loads(ref.read_text())["runs"][0]
@@ -256,28 +298,52 @@ def test_an_expired_or_not_yet_valid_certificate_is_a_clear_one_line_error(tmp_p
     a = Authority.open(tmp_path)
     for name, window in (("expired", (-10, -1)), ("future", (1, 10))):
         path = tmp_path / f"{name}.json"
-        a.issue("slave-1", not_before=NOW + dt.timedelta(days=window[0]),
-                not_after=NOW + dt.timedelta(days=window[1])).save(path)
-        proc = subprocess.run([sys.executable, "-m", "dsarsa.deploy.cli", "slave", "--k", "1",
-                               "--run-id", "r", "--connect", "tls/127.0.0.1:9", "--credentials", str(path)],
-                              cwd=ROOT, capture_output=True, text=True, timeout=60)
+        a.issue(
+            "slave-1", not_before=NOW + dt.timedelta(days=window[0]), not_after=NOW + dt.timedelta(days=window[1])
+        ).save(path)
+        proc = run(
+            [
+                sys.executable,
+                "-m",
+                "dsarsa.deploy.cli",
+                "slave",
+                "--k",
+                "1",
+                "--run-id",
+                "r",
+                "--connect",
+                "tls/127.0.0.1:9",
+                "--credentials",
+                str(path),
+            ],
+            cwd=ROOT,
+        )
         assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
         assert ("expired at" if name == "expired" else "not valid before") in proc.stderr, proc.stderr
 
 
-@pytest.mark.parametrize("argv, fragment", [
-    (["slave", "--k", "1", "--run-id", "r", "--connect", "tcp/127.0.0.1:9"], "needs --credentials BUNDLE or"),
-    (["slave", "--k", "1", "--run-id", "r", "--connect", "tls/127.0.0.1:9", "--insecure"],
-     "--insecure the bus is tcp/HOST:PORT"),
-    (["router", "--listen", "tls/127.0.0.1:9", "--insecure", "--acl", "x.json"], "--acl needs TLS"),
-    (["up", "--world", "cliff", "--steps", "5", "--listen", "tcp/127.0.0.1:9"], "plain tcp/ needs --insecure"),
-    (["credentials", "issue", "--run", "nowhere", "--role", "slave", "--k", "1", "--out", "b.json"],
-     "holds no credentials"),
-    (["slave", "--k", "1", "--run-id", "r", "--connect", "tcp/127.0.0.1:9#x=1", "--insecure"],
-     "no #options or ?metadata"),
-    (["up", "--world", "cliff", "--steps", "5", "--listen", "tls/[::1]:9"], "IPv6 literal"),
-    (["up", "--world", "cliff", "--steps", "5", "--listen", "tls/0.0.0.0:9"], "not a wildcard"),
-])
+@pytest.mark.parametrize(
+    "argv, fragment",
+    [
+        (["slave", "--k", "1", "--run-id", "r", "--connect", "tcp/127.0.0.1:9"], "needs --credentials BUNDLE or"),
+        (
+            ["slave", "--k", "1", "--run-id", "r", "--connect", "tls/127.0.0.1:9", "--insecure"],
+            "--insecure the bus is tcp/HOST:PORT",
+        ),
+        (["router", "--listen", "tls/127.0.0.1:9", "--insecure", "--acl", "x.json"], "--acl needs TLS"),
+        (["up", "--world", "cliff", "--steps", "5", "--listen", "tcp/127.0.0.1:9"], "plain tcp/ needs --insecure"),
+        (
+            ["credentials", "issue", "--run", "nowhere", "--role", "slave", "--k", "1", "--out", "b.json"],
+            "holds no credentials",
+        ),
+        (
+            ["slave", "--k", "1", "--run-id", "r", "--connect", "tcp/127.0.0.1:9#x=1", "--insecure"],
+            "no #options or ?metadata",
+        ),
+        (["up", "--world", "cliff", "--steps", "5", "--listen", "tls/[::1]:9"], "IPv6 literal"),
+        (["up", "--world", "cliff", "--steps", "5", "--listen", "tls/0.0.0.0:9"], "not a wildcard"),
+    ],
+)
 def test_insecure_use_must_be_asked_for_and_is_checked(argv, fragment, tmp_path, capsys):
     rc = main([*argv, *(["--out", str(tmp_path / "o.json")] if argv[0] == "up" else [])])
     err = capsys.readouterr().err
@@ -287,8 +353,12 @@ def test_insecure_use_must_be_asked_for_and_is_checked(argv, fragment, tmp_path,
 
 def test_the_router_refuses_a_policy_that_would_not_enforce(tmp_path):
     from dsarsa.deploy.router import load_policy
-    for doc in ({"default_permission": "deny"}, {"enabled": False, "default_permission": "deny"},
-                {"enabled": True, "default_permission": "allow", "subjects": [{}]}):
+
+    for doc in (
+        {"default_permission": "deny"},
+        {"enabled": False, "default_permission": "deny"},
+        {"enabled": True, "default_permission": "allow", "subjects": [{}]},
+    ):
         p = tmp_path / "acl.json"
         p.write_text(json.dumps(doc))
         with pytest.raises(ConfigError, match="enabled true, default_permission deny"):
@@ -298,6 +368,7 @@ def test_the_router_refuses_a_policy_that_would_not_enforce(tmp_path):
 
 def load_policy_ok(tmp_path) -> bool:
     from dsarsa.deploy.router import load_policy
+
     p = tmp_path / "good.json"
     p.write_text(json.dumps(access_control(Keys("r"), [0])))
     return load_policy(str(p))["enabled"] is True
@@ -307,17 +378,36 @@ def test_credentials_issue_never_replaces_a_device_or_fifo(tmp_path, capsys):
     Authority.open(tmp_path / "run")
     fifo = tmp_path / "fifo"
     os.mkfifo(fifo)
-    rc = main(["credentials", "issue", "--run", str(tmp_path / "run"), "--role", "slave", "--k", "1",
-               "--out", str(fifo)])
+    rc = main(
+        ["credentials", "issue", "--run", str(tmp_path / "run"), "--role", "slave", "--k", "1", "--out", str(fifo)]
+    )
     err = capsys.readouterr().err
     assert rc == 2 and "exists and is not a regular file" in err and fifo.exists()
 
 
 @pytest.mark.distributed
 def test_insecure_says_so_on_its_first_line(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "dsarsa.deploy.cli", "up", "--insecure", "--world", "cliff",
-                           "--kmax", "1", "--steps", "50", "--runs", "1", "--out", str(tmp_path / "o.json")],
-                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    proc = run(
+        [
+            sys.executable,
+            "-m",
+            "dsarsa.deploy.cli",
+            "up",
+            "--insecure",
+            "--world",
+            "cliff",
+            "--kmax",
+            "1",
+            "--steps",
+            "50",
+            "--runs",
+            "1",
+            "--out",
+            str(tmp_path / "o.json"),
+        ],
+        cwd=ROOT,
+        watch=[tmp_path],
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     first = proc.stdout.splitlines()[0]
     assert first.startswith("dsarsa up: INSECURE"), first
