@@ -12,7 +12,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -20,6 +19,7 @@ import pytest
 from dsarsa.deploy.argparser import ArgumentParser
 from dsarsa.deploy.cli import main
 from dsarsa.deploy.up import UP_FILE, add_arguments, save_flags
+from tests.conftest import HANG_CAP, Output, left_behind, tree_bytes, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 FAULT = ("--world", "cliff", "--delay", "5", "--kmax", "5", "--steps", "1000", "--runs", "2")
@@ -101,14 +101,6 @@ def test_resume_takes_a_flag_equal_to_up_json_and_then_every_flag_from_there(tmp
 # -- a whole tree killed, then `dsarsa up --resume RUN_DIR` alone ---------------------------
 
 
-def alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    return True
-
-
 def pids(run_dir: Path) -> dict[str, int]:
     path = run_dir / "pids.json"
     return json.loads(path.read_text()) if path.exists() else {}
@@ -120,7 +112,7 @@ def stop_all(procs: list[subprocess.Popen], run_dir: Path) -> dict[str, int]:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(20)
-    left = {n: p for n, p in pids(run_dir).items() if alive(p)}
+    left = left_behind(pids(run_dir))
     for p in left.values():
         os.killpg(p, signal.SIGKILL)
     return left
@@ -132,7 +124,7 @@ def dump(text: str, run_dir: Path) -> str:
 
 
 @pytest.mark.distributed
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(HANG_CAP)  # its waits give up on a stall (tests/conftest.py); this is for a hang elsewhere
 def test_a_whole_tree_killed_mid_run_resumes_with_resume_alone_and_equals_run(tmp_path):
     first = tmp_path / "first"  # up runs here with a relative --out ...
     first.mkdir()
@@ -146,18 +138,22 @@ def test_a_whole_tree_killed_mid_run_resumes_with_resume_alone_and_equals_run(tm
         text=True,
         start_new_session=True,
     )
-    procs, lines = [up], []
+    said = Output(up.stdout)
+    procs = [up]
+    text = ""
     try:
-        while (line := up.stdout.readline()) and "run 0 step 500 " not in line:
-            lines.append(line)
-        assert line, dump("".join(lines), run_dir)
+        wait_for(
+            lambda: any("run 0 step 500 " in line for line in said.lines) or said.done,
+            lambda: (said.chars, tree_bytes(run_dir)),
+            what="run 0 step 500",
+            dump=lambda: dump(said.text(), run_dir),
+        )
+        assert not said.done, dump(said.text(), run_dir)
         tree = pids(run_dir)
         for p in [up.pid, *tree.values()]:  # every process of the run at once, up included
             os.kill(p, signal.SIGKILL)
-        up.wait(10)
-        deadline = time.monotonic() + 10
-        while any(alive(p) for p in tree.values()) and time.monotonic() < deadline:
-            time.sleep(0.1)
+        up.wait()
+        assert not left_behind(tree), dump(said.text(), run_dir)
         assert not (first / "out.json").exists() or "runs" in json.loads((first / "out.json").read_text())
 
         again = subprocess.Popen(
@@ -169,7 +165,14 @@ def test_a_whole_tree_killed_mid_run_resumes_with_resume_alone_and_equals_run(tm
             start_new_session=True,
         )
         procs.append(again)
-        text, _ = again.communicate(timeout=180)
+        resumed = Output(again.stdout)
+        wait_for(
+            lambda: again.poll() is not None and resumed.done,
+            lambda: (resumed.chars, tree_bytes(run_dir, first / "out.json")),
+            what="the resumed run to end",
+            dump=lambda: dump(resumed.text(), run_dir),
+        )
+        text = resumed.text()
     finally:
         left = stop_all(procs, run_dir)
     assert again.returncode == 0 and not left, dump(text, run_dir)
