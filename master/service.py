@@ -833,13 +833,15 @@ class MasterService:
         return RunOutput(core.record, rep.lags), extra
 
     def stop(self, reason: str) -> None:
-        """Stop every role: Stop, sent again every --resend-ms (at least 0.5 s) while a
-        present role's DropReport is missing, for 2 s (dsarsa up's SIGTERM comes after)."""
+        """Stop every role: Stop, sent again every --resend-ms (at least 0.5 s) while the
+        DropReport of a role present when Stop was first sent is missing, for 2 s (dsarsa
+        up's SIGTERM comes after). The roles are taken once, at the first Stop: a role
+        reports and then exits, and its token may vanish before its report is read."""
         self.members, self.stopping = set(), True
         deadline = self.clock() + 2.0
+        want = {"env" if r == "env" else f"slave{k}" for r, k in self.present if r in ("env", "slave")}
 
         def missing() -> set[str]:
-            want = ({"env"} if ENV in self.present else set()) | {f"slave{k}" for r, k in self.present if r == "slave"}
             return want - self.reports.keys()
 
         while True:

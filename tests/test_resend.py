@@ -657,3 +657,24 @@ def test_a_lost_stop_is_sent_again_until_every_role_has_reported():
     svc.stop("done")
     assert lost[0] == 1
     assert set(svc.reports) == {"env", "slave0", "slave1", "slave2"}
+
+
+def test_stop_waits_for_the_report_of_a_role_whose_token_vanished_before_it_was_read():
+    """A role reports on Stop and exits: its token may vanish before its report is read.
+    The roles whose reports Stop waits for are those present when it was first sent."""
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=50, runs=1).resolve()
+    keys = Keys(RID)
+    svc, bus, _ = wire(cfg, 0.0)
+    svc.run_one(0)
+    assert {("env", 0), ("slave", 0), ("slave", 1), ("slave", 2)} <= svc.present
+    original = bus.deliver
+
+    def deliver(key, payload):
+        if key == keys.stop:  # every token is seen gone before any report
+            gone = [keys.alive_env, *(keys.alive_slave(k) for k in cfg.slave_ks)]
+            bus.to_master.items.extendleft(Received(who, alive=False) for who in reversed(gone))
+        original(key, payload)
+
+    bus.deliver = deliver
+    svc.stop("done")
+    assert set(svc.reports) == {"env", "slave0", "slave1", "slave2"}
