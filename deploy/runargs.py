@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import os
+import tempfile
 from pathlib import Path
 
 from dsarsa.common.config import ALGOS, RunConfig
@@ -89,11 +91,10 @@ def check_out_path(path: str, suffix: str = ".json") -> Path:
         raise ConfigError(f"--out folder {str(parent)!r} does not exist")
     if p.is_dir():
         raise ConfigError(f"--out {path!r} is a folder")
-    try:  # the atomic write's temporary file, made and removed now
-        tmp = p.with_name(p.name + ".tmp")
-        with open(tmp, "x"):
-            pass
-        tmp.unlink()
+    try:  # a temporary file as the atomic write makes one (common.fileio), made and removed now
+        fd, tmp = tempfile.mkstemp(dir=parent, prefix=f".{p.name}.", suffix=".tmp")
+        os.close(fd)
+        os.unlink(tmp)
     except OSError as exc:
         raise ConfigError(f"--out {path!r} cannot be written ({exc.strerror or exc})") from None
     return p

@@ -272,3 +272,35 @@ def test_version_is_one_line_of_the_code_and_its_versions_and_imports_no_zenoh()
     assert here["commit"] is None or f"commit {here['commit'][:12]}" in line, line
     script = subprocess.run([sys.executable, "-m", "dsarsa.deploy.cli", "--version"], capture_output=True, text=True)
     assert script.returncode == 0 and script.stdout == proc.stdout and script.stderr == ""
+
+
+def test_a_leftover_temporary_file_beside_out_does_not_block_a_run(tmp_path):
+    """Writes go through uniquely named temporary files, so a stale OUT.json.tmp (left by a
+    crash) neither blocks the write check nor the write."""
+    from dsarsa.deploy.runargs import check_out_path
+
+    out = tmp_path / "a.json"
+    (tmp_path / "a.json.tmp").write_text("")
+    assert check_out_path(str(out)) == out
+    assert (
+        main(
+            [
+                "run",
+                "--world",
+                "cliff",
+                "--delay",
+                "1",
+                "--algo",
+                "sarsa",
+                "--steps",
+                "20",
+                "--runs",
+                "1",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    assert json.loads(out.read_text())["runs"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "a.json.tmp"]
