@@ -9,14 +9,13 @@ of Acme's EnvironmentLoop. The master service answers the same loop with message
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from functools import lru_cache
 
 from dsarsa.common.config import RunConfig
 from dsarsa.common.messages import Command
 from dsarsa.common.protocols import Learner, Spaces
 from dsarsa.common.seeding import run_seed
 from dsarsa.common.wire import EpisodeStart
-from dsarsa.envsvc.build import build_env, build_world, spaces_of, world_spaces
+from dsarsa.envsvc.build import build_env, spaces_of, world_spaces
 from dsarsa.master.build import build_loop, build_master
 from dsarsa.master.loop import Finished, Observer
 from dsarsa.master.results import RunOutput
@@ -28,19 +27,14 @@ def check_config(cfg: RunConfig) -> Spaces:
     """The checks a resolved config cannot make alone, made once before any work: the world
     exists (a maze file reads and parses), the prefill is one of its actions, and the
     learners fit it (R_max for MBS+R-max, the model-size rule). Returns its Spaces."""
-    spaces = spaces_of(build_world(cfg))
+    spaces = world_spaces(cfg)
     check_learners(cfg, spaces)
     return spaces
 
 
-@lru_cache(maxsize=8)
-def _spaces(cfg: RunConfig) -> Spaces:
-    return world_spaces(cfg)
-
-
 def replay_learner(cfg: RunConfig, seed: int) -> Learner:
     """Every slave of run `seed` in one learner, for master.replay's proposal check."""
-    return build_learner(cfg, _spaces(cfg), seed)
+    return build_learner(cfg, world_spaces(cfg), seed)
 
 
 def run_once(

@@ -77,7 +77,6 @@ class Replayer:
     def __init__(self, path: Path, learners: LearnerFactory | None = None, env_replay: DeriveEnv | None = None):
         self.out = Replay(path)
         self.learners, self.env_replay = learners, env_replay
-        self.check = learners is not None
         self.run = -1
         self.cfg: RunConfig | None = None
         self.seed = 0
@@ -158,7 +157,8 @@ class Replayer:
             self.bad(f"{where}: a step with no {'command' if ks else 'proposals'}")
         if ks != sorted(set(ks)) or not set(ks) <= set(self.cfg.slave_ks):
             self.bad(f"{where}: proposals of slaves {ks}, and the run's slaves are {self.cfg.slave_ks}")
-        for p in st.proposals if self.check else ():
+        checked = self.learner is not None
+        for p in st.proposals if checked else ():
             q = mine[p.k]
             if (p.action, p.confidence) != (q.action, q.confidence):
                 out.differ(
@@ -167,7 +167,7 @@ class Replayer:
                     f"{p.confidence!r} in the journal; its learner proposes action "
                     f"{q.action} with confidence {q.confidence!r}",
                 )
-        out.checked += len(ks) if self.check else 0
+        out.checked += len(ks) if checked else 0
         self.request = cmd = self.loop.on_proposals(st.proposals)
         assert isinstance(cmd, Command) and self.core.chosen is not None, "a decided step has a command"
         add_request(self.requests, cmd)
