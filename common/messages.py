@@ -17,7 +17,9 @@ frozen dataclass costs four times as much to build, and every step builds kmax+2
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import overload
 
 NO_ACTION = -1
 
@@ -69,3 +71,34 @@ class Command:
     episode: int
     step: int
     action: int
+
+
+class Proposals(Sequence[Proposal]):
+    """One step's proposals of a bank of slaves, as parallel lists (no object per slave):
+    a Sequence of Proposal to whoever reads it as one, and its lists to the master's
+    choice. `ks` is strictly increasing."""
+
+    __slots__ = ("episode", "step", "ks", "actions", "confidences")
+
+    def __init__(self, episode: int, step: int, ks: Sequence[int], actions: list[int], confidences: list[float]):
+        self.episode, self.step, self.ks, self.actions, self.confidences = episode, step, ks, actions, confidences
+
+    def __len__(self) -> int:
+        return len(self.ks)
+
+    @overload
+    def __getitem__(self, i: int) -> Proposal: ...
+    @overload
+    def __getitem__(self, i: slice) -> list[Proposal]: ...
+    def __getitem__(self, i: int | slice) -> Proposal | list[Proposal]:
+        if isinstance(i, slice):
+            return [self[j] for j in range(len(self.ks))[i]]
+        return Proposal(self.episode, self.step, self.ks[i], self.actions[i], self.confidences[i])
+
+    def __repr__(self) -> str:
+        return f"Proposals({list(self)!r})"
+
+    def __eq__(self, other: object) -> bool:
+        if isinstance(other, Sequence):
+            return list(self) == list(other)
+        return NotImplemented

@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from dsarsa.common.messages import Proposal
+from dsarsa.common.messages import Proposal, Proposals
 
 
 class Master:
@@ -19,6 +19,8 @@ class Master:
         self.rng = rng
 
     def choose(self, proposals: Sequence[Proposal]) -> Proposal:
+        if type(proposals) is Proposals:
+            return proposals[self._pick(proposals.confidences)]  # ks increasing: index order is k order
         if not proposals:
             raise ValueError("no proposal to choose from")
         if len(proposals) == 1:
@@ -29,4 +31,14 @@ class Master:
             return tied[0]
         # Ties are taken in order of k, so the draw does not depend on arrival order.
         tied.sort(key=lambda p: p.k)
+        return tied[int(self.rng.integers(len(tied)))]
+
+    def _pick(self, confidences: list[float]) -> int:
+        """`choose` on a bank's confidences, in order of k: the index of the chosen one."""
+        if not confidences:
+            raise ValueError("no proposal to choose from")
+        best = max(confidences)
+        if confidences.count(best) == 1:
+            return confidences.index(best)
+        tied = [i for i, c in enumerate(confidences) if c == best]
         return tied[int(self.rng.integers(len(tied)))]

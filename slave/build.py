@@ -15,7 +15,6 @@ from dsarsa.common.seeding import generator
 from dsarsa.slave.bank import DSarsaBank, LearnerOptions
 from dsarsa.slave.mbs import MbsRmax
 from dsarsa.slave.policies import Policy
-from dsarsa.slave.single import Slave
 
 
 def rmax_reward(cfg: RunConfig, spaces: Spaces) -> float | None:
@@ -67,10 +66,16 @@ def learner_options(cfg: RunConfig) -> LearnerOptions:
 
 
 def build_learner(
-    cfg: RunConfig, spaces: Spaces, seed: int, ks: Sequence[int] | None = None, options: LearnerOptions | None = None
+    cfg: RunConfig,
+    spaces: Spaces,
+    seed: int,
+    ks: Sequence[int] | None = None,
+    options: LearnerOptions | None = None,
+    compiled: bool = True,
 ) -> Learner:
     """One learner object for the slaves `ks` (default: all of the run's slaves);
-    `options` replaces the ones the config gives (for diagnostics).
+    `options` replaces the ones the config gives (for diagnostics); `compiled` runs
+    Algorithm 1's kernel compiled rather than interpreted (the same bits).
 
     Each slave k draws from generator(seed, 'slave', k) whatever else shares its object,
     so a bank of 16 and 16 banks of one are the same slaves.
@@ -95,6 +100,5 @@ def build_learner(
             terminal_update=cfg.terminal_update,
         )
     options = options or learner_options(cfg)
-    if len(ks) == 1:  # one slave: the scalar form, bitwise the same
-        return Slave(spaces.n_states, spaces.n_actions, ks[0], options, generator(seed, "slave", ks[0]))
-    return DSarsaBank(spaces.n_states, spaces.n_actions, ks, options, [generator(seed, "slave", k) for k in ks])
+    rngs = [generator(seed, "slave", k) for k in ks]
+    return DSarsaBank(spaces.n_states, spaces.n_actions, ks, options, rngs, compiled=compiled)

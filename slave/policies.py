@@ -1,4 +1,5 @@
-"""Action policies π over rows of Q, vectorised over a stack of slaves.
+"""Action policies π over rows of Q, vectorised over a stack of slaves (MBS+R-max's; the
+dSARSA(λ)k bank selects with slave/kernel.select, which the tests hold equal to this).
 
 Every decision consumes exactly two uniforms from the deciding slave's own stream, so a
 slave draws the same numbers whether it runs alone or stacked with others.
@@ -44,37 +45,18 @@ class Policy:
             return np.where(explore, (u0 * q.shape[1]).astype(np.int64), greedy)
         return greedy
 
-    def select_one(self, q: list[float], u0: float, u1: float) -> int:
-        """`select` for one row, on Python floats: the same operations in the same order
-        (softmax's exp is numpy's, so that both give the same bits)."""
-        if self.kind == "softmax":
-            top = max(q)
-            beta = self.param
-            cum, total = [], 0.0
-            for w in np.exp([beta * (x - top) for x in q]).tolist():
-                total += w
-                cum.append(total)
-            cut = u0 * total
-            return next((i for i, c in enumerate(cum) if c > cut), 0)
-        if self.kind == "egreedy" and u1 < self.param:
-            return int(u0 * len(q))
-        top = max(q)
-        ties = [i for i, x in enumerate(q) if x == top]
-        return ties[int(u0 * len(ties))] if ties else 0  # no ties only if q holds nan: select's 0
-
 
 class UniformStream:
     """Two uniforms per decision for each of a stack of slaves, drawn in blocks from each
     slave's own Generator (block size does not change the numbers a slave sees)."""
 
-    __slots__ = ("rngs", "block", "_buf", "_pos", "_list")
+    __slots__ = ("rngs", "block", "_buf", "_pos")
 
     def __init__(self, rngs: list[np.random.Generator], block: int = 512):
         self.rngs = rngs
         self.block = block
         self._buf = np.empty((len(rngs), block, 2))
         self._pos = block
-        self._list: list[list[float]] = []  # next_one's block, as Python floats
 
     def next(self) -> np.ndarray:
         if self._pos == self.block:
@@ -84,12 +66,3 @@ class UniformStream:
         u = self._buf[:, self._pos]
         self._pos += 1
         return u
-
-    def next_one(self) -> tuple[float, float]:
-        """next() for a stream of one slave, as Python floats."""
-        if self._pos == self.block:
-            self._list = self.rngs[0].random((self.block, 2)).tolist()
-            self._pos = 0
-        u = self._list[self._pos]
-        self._pos += 1
-        return u[0], u[1]

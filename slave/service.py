@@ -47,7 +47,7 @@ class SlaveService(ControlRole):
             return
         spaces = Spaces(*start.spaces)  # the world's sizes, from the master
         check_learners(cfg, spaces)  # the model-size rule (may refuse)
-        learner = build_learner(cfg, spaces, start.seed, [self.k])  # Alg. 2 line 3 (may refuse)
+        learner = build_learner(cfg, spaces, start.seed, [self.k], compiled=False)  # Alg. 2 line 3 (may refuse)
         self.run, self.learner = run, learner
         self.built = (cfg, spaces, start.seed)
         self.limits = Limits(spaces.n_states, spaces.n_actions, max(cfg.slave_ks))
@@ -92,7 +92,7 @@ class SlaveService(ControlRole):
         if rep.first == 0:  # the stream from its start: a fresh learner takes it
             assert self.built is not None, "handle() passes a replay only once a run is built"
             cfg, spaces, seed = self.built
-            self.learner = build_learner(cfg, spaces, seed, [self.k])
+            self.learner = build_learner(cfg, spaces, seed, [self.k], compiled=False)
             self.expect, self.last_fb, self.answer, self.replayed = (0, 0), None, [], 0
         if rep.first != self.replayed:
             self.drop(
