@@ -43,6 +43,7 @@ class EnvCore:
         self.state = -1
         self.global_step = 0
         self.lags: list[int] = []
+        self._n_actions = world.n_actions
 
     @property
     def exhausted(self) -> bool:
@@ -61,22 +62,22 @@ class EnvCore:
         return (self.max_steps is not None and self.step_index >= self.max_steps) or self.exhausted
 
     def valid_action(self, action: int) -> bool:
-        return isinstance(action, int) and 0 <= action < self.world.n_actions
+        return isinstance(action, int) and 0 <= action < self._n_actions
 
     def step(self, command: Command) -> Observation:
         """Apply the action due now (sent k steps ago, or the prefill); report step n+1."""
-        if command.episode != self.episode or command.step != self.step_index:
+        n, action = self.step_index, command.action
+        if command.episode != self.episode or command.step != n:
             raise ValueError(
-                f"command for episode {command.episode} step {command.step}, "
-                f"expected episode {self.episode} step {self.step_index}"
+                f"command for episode {command.episode} step {command.step}, expected episode {self.episode} step {n}"
             )
-        if not self.valid_action(command.action):
-            raise ValueError(f"action must be in [0, {self.world.n_actions}), got {command.action!r}")
-        applied, sent = self.line.send(command.action, self.step_index, self.global_step)
-        self.lags.append(-1 if sent is None else self.step_index - sent)
+        if not (isinstance(action, int) and 0 <= action < self._n_actions):
+            raise ValueError(f"action must be in [0, {self._n_actions}), got {action!r}")
+        applied, sent = self.line.send(action, n, self.global_step)
+        self.lags.append(-1 if sent is None else n - sent)
         self.state, reward, done, truncated = self.world.step(self.state, applied, self.rng)
-        self.step_index += 1
+        self.step_index = n = n + 1
         self.global_step += 1
-        return Observation(
-            self.episode, self.step_index, self.state, reward, done, (not done) and (truncated or self._truncated())
-        )
+        if not truncated:
+            truncated = (self.max_steps is not None and n >= self.max_steps) or self.exhausted
+        return Observation(self.episode, n, self.state, reward, done, (not done) and truncated)

@@ -84,6 +84,11 @@ class Maze(FuncWorld):
     def terminal(self, state: int) -> bool:
         return state in self.goals
 
+    def step(self, state: int, action: int | None, rng: np.random.Generator) -> tuple[int, float, bool, bool]:
+        """FuncWorld.step with its three calls inlined (the per-step path)."""
+        after = state if action is None else self.table[state][action]
+        return after, self.step_reward, after in self.goals, False
+
     def distances(self) -> np.ndarray:
         """Shortest number of moves from each state to the nearest goal (BFS)."""
         before: list[list[int]] = [[] for _ in range(self.n_states)]  # s -> states one move before

@@ -37,6 +37,7 @@ from dsarsa.slave import kernel as K_
 from dsarsa.slave.compiled import load
 from dsarsa.slave.policies import Policy
 
+
 @dataclass(frozen=True)
 class LearnerOptions:
     """The paper's inputs to Algorithm 1 plus the choices it leaves open."""
@@ -88,8 +89,6 @@ def check_next(fb: Feedback, episode: int, last: int) -> None:
         )
 
 
-
-
 #: The kernel's policy code of each Policy kind.
 POLICY_CODES = {"greedy": K_.GREEDY, "softmax": K_.SOFTMAX, "egreedy": K_.EGREEDY}
 
@@ -128,8 +127,8 @@ class DSarsaBank:
         while H < ks[-1] + 3:
             H *= 2
         self._sizes = K, S, A, H, W
-        ks_at, _, _, _, self._out, _, _, st_size = K_.int_layout(K, H, W)
-        self._conf, _, _, _, _, fs_size = K_.float_layout(K, H, A)
+        ks_at, hits, tries, wsum, self._out, sr, ar, st_size = K_.int_layout(K, H, W)
+        self._conf, rr, ad, dif, cum, fs_size = K_.float_layout(K, H, A)
         self._Q = self._buf(K * S * A, 0.0)  # lines 1-3
         # Unseen pairs predict s itself (our choice, the paper is silent); ties in P̂ go to
         # the lowest state index (our choice).
@@ -144,6 +143,9 @@ class DSarsaBank:
         self._hk, self._hv = self._buf(size, K_.EMPTY), self._buf(size, 0)
         st = self._st = self._buf(st_size, 0)
         st[K_.K_], st[K_.S_], st[K_.A_], st[K_.H_], st[K_.W_], st[K_.B_] = K, S, A, H, W, B
+        st[K_.KS], st[K_.HITS], st[K_.TRIES], st[K_.WSUM], st[K_.OUT] = ks_at, hits, tries, wsum, self._out
+        st[K_.SR], st[K_.AR], st[K_.WIN] = sr, ar, ar + H
+        st[K_.CONF], st[K_.RR], st[K_.AD], st[K_.DIF], st[K_.CUM] = self._conf, rr, ad, dif, cum
         st[K_.UPOS] = B  # the first proposal draws the first block
         st[K_.POLICY] = POLICY_CODES[options.policy.kind]
         st[K_.FLAGS] = (
@@ -162,6 +164,8 @@ class DSarsaBank:
         self._U = self._buf(K * B * 2, 0.0)
         self._n = -1  # the last step observed
         self.episode = -1
+        self._observe = self._kernel.observe
+        self._bind()
 
     def _buf(self, n: int, fill: float | int) -> Any:
         """A buffer of the kernel's mode: a numpy array compiled, a list interpreted."""
@@ -175,24 +179,46 @@ class DSarsaBank:
         n = fb.step
         if n == 0:  # lines 4-7
             self.episode = fb.episode
-        else:
-            check_next(fb, self.episode, self._n)
+        elif fb.episode != self.episode or n != self._n + 1 or fb.action == NO_ACTION:
+            check_next(fb, self.episode, self._n)  # raises
         self._n = n
-        last = fb.done or fb.truncated
-        observe = self._kernel.observe
-        args = (self._Q, self._ml, self._pos, self._live, self._lv, self._hk, self._hv, self._st, self._fs, self._U)
-        r = observe(*args, n, fb.action, float(fb.reward), fb.state, last, fb.done)
+        done = fb.done
+        last = done or fb.truncated
+        reward = float(fb.reward)
+        r = self._observe(*self._args, n, fb.action, reward, fb.state, last, done)
         while r >= K_.NEED_ROOM:
             self._make_room(r)
-            args = (self._Q, self._ml, self._pos, self._live, self._lv, self._hk, self._hv, self._st, self._fs, self._U)
-            r = observe(*args, n, fb.action, float(fb.reward), fb.state, last, fb.done)
+            r = self._observe(*self._args, n, fb.action, reward, fb.state, last, done)
         if r == K_.NO_PROPOSAL:
             return Proposals(fb.episode, n, (), [], [])
-        K, out, conf = len(self.ks), self._out, self._conf
-        actions, confidences = self._st[out : out + K], self._fs[conf : conf + K]
         if self.compiled:
-            actions, confidences = actions.tolist(), confidences.tolist()
-        return Proposals(fb.episode, n, self.ks, actions, confidences)
+            return Proposals(fb.episode, n, self.ks, self._actions.tolist(), self._confidences.tolist())
+        return Proposals(
+            fb.episode,
+            n,
+            self.ks,
+            self._st[self._out : self._out + len(self.ks)],
+            self._fs[self._conf : self._conf + len(self.ks)],
+        )
+
+    def _bind(self) -> None:
+        """The kernel's buffers as observe passes them (again after any of them grows)."""
+        self._args = (
+            self._Q,
+            self._ml,
+            self._pos,
+            self._live,
+            self._lv,
+            self._hk,
+            self._hv,
+            self._st,
+            self._fs,
+            self._U,
+        )
+        if self.compiled:  # views: observe reads this step's proposals through them
+            K = len(self.ks)
+            self._actions = self._st[self._out : self._out + K]
+            self._confidences = self._fs[self._conf : self._conf + K]
 
     def _make_room(self, need: int) -> None:
         """What observe asked for: the next block of uniforms, or room for this step's new
@@ -220,6 +246,7 @@ class DSarsaBank:
             hk, hv = self._buf(size, K_.EMPTY), self._buf(size, 0)
             self._kernel.rehash(self._hk, self._hv, hk, hv)
             self._hk, self._hv = hk, hv
+        self._bind()
 
     def _grown(self, buf: Any, cap: int, fill: float | int) -> Any:
         """`buf`, lengthened to `cap` entries (the new ones `fill`)."""

@@ -19,8 +19,19 @@ from functools import cache
 from dsarsa.slave import kernel
 
 #: The kernel's functions, callees first.
-FUNCTIONS = ("int_layout", "float_layout", "_slot", "count_of", "rehash", "compact", "select", "_traces", "_add_q", "_learn", "_terminal", "predict",
-             "observe")
+FUNCTIONS = (
+    "_slot",
+    "count_of",
+    "rehash",
+    "compact",
+    "select",
+    "_traces",
+    "_add_q",
+    "_learn",
+    "_terminal",
+    "predict",
+    "observe",
+)
 
 
 @cache

@@ -42,7 +42,10 @@ import math
 # -- st: the header ----------------------------------------------------------------------
 K_, S_, A_, H_, W_, B_ = 0, 1, 2, 3, 4, 5  # sizes: slaves, states, actions, ring, window, block
 NLIVE, HSIZE, UPOS, FLAGS, POLICY = 6, 7, 8, 9, 10  # live traces, counts' keys, next uniform
-HEADER = 16
+# Where the regions start (int_layout's and float_layout's offsets, set once by the bank).
+KS, HITS, TRIES, WSUM, OUT, SR, AR, WIN = 11, 12, 13, 14, 15, 16, 17, 18
+CONF, RR, AD, DIF, CUM = 19, 20, 21, 22, 23
+HEADER = 24
 # FLAGS bits: the options of LearnerOptions.
 PREDICT, CLEAR, EARLY, TERMINAL, GREEDY_WARMUP, SCOPE_EPISODE = 1, 2, 4, 8, 16, 32
 # POLICY codes.
@@ -184,6 +187,11 @@ def _traces(Q, pos, live, lv, st, fs, m, s, n, back, ks, ar, M, SA, A):
 
 def _add_q(Q, live, lv, st, fs, m, ad, SA):
     """Lines 19-20: Q += αδe for the first m slaves (αδ at fs[ad + i])."""
+    if st[K_] == 1:  # one slave (each slave process): no slave to tell apart
+        x = fs[ad]
+        for j in range(st[NLIVE]):
+            Q[live[j]] += x * lv[j]
+        return
     for j in range(st[NLIVE]):
         at = live[j]
         i = at // SA
@@ -194,9 +202,8 @@ def _add_q(Q, live, lv, st, fs, m, ad, SA):
 def _learn(Q, ml, pos, live, lv, hk, hv, st, fs, n):
     """Lines 10-21 and the confidence update, for every slave with n >= k + 2."""
     K, S, A, H, W = st[K_], st[S_], st[A_], st[H_], st[W_]
-    ks, hits, tries, wsum, _, sr, ar, _ = int_layout(K, H, W)
-    win = ar + H
-    conf, rr, ad, dif, _, _ = float_layout(K, H, A)
+    ks, hits, tries, wsum, sr, ar, win = st[KS], st[HITS], st[TRIES], st[WSUM], st[SR], st[AR], st[WIN]
+    conf, rr, ad, dif = st[CONF], st[RR], st[AD], st[DIF]
     M, SA = H - 1, S * A
     m = 0  # line 10: the slaves with n >= k + 2 (a prefix: ks is sorted)
     while m < K and st[ks + m] <= n - 2:
@@ -260,9 +267,8 @@ def _learn(Q, ml, pos, live, lv, hk, hv, st, fs, n):
 def _terminal(Q, pos, live, lv, st, fs, n):
     """The final transition into a terminal s_n: δ = r_n - Q(s_{n-1}, a_{n-k-1}), for the
     slaves with n >= k + 1."""
-    K, S, A, H, W = st[K_], st[S_], st[A_], st[H_], st[W_]
-    ks, _, _, _, _, sr, ar, _ = int_layout(K, H, W)
-    _, rr, ad, _, _, _ = float_layout(K, H, A)
+    K, S, A, H = st[K_], st[S_], st[A_], st[H_]
+    ks, sr, ar, rr, ad = st[KS], st[SR], st[AR], st[RR], st[AD]
     M, SA = H - 1, S * A
     m = 0
     while m < K and st[ks + m] <= n - 1:
@@ -281,11 +287,10 @@ def _terminal(Q, pos, live, lv, st, fs, n):
 def predict(ml, st, n, i):
     """ŝ_{n+k} = Predict(s_n, {a_{n-k}, ..., a_{n-1}}) for slave i (line 22), or s_n where
     it does not predict yet (line 25); n is the step last observed."""
-    K, S, A, H, W = st[K_], st[S_], st[A_], st[H_], st[W_]
-    ks, _, _, _, _, sr, ar, _ = int_layout(K, H, W)
-    M = H - 1
-    s = st[sr + (n & M)]
-    k = st[ks + i]
+    S, A, M = st[S_], st[A_], st[H_] - 1
+    ar = st[AR]
+    s = st[st[SR] + (n & M)]
+    k = st[st[KS] + i]
     flags = st[FLAGS]
     if (flags & PREDICT) != 0 and k > 0 and (n >= k + 2 or (flags & EARLY) != 0):
         base = i * S * A
@@ -304,9 +309,8 @@ def observe(Q, ml, pos, live, lv, hk, hv, st, fs, U, n, action, reward, state, l
         return NEED_ROOM
     if not last and st[UPOS] == B:
         return NEED_UNIFORMS
-    ks, hits, tries, wsum, out, sr, ar, end = int_layout(K, H, W)
-    win = ar + H
-    conf, rr, _, _, cum, _ = float_layout(K, H, A)
+    hits, tries, wsum, out, sr, ar, win = st[HITS], st[TRIES], st[WSUM], st[OUT], st[SR], st[AR], st[WIN]
+    conf, rr, cum = st[CONF], st[RR], st[CUM]
     M = H - 1
     flags = st[FLAGS]
     if n == 0:  # lines 4-7 (and the slaves' t and T)
@@ -321,7 +325,7 @@ def observe(Q, ml, pos, live, lv, hk, hv, st, fs, U, n, action, reward, state, l
                 st[tries + i] = 0
                 st[wsum + i] = 0
                 fs[conf + i] = 0.0
-            for j in range(win, end):
+            for j in range(win, win + K * W):
                 st[j] = 0
     else:
         st[ar + ((n - 1) & M)] = action  # a_{n-1}, executed by the master

@@ -25,7 +25,7 @@ import numpy as np
 
 from dsarsa.common.errors import require
 from dsarsa.common.messages import NO_ACTION, Feedback, Proposal
-from dsarsa.slave.policies import Policy, UniformStream
+from dsarsa.slave.kernel import GREEDY, select
 
 
 class MbsRmax:
@@ -59,11 +59,15 @@ class MbsRmax:
         self.terminal = np.zeros(S, dtype=bool)  # states seen with done: value 0
         # Unseen pairs predict s itself; ties go to the lowest state index (as in the bank).
         self.ml = np.broadcast_to(np.arange(S)[:, None], (S, A)).copy()
+        self._ml = [s for s in range(S) for _ in range(A)]  # ml, flat, as Python ints: the rollouts' table
         self.Q = np.zeros((S, A))
+        self._Q: list[float] = []  # Q, flat, as Python floats: what the action is chosen from
         self.hits = 0
         self.tries = 0
-        self._policy = Policy("greedy")
-        self._uniforms = UniformStream([rng])
+        self.rng = rng
+        self._u: list[list[float]] = []  # the block of uniforms, two per decision (as the bank draws them)
+        self._upos = 0
+        self._scratch = [0.0] * A  # select's (softmax's) scratch
         # The tails of the episode's history, each ending at the last step n observed.
         self._states: list[int] = []  # ..., s_{n-1}, s_n
         self._actions: list[int] = []  # ..., a_{n-2}, a_{n-1}
@@ -85,6 +89,7 @@ class MbsRmax:
             Q = np.where(known, R + self.gamma * (P @ V), v_unknown)
             V = np.where(self.terminal, 0.0, Q.max(axis=1))
         self.Q = Q
+        self._Q = Q.ravel().tolist()
         self.plans += 1
 
     def observe(self, fb: Feedback) -> list[Proposal]:
@@ -113,20 +118,26 @@ class MbsRmax:
                 # a_{n-k-1} is the action that caused s_{n-1} -> s_n
                 s, a, s_next = self._states[-2], self._actions[-self.k - 1], fb.state
                 self.tries += 1
-                self.hits += int(self.ml[s, a] == s_next)
+                A = self.Q.shape[1]
+                self.hits += int(self._ml[s * A + a] == s_next)
                 if self.visits[s, a] < self.k1:
                     self.visits[s, a] += 1
                     self.counts[s, a, s_next] += 1
                     self.reward_sum[s, a] += fb.reward
                     row = self.counts[s, a]
-                    self.ml[s, a] = int(row.argmax())
+                    self.ml[s, a] = self._ml[s * A + a] = int(row.argmax())
                     replan |= self.visits[s, a] == self.k1
             if replan:
                 self._plan()
         if fb.last:
             return []
         s_hat = self._predict(n)
-        action = int(self._policy.select(self.Q[s_hat][None, :], self._uniforms.next())[0])
+        if self._upos == len(self._u):  # 512 decisions' uniforms at a time, as the bank draws them
+            self._u, self._upos = self.rng.random((512, 2)).tolist(), 0
+        u0, u1 = self._u[self._upos]
+        self._upos += 1
+        A = self.Q.shape[1]
+        action = select(self._Q, s_hat * A, A, GREEDY, 0.0, u0, u1, self._scratch, 0)
         conf = self.hits / self.tries if self.tries else 0.0
         return [Proposal(fb.episode, n, self.k, action, conf)]
 
@@ -141,6 +152,7 @@ class MbsRmax:
     def _predict(self, n: int) -> int:
         s, k = self._states[-1], self.k
         if k and (n >= k + 2 or self.early_predict):
+            ml, A = self._ml, self.Q.shape[1]
             for a in self._actions[-k:]:  # a_{max(0,n-k)}, ..., a_{n-1}
-                s = int(self.ml[s, a])
+                s = ml[s * A + a]
         return s

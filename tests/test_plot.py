@@ -308,3 +308,22 @@ def test_the_csv_keeps_every_digit(tmp_path, capsys):
     assert main(["plot", str(tmp_path / "a.json"), "--out", str(tmp_path / "a.png")]) == 0
     rows = read_csv(tmp_path / "a.csv")
     assert float(rows[0]["mean"]) == -1234567.125 and rows[0]["mean"] == "-1234567.125"
+
+
+def test_nanpercentile_columns_equals_numpys_nanpercentile():
+    """The bands' percentiles are np.nanpercentile's numbers, bit for bit, NaN columns included."""
+    import warnings
+
+    import numpy as np
+
+    from dsarsa.deploy.repro.plots import nanpercentile_columns
+
+    rng = np.random.default_rng(1)
+    for _ in range(100):
+        m = rng.normal(size=(int(rng.integers(1, 12)), int(rng.integers(1, 200)))) * rng.uniform(0.1, 1e4)
+        m[rng.random(m.shape) < rng.uniform(0, 0.7)] = np.nan
+        for q in (25, 75):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns
+                want = np.nanpercentile(m, q, axis=0)
+            assert np.array_equal(nanpercentile_columns(m, q), want, equal_nan=True)

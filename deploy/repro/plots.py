@@ -33,10 +33,24 @@ def _plt():
 def _band(ax, x, m: np.ndarray, label: str, color=None):
     """The mean over runs as a line, the 25-75 percentile band over runs shaded."""
     mean = np.nanmean(m, axis=0)
-    q25, q75 = np.nanpercentile(m, 25, axis=0), np.nanpercentile(m, 75, axis=0)
+    q25, q75 = nanpercentile_columns(m, 25), nanpercentile_columns(m, 75)
     (line,) = ax.plot(x, mean, label=label, lw=1.6, color=color)
     ax.fill_between(x, q25, q75, color=line.get_color(), alpha=0.15, lw=0)
     return mean, q25, q75
+
+
+def nanpercentile_columns(m: np.ndarray, q: float) -> np.ndarray:
+    """np.nanpercentile(m, q, axis=0), the same numbers, one np.percentile call for each
+    count of non-NaN values a column has rather than one per column: each column's values
+    (NaNs sorted to the end) meet the same linear interpolation over the same count."""
+    out = np.full(m.shape[1], np.nan)
+    ordered = np.sort(m, axis=0)
+    counts = np.count_nonzero(~np.isnan(m), axis=0)
+    for c in np.unique(counts):
+        if c:
+            cols = np.flatnonzero(counts == c)
+            out[cols] = np.percentile(ordered[:c, cols], q, axis=0)
+    return out
 
 
 def moving(m: np.ndarray, w: int) -> np.ndarray:

@@ -14,7 +14,7 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import replace
 
 from dsarsa.common.config import RunConfig
-from dsarsa.common.messages import Feedback, Proposal
+from dsarsa.common.messages import Feedback, Proposal, Proposals
 from dsarsa.deploy.compose import run_once
 from dsarsa.deploy.repro.metrics import tie_counts, warmup_summary
 from dsarsa.deploy.repro.specs import CurveRun, initial_delay
@@ -54,7 +54,11 @@ class Choices:
 
     def __call__(self, fb: Feedback, proposals: Sequence[Proposal], chosen: Proposal | None) -> None:
         if chosen is not None:
-            self.seen.append((fb.episode, fb.step, chosen.k, {p.k: p.confidence for p in proposals}))
+            if type(proposals) is Proposals:  # a bank's: its lists, no object per slave
+                conf = dict(zip(proposals.ks, proposals.confidences))
+            else:
+                conf = {p.k: p.confidence for p in proposals}
+            self.seen.append((fb.episode, fb.step, chosen.k, conf))
 
 
 class Starts:
