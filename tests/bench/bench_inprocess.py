@@ -1,8 +1,9 @@
-"""Benchmark: in-process steps/s of dsarsa-x (kmax 15) on wmaze, delay 5, one core.
+"""Benchmark: in-process steps/s of dsarsa-x (kmax 15), dsarsa-k and mbs-rmax on wmaze, delay 5, one core.
 
 Run: .venv/bin/python tests/bench/bench_inprocess.py [--steps N] [--repeats R]
-Prints each repeat and the median. Not a timed test: the bar (10,000 steps/s, aim
-25,000) is checked by reading the figure, recorded in the README.
+Prints the process's first run (the compiled kernel's load included) and, after it, each
+repeat and the median. Not a timed test: the targets (100,000, 400,000 and 200,000
+steps/s) are checked by reading the figures, recorded in docs/performance.md.
 """
 
 from __future__ import annotations
@@ -34,6 +35,9 @@ def main() -> None:
     print(f"in-process, wmaze, delay 5, {a.steps} steps, {a.repeats} repeats (steps/s)")
     for name, cfg in cases.items():
         cfg = cfg.resolve()
+        t0 = time.perf_counter()
+        run_once(cfg, 0)
+        print(f"  {name:18s} first run, load included: {time.perf_counter() - t0:.2f} s")
         rates = [measure(cfg) for _ in range(a.repeats)]
         print(f"  {name:18s} median {statistics.median(rates):9,.0f}   runs: {', '.join(f'{r:,.0f}' for r in rates)}")
 

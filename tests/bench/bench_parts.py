@@ -94,7 +94,7 @@ def main() -> None:
     print(f"in-process, wmaze, delay 5, {a.steps} steps, median of {a.repeats} (µs per step)")
     print(f"  {'part':16s} " + " ".join(f"{name:>17s}" for name in CASES))
     rows: dict[str, list[float]] = {}
-    for name, kw in CASES.items():
+    for kw in CASES.values():
         cfg = RunConfig(steps=a.steps, **kw).resolve()  # type: ignore[arg-type]
         run_once(cfg, 0)  # warm: the compiled kernel's load, the caches
         got = [measure(cfg) for _ in range(a.repeats)]
