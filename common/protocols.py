@@ -3,6 +3,7 @@ world (Spaces), a world (World) and a learner (Learner), as typing protocols."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -53,4 +54,4 @@ class Learner(Protocol):
 
     ks: list[int]
 
-    def observe(self, fb: Feedback) -> list[Proposal]: ...
+    def observe(self, fb: Feedback) -> Sequence[Proposal]: ...

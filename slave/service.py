@@ -10,12 +10,13 @@ from __future__ import annotations
 import os
 import signal
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 from dsarsa.common.config import RunConfig
 from dsarsa.common.control import ControlRole
 from dsarsa.common.errors import require
-from dsarsa.common.messages import Feedback
+from dsarsa.common.messages import Feedback, Proposal
 from dsarsa.common.protocols import Learner, Spaces
 from dsarsa.common.transport import DropLog, Inbox, Link, Outbox, Receiver, declare_token, open_session, role_logger
 from dsarsa.common.wire import Ack, Drop, Keys, Limits, Replay, Start
@@ -35,7 +36,7 @@ class SlaveService(ControlRole):
         self.limits: Limits | None = None
         self.expect: tuple[int, int] | None = None  # (episode, step) of the next Feedback
         self.last_fb: Feedback | None = None  # the last Feedback learned, and its answer
-        self.answer: list = []
+        self.answer: Sequence[Proposal | Ack] = []
         self.replayed = 0  # Replay entries learned
 
     def on_start(self, run: int, start: Start) -> None:
