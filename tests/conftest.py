@@ -1,6 +1,7 @@
-"""Shared helpers for the tests that start processes (import them: `from tests.conftest import ...`).
+"""Shared helpers (import them: `from tests.conftest import ...`): the two modes of the
+slave's kernel, and the waits of the tests that start processes.
 
-Their waits give up when nothing has progressed for STALL seconds (a run's journal, logs,
+The waits give up when nothing has progressed for STALL seconds (a run's journal, logs,
 results and output have not grown, a process has used no CPU), not after a fixed budget,
 so a slow or loaded machine only makes them slower. The check that no process is left
 behind gives exiting processes GRACE seconds first, and counts a zombie as gone.
@@ -8,6 +9,7 @@ behind gives exiting processes GRACE seconds first, and counts a zombie as gone.
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import signal
 import subprocess
@@ -16,6 +18,8 @@ import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import TypeVar
+
+import pytest
 
 T = TypeVar("T")
 
@@ -165,3 +169,15 @@ def stop(proc: subprocess.Popen, grace: float = GRACE) -> None:
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
+
+
+NUMBA = importlib.util.find_spec("numba") is not None
+"""Whether numba is importable here: without it a bank asked to run compiled runs its
+kernel interpreted (and says so), so a comparison of the two modes would compare one
+mode with itself."""
+MODES = [
+    pytest.param(True, id="compiled", marks=pytest.mark.skipif(not NUMBA, reason="numba is not importable")),
+    pytest.param(False, id="interpreted"),
+]
+"""The `compiled=` of DSarsaBank, as parameters: the kernel compiled by numba on numpy
+arrays, then interpreted on Python lists."""

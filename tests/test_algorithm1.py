@@ -24,26 +24,27 @@ import pytest
 from dsarsa.common.messages import NO_ACTION, Feedback
 from dsarsa.slave.bank import DSarsaBank, LearnerOptions
 from dsarsa.slave.policies import Policy
-from dsarsa.slave.single import Slave
+from tests.conftest import MODES
 
-SINGLE = False
+COMPILED = True
 
 
-@pytest.fixture(autouse=True, params=["bank", "single"])
-def implementation(request):
-    """Every test runs twice: one-slave learners as DSarsaBank, then as slave.single.Slave."""
-    global SINGLE
-    SINGLE = request.param == "single"
+@pytest.fixture(autouse=True, params=MODES)
+def mode(request):
+    """Every test runs twice: its banks run the kernel compiled (numba, numpy buffers),
+    then interpreted (Python lists)."""
+    global COMPILED
+    COMPILED = request.param
     yield request.param
-    SINGLE = False
+    COMPILED = True
 
 
 def make_bank(ks, n_states=3, n_actions=2, alpha=0.5, gamma=0.5, lam=0.5, policy="greedy", seed=0, **options):
     opt = LearnerOptions(alpha=alpha, gamma=gamma, lam=lam, policy=Policy.parse(policy), **options)
     rngs = [np.random.Generator(np.random.PCG64(seed + i)) for i in range(len(ks))]
-    if SINGLE and len(ks) == 1:
-        return Slave(n_states, n_actions, ks[0], opt, rngs[0])
-    return DSarsaBank(n_states, n_actions, list(ks), opt, rngs)
+    bank = DSarsaBank(n_states, n_actions, list(ks), opt, rngs, compiled=COMPILED)
+    assert bank.compiled == COMPILED  # the mode asked for is the mode that runs
+    return bank
 
 
 class Script:

@@ -216,7 +216,7 @@ def test_the_import_contract_holds():
         ("envsvc/worlds.py", "import zenoh", "only the role services"),
         ("slave/bank.py", "import time", "the pure core does no I/O"),
         ("master/choice.py", "from dsarsa.slave.bank import DSarsaBank", "a role imports only itself"),
-        ("slave/single.py", "from dsarsa.deploy.report import summary", "a role imports only itself"),
+        ("slave/kernel.py", "from dsarsa.deploy.report import summary", "a role imports only itself"),
         ("common/wire.py", "from dsarsa.envsvc.core import EnvCore", "common imports no role"),
         ("common/control.py", "from dsarsa.slave.build import build_learner", "common imports no role"),
         ("master/core.py", "def f():\n    from dsarsa.master.choice import Master", "no deferred imports"),

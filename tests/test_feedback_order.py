@@ -1,6 +1,6 @@
-"""A slave's history grows by one step per Feedback, in order: the stacked bank and the
-single slave refuse the same out-of-order Feedback with the same message, and take the
-right next step after it as if nothing had come."""
+"""A slave's history grows by one step per Feedback, in order: a stacked bank and a bank of
+one, compiled and interpreted, refuse the same out-of-order Feedback with the same
+message, and take the right next step after it as if nothing had come."""
 
 from __future__ import annotations
 
@@ -10,7 +10,6 @@ import pytest
 from dsarsa.common.messages import NO_ACTION, Feedback
 from dsarsa.slave.bank import DSarsaBank, LearnerOptions
 from dsarsa.slave.policies import Policy
-from dsarsa.slave.single import Slave
 
 OPT = LearnerOptions(alpha=0.5, gamma=0.9, lam=0.5, policy=Policy.parse("softmax:1"))
 
@@ -21,9 +20,10 @@ def rng(i: int) -> np.random.Generator:
 
 def learners():
     return {
-        "single": Slave(4, 2, 1, OPT, rng(0)),
+        "interpreted bank of one": DSarsaBank(4, 2, [1], OPT, [rng(0)], compiled=False),
         "bank of one": DSarsaBank(4, 2, [1], OPT, [rng(0)]),
         "bank": DSarsaBank(4, 2, [0, 1, 2], OPT, [rng(i) for i in range(3)]),
+        "interpreted bank": DSarsaBank(4, 2, [0, 1, 2], OPT, [rng(i) for i in range(3)], compiled=False),
     }
 
 
@@ -48,9 +48,9 @@ def test_both_forms_refuse_an_out_of_order_feedback_alike_and_go_on(bad, expecte
         after = learner.observe(Feedback(0, 4, 0, -1.0, 3))
         assert [p.step for p in after] == [4] * len(after) and after, name
     assert set(got.values()) == {f"feedback out of order: {expected}"}, got
-    single, one = learners()["single"], learners()["bank of one"]
-    for learner in (single, one):  # equal proposals after the same refused stream
+    interpreted, one = learners()["interpreted bank of one"], learners()["bank of one"]
+    for learner in (interpreted, one):  # equal proposals after the same refused stream
         learner.observe(Feedback(0, 0, NO_ACTION, 0.0, 0))
         with pytest.raises(ValueError):
             learner.observe(Feedback(0, 2, 1, -1.0, 1))
-    assert single.observe(Feedback(0, 1, 1, -1.0, 1)) == one.observe(Feedback(0, 1, 1, -1.0, 1))
+    assert interpreted.observe(Feedback(0, 1, 1, -1.0, 1)) == one.observe(Feedback(0, 1, 1, -1.0, 1))

@@ -5,15 +5,17 @@
 (b) the delay line applies the action sent k steps earlier, with each prefill.
 (c) a delay schedule applies the k it names from the (global) step it names.
 (d) a whole run is a function of its seed.
-(e) a bank of slaves k = 0..K is K+1 single slaves (slave.single), and a single slave is
-    a bank of one.
+(e) a bank of slaves k = 0..K is K+1 banks of one, and the kernel interpreted on Python
+    lists is the kernel compiled on numpy arrays, bit for bit (slave/kernel.py's `select`
+    included, against the vectorised Policy.select).
 (f) the master takes a most confident proposal; ties are uniform and use its own Generator.
-(g) warmup_bootstrap="greedy" equals a reference subclass whose line 18 bootstraps on
+(g) warmup_bootstrap="greedy" equals a reference bank whose line 18 bootstraps on
     max_a Q(s_{n-1}, a) in the warm-up.
 """
 
 from __future__ import annotations
 
+import functools
 import random
 from dataclasses import replace
 
@@ -26,14 +28,18 @@ from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.messages import NO_ACTION, Command, Feedback, Proposal
 from dsarsa.common.seeding import generator
+from dsarsa.deploy import compose
 from dsarsa.deploy.compose import run_once
 from dsarsa.envsvc.core import EnvCore
 from dsarsa.envsvc.delayline import DelayLine, DelaySchedule
 from dsarsa.envsvc.worlds import Slippery, parse_maze
 from dsarsa.master.choice import Master
-from dsarsa.slave.bank import DSarsaBank, LearnerOptions
+from dsarsa.slave import kernel
+from dsarsa.slave.bank import POLICY_CODES, DSarsaBank, LearnerOptions
+from dsarsa.slave.build import build_learner
+from dsarsa.slave.compiled import load
 from dsarsa.slave.policies import Policy, UniformStream
-from dsarsa.slave.single import Slave
+from tests.conftest import MODES, NUMBA
 
 FAST = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -104,12 +110,8 @@ def textbook_sarsa_lambda(world, alpha, gamma, lam, policy, seed, episodes, max_
     return actions, Q
 
 
-def bank_k0(world, options, seed, episodes, max_steps, single=False):
-    bank = (
-        Slave(world.n_states, world.n_actions, 0, options, generator(seed, "slave", 0))
-        if single
-        else DSarsaBank(world.n_states, world.n_actions, [0], options, [generator(seed, "slave", 0)])
-    )
+def bank_k0(world, options, seed, episodes, max_steps, compiled):
+    bank = DSarsaBank(world.n_states, world.n_actions, [0], options, [generator(seed, "slave", 0)], compiled=compiled)
     world_rng = generator(seed, "world")
     actions = []
     for ep in range(episodes):
@@ -143,22 +145,23 @@ def test_k0_is_sarsa_lambda(world, alpha, gamma, lam, policy, seed, episodes, ma
     pol = Policy.parse(policy)
     opt = LearnerOptions(alpha=alpha, gamma=gamma, lam=lam, policy=pol)
     ref_actions, ref_q = textbook_sarsa_lambda(world, alpha, gamma, lam, pol, seed, episodes, max_steps)
-    for single in (False, True):
-        got_actions, got_q = bank_k0(world, opt, seed, episodes, max_steps, single)
+    for compiled in (True, False):
+        got_actions, got_q = bank_k0(world, opt, seed, episodes, max_steps, compiled)
         assert got_actions == ref_actions
         np.testing.assert_allclose(got_q, ref_q, rtol=1e-12, atol=1e-12)
 
 
 def test_k0_is_sarsa_lambda_on_a_long_noisy_cliff_run():
-    """One endless episode past the bank's initial history buffers (paper 5.2.2 settings)."""
+    """One endless episode, many times the bank's ring of H steps long and past the first
+    sizes of its live-trace list and count table (paper 5.2.2 settings)."""
     from dsarsa.envsvc.build import make_world
 
     world = make_world("cliff-noisy")
     pol = Policy.parse("softmax:0.5")
     opt = LearnerOptions(alpha=0.05, gamma=0.2, lam=0.4, policy=pol)
     ref_actions, ref_q = textbook_sarsa_lambda(world, 0.05, 0.2, 0.4, pol, 3, 1, 2500)
-    for single in (False, True):
-        got_actions, got_q = bank_k0(world, opt, 3, 1, 2500, single)
+    for compiled in (True, False):
+        got_actions, got_q = bank_k0(world, opt, 3, 1, 2500, compiled)
         assert len(got_actions) == 2500 and got_actions == ref_actions
         np.testing.assert_allclose(got_q, ref_q, rtol=1e-12, atol=1e-12)
 
@@ -286,8 +289,27 @@ def test_run_once_is_deterministic_given_the_seed(algo, extra):
 
 
 # ---------------------------------------------------------------------------------------
-# (e) a bank of K+1 slaves is K+1 single slaves
+# (e) a bank of K+1 slaves is K+1 banks of one; the interpreted kernel is the compiled one
 # ---------------------------------------------------------------------------------------
+TABLES = ("Q", "e", "counts", "ml", "hits", "tries", "confidence")
+
+
+def same_bits(got, want, what):
+    """`got` and `want` hold the same values bit for bit (dtype and shape included)."""
+    got, want = np.asarray(got), np.asarray(want)
+    assert (got.dtype, got.shape) == (want.dtype, want.shape), what
+    assert got.tobytes() == want.tobytes(), (what, got, want)
+
+
+def same_proposals(got, want, what):
+    """Equal proposals, their confidences bit for bit and both of the types the wire sends."""
+    assert got == want, what
+    for a, b in zip(got, want, strict=True):
+        assert type(a.action) is type(b.action) is int, what
+        assert type(a.confidence) is type(b.confidence) is float, what
+        assert a.confidence.hex() == b.confidence.hex(), what
+
+
 @FAST
 @given(
     K=st.integers(0, 4),
@@ -301,7 +323,12 @@ def test_run_once_is_deterministic_given_the_seed(algo, extra):
     warmup=st.sampled_from(["sarsa", "greedy"]),
     data=st.data(),
 )
-def test_stacked_bank_equals_separate_banks(K, policy, seed, scope, early, terminal, window, clear, warmup, data):
+@pytest.mark.parametrize("stacked_compiled", MODES)
+def test_stacked_bank_equals_separate_banks(
+    stacked_compiled, K, policy, seed, scope, early, terminal, window, clear, warmup, data
+):
+    """A bank of k = 0..K against K+1 banks of one in the other mode (each slave's ring is
+    the size its own bank needs, so the slaves also read their history at other offsets)."""
     S, A = 4, 3
     opt = LearnerOptions(
         alpha=0.7,
@@ -316,8 +343,8 @@ def test_stacked_bank_equals_separate_banks(K, policy, seed, scope, early, termi
         warmup_bootstrap=warmup,
     )
     ks = list(range(K + 1))
-    stacked = DSarsaBank(S, A, ks, opt, [generator(seed, "slave", k) for k in ks])
-    alone = [Slave(S, A, k, opt, generator(seed, "slave", k)) for k in ks]
+    stacked = DSarsaBank(S, A, ks, opt, [generator(seed, "slave", k) for k in ks], compiled=stacked_compiled)
+    alone = [DSarsaBank(S, A, [k], opt, [generator(seed, "slave", k)], compiled=not stacked_compiled) for k in ks]
     episodes = data.draw(st.lists(st.integers(0, 14), min_size=1, max_size=3))
     for ep, length in enumerate(episodes):
         end = data.draw(st.sampled_from(["done", "truncated"]))
@@ -346,13 +373,16 @@ def test_stacked_bank_equals_separate_banks(K, policy, seed, scope, early, termi
                 np.testing.assert_array_equal(stacked.counts[i], b.counts[0])
                 np.testing.assert_array_equal(stacked.ml[i], b.ml[0])
                 assert stacked.confidence[i] == b.confidence[0]
+            assert stacked.predicted_states(fb.step).tolist() == [int(b.predicted_states(fb.step)[0]) for b in alone]
 
 
+@pytest.mark.skipif(not NUMBA, reason="numba is not importable: there is no compiled kernel to compare")
 @FAST
 @given(
-    k=st.integers(0, 5),
+    ks=st.lists(st.integers(0, 7), min_size=1, max_size=4, unique=True).map(sorted),
     policy=policies,
     seed=st.integers(0, 2**16),
+    gl=st.sampled_from([(0.9, 0.7), (0.5, 0.0), (1e-120, 1e-120), (1.0, 1.0)]),
     predict=st.booleans(),
     scope=st.sampled_from(["episode", "run"]),
     early=st.booleans(),
@@ -362,16 +392,18 @@ def test_stacked_bank_equals_separate_banks(K, policy, seed, scope, early, termi
     warmup=st.sampled_from(["sarsa", "greedy"]),
     data=st.data(),
 )
-def test_scalar_slave_equals_a_bank_of_one(
-    k, policy, seed, predict, scope, early, terminal, clear, window, warmup, data
+def test_interpreted_kernel_equals_compiled_kernel(
+    ks, policy, seed, gl, predict, scope, early, terminal, clear, window, warmup, data
 ):
-    """slave.single.Slave (Python scalars) and DSarsaBank([k]) (numpy) give the same
-    proposals and the same tables, bit for bit (float rewards, long episodes)."""
+    """DSarsaBank(compiled=False) (the kernel on Python lists) and DSarsaBank(compiled=True)
+    (the kernel compiled by numba on numpy arrays) give the same proposals, confidences and
+    tables, bit for bit, after every feedback (float rewards, long episodes, banks of
+    several slaves, traces that vanish or underflow at once or never decay)."""
     S, A = 5, 3
     opt = LearnerOptions(
         alpha=0.35,
-        gamma=0.9,
-        lam=0.7,
+        gamma=gl[0],
+        lam=gl[1],
         policy=Policy.parse(policy),
         predict=predict,
         confidence_scope=scope,
@@ -381,8 +413,9 @@ def test_scalar_slave_equals_a_bank_of_one(
         confidence_window=window,
         warmup_bootstrap=warmup,
     )
-    fast = Slave(S, A, k, opt, generator(seed, "slave", k))
-    bank = DSarsaBank(S, A, [k], opt, [generator(seed, "slave", k)])
+    interpreted = DSarsaBank(S, A, ks, opt, [generator(seed, "slave", k) for k in ks], compiled=False)
+    compiled = DSarsaBank(S, A, ks, opt, [generator(seed, "slave", k) for k in ks], compiled=True)
+    assert compiled.compiled and not interpreted.compiled
     rng = np.random.default_rng(seed)
     for ep, length in enumerate(data.draw(st.lists(st.integers(0, 60), min_size=1, max_size=3))):
         fbs = [Feedback(ep, 0, NO_ACTION, 0.0, int(rng.integers(S)), length == 0)]
@@ -399,21 +432,82 @@ def test_scalar_slave_equals_a_bank_of_one(
             for n in range(1, length + 1)
         ]
         for fb in fbs:
-            assert fast.observe(fb) == bank.observe(fb)
-            for name in ("Q", "e", "counts", "ml", "hits", "tries", "confidence"):
-                np.testing.assert_array_equal(getattr(fast, name), getattr(bank, name), err_msg=name)
+            same_proposals(interpreted.observe(fb), compiled.observe(fb), (ep, fb.step))
+            for name in TABLES:
+                same_bits(getattr(interpreted, name), getattr(compiled, name), name)
+            same_bits(interpreted.predicted_states(fb.step), compiled.predicted_states(fb.step), "predicted")
+            assert (interpreted.model_size, interpreted.live_traces) == (compiled.model_size, compiled.live_traces)
 
 
-def test_scalar_policy_equals_the_vectorised_policy():
-    """Policy.select_one on a row is Policy.select on that row, with ties and extremes."""
+@pytest.mark.skipif(not NUMBA, reason="numba is not importable: there is no compiled kernel to compare")
+@pytest.mark.parametrize(
+    "world, algo, extra",
+    [
+        ("wmaze", "dsarsa-x", dict(kmax=15)),
+        ("wmaze-noisy", "dsarsa-x", dict(kmax=5, confidence_window=50)),
+        ("cliff-noisy", "dsarsa-x", dict(kmax=15, policy="egreedy:0.1")),
+        ("cliff", "dsarsa", {}),
+        ("wmaze", "dsarsa-k", dict(early_predict=True)),
+    ],
+)
+def test_whole_runs_are_the_same_interpreted_and_compiled(world, algo, extra, monkeypatch):
+    """run_once with the run's learner compiled, then interpreted: the same record."""
+    cfg = RunConfig(world=world, delay="5", algo=algo, steps=1500, runs=1, seed=4, **extra).resolve()
+    built = []
+
+    def build(*args, compiled, **kw):
+        built.append(build_learner(*args, compiled=compiled, **kw))
+        return built[-1]
+
+    records = []
+    for mode in (True, False):
+        monkeypatch.setattr(compose, "build_learner", functools.partial(build, compiled=mode))
+        records.append(run_once(cfg, 0).record)
+    assert [b.compiled for b in built] == [True, False]
+    assert records[0] == records[1]
+    assert len(records[0].step_rewards) == 1500
+
+
+def _kernel_select(policy):
+    """kernel.select as a function of (row, u0, u1), three ways: interpreted on a Python
+    list, interpreted on a numpy array and compiled on a numpy array; each reads the row
+    at an offset into a buffer whose other entries would win any selection they entered,
+    and keeps softmax's cumulative weights at an offset into its scratch."""
+    code, param = POLICY_CODES[policy.kind], float(policy.param)
+    fast = load()
+
+    def run(row, u0, u1):
+        A = len(row)
+        buf = [1e9, -1e9, *row, 1e9]
+        got = [
+            kernel.select(buf, 2, A, code, param, u0, u1, [0.0] * (A + 3), 3),
+            kernel.select(np.array(buf), 2, A, code, param, u0, u1, np.zeros(A + 3), 3),
+        ]
+        if fast is not None:
+            got.append(fast.select(np.array(buf), 2, A, code, param, u0, u1, np.zeros(A + 3), 3))
+        return got
+
+    return run
+
+
+def test_kernel_select_equals_the_vectorised_policy():
+    """kernel.select on a row (a Python list, a numpy array; interpreted and compiled) is
+    Policy.select on that row, with ties, extremes of u and one to six actions."""
     rng = np.random.default_rng(3)
-    for text in ("greedy", "softmax:0.2", "softmax:7", "softmax:0", "egreedy:0.3"):
+    edges = [0.0, 0.5, 1.0 - 2.0**-53]
+    for text in ("greedy", "softmax:0.2", "softmax:7", "softmax:0", "egreedy:0.3", "egreedy:1"):
         policy = Policy.parse(text)
+        select = _kernel_select(policy)
         for _ in range(3000):
-            q = rng.choice([-1.5, 0.0, 0.25, 3.0], size=4) if rng.random() < 0.5 else rng.normal(0, 30, 4)
+            A = int(rng.integers(1, 7))
+            q = rng.choice([-1.5, 0.0, 0.25, 3.0], size=A) if rng.random() < 0.5 else rng.normal(0, 30, A)
             u = rng.random((1, 2))
+            if rng.random() < 0.1:
+                u[0] = rng.choice(edges, size=2)
             want = int(policy.select(q[None, :], u)[0])
-            assert policy.select_one(q.tolist(), float(u[0, 0]), float(u[0, 1])) == want, (text, q, u)
+            got = select(q.tolist(), float(u[0, 0]), float(u[0, 1]))
+            assert got == [want] * len(got), (text, q, u, got)
+            assert all(type(a) is int for a in got), (text, got)
 
 
 # ---------------------------------------------------------------------------------------
@@ -468,47 +562,68 @@ def test_master_draws_depend_only_on_its_own_generator():
 
 
 # ---------------------------------------------------------------------------------------
-# (g) the warm-up counterfactual: the option equals a reference subclass, bit for bit
+# (g) the warm-up counterfactual: the option equals a reference, bit for bit
 # ---------------------------------------------------------------------------------------
-def _greedy_bootstrap_bank():
-    """The reference: a DSarsaBank whose warm-up updates (k+2 <= n < 2k+3) bootstrap on
-    max_a Q(s_{n-1}, a), by setting Q(s_{n-1}, a_{n-k-1}) to it around the update. Its
-    indexing of the history (_states[n-1], _acts[n-k-1]) holds because it reads only while
-    n < 2k+3, before the bank first cuts its history back (TRIM_EVERY steps into an episode)."""
+class GreedyBootstrapBank(DSarsaBank):
+    """The reference: an interpreted bank of one slave with the paper's rule, whose
+    `observe` runs the kernel with `kernel._learn` wrapped: in the warm-up updates
+    (k+2 <= n < 2k+3) the wrapper sets Q(s_{n-1}, a_{n-k-1}) to max_a Q(s_{n-1}, a)
+    around the paper's `_learn`, so that line 18 bootstraps on that maximum, then adds
+    back held - best (the update's own change is kept). It reads s_{n-1} and a_{n-k-1}
+    from a history of its own, kept from the feedback; `warm` counts the wrapped updates."""
 
-    class GreedyBootstrapBank(DSarsaBank):
-        def _learn(self, n: int) -> None:
-            k = self.ks[0]
-            if not (k + 2 <= n < 2 * k + 3):
-                return super()._learn(n)
-            s1, c = self._states[n - 1], int(self._acts[n - k - 1])
-            held, best = self.Q[0, s1, c], self.Q[0, s1].max()
-            self.Q[0, s1, c] = best  # line 18 reads Q(s_{n-1}, a_{n-k-1})
-            super()._learn(n)
-            self.Q[0, s1, c] += held - best  # keep the update's own change
+    PAPER_LEARN = staticmethod(kernel._learn)
 
-    return GreedyBootstrapBank
+    def __init__(self, S, A, k, options, rng):
+        assert options.warmup_bootstrap == "sarsa"
+        super().__init__(S, A, [k], options, [rng], compiled=False)
+        self.k, self.states, self.actions, self.warm = k, [], [], 0
+
+    def _learn(self, Q, ml, pos, live, lv, hk, hv, st, fs, n):
+        k, A = self.k, self.n_actions
+        if not (k + 2 <= n < 2 * k + 3):
+            return self.PAPER_LEARN(Q, ml, pos, live, lv, hk, hv, st, fs, n)
+        self.warm += 1
+        row = self.states[n - 1] * A
+        at = row + self.actions[n - k - 1]
+        held, best = Q[at], max(Q[row : row + A])
+        Q[at] = best
+        self.PAPER_LEARN(Q, ml, pos, live, lv, hk, hv, st, fs, n)
+        Q[at] += held - best
+
+    def observe(self, fb):
+        if fb.step == 0:
+            self.states, self.actions = [], []
+        else:
+            self.actions.append(fb.action)
+        self.states.append(fb.state)
+        warm = self.warm
+        kernel._learn = self._learn  # what the interpreted kernel's observe calls
+        try:
+            out = super().observe(fb)
+        finally:
+            kernel._learn = self.PAPER_LEARN
+        k, n = self.k, fb.step
+        learns = not fb.last or self.opt.terminal_update
+        assert self.warm == warm + (learns and k + 2 <= n < 2 * k + 3), "the wrapped _learn did not run"
+        return out
 
 
 @pytest.mark.parametrize("k", [2, 5])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_greedy_warmup_bootstrap_equals_the_diagnostic_subclass(k, seed):
+def test_greedy_warmup_bootstrap_equals_the_diagnostic_reference(k, seed):
     """wmaze, delay k (hold), 25 episodes of at most 120 steps, the reference's actions
-    executed: Slave and DSarsaBank with warmup_bootstrap="greedy" give the reference's
-    proposals and Q bit for bit, and differ from the paper's rule."""
+    executed: DSarsaBank([k]) with warmup_bootstrap="greedy", interpreted and compiled,
+    gives the reference's proposals and Q bit for bit, and differs from the paper's rule."""
     from dsarsa.envsvc.build import make_world
 
-    assert 2 * k + 3 <= DSarsaBank.TRIM_EVERY  # see _greedy_bootstrap_bank
     world = make_world("wmaze")
     S, A = world.n_states, world.n_actions
     paper = LearnerOptions(alpha=1.0, gamma=0.5, lam=0.5, policy=Policy.parse("greedy"))
     greedy = replace(paper, warmup_bootstrap="greedy")
-    ref = _greedy_bootstrap_bank()(S, A, [k], paper, [generator(seed, "slave", k)])
-    learners = [
-        Slave(S, A, k, greedy, generator(seed, "slave", k)),
-        DSarsaBank(S, A, [k], greedy, [generator(seed, "slave", k)]),
-    ]
-    sarsa = Slave(S, A, k, paper, generator(seed, "slave", k))
+    ref = GreedyBootstrapBank(S, A, k, paper, generator(seed, "slave", k))
+    learners = [DSarsaBank(S, A, [k], greedy, [generator(seed, "slave", k)], compiled=c) for c in (False, True)]
+    sarsa = DSarsaBank(S, A, [k], paper, [generator(seed, "slave", k)], compiled=False)
     env = EnvCore(
         world, DelaySchedule.parse(str(k)), "hold", generator(seed, "world"), generator(seed, "delay"), max_steps=120
     )
@@ -519,7 +634,7 @@ def test_greedy_warmup_bootstrap_equals_the_diagnostic_subclass(k, seed):
         while True:
             want = ref.observe(fb)
             for learner in learners:
-                assert learner.observe(fb) == want, (type(learner).__name__, ep, fb.step)
+                assert learner.observe(fb) == want, (learner.compiled, ep, fb.step)
                 np.testing.assert_array_equal(learner.Q, ref.Q)
             sarsa.observe(fb)
             differs |= not np.array_equal(sarsa.Q, ref.Q)
@@ -527,7 +642,8 @@ def test_greedy_warmup_bootstrap_equals_the_diagnostic_subclass(k, seed):
                 break
             obs = env.step(Command(ep, fb.step, want[0].action))
             fb = Feedback(ep, obs.step, want[0].action, obs.reward, obs.state, obs.done, obs.truncated)
-    assert differs  # the window was met: the test has teeth
+    assert ref.warm >= 25  # the window is met (about k + 1 updates an episode) ...
+    assert differs  # ... and it changed Q: the test has teeth
 
 
 def test_warmup_bootstrap_is_validated():

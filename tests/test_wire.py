@@ -440,13 +440,25 @@ def test_a_reward_beyond_the_bound_is_a_range_drop():
             assert isinstance(got, Drop) and got.reason == "range", (body, got)
 
 
-def test_select_one_on_a_nan_row_picks_what_select_picks():
+def test_kernel_select_on_a_nan_row_picks_what_select_picks():
+    """A NaN anywhere in the row (a Q that a forged reward would have spoilt): the kernel's
+    select, on a Python list and compiled on a numpy row, picks what Policy.select picks."""
+    from dsarsa.slave import kernel
+    from dsarsa.slave.bank import POLICY_CODES
+    from dsarsa.slave.compiled import load
     from dsarsa.slave.policies import Policy
 
-    q = np.array([[np.nan, 1.0, 2.0]])
-    for text in ("greedy", "egreedy:0.1", "softmax:0.5"):
-        p = Policy.parse(text)
-        assert p.select_one(q[0].tolist(), 0.7, 0.9) == int(p.select(q, np.array([[0.7, 0.9]]))[0])
+    fast = load()
+    for row in ([np.nan, 1.0, 2.0], [1.0, np.nan, 2.0], [2.0, 1.0, np.nan]):
+        q = np.array([row])
+        for text in ("greedy", "egreedy:0.1", "softmax:0.5"):
+            p = Policy.parse(text)
+            code, param = POLICY_CODES[p.kind], float(p.param)
+            for u0, u1 in ((0.7, 0.9), (0.99, 0.05)):
+                want = int(p.select(q, np.array([[u0, u1]]))[0])
+                assert kernel.select(list(row), 0, 3, code, param, u0, u1, [0.0] * 3, 0) == want, (row, text)
+                if fast is not None:
+                    assert fast.select(q[0], 0, 3, code, param, u0, u1, np.zeros(3), 0) == want, (row, text)
 
 
 def _master(items):

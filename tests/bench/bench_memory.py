@@ -3,13 +3,15 @@
 Each learner runs in its own subprocess, closed loop on the cliff world (Cliff(h=10)) behind
 an EnvCore with delay 5 (prefill hold), in one episode that never ends, and samples its own
 resident set size (/proc/self/statm) every 20,000 steps. The learners are those a run
-builds: a single Slave (k = 5, as one slave process runs), a DSarsaBank of kmax 15 (the
-slave side of dSARSA(λ)X in one process) and MbsRmax (k = 5), with the paper's cliff
-settings (5.2.1). The executed action is the most confident proposal (the first on ties:
-no master RNG); the env's own per-step record of lags is cleared, being no learner's.
+builds: a bank of one slave, interpreted (k = 5, as one slave process runs), a compiled
+DSarsaBank of kmax 15 (the slave side of dSARSA(λ)X in one process) and MbsRmax (k = 5),
+with the paper's cliff settings (5.2.1). The executed action is the most confident
+proposal (the first on ties: no master RNG); the env's own per-step record of lags is
+cleared, being no learner's.
 
 Run: .venv/bin/python tests/bench/bench_memory.py [--steps N] [--every M]
-Against an older checkout whose folders import at top level (slave.single, common.messages):
+Against an older checkout whose folders import at top level (slave.bank, common.messages),
+whose single slave is slave.single.Slave:
      .venv/bin/python tests/bench/bench_memory.py --python OLD/.venv/bin/python --old OLD
 Prints one RSS table (KiB per sample) and a verdict line per learner: the growth from the
 first sample to the last. Not a test: tests/bench is not collected.
@@ -44,7 +46,7 @@ def worker(learner: str, steps: int, every: int, old: str | None) -> list[tuple[
     messages, seeding = imp(prefix + "common.messages"), imp(prefix + "common.seeding")
     worlds, core = imp(prefix + "envsvc.worlds"), imp(prefix + "envsvc.core")
     delayline = imp(prefix + "envsvc.delayline")
-    bank, single, mbs, policies = (imp(prefix + "slave." + m) for m in ("bank", "single", "mbs", "policies"))
+    bank, mbs, policies = (imp(prefix + "slave." + m) for m in ("bank", "mbs", "policies"))
     gen, Feedback, Command = seeding.generator, messages.Feedback, messages.Command
 
     world = worlds.Cliff(h=10)
@@ -53,8 +55,10 @@ def worker(learner: str, steps: int, every: int, old: str | None) -> list[tuple[
     opt = bank.LearnerOptions(
         alpha=CLIFF["alpha"], gamma=CLIFF["gamma"], lam=CLIFF["lam"], policy=policies.Policy.parse(CLIFF["policy"])
     )
-    if learner == "slave-k5":
-        agent = single.Slave(S, A, 5, opt, gen(seed, "slave", 5))
+    if learner == "slave-k5" and old is not None:
+        agent = imp("slave.single").Slave(S, A, 5, opt, gen(seed, "slave", 5))
+    elif learner == "slave-k5":
+        agent = bank.DSarsaBank(S, A, [5], opt, [gen(seed, "slave", 5)], compiled=False)
     elif learner == "bank-kmax15":
         agent = bank.DSarsaBank(S, A, list(range(16)), opt, [gen(seed, "slave", k) for k in range(16)])
     else:
@@ -85,7 +89,7 @@ def main() -> None:
         "--old",
         metavar="ROOT",
         default=None,
-        help="an older checkout at ROOT, whose folders import at top level (slave.single, not dsarsa.slave.single)",
+        help="an older checkout at ROOT, whose folders import at top level (slave.bank, not dsarsa.slave.bank)",
     )
     ap.add_argument("--learners", default=",".join(LEARNERS), help=f"comma-separated, of {', '.join(LEARNERS)}")
     ap.add_argument("--worker", choices=LEARNERS, help=argparse.SUPPRESS)

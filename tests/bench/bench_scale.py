@@ -15,9 +15,9 @@ Run: .venv/bin/python tests/bench/bench_scale.py [--steps N] [--repeats R]
 Against an older checkout whose folders import at top level (common.config, master.engine):
      .venv/bin/python tests/bench/bench_scale.py --python OLD/.venv/bin/python --old OLD
 (the old code's own model-size check decides which sizes it accepts; the others are shown
-as refused, with its message). --crossover times the bank's dense and sparse traces on
-each maze in this process (DSarsaBank.SPARSE_TRACES is where they cross). Not a test:
-tests/bench is not collected.
+as refused, with its message). --modes times the bank's kernel compiled (numba) and
+interpreted (Python lists, as a slave process runs it) on each maze in this process, and
+checks that both give the same record. Not a test: tests/bench is not collected.
 """
 
 from __future__ import annotations
@@ -101,40 +101,42 @@ def worker(case: str, steps: int, repeats: int, kmax: int, old: str | None, fold
     }
 
 
-def crossover(steps: int, repeats: int, kmax: int, folder: str) -> None:
-    """The bank with dense and with sparse traces on each maze, in this process."""
+def modes(steps: int, repeats: int, kmax: int, folder: str) -> None:
+    """The bank compiled and interpreted on each maze, in this process."""
+    from functools import partial
+
     from dsarsa.common.config import RunConfig
-    from dsarsa.deploy.compose import run_once
+    from dsarsa.deploy import compose
     from dsarsa.envsvc.build import build_world
-    from dsarsa.slave.bank import DSarsaBank
+    from dsarsa.slave.build import build_learner
 
     print(
-        f"bank traces, dense vs sparse, dsarsa-x kmax {kmax}, {steps} steps, median of {repeats} (steps per CPU second)"
+        f"bank kernel, compiled vs interpreted, dsarsa-x kmax {kmax}, {steps} steps, median of {repeats} "
+        "(steps per CPU second)"
     )
-    print(f"{'world':>8} {'S':>6} {'K*S*A':>8} {'dense':>8} {'sparse':>8}")
-    held = DSarsaBank.SPARSE_TRACES
+    print(f"{'world':>8} {'S':>6} {'K*S*A':>8} {'compiled':>9} {'interp.':>8} {'ratio':>6}")
     try:
-        for case in ("wmaze", "maze8", "maze12", "maze16", "maze20", "maze24", "maze32", "maze50", "maze100"):
+        for case in ("wmaze", "maze8", "maze16", "maze32", "maze50", "maze100"):
             cfg = RunConfig(
                 world=world_spec(case, folder), algo="dsarsa-x", kmax=kmax, delay="5", steps=steps, runs=1
             ).resolve()
             world = build_world(cfg)
             rates, records = {}, []
-            for form, limit in (("dense", 1 << 62), ("sparse", -1)):
-                DSarsaBank.SPARSE_TRACES = limit
+            for form, compiled in (("compiled", True), ("interpreted", False)):
+                compose.build_learner = partial(build_learner, compiled=compiled)
                 r = []
                 for _ in range(repeats):
                     c0 = time.process_time()
-                    out = run_once(cfg, 0)
+                    out = compose.run_once(cfg, 0)
                     r.append(len(out.record.step_rewards) / (time.process_time() - c0))
                 rates[form] = statistics.median(r)
                 records.append(out.record)
-            assert records[0] == records[1], case  # the two forms are one learner
+            assert records[0] == records[1], case  # the two modes are one learner
             ksa = cfg.n_slaves * world.n_states * world.n_actions
-            print(f"{case:>8} {world.n_states:>6} {ksa:>8} {rates['dense']:>8,.0f} {rates['sparse']:>8,.0f}")
+            c, i = rates["compiled"], rates["interpreted"]
+            print(f"{case:>8} {world.n_states:>6} {ksa:>8} {c:>9,.0f} {i:>8,.0f} {c / i:>6.1f}")
     finally:
-        DSarsaBank.SPARSE_TRACES = held
-    print(f"(this checkout picks sparse above K*S*A = {held})")
+        compose.build_learner = build_learner
 
 
 def main() -> None:
@@ -147,7 +149,7 @@ def main() -> None:
     ap.add_argument(
         "--old", metavar="ROOT", default=None, help="an older checkout at ROOT, whose folders import at top level"
     )
-    ap.add_argument("--crossover", action="store_true", help="time dense vs sparse bank traces instead")
+    ap.add_argument("--modes", action="store_true", help="time the bank compiled vs interpreted instead")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("--folder", help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -155,8 +157,8 @@ def main() -> None:
         print(json.dumps(worker(a.worker, a.steps, a.repeats, a.kmax, a.old, a.folder)))
         return
     with tempfile.TemporaryDirectory(prefix="bench-scale-") as folder:
-        if a.crossover:
-            crossover(a.steps, a.repeats, a.kmax, folder)
+        if a.modes:
+            modes(a.steps, a.repeats, a.kmax, folder)
             return
         results = {}
         for case in a.cases.split(","):
