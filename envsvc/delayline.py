@@ -20,7 +20,7 @@ class DelayLine:
     take the prefill. (The paper has a constant delay; this is our choice.)
     """
 
-    __slots__ = ("schedule", "prefill", "n_actions", "rng", "_pending")
+    __slots__ = ("schedule", "prefill", "n_actions", "rng", "_pending", "_constant")
 
     def __init__(self, schedule: DelaySchedule, prefill: str | int, n_actions: int, rng: np.random.Generator):
         self.schedule = schedule
@@ -28,6 +28,7 @@ class DelayLine:
         self.n_actions = n_actions
         self.rng = rng
         self._pending: dict[int, tuple[int, int]] = {}  # apply step -> (action, sent step)
+        self._constant = schedule.entries[0][1] if len(schedule.entries) == 1 else None  # the paper's one k
 
     def reset(self) -> None:
         """A new episode: nothing is in flight."""
@@ -38,7 +39,7 @@ class DelayLine:
 
         The applied action is None for a `hold`; the sent step is None for any prefill.
         """
-        k = self.schedule.at(global_step)
+        k = self._constant if self._constant is not None else self.schedule.at(global_step)
         self._pending[step + k] = (action, step)
         applied = self._pending.pop(step, None)
         if applied is not None:

@@ -20,7 +20,7 @@ class Master:
 
     def choose(self, proposals: Sequence[Proposal]) -> Proposal:
         if type(proposals) is Proposals:
-            return proposals[self._pick(proposals.confidences)]  # ks increasing: index order is k order
+            return proposals[self.pick(proposals.confidences)]  # ks increasing: index order is k order
         if not proposals:
             raise ValueError("no proposal to choose from")
         if len(proposals) == 1:
@@ -33,7 +33,7 @@ class Master:
         tied.sort(key=lambda p: p.k)
         return tied[int(self.rng.integers(len(tied)))]
 
-    def _pick(self, confidences: list[float]) -> int:
+    def pick(self, confidences: list[float]) -> int:
         """`choose` on a bank's confidences, in order of k: the index of the chosen one."""
         if not confidences:
             raise ValueError("no proposal to choose from")

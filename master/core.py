@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dsarsa.common.messages import NO_ACTION, Command, Feedback, Observation, Proposal
+from dsarsa.common.messages import NO_ACTION, Command, Feedback, Observation, Proposal, Proposals
 from dsarsa.master.choice import Master
 
 
@@ -33,7 +33,15 @@ class MasterCore:
         self._last_action = NO_ACTION
         self._return = 0.0
         self.steps = 0
-        self.chosen: Proposal | None = None  # the last decision's proposal
+        self._chosen: Proposal | tuple[Proposals, int] | None = None  # the last decision's proposal
+
+    @property
+    def chosen(self) -> Proposal | None:
+        """The last decision's proposal (a bank's is built only when asked for)."""
+        if type(self._chosen) is tuple:
+            batch, i = self._chosen
+            self._chosen = batch[i]
+        return self._chosen  # type: ignore[return-value]
 
     def feedback(self, obs: Observation) -> Feedback:
         """Line 9: give all slaves a_n, r_{n+1} and s_{n+1}."""
@@ -49,8 +57,14 @@ class MasterCore:
 
     def decide(self, episode: int, step: int, proposals: Sequence[Proposal]) -> Command:
         """Lines 7-8: take the action of the most confident slave; its k is the predicted delay."""
-        self.chosen = best = self.choice.choose(proposals)
-        self.record.predicted_delay.append(best.k)
-        self._last_action = best.action
+        if type(proposals) is Proposals:  # a bank's lists: no Proposal object unless asked for
+            i = self.choice.pick(proposals.confidences)
+            k, action = proposals.ks[i], proposals.actions[i]
+            self._chosen = (proposals, i)
+        else:
+            self._chosen = best = self.choice.choose(proposals)
+            k, action = best.k, best.action
+        self.record.predicted_delay.append(k)
+        self._last_action = action
         self.steps += 1
-        return Command(episode, step, best.action)
+        return Command(episode, step, action)

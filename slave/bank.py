@@ -132,12 +132,11 @@ class DSarsaBank:
         self._Q = self._buf(K * S * A, 0.0)  # lines 1-3
         # Unseen pairs predict s itself (our choice, the paper is silent); ties in P̂ go to
         # the lowest state index (our choice).
-        self._ml = self._buf(K * S * A, 0)
-        for at in range(K * S * A):
-            self._ml[at] = (at % (S * A)) // A
+        own = [s for s in range(S) for _ in range(A)] * K  # ml(i, s, a) = s
+        self._ml = np.array(own, dtype=np.int64) if self.compiled else own
         self._pos = self._buf(K * S * A, -1)
         self._live, self._lv = self._buf(self.LIVE_START * K, 0), self._buf(self.LIVE_START * K, 0.0)
-        size = self.COUNTS_START
+        size = 2
         while size < self.COUNTS_START * K:  # a power of two: the table's slots are hash & (size - 1)
             size *= 2
         self._hk, self._hv = self._buf(size, K_.EMPTY), self._buf(size, 0)

@@ -430,3 +430,27 @@ def test_the_size_check_counts_the_tables_built_up_front(tmp_path):
         r"actions needs 2,197 MiB up front",
     ):
         check_config(RunConfig(world="cliff", algo="dsarsa-x", h=2_000_000).resolve())
+
+
+@pytest.mark.parametrize("compiled", MODES)
+@pytest.mark.parametrize("start", [0, 1, 3, 5])
+def test_any_counts_start_gives_a_power_of_two_table_and_the_same_bits(start, compiled):
+    """The counts table's slots are hash & (size - 1): whatever COUNTS_START is, the table
+    is a power of two, keeps growing as one, and the bank learns what a roomy one learns."""
+    opt = LearnerOptions(alpha=0.5, gamma=0.9, lam=0.5, policy=Policy.parse("egreedy:0.2"))
+
+    class Start(DSarsaBank):
+        COUNTS_START = start
+
+    banks = [
+        cls(20, 2, [0, 2], opt, [generator(3, "slave", k) for k in (0, 2)], compiled=compiled)
+        for cls in (Start, DSarsaBank)
+    ]
+    rng = np.random.default_rng(0)
+    for n in range(400):
+        fb = Feedback(0, n, NO_ACTION if n == 0 else int(rng.integers(2)), -1.0, int(rng.integers(20)))
+        got = [list(b.observe(fb)) for b in banks]
+        assert got[0] == got[1]
+        size = len(banks[0]._hk)
+        assert size & (size - 1) == 0 and 2 * banks[0].model_size <= size
+    assert np.array_equal(banks[0].counts, banks[1].counts) and np.array_equal(banks[0].Q, banks[1].Q)
