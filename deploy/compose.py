@@ -8,6 +8,7 @@ of Acme's EnvironmentLoop. The master service answers the same loop with message
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 
 from dsarsa.common.config import RunConfig
@@ -52,25 +53,21 @@ def run_once(
     env = build_env(cfg, seed)
     learner = build_learner(cfg, spaces_of(env.world), seed, options=options)  # every slave of the run
     master = build_master(cfg, seed)
-    watch = list(observers)
-    if progress is not None:
-
-        def tick(fb, proposals, chosen) -> None:
-            if chosen is not None and master.steps % progress_every == 0:
-                progress(progress_every)
-
-        watch.append(tick)
-    loop = build_loop(cfg, master, watch)
+    loop = build_loop(cfg, master, observers)
     on_observation, on_proposals, observe, step = (
         loop.on_observation,
         loop.on_proposals,
         learner.observe,
         env.step,
     )  # the hot path
+    tick = progress_every if progress is not None else math.inf  # the next progress report, in steps decided
     request: Command | EpisodeStart | Finished = loop.start()
     while type(request) is not Finished:
         obs = env.reset(request.episode) if type(request) is EpisodeStart else step(request)
         request = on_proposals(observe(on_observation(obs)))
+        if master.steps >= tick:
+            progress(progress_every)  # type: ignore[misc]  # tick is finite only with progress
+            tick += progress_every
     if progress is not None:
         progress(master.steps % progress_every)
     return RunOutput(master.record, env.lags)
