@@ -121,15 +121,6 @@ def _main(args: argparse.Namespace) -> int:
     }
 
     summary = summary_head(budget, args.jobs)
-    skipped = []
-    for f in figs:
-        runs = per_fig.get(f.key, {})
-        if not all(run.config in complete for run in runs.values()):
-            skipped.append(f.key)  # interrupted before all its runs finished
-            continue
-        summary["figures"][f.key] = figure_entry(f, runs, complete, out)
-        summary["settings"] += settings_rows(f.key, runs)
-
     done = [r for r in results if r is not None]
     timing: dict = {
         "pool_seconds": t_pool,
@@ -137,13 +128,26 @@ def _main(args: argparse.Namespace) -> int:
         "finished_tasks": len(done),
         "total_steps": int(sum(sum(r.record.episode_lengths) for r in done)),
     }
+    # The diagnostics run on their own processes while this one draws the figures.
+    diag_tasks = [] if interrupted else running.diagnostic_tasks(per_fig, budget.runs)
+    t_diag = time.perf_counter()
+    skipped = []
+    try:
+        with running.Diagnostics(diag_tasks, min(args.jobs, 2)) as diag:
+            for f in figs:
+                runs = per_fig.get(f.key, {})
+                if not all(run.config in complete for run in runs.values()):
+                    skipped.append(f.key)  # interrupted before all its runs finished
+                    continue
+                summary["figures"][f.key] = figure_entry(f, runs, complete, out)
+                summary["settings"] += settings_rows(f.key, runs)
+            if not interrupted:
+                summary["diagnostics"] = diag.results()
+                timing["diagnostics_seconds"] = time.perf_counter() - t_diag  # drawing included
+    except KeyboardInterrupt:
+        interrupted = True
     if not interrupted:
         try:
-            t_diag = time.perf_counter()
-            summary["diagnostics"] = running.diagnostics(
-                running.diagnostic_tasks(per_fig, budget.runs), min(args.jobs, 2)
-            )
-            timing["diagnostics_seconds"] = time.perf_counter() - t_diag
             if "fig9" in per_fig:
                 fig9 = per_fig["fig9"]
                 timing["cliff_one_run_seconds"] = {

@@ -37,7 +37,9 @@ def run_pool(
 
 
 def time_one_run(cfg: RunConfig) -> float:
-    """Seconds for run 0 of cfg, alone in this process (for "MBS+R-max is very slow")."""
+    """Seconds for run 0 of cfg, alone in this process (for "MBS+R-max is very slow"),
+    timed the second time, so that loading the compiled kernel is not counted."""
+    run_once(cfg, 0)
     t0 = time.perf_counter()
     run_once(cfg, 0)
     return time.perf_counter() - t0
@@ -125,28 +127,45 @@ def diagnostic_tasks(per_fig: dict[str, dict[str, CurveRun]], runs: int) -> list
     return tasks
 
 
+class Diagnostics:
+    """The diagnostic tasks, run on `jobs` processes while the caller goes on (the figures
+    are drawn meanwhile); `results()` waits for them: {key: result} or {key: {curve id:
+    result}}. With one job they run in `results()`. Leaving the `with` block cancels what
+    has not started."""
+
+    def __init__(self, tasks: Sequence[tuple], jobs: int):
+        self.tasks, self.jobs = list(tasks), jobs
+        self._pool = None
+        self._futures: list = []
+
+    def __enter__(self) -> Diagnostics:
+        if self.tasks and self.jobs > 1:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            self._pool = ProcessPoolExecutor(max_workers=self.jobs, mp_context=mp.get_context("spawn"))
+            self._futures = [self._pool.submit(fn, cfg, runs) for _, _, fn, cfg, runs in self.tasks]
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+
+    def results(self) -> dict:
+        if self._pool is None:
+            results = [fn(cfg, runs) for _, _, fn, cfg, runs in self.tasks]
+        else:
+            results = [f.result() for f in self._futures]
+        out: dict = {}
+        for (key, cid, *_), res in zip(self.tasks, results):
+            if cid is None:
+                out[key] = res
+            else:
+                out.setdefault(key, {})[cid] = res
+        return out
+
+
 def diagnostics(tasks: Sequence[tuple], jobs: int) -> dict:
     """Run the diagnostic tasks on `jobs` processes; {key: result} or {key: {curve id: result}}."""
-    out: dict = {}
-    if not tasks:
-        return out
-    if jobs <= 1:
-        results = [fn(cfg, runs) for _, _, fn, cfg, runs in tasks]
-    else:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
-            futures = [pool.submit(fn, cfg, runs) for _, _, fn, cfg, runs in tasks]
-            try:
-                results = [f.result() for f in futures]
-            except KeyboardInterrupt:
-                for f in futures:
-                    f.cancel()
-                raise
-    for (key, cid, *_), res in zip(tasks, results):
-        if cid is None:
-            out[key] = res
-        else:
-            out.setdefault(key, {})[cid] = res
-    return out
+    with Diagnostics(tasks, jobs) as d:
+        return d.results()
