@@ -9,8 +9,10 @@ configs, same seeds: an observed run is the plain run.
 
 from __future__ import annotations
 
+import multiprocessing
 import time
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import replace
 
 from dsarsa.common.config import RunConfig
@@ -135,15 +137,12 @@ class Diagnostics:
 
     def __init__(self, tasks: Sequence[tuple], jobs: int):
         self.tasks, self.jobs = list(tasks), jobs
-        self._pool = None
-        self._futures: list = []
+        self._pool: ProcessPoolExecutor | None = None
+        self._futures: list[Future] = []
 
     def __enter__(self) -> Diagnostics:
         if self.tasks and self.jobs > 1:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor
-
-            self._pool = ProcessPoolExecutor(max_workers=self.jobs, mp_context=mp.get_context("spawn"))
+            self._pool = ProcessPoolExecutor(max_workers=self.jobs, mp_context=multiprocessing.get_context("spawn"))
             self._futures = [self._pool.submit(fn, cfg, runs) for _, _, fn, cfg, runs in self.tasks]
         return self
 
