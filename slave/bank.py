@@ -158,8 +158,13 @@ class DSarsaBank:
         for i, k in enumerate(ks):
             st[ks_at + i] = k
         fs = self._fs = self._buf(fs_size, 0.0)
-        fs[K_.ALPHA], fs[K_.GAMMA], fs[K_.PARAM] = options.alpha, options.gamma, float(options.policy.param)
-        fs[K_.GL] = options.gamma * options.lam
+        # Python floats: a numpy float32 option would otherwise make the interpreted lists float32.
+        fs[K_.ALPHA], fs[K_.GAMMA], fs[K_.PARAM] = (
+            float(options.alpha),
+            float(options.gamma),
+            float(options.policy.param),
+        )
+        fs[K_.GL] = float(options.gamma) * float(options.lam)
         self._U = self._buf(K * B * 2, 0.0)
         self._n = -1  # the last step observed
         self.episode = -1
@@ -178,8 +183,11 @@ class DSarsaBank:
         n = fb.step
         if n == 0:  # lines 4-7
             self.episode = fb.episode
-        elif fb.episode != self.episode or n != self._n + 1 or fb.action == NO_ACTION:
-            check_next(fb, self.episode, self._n)  # raises
+        elif fb.episode != self.episode or n != self._n + 1 or not 0 <= fb.action < self.n_actions:
+            check_next(fb, self.episode, self._n)  # raises if out of order
+            raise ValueError(f"feedback action must be in [0, {self.n_actions}), got {fb.action!r}")
+        if not 0 <= fb.state < self.n_states:  # the compiled kernel does not check its indices
+            raise ValueError(f"feedback state must be in [0, {self.n_states}), got {fb.state!r}")
         self._n = n
         done = fb.done
         last = done or fb.truncated
