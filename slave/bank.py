@@ -136,6 +136,7 @@ class DSarsaBank:
         self._ml = np.array(own, dtype=np.int64) if self.compiled else own
         self._pos = self._buf(K * S * A, -1)
         self._live, self._lv = self._buf(self.LIVE_START * K, 0), self._buf(self.LIVE_START * K, 0.0)
+        self._lsl = self._buf(self.LIVE_START * K, 0)  # the slave of each live trace
         size = 2
         while size < self.COUNTS_START * K:  # a power of two: the table's slots are hash & (size - 1)
             size *= 2
@@ -216,6 +217,7 @@ class DSarsaBank:
             self._pos,
             self._live,
             self._lv,
+            self._lsl,
             self._hk,
             self._hv,
             self._st,
@@ -240,12 +242,13 @@ class DSarsaBank:
             st[K_.UPOS] = 0
             return
         if st[K_.NLIVE] + 2 * K > len(self._live):
-            self._kernel.compact(self._pos, self._live, self._lv, st)
+            self._kernel.compact(self._pos, self._live, self._lv, self._lsl, st)
             n = int(st[K_.NLIVE])
             if 2 * (n + 2 * K) > len(self._live):
                 cap = 2 * (n + 2 * K)
                 self._live = self._grown(self._live, cap, 0)
                 self._lv = self._grown(self._lv, cap, 0.0)
+                self._lsl = self._grown(self._lsl, cap, 0)
         if 2 * (st[K_.HSIZE] + K) > len(self._hk):
             size = len(self._hk)
             while 2 * (st[K_.HSIZE] + K) > size // 2:

@@ -18,7 +18,8 @@ The buffers, for K slaves with sorted delays ks over S states and A actions (SA 
   Q   float[K·SA]   the action values                       (lines 1-3)
   ml  int[K·SA]     the most likely successor of each pair  (Predict's table)
   pos int[K·SA]     where a pair's trace is live, or -1
-  live, lv          the live traces: flat (i, s, a) and value; every other trace is 0.0
+  live, lv, lsl     the live traces: flat (i, s, a), value and slave i; every other trace
+                    is 0.0
   hk, hv            Memorize's counts: an open-addressing table from the flat
                     (i, s, a, s') to its count (an absent key is a zero count)
   st  int[...]      the header below, then ks, t, T, the windows' sums, the proposed
@@ -104,13 +105,14 @@ def rehash(hk, hv, nk, nv):
             nv[i] = hv[j]
 
 
-def compact(pos, live, lv, st):
+def compact(pos, live, lv, lsl, st):
     """Drop the live traces that are exactly 0.0 (cleared, or decayed to 0.0), in order."""
     n = 0
     for j in range(st[NLIVE]):
         if lv[j] != 0.0:
             live[n] = live[j]
             lv[n] = lv[j]
+            lsl[n] = lsl[j]
             pos[live[n]] = n
             n += 1
         else:
@@ -157,7 +159,7 @@ def select(Q, base, A, kind, param, u0, u1, scratch, c0):
     return 0
 
 
-def _traces(Q, pos, live, lv, st, fs, m, s, n, back, ks, ar, M, SA, A):
+def _traces(Q, pos, live, lv, lsl, st, fs, m, s, n, back, ks, ar, M, SA, A):
     """Lines 12-17 for the first m slaves, each at its (s, a_{n-k-back}): decay every live
     trace by γλ (line 17), clear the other actions of s (lines 14-15, with CLEAR) and set
     the pair's trace to 1 (lines 12-13)."""
@@ -180,12 +182,13 @@ def _traces(Q, pos, live, lv, st, fs, m, s, n, back, ks, ar, M, SA, A):
         else:
             live[nlive] = at
             lv[nlive] = 1.0
+            lsl[nlive] = i
             pos[at] = nlive
             nlive += 1
     st[NLIVE] = nlive
 
 
-def _add_q(Q, live, lv, st, fs, m, ad, SA):
+def _add_q(Q, live, lv, lsl, st, fs, m, ad):
     """Lines 19-20: Q += αδe for the first m slaves (αδ at fs[ad + i])."""
     if st[K_] == 1:  # one slave (each slave process): no slave to tell apart
         x = fs[ad]
@@ -193,13 +196,12 @@ def _add_q(Q, live, lv, st, fs, m, ad, SA):
             Q[live[j]] += x * lv[j]
         return
     for j in range(st[NLIVE]):
-        at = live[j]
-        i = at // SA
+        i = lsl[j]
         if i < m:
-            Q[at] += fs[ad + i] * lv[j]
+            Q[live[j]] += fs[ad + i] * lv[j]
 
 
-def _learn(Q, ml, pos, live, lv, hk, hv, st, fs, n):
+def _learn(Q, ml, pos, live, lv, lsl, hk, hv, st, fs, n):
     """Lines 10-21 and the confidence update, for every slave with n >= k + 2."""
     K, S, A, H, W = st[K_], st[S_], st[A_], st[H_], st[W_]
     ks, hits, tries, wsum, sr, ar, win = st[KS], st[HITS], st[TRIES], st[WSUM], st[SR], st[AR], st[WIN]
@@ -225,14 +227,14 @@ def _learn(Q, ml, pos, live, lv, hk, hv, st, fs, n):
                 best = max(best, Q[row + a])
             fs[dif + i] = Q[at1] - best  # held - best, added back after the update
             Q[at1] = best
-    _traces(Q, pos, live, lv, st, fs, m, s2, n, 2, ks, ar, M, SA, A)  # lines 12-17
+    _traces(Q, pos, live, lv, lsl, st, fs, m, s2, n, 2, ks, ar, M, SA, A)  # lines 12-17
     alpha, gamma, r = fs[ALPHA], fs[GAMMA], fs[rr + ((n - 1) & M)]
     for i in range(m):  # line 18
         base, k = i * SA, st[ks + i]
         at2 = base + s2 * A + st[ar + ((n - k - 2) & M)]  # (s_{n-2}, a_{n-k-2})
         at1 = base + s1 * A + st[ar + ((n - k - 1) & M)]  # (s_{n-1}, a_{n-k-1})
         fs[ad + i] = alpha * (r + gamma * Q[at1] - Q[at2])
-    _add_q(Q, live, lv, st, fs, m, ad, SA)  # lines 19-20
+    _add_q(Q, live, lv, lsl, st, fs, m, ad)  # lines 19-20
     for i in range(lo, m):
         at1 = i * SA + s1 * A + st[ar + ((n - st[ks + i] - 1) & M)]
         Q[at1] += fs[dif + i]  # keep the update's own change
@@ -264,7 +266,7 @@ def _learn(Q, ml, pos, live, lv, hk, hv, st, fs, n):
             ml[at1] = s0
 
 
-def _terminal(Q, pos, live, lv, st, fs, n):
+def _terminal(Q, pos, live, lv, lsl, st, fs, n):
     """The final transition into a terminal s_n: δ = r_n - Q(s_{n-1}, a_{n-k-1}), for the
     slaves with n >= k + 1."""
     K, S, A, H = st[K_], st[S_], st[A_], st[H_]
@@ -276,12 +278,12 @@ def _terminal(Q, pos, live, lv, st, fs, n):
     if m == 0:
         return
     s1 = st[sr + ((n - 1) & M)]
-    _traces(Q, pos, live, lv, st, fs, m, s1, n, 1, ks, ar, M, SA, A)
+    _traces(Q, pos, live, lv, lsl, st, fs, m, s1, n, 1, ks, ar, M, SA, A)
     alpha, r = fs[ALPHA], fs[rr + (n & M)]
     for i in range(m):
         at = i * SA + s1 * A + st[ar + ((n - st[ks + i] - 1) & M)]
         fs[ad + i] = alpha * (r - Q[at])
-    _add_q(Q, live, lv, st, fs, m, ad, SA)
+    _add_q(Q, live, lv, lsl, st, fs, m, ad)
 
 
 def predict(ml, st, n, i):
@@ -299,7 +301,7 @@ def predict(ml, st, n, i):
     return s
 
 
-def observe(Q, ml, pos, live, lv, hk, hv, st, fs, U, n, action, reward, state, last, done):
+def observe(Q, ml, pos, live, lv, lsl, hk, hv, st, fs, U, n, action, reward, state, last, done):
     """Step n's feedback (a_{n-1}, r_n, s_n) into every slave: record it, learn (lines
     10-21), and propose (lines 22-25) into st's proposals, or at an episode's last step
     make the terminal update instead. Returns PROPOSED or NO_PROPOSAL; or, changing
@@ -333,11 +335,11 @@ def observe(Q, ml, pos, live, lv, hk, hv, st, fs, U, n, action, reward, state, l
         st[sr + (n & M)] = state  # s_n
     if last:
         if (flags & TERMINAL) != 0:  # learn the episode's last transitions (Algorithm 1 never does)
-            _learn(Q, ml, pos, live, lv, hk, hv, st, fs, n)
+            _learn(Q, ml, pos, live, lv, lsl, hk, hv, st, fs, n)
             if done:
-                _terminal(Q, pos, live, lv, st, fs, n)
+                _terminal(Q, pos, live, lv, lsl, st, fs, n)
         return NO_PROPOSAL
-    _learn(Q, ml, pos, live, lv, hk, hv, st, fs, n)
+    _learn(Q, ml, pos, live, lv, lsl, hk, hv, st, fs, n)
     # Line 8 and line 25 at n = 0 both select a_0: one selection, one draw (our reading).
     u = st[UPOS]
     kind, param = st[POLICY], fs[PARAM]

@@ -579,16 +579,16 @@ class GreedyBootstrapBank(DSarsaBank):
         super().__init__(S, A, [k], options, [rng], compiled=False)
         self.k, self.states, self.actions, self.warm = k, [], [], 0
 
-    def _learn(self, Q, ml, pos, live, lv, hk, hv, st, fs, n):
+    def _learn(self, Q, ml, pos, live, lv, lsl, hk, hv, st, fs, n):
         k, A = self.k, self.n_actions
         if not (k + 2 <= n < 2 * k + 3):
-            return self.PAPER_LEARN(Q, ml, pos, live, lv, hk, hv, st, fs, n)
+            return self.PAPER_LEARN(Q, ml, pos, live, lv, lsl, hk, hv, st, fs, n)
         self.warm += 1
         row = self.states[n - 1] * A
         at = row + self.actions[n - k - 1]
         held, best = Q[at], max(Q[row : row + A])
         Q[at] = best
-        self.PAPER_LEARN(Q, ml, pos, live, lv, hk, hv, st, fs, n)
+        self.PAPER_LEARN(Q, ml, pos, live, lv, lsl, hk, hv, st, fs, n)
         Q[at] += held - best
 
     def observe(self, fb):
