@@ -19,22 +19,15 @@ class Master:
         self.rng = rng
 
     def choose(self, proposals: Sequence[Proposal]) -> Proposal:
-        if type(proposals) is Proposals:
-            return proposals[self.pick(proposals.confidences)]  # ks increasing: index order is k order
-        if not proposals:
-            raise ValueError("no proposal to choose from")
-        if len(proposals) == 1:
-            return proposals[0]
-        best = max(p.confidence for p in proposals)
-        tied = [p for p in proposals if p.confidence == best]
-        if len(tied) == 1:
-            return tied[0]
-        # Ties are taken in order of k, so the draw does not depend on arrival order.
-        tied.sort(key=lambda p: p.k)
-        return tied[int(self.rng.integers(len(tied)))]
+        if type(proposals) is not Proposals:  # a bank's are in order of k already
+            # Ties are taken in order of k, so the draw does not depend on arrival order.
+            proposals = sorted(proposals, key=lambda p: p.k)
+            return proposals[self.pick([p.confidence for p in proposals])]
+        return proposals[self.pick(proposals.confidences)]
 
     def pick(self, confidences: list[float]) -> int:
-        """`choose` on a bank's confidences, in order of k: the index of the chosen one."""
+        """`choose` on confidences in order of k: the index of the chosen one (a draw only
+        when the best is tied)."""
         if not confidences:
             raise ValueError("no proposal to choose from")
         best = max(confidences)

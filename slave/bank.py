@@ -126,8 +126,7 @@ class DSarsaBank:
         H = 4
         while H < ks[-1] + 3:
             H *= 2
-        self._sizes = K, S, A, H, W
-        ks_at, hits, tries, wsum, self._out, sr, ar, st_size = K_.int_layout(K, H, W)
+        ks_at, hits, tries, wsum, self._out, sr, ar, win, st_size = K_.int_layout(K, H, W)
         self._conf, rr, ad, dif, cum, fs_size = K_.float_layout(K, H, A)
         self._Q = self._buf(K * S * A, 0.0)  # lines 1-3
         # Unseen pairs predict s itself (our choice, the paper is silent); ties in P̂ go to
@@ -144,7 +143,7 @@ class DSarsaBank:
         st = self._st = self._buf(st_size, 0)
         st[K_.K_], st[K_.S_], st[K_.A_], st[K_.H_], st[K_.W_], st[K_.B_] = K, S, A, H, W, B
         st[K_.KS], st[K_.HITS], st[K_.TRIES], st[K_.WSUM], st[K_.OUT] = ks_at, hits, tries, wsum, self._out
-        st[K_.SR], st[K_.AR], st[K_.WIN] = sr, ar, ar + H
+        st[K_.SR], st[K_.AR], st[K_.WIN] = sr, ar, win
         st[K_.CONF], st[K_.RR], st[K_.AD], st[K_.DIF], st[K_.CUM] = self._conf, rr, ad, dif, cum
         st[K_.UPOS] = B  # the first proposal draws the first block
         st[K_.POLICY] = POLICY_CODES[options.policy.kind]
@@ -267,8 +266,7 @@ class DSarsaBank:
     # -- the tables, for tests and diagnostics (made on demand) -----------------------------
     @property
     def _shape(self) -> tuple[int, int, int]:
-        K, S, A, _, _ = self._sizes
-        return K, S, A
+        return len(self.ks), self.n_states, self.n_actions
 
     @property
     def Q(self) -> np.ndarray:
@@ -309,20 +307,19 @@ class DSarsaBank:
         """How many traces the bank holds (0.0 ones included until the list fills up)."""
         return int(self._st[K_.NLIVE])
 
-    def _ints(self, which: int) -> np.ndarray:
-        K, _, _, H, W = self._sizes
-        at = K_.int_layout(K, H, W)[which]
+    def _ints(self, region: int) -> np.ndarray:
+        at, K = int(self._st[region]), len(self.ks)  # where the region starts (the header holds it)
         return np.asarray(self._st[at : at + K], dtype=np.int64)
 
     @property
     def hits(self) -> np.ndarray:
         """t for every slave."""
-        return self._ints(1)
+        return self._ints(K_.HITS)
 
     @property
     def tries(self) -> np.ndarray:
         """T for every slave."""
-        return self._ints(2)
+        return self._ints(K_.TRIES)
 
     @property
     def confidence(self) -> np.ndarray:

@@ -59,7 +59,7 @@ PROPOSED, NO_PROPOSAL, NEED_ROOM, NEED_UNIFORMS = 0, 1, 2, 3
 EMPTY = -1  # an unused key of the counts' table
 
 
-def int_layout(K: int, H: int, W: int) -> tuple[int, int, int, int, int, int, int, int]:
+def int_layout(K: int, H: int, W: int) -> tuple[int, int, int, int, int, int, int, int, int]:
     """st's offsets: ks, t, T, window sums, proposals, states ring, actions ring, windows;
     and st's size last."""
     ks = HEADER
@@ -67,7 +67,7 @@ def int_layout(K: int, H: int, W: int) -> tuple[int, int, int, int, int, int, in
     sr = ks + 5 * K
     ar = sr + H
     win = ar + H
-    return ks, hits, tries, wsum, out, sr, ar, win + K * W
+    return ks, hits, tries, wsum, out, sr, ar, win, win + K * W
 
 
 def float_layout(K: int, H: int, A: int) -> tuple[int, int, int, int, int, int]:

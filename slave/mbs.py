@@ -68,6 +68,7 @@ class MbsRmax:
         self._u: list[list[float]] = []  # the block of uniforms, two per decision (as the bank draws them)
         self._upos = 0
         self._scratch = [0.0] * A  # select's (softmax's) scratch
+        self._A = A
         # The tails of the episode's history, each ending at the last step n observed.
         self._states: list[int] = []  # ..., s_{n-1}, s_n
         self._actions: list[int] = []  # ..., a_{n-2}, a_{n-1}
@@ -118,7 +119,7 @@ class MbsRmax:
                 # a_{n-k-1} is the action that caused s_{n-1} -> s_n
                 s, a, s_next = self._states[-2], self._actions[-self.k - 1], fb.state
                 self.tries += 1
-                A = self.Q.shape[1]
+                A = self._A
                 self.hits += int(self._ml[s * A + a] == s_next)
                 if self.visits[s, a] < self.k1:
                     self.visits[s, a] += 1
@@ -136,7 +137,7 @@ class MbsRmax:
             self._u, self._upos = self.rng.random((512, 2)).tolist(), 0
         u0, u1 = self._u[self._upos]
         self._upos += 1
-        A = self.Q.shape[1]
+        A = self._A
         action = select(self._Q, s_hat * A, A, GREEDY, 0.0, u0, u1, self._scratch, 0)
         conf = self.hits / self.tries if self.tries else 0.0
         return [Proposal(fb.episode, n, self.k, action, conf)]
@@ -152,7 +153,7 @@ class MbsRmax:
     def _predict(self, n: int) -> int:
         s, k = self._states[-1], self.k
         if k and (n >= k + 2 or self.early_predict):
-            ml, A = self._ml, self.Q.shape[1]
+            ml, A = self._ml, self._A
             for a in self._actions[-k:]:  # a_{max(0,n-k)}, ..., a_{n-1}
                 s = ml[s * A + a]
         return s

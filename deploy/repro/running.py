@@ -162,9 +162,3 @@ class Diagnostics:
             else:
                 out.setdefault(key, {})[cid] = res
         return out
-
-
-def diagnostics(tasks: Sequence[tuple], jobs: int) -> dict:
-    """Run the diagnostic tasks on `jobs` processes; {key: result} or {key: {curve id: result}}."""
-    with Diagnostics(tasks, jobs) as d:
-        return d.results()
