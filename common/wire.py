@@ -15,8 +15,9 @@ each role subscribes to its own folder plus `all/`:
     alive/env, alive/master, alive/slave/<k>        liveliness tokens
     env/wake, slaves/wake, master/wake              session-local: wakes a role's own loop
 
-A message is a msgpack array [SCHEMA, run id, kind, run index, *fields]. `decode` never
-raises: it returns the message or a `Drop` naming the reason.
+A message is a msgpack array [SCHEMA, run id, kind, run index, *fields]; the run index is
+>= 0, or -1 (before the batch's first run) for a Stop and the DropReport answering it.
+`decode` never raises: it returns the message or a `Drop` naming the reason.
 """
 
 from __future__ import annotations
@@ -399,6 +400,9 @@ _SCALARS = (type(None), bool, int, float, str)
 
 
 _OBS, _FB, _PROP, _CMD = (KINDS.index(c) for c in (Observation, Feedback, Proposal, Command))
+_BEFORE_RUNS = frozenset(KINDS.index(c) for c in (Stop, DropReport))
+"""The kinds that may carry run -1 (a role's run before its first): the Stop that ends a
+batch and the DropReport that answers it."""
 
 
 def _step_body(code: int, f: list, lim: Limits):
@@ -607,7 +611,7 @@ def decode(data: bytes, run_id: str, limits: Limits | None = None) -> Message | 
         if body is not None:
             return Message(run, body)
     try:
-        run = _int(run, "run", 0)
+        run = _int(run, "run", -1 if code in _BEFORE_RUNS else 0)
         return Message(run, _body(code, f, limits))
     except _Invalid as exc:
         return Drop(exc.reason, str(exc))

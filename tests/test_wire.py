@@ -365,6 +365,22 @@ def test_a_start_naming_an_unreadable_maze_is_dropped_without_reading_it(world):
     assert role.drop.counts == {"config": 1} and out.sent == [] and role.run == -1
 
 
+def test_a_stop_of_run_minus_one_stops_every_role_and_only_stop_and_its_report_may_carry_it():
+    """The master's run is -1 until its first run starts; a Stop it sends then (it gave up
+    waiting for its roles) is honoured, and every role, itself at run -1, reports its drops
+    before exiting. Any other message of run -1 is dropped."""
+    keys, roles = _roles()
+    stop = encode(RID, -1, Stop("not present after 60 s"))
+    assert decode(stop, RID) == Message(-1, Stop("not present after 60 s"))
+    for role, out, member, (name, k) in roles:
+        assert role.handle(keys.stop, stop) == "stop", name
+        assert [(key, m) for key, m in out.sent] == [(keys.report(member), Message(-1, DropReport(name, k, {})))]
+    for body in (Stop("x"), DropReport("slave", 3, {}), Start(7, {}, CLIFF), Ready("slave", 3), End(5)):
+        run = -2 if isinstance(body, (Stop, DropReport)) else -1
+        got = decode(encode(RID, run, body), RID)
+        assert isinstance(got, Drop) and got.reason == "range" and f"got {run}" in got.detail, body
+
+
 @pytest.mark.parametrize(
     "config, spaces, rule, who",
     [
