@@ -1,6 +1,7 @@
 """Who may do what on a run's bus: zenoh's access-control policy, derived from the run's
 keys. The router enforces it; subjects are certificate common names (router, env, master,
-slave-K), and anything a rule does not allow is denied.
+slave-K, slaves-LO-HI: common/roles.py), one per process, and anything a rule does not
+allow is denied. A group's rules are exactly the union of its slaves'.
 
 Flows are the router's view: `ingress` is what a client sends it, `egress` what it sends
 a client. Subscribing needs both halves (declare ingress, the data egress); a declared
@@ -12,12 +13,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from dsarsa.common.errors import require
+from dsarsa.common.errors import ConfigError, require
+from dsarsa.common.roles import slaves_name, slaves_of
 from dsarsa.common.wire import Keys
 
 
 def role_grants(keys: Keys, name: str) -> dict[str, list[str]]:
-    """The keys of one role, by its certificate's common name: env, master or slave-K."""
+    """The keys of one role, by its certificate's common name: env, master, slave-K or
+    slaves-LO-HI."""
     if name == "env":
         return {
             "put": [keys.obs, keys.ready("env"), keys.report("env")],
@@ -43,12 +46,14 @@ def role_grants(keys: Keys, name: str) -> dict[str, list[str]]:
             "token": [keys.alive_master],
             "watch": [keys.alive_any],
         }
-    k = int(name.removeprefix("slave-"))
-    return {
-        "put": [keys.proposal(k), keys.ready(f"slave/{k}"), keys.report(f"slave/{k}")],
+    ks = slaves_of(name)
+    if ks is None:
+        raise ConfigError(f"no role is named {name!r} (env, master, slave-K or slaves-LO-HI)")
+    return {  # a group's: the union of its slaves' keys
+        "put": [key for k in ks for key in (keys.proposal(k), keys.ready(f"slave/{k}"), keys.report(f"slave/{k}"))],
         "publish_into": [keys.to_master],
         "subscribe": [keys.to_slaves, keys.to_all],
-        "token": [keys.alive_slave(k)],
+        "token": [keys.alive_slave(k) for k in ks],
         "watch": [keys.alive_master],
     }
 
@@ -74,10 +79,25 @@ def _rules(name: str, g: dict[str, list[str]]) -> list[dict]:
     ]
 
 
-def access_control(keys: Keys, slave_ks: Sequence[int]) -> dict:
-    """The router's `access_control` section for a run whose slaves are `slave_ks`."""
+def slave_processes(slave_ks: Sequence[int], groups: Sequence[Sequence[int]] = ()) -> list[tuple[int, ...]]:
+    """The slave processes of a run, in order of their first k: each of `groups` (consecutive
+    ks of `slave_ks`, no k in two) is one, and every other slave is one of its own."""
+    taken: set[int] = set()
+    for g in groups:
+        slaves_name(g)  # consecutive, in range
+        require(
+            set(g) <= set(slave_ks) and not taken & set(g),
+            f"a group must hold slaves of the run, none in two groups, got {list(g)} (slaves {list(slave_ks)})",
+        )
+        taken |= set(g)
+    return sorted([tuple(g) for g in groups] + [(k,) for k in slave_ks if k not in taken])
+
+
+def access_control(keys: Keys, slave_ks: Sequence[int], groups: Sequence[Sequence[int]] = ()) -> dict:
+    """The router's `access_control` section for a run whose slaves are `slave_ks`: a
+    subject per process, a slave in one of `groups` under its group's name only."""
     rules, subjects, policies = [], [], []
-    for name in ["env", "master", *(f"slave-{k}" for k in slave_ks)]:
+    for name in ["env", "master", *map(slaves_name, slave_processes(slave_ks, groups))]:
         mine = _rules(name, role_grants(keys, name))
         rules += mine
         subjects.append({"id": name, "cert_common_names": [name]})

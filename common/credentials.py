@@ -1,5 +1,6 @@
 """A run's credentials: one certificate authority per run folder and one certificate per
-role, with the role in the common name (router, env, master, slave-K), made with the
+role process, with the role in the common name (router, env, master, slave-K, or
+slaves-LO-HI for a process hosting a group of slaves; common/roles.py), made with the
 `cryptography` package. A role loads a bundle (CA, its certificate, its key) and checks it
 here first, so a bad one is a one-line error rather than zenoh's "Unable to connect".
 
@@ -15,6 +16,7 @@ import ipaddress
 import json
 import os
 import stat
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,6 +28,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.fileio import atomic_write, read_bounded
+from dsarsa.common.roles import MAX_K, slaves_name
 
 FORMAT = "dsarsa-credentials/1"
 FOLDER = "credentials"
@@ -35,15 +38,19 @@ MAX_BUNDLE = 64 << 10  # bytes: a bundle is three PEM blocks, a few KiB
 _SLACK = dt.timedelta(minutes=5)  # not_before this far back: clocks of two hosts differ
 
 
-def role_name(role: str, k: int | None = None) -> str:
-    """The common name of a role's certificate: router, env, master or slave-K."""
+def role_name(role: str, k: int | Sequence[int] | None = None) -> str:
+    """The common name of a role's certificate: router, env, master, slave-K, or
+    slaves-LO-HI for a group of slaves in one process (`k` the group's ks)."""
     require(role in ("router", "env", "master", "slave"), f"--role must be router, env, master or slave, got {role!r}")
     require(
         (role == "slave") == (k is not None),
         f"--k goes with --role slave (and only with it), got role {role!r} and k {k}",
     )
-    require(k is None or 0 <= k <= 1024, f"--k must be in [0, 1024], got {k}")
-    return f"slave-{k}" if role == "slave" else role
+    if role != "slave":
+        return role
+    ks = (k,) if isinstance(k, int) else tuple(k or ())
+    require(all(0 <= x <= MAX_K for x in ks), f"--k must be in [0, {MAX_K}], got {k}")
+    return slaves_name(ks)
 
 
 def _now() -> dt.datetime:

@@ -1,5 +1,6 @@
 """`dsarsa credentials issue`: a bundle (the run's CA, a certificate naming one role, its
-key) for a role that joins a run from another host."""
+key) for a role that joins a run from another host: one slave (--k K) or a slave process
+hosting a group (--k LO-HI)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from pathlib import Path
 
 from dsarsa.common.credentials import FOLDER, Authority, role_name
 from dsarsa.common.errors import require
+from dsarsa.common.roles import parse_slaves
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -21,7 +23,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="the run folder whose CA signs it (dsarsa up made it; see its first lines)",
     )
     issue.add_argument("--role", required=True, help="slave, env, master or router")
-    issue.add_argument("--k", type=int, help="the slave's delay k (with --role slave)")
+    issue.add_argument(
+        "--k",
+        metavar="K|LO-HI",
+        help="with --role slave: the slave's delay k, or LO-HI for one process hosting the "
+        "slaves LO..HI (`dsarsa slave --k LO-HI`; common name slaves-LO-HI, its keys only)",
+    )
     issue.add_argument(
         "--host", action="append", default=[], help="router only: an address the roles dial (repeatable)"
     )
@@ -31,7 +38,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    name = role_name(args.role, args.k)
+    name = role_name(args.role, None if args.k is None else parse_slaves(args.k))
     run = Path(args.run)
     require(
         (run / FOLDER / "ca.pem").is_file(),

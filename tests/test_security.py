@@ -20,8 +20,10 @@ import pytest
 from dsarsa.common.access import access_control, role_grants
 from dsarsa.common.credentials import Authority, Bundle, role_name
 from dsarsa.common.errors import ConfigError
+from dsarsa.common.roles import parse_slaves, slaves_name, slaves_of
 from dsarsa.common.wire import Keys
 from dsarsa.deploy.cli import main
+from dsarsa.deploy.up import free_endpoint
 from tests.conftest import GRACE, HANG_CAP, Output, describe, left_behind, run, stop, tree_bytes, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -118,6 +120,40 @@ def test_role_names_follow_the_rules():
             role_name(role, k)
 
 
+def test_a_group_of_slaves_has_one_name_and_its_syntax_is_checked():
+    assert role_name("slave", (0, 1, 2)) == "slaves-0-2" and role_name("slave", (4,)) == "slave-4"
+    assert parse_slaves("0-7") == tuple(range(8)) and parse_slaves("5") == (5,)
+    assert slaves_of("slaves-0-7") == tuple(range(8)) and slaves_of("slave-5") == (5,)
+    for name in ("slaves-3-3", "slaves-5-2", "slave-03", "slaves-0-2000", "slaves-0", "env", "slave-"):
+        assert slaves_of(name) is None, name
+    for text in ("7-3", "3-3", "0,2", "-1", "1-", "0-1025", "x", ""):
+        with pytest.raises(ConfigError, match=f"--k must be K or LO-HI .*got '{text}'"):
+            parse_slaves(text)
+    for ks in ((0, 2), (3, 2), ()):
+        with pytest.raises(ConfigError, match="consecutive|at least one"):
+            slaves_name(ks)
+
+
+def test_a_group_bundle_checks_for_its_group_and_for_no_other_role(tmp_path):
+    bundle = Authority.open(tmp_path).issue("slaves-0-2")
+    bundle.check("slaves-0-2")
+    for other in ("slave-0", "slaves-0-3", "slaves-1-2"):
+        with pytest.raises(ConfigError, match=f"credentials name 'slaves-0-2', but this role is '{other}'"):
+            bundle.check(other)
+
+
+def test_credentials_issue_writes_a_group_bundle_and_refuses_a_bad_group(tmp_path, capsys):
+    Authority.open(tmp_path / "run")
+    out = tmp_path / "g.json"
+    argv = ["credentials", "issue", "--run", str(tmp_path / "run"), "--role", "slave", "--out", str(out)]
+    assert main([*argv, "--k", "4-7"]) == 0
+    assert "credentials of 'slaves-4-7'" in capsys.readouterr().out
+    Bundle.load(out).check("slaves-4-7")
+    assert main([*argv, "--k", "7-4"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--k must be K or LO-HI" in err and "got '7-4'" in err, err
+
+
 # -- the policy ---------------------------------------------------------------------------
 
 
@@ -142,6 +178,26 @@ def test_the_policy_grants_each_role_exactly_its_own_keys():
     assert role_grants(keys, "slave-1")["subscribe"] == [keys.to_slaves, keys.to_all]
     for p in acl["policies"]:  # a policy's rules are its own role's
         assert all(r.startswith(p["id"] + "-") for r in p["rules"]) and p["subjects"] == [p["id"]]
+
+
+def test_a_groups_grants_are_exactly_the_union_of_its_slaves_and_it_is_one_subject():
+    keys = Keys("r1")
+    group = role_grants(keys, "slaves-1-3")
+    alone = [role_grants(keys, f"slave-{k}") for k in (1, 2, 3)]
+    for what in ("put", "token"):
+        assert group[what] == [key for g in alone for key in g[what]], what
+    for what in ("publish_into", "subscribe", "watch"):
+        assert group[what] == alone[0][what], what
+    acl = access_control(keys, [0, 1, 2, 3, 4], [(1, 2, 3)])
+    assert [s["id"] for s in acl["subjects"]] == ["env", "master", "slave-0", "slaves-1-3", "slave-4"]
+    rules = {r["id"]: r["key_exprs"] for r in acl["rules"]}
+    assert rules["slaves-1-3-put"] == group["put"] and rules["slaves-1-3-token"] == group["token"]
+    assert not any(r.startswith(("slave-1-", "slave-2-", "slave-3-")) for r in rules)  # no subject of their own
+    for groups, reason in (([(4, 5)], "slaves of the run"), ([(0, 1), (1, 2)], "none in two groups")):
+        with pytest.raises(ConfigError, match=reason):
+            access_control(keys, [0, 1, 2, 3, 4], groups)
+    with pytest.raises(ConfigError, match="no role is named 'slaves-2-1'"):
+        role_grants(keys, "slaves-2-1")
 
 
 # -- the bus, attacked ----------------------------------------------------------------------
@@ -412,3 +468,93 @@ def test_insecure_says_so_on_its_first_line(tmp_path):
     first = proc.stdout.splitlines()[0]
     assert first.startswith("dsarsa up: INSECURE"), first
     assert not (tmp_path / "o.run" / "credentials").exists()
+
+
+GROUP_PROBE = r"""
+import base64, json, sys, time, zenoh
+from dsarsa.common.wire import Keys
+endpoint, run_id, master, group = sys.argv[1:5]
+ks = [int(k) for k in sys.argv[5].split(",")]
+
+def session(path):
+    b = json.load(open(path))
+    enc = lambda s: json.dumps(base64.b64encode(s.encode()).decode())
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("connect/timeout_ms", "60000")
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("transport/link/tls/root_ca_certificate_base64", enc(b["ca"]))
+    conf.insert_json5("transport/link/tls/connect_certificate_base64", enc(b["cert"]))
+    conf.insert_json5("transport/link/tls/connect_private_key_base64", enc(b["key"]))
+    conf.insert_json5("transport/link/tls/enable_mtls", "true")
+    return zenoh.open(conf)
+
+keys = Keys(run_id)
+seen = set()
+watch = session(master)  # the master's certificate: it receives master/** and sees alive/**
+note = lambda sample: seen.add(str(sample.key_expr))
+sub = watch.declare_subscriber(keys.to_master, note)
+alive = watch.liveliness().declare_subscriber(keys.alive_any, note, history=True)
+g = session(group)
+tokens = [g.liveliness().declare_token(keys.alive_slave(k)) for k in ks]
+own = {keys.alive_slave(0), keys.proposal(0)}
+end, after = time.monotonic() + 60, None
+while time.monotonic() < end and (after is None or time.monotonic() < after):
+    for k in ks:
+        g.put(keys.proposal(k), b"")
+    if after is None and own <= seen:
+        after = time.monotonic() + 1.5  # as long again for what the router must refuse
+    time.sleep(0.02)
+print(json.dumps(sorted(seen)), flush=True)
+g.close()
+watch.close()
+"""
+
+
+@pytest.fixture
+def router(tmp_path):
+    """A secure router of run r1 whose slaves are 0..3, slaves 0-2 one group: (endpoint,
+    the credentials folder). Stopped at teardown."""
+    keys, authority = Keys("r1"), Authority.open(tmp_path / "run")
+    acl = authority.folder / "acl.json"
+    acl.write_text(json.dumps(access_control(keys, [0, 1, 2, 3], [(0, 1, 2)])))
+    endpoint = free_endpoint("tls")
+    bundle = authority.bundle("router", ("127.0.0.1",))
+    argv = ["router", "--listen", endpoint, "--credentials", str(bundle), "--acl", str(acl)]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dsarsa.deploy.cli", *argv],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
+    out = Output(proc.stdout)
+    try:
+        wait_for(
+            lambda: any(line.startswith("ready") for line in out.lines) or out.done,
+            lambda: out.chars,
+            what="the router to listen",
+            dump=out.text,
+        )
+        assert not out.done, out.text()
+        yield endpoint, authority
+    finally:
+        stop(proc)
+
+
+@pytest.mark.distributed
+@pytest.mark.timeout(HANG_CAP)
+def test_a_group_certificate_speaks_for_its_slaves_and_for_no_other(router):
+    """slaves-0-2 puts proposals and declares tokens as slaves 0..3: the master sees its
+    own slaves' keys and nothing of slave 3, which the router refuses."""
+    endpoint, authority = router
+    master, group = authority.bundle("master"), authority.bundle("slaves-0-2")
+    proc = run([sys.executable, "-c", GROUP_PROBE, endpoint, "r1", str(master), str(group), "0,1,2,3"], cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    keys = Keys("r1")
+    seen = set(json.loads(proc.stdout.splitlines()[-1]))
+    mine = {key for k in (0, 1, 2) for key in (keys.proposal(k), keys.alive_slave(k))}
+    assert mine <= seen, seen
+    assert keys.proposal(3) not in seen and keys.alive_slave(3) not in seen, seen
