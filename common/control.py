@@ -7,7 +7,7 @@ import logging
 from typing import Protocol
 
 from dsarsa.common.config import RunConfig
-from dsarsa.common.wire import Drop, DropReport, Keys, Limits, Ready, Start, Stop, decode, encode
+from dsarsa.common.wire import Drop, DropReport, Keys, Limits, Message, Ready, Start, Stop, decode, encode
 
 
 class Out(Protocol):
@@ -68,7 +68,10 @@ class ControlRole:
     def admit(self, key: str, payload: bytes):
         """Decode one message and answer Start and Stop. Returns ("stop", None) when the
         role should exit, (None, None) when nothing is left to do, else (None, message)."""
-        got = decode(payload, self.keys.run_id, self.limits)
+        return self.admit_message(key, decode(payload, self.keys.run_id, self.limits))
+
+    def admit_message(self, key: str, got: Message | Drop):
+        """admit() of a message decoded already, with this role's limits."""
         if isinstance(got, Drop):
             self.drop(got, key)
             return None, None

@@ -1,8 +1,11 @@
-"""One dSARSA(λ)k slave (or single learner) as a Zenoh service (`dsarsa slave --k K`).
+"""dSARSA(λ)k slaves (or a single learner) as a Zenoh service: one slave a process
+(`dsarsa slave --k K`) or a group of consecutive slaves in one (`dsarsa slave --k LO-HI`).
 
-It holds build_learner(cfg, spaces, seed, [k]), the same slave as inside the in-process
-bank, and answers each Feedback with its Proposal (Alg. 2 lines 7 and 9). It is told its
-world's sizes in the master's Start and never builds a world.
+Each slave holds build_learner(cfg, spaces, seed, [k]), the same slave as inside the
+in-process bank, and answers each Feedback with its Proposal (Alg. 2 lines 7 and 9). It is
+told its world's sizes in the master's Start and never builds a world. A group shares one
+session and one subscription; to the master each of its slaves is a slave of its own (its
+keys, its liveliness token, its Ready, DropReport and Replay).
 """
 
 from __future__ import annotations
@@ -18,8 +21,9 @@ from dsarsa.common.control import ControlRole
 from dsarsa.common.errors import require
 from dsarsa.common.messages import Feedback, Proposal
 from dsarsa.common.protocols import Learner, Spaces
+from dsarsa.common.roles import slaves_name
 from dsarsa.common.transport import DropLog, Inbox, Link, Outbox, Receiver, declare_token, open_session, role_logger
-from dsarsa.common.wire import Ack, Drop, Keys, Limits, Replay, Start
+from dsarsa.common.wire import Ack, Drop, Keys, Limits, Message, Replay, Start, decode
 from dsarsa.slave.build import build_learner, check_learners
 
 
@@ -115,7 +119,12 @@ class SlaveService(ControlRole):
                 self.send(self.proposal_key, proposal)
 
     def handle(self, key: str, payload: bytes) -> str | None:
-        verdict, got = self.admit(key, payload)
+        """One data message; 'stop' when the slave is done."""
+        return self.receive(key, decode(payload, self.keys.run_id, self.limits))
+
+    def receive(self, key: str, message: Message | Drop) -> str | None:
+        """handle() of a message decoded already, with this slave's limits."""
+        verdict, got = self.admit_message(key, message)
         if got is None:
             return verdict
         body = got.body
@@ -133,16 +142,51 @@ class SlaveService(ControlRole):
         return None
 
 
+class SlaveGroup:
+    """The slaves of one process, each a SlaveService exactly as alone. A message is
+    decoded once for them all while their limits agree (they do once each has built its
+    run), then each slave in turn takes it: a Feedback is learned and answered by each.
+    The group is done once every slave has handled a Stop."""
+
+    def __init__(self, slaves: Sequence[SlaveService]):
+        require(len(slaves) > 0, "a slave group holds at least one slave, got none")
+        self.slaves = list(slaves)
+        self.live = list(slaves)  # those that have not handled a Stop
+        self.run_id, self.feedback_key = slaves[0].keys.run_id, slaves[0].keys.feedback
+        self._shared()
+
+    def _shared(self) -> None:
+        """Whether the live slaves decode with the same limits, and which."""
+        limits = {s.limits for s in self.live}
+        self.same = len(limits) == 1
+        self.limits = next(iter(limits)) if self.same else None
+
+    def handle(self, key: str, payload: bytes) -> str | None:
+        """One data message for every live slave; 'stop' when each has handled a Stop."""
+        if self.same:
+            got = decode(payload, self.run_id, self.limits)  # once for the group
+            verdicts = [s.receive(key, got) for s in self.live]
+        else:
+            verdicts = [s.handle(key, payload) for s in self.live]
+        if "stop" in verdicts:
+            self.live = [s for s, v in zip(self.live, verdicts) if v != "stop"]
+            if not self.live:
+                return "stop"
+        if key != self.feedback_key:  # a Start (or a Stop) may have changed the limits
+            self._shared()
+        return None
+
+
 FAULT_ENV = "DSARSA_FAULT_STOP_READING"
-"""Fault injection for the tests: K:N:MARKER makes slave K stop reading its subscriber
-(its process and token live on) after N live Feedback messages, once: it makes MARKER,
-and a slave that finds MARKER there does not stop."""
+"""Fault injection for the tests: K:N:MARKER makes the process hosting slave K stop
+reading its subscriber (it and its tokens live on) after N live Feedback messages, once:
+it makes MARKER, and a process that finds MARKER there does not stop."""
 
 
-def _stop_reading_after(k: int) -> tuple[int, Path] | None:
+def _stop_reading_after(ks: Sequence[int]) -> tuple[int, Path] | None:
     spec = os.environ.get(FAULT_ENV, "")
     parts = spec.split(":", 2)
-    if len(parts) != 3 or parts[0] != str(k) or not parts[1].isdigit():
+    if len(parts) != 3 or parts[0] not in {str(k) for k in ks} or not parts[1].isdigit():
         return None
     marker = Path(parts[2])
     if marker.exists():
@@ -156,24 +200,24 @@ def _stall(stall, log):
         return left - 1, marker
     marker.touch()
     log.warning("%s: no longer reading the subscriber (fault injection)", FAULT_ENV)
-    signal.pause()  # alive, its token declared, its queue filling up: until killed
+    signal.pause()  # alive, its tokens declared, its queue filling up: until killed
 
 
-def serve(k: int, run_id: str, link: Link, master_timeout: float) -> int:
-    """Serve run `run_id` as its slave `k` on `link` until Stop (0) or the master's absence
-    for `master_timeout` s (1)."""
-    require(k >= 0, f"--k must be >= 0, got {k}")
+def serve(ks: Sequence[int], run_id: str, link: Link, master_timeout: float) -> int:
+    """Serve run `run_id` as its slaves `ks` (consecutive; one session for them all) on
+    `link` until each has handled Stop (0) or the master's absence for `master_timeout` s (1)."""
+    name = slaves_name(ks)  # refuses ks that are not consecutive
     require(master_timeout > 0, f"--master-timeout must be > 0, got {master_timeout}")
-    stall = _stop_reading_after(k)
-    log = role_logger(f"slave{k}")
+    stall = _stop_reading_after(ks)
+    log = role_logger(name.replace("-", "", 1))  # slave3, slaves0-7
     keys = Keys(run_id)
     with open_session(link) as session:
         inbox, out = Inbox(session, keys.to_slaves, keys.wake("slaves")), Outbox(session)
         inbox.side(keys.to_all)
         inbox.watch(keys.alive_master)
         rx = Receiver(inbox)
-        svc = SlaveService(k, keys, out, log)
-        token = declare_token(session, keys.alive_slave(k))  # once subscribed
+        group = SlaveGroup([SlaveService(k, keys, out, role_logger(f"slave{k}")) for k in ks])
+        tokens = [declare_token(session, keys.alive_slave(k)) for k in ks]  # once subscribed
         log.info("ready on %s", keys.root)
         master_gone: float | None = time.monotonic()
         try:
@@ -184,11 +228,12 @@ def serve(k: int, run_id: str, link: Link, master_timeout: float) -> int:
                     return 1
                 if item.alive is not None:
                     master_gone = None if item.alive else time.monotonic()
-                elif svc.handle(item.key, item.payload) == "stop":
+                elif group.handle(item.key, item.payload) == "stop":
                     return 0
                 elif stall is not None and item.key == keys.feedback:
                     stall = _stall(stall, log)
         finally:
-            token.undeclare()
+            for token in tokens:
+                token.undeclare()
             inbox.close()
             out.close()
