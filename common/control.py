@@ -4,25 +4,10 @@ of Start and Stop. No zenoh: a role passes its outbox, logger and drop log in.""
 from __future__ import annotations
 
 import logging
-from typing import Protocol
 
 from dsarsa.common.config import RunConfig
+from dsarsa.common.protocols import Drops, Out
 from dsarsa.common.wire import Drop, DropReport, Keys, Limits, Message, Ready, Start, Stop, decode, encode
-
-
-class Out(Protocol):
-    """Where a role's messages go (common.transport's Outbox)."""
-
-    def put(self, key: str, payload: bytes) -> None: ...
-
-
-class Drops(Protocol):
-    """How a role counts and logs a dropped message (common.transport's DropLog)."""
-
-    def __call__(self, drop: Drop, key: str) -> None: ...
-
-    @property
-    def counts(self) -> dict[str, int]: ...
 
 
 class ControlRole:

@@ -10,6 +10,7 @@ from typing import Protocol
 import numpy as np
 
 from dsarsa.common.messages import Feedback, Proposal
+from dsarsa.common.wire import Drop
 
 
 @dataclass(frozen=True)
@@ -55,3 +56,18 @@ class Learner(Protocol):
     ks: list[int]
 
     def observe(self, fb: Feedback) -> Sequence[Proposal]: ...
+
+
+class Out(Protocol):
+    """Where a role's messages go (common.transport's Outbox)."""
+
+    def put(self, key: str, payload: bytes) -> None: ...
+
+
+class Drops(Protocol):
+    """How a role counts and logs a dropped message (common.transport's DropLog)."""
+
+    def __call__(self, drop: Drop, key: str) -> None: ...
+
+    @property
+    def counts(self) -> dict[str, int]: ...

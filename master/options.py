@@ -4,10 +4,13 @@ demotion, the slave-loss rule, the journal and resume. Checked on construction."
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
+from typing import TYPE_CHECKING
 
 from dsarsa.common.errors import require
 from dsarsa.common.link import Latency
+
+if TYPE_CHECKING:
+    from pathlib import Path
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ from dsarsa.common.wire import EpisodeStart
 from dsarsa.master.build import build_loop, build_master
 from dsarsa.master.core import MasterCore
 from dsarsa.master.loop import Finished, MasterLoop
-from dsarsa.master.results import RunOutput
+from dsarsa.master.outputs import RunOutput, partial_run, track
 
 LearnerFactory = Callable[[RunConfig, int], Learner]
 """(config, run seed) -> every slave of the run, in one learner object."""
@@ -36,14 +36,6 @@ DeriveEnv = Callable[[RunConfig, int, Sequence["EpisodeStart | Command"]], tuple
 
 STANDARD = ("seed", "episode_returns", "episode_lengths", "step_rewards", "predicted_delay")
 """The results' standard fields of a run, as `dsarsa run` writes them."""
-
-
-def track(participants: list, step: int, ks: list[int]) -> None:
-    """The results' `participants`: [first step, steps, ks] for each stretch of equal ks."""
-    if participants and participants[-1][2] == ks:
-        participants[-1][1] += 1
-    else:
-        participants.append([step, 1, ks])
 
 
 @dataclass
@@ -262,19 +254,3 @@ def run_streams(path: Path, run: int) -> tuple[list, list]:
         elif isinstance(rec, EpisodeBegin):
             add_request(requests, EpisodeStart(rec.episode))
     return feedback, requests
-
-
-def experienced(lags: list, command_steps: list, applied_steps: list) -> list[int]:
-    """The delay each applied command experienced: the steps it waited in the line and
-    (real time) between its command step and the step it was applied at."""
-    return [(a - c) + max(lag, 0) for lag, c, a in zip(lags, command_steps, applied_steps)]
-
-
-def partial_run(cfg: RunConfig, core, participants: list) -> dict:
-    """An unfinished run's results (`partial_run`): per step, as in a finished run. The
-    last decided step's reward may not have come yet; its predicted delay is then left
-    out, so that step_rewards and predicted_delay have one entry per step."""
-    out = {**RunOutput(core.record, []).as_json(cfg), "participants": participants}
-    if "step_rewards" in out and "predicted_delay" in out:
-        out["predicted_delay"] = out["predicted_delay"][: len(out["step_rewards"])]
-    return out

@@ -5,28 +5,12 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 from dsarsa.common.config import RunConfig
 from dsarsa.common.fileio import atomic_write
 from dsarsa.common.provenance import provenance
-from dsarsa.master.core import RunRecord
-
-
-@dataclass
-class RunOutput:
-    record: RunRecord
-    lags: list[int]  # the env's measured delay per step (-1: prefill)
-
-    def as_json(self, cfg: RunConfig) -> dict:
-        r = self.record
-        out: dict = {"seed": r.seed, "episode_returns": r.episode_returns, "episode_lengths": r.episode_lengths}
-        if cfg.steps is not None:
-            out["step_rewards"] = r.step_rewards
-        if cfg.algo == "dsarsa-x":
-            out["predicted_delay"] = r.predicted_delay
-        return out
+from dsarsa.master.outputs import RunOutput
 
 
 def results(cfg: RunConfig, outputs: Sequence[RunOutput | None]) -> dict:

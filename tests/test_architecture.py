@@ -28,11 +28,10 @@ ROOT = Path(__file__).resolve().parents[1]
 FOLDERS = ("common", "envsvc", "slave", "master", "deploy")
 ROLES = ("envsvc", "slave", "master")
 #: The shell: everything else is the pure core.
-#: (journal writes and reads the run journal's file; master.replay folds one back; the
-#: env's builder reads maze files; the results schema is written to a file; the master's
-#: options name its files.)
+#: (journal writes and reads the run journal's file; master.replay folds one back and
+#: master.resume reads it and the results file to resume; the env's builder reads maze
+#: files; the results schema is written to a file.)
 SHELL = {
-    "dsarsa.master.options",
     "dsarsa.common.transport",
     "dsarsa.common.control",
     "dsarsa.common.credentials",
@@ -40,6 +39,7 @@ SHELL = {
     "dsarsa.common.fileio",
     "dsarsa.common.provenance",
     "dsarsa.master.replay",
+    "dsarsa.master.resume",
     "dsarsa.master.results",
     "dsarsa.envsvc.build",
 }
@@ -105,6 +105,15 @@ class Imports(ast.NodeVisitor):
         self.depth -= 1
 
     visit_FunctionDef = visit_AsyncFunctionDef = visit_Lambda = _function
+
+    def visit_If(self, node: ast.If) -> None:
+        """An `if TYPE_CHECKING:` block's imports are for the type checker only: they load
+        nothing at run time."""
+        if isinstance(node.test, ast.Name) and node.test.id == "TYPE_CHECKING":
+            for child in node.orelse:
+                self.visit(child)
+            return
+        self.generic_visit(node)
 
     def visit_Import(self, node: ast.Import) -> None:
         for a in node.names:

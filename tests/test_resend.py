@@ -1,15 +1,17 @@
-"""Lost messages are resent and lose nothing: the master, the env service and the slaves
-wired by an in-process bus that loses step messages at random (seeded), on a fake clock.
+"""Lost messages are resent and lose nothing: the master protocol, the env service and the
+slaves wired by an in-process bus that loses step messages at random (seeded), on a fake
+clock.
 
-The roles are the real service objects (MasterService, EnvService, SlaveService) with only
-zenoh replaced: the bus hands each message to the roles subscribed to its key, unless it
-is lost; the master's receive waits on a clock that jumps to the deadline when nothing is
-queued, so a resend interval of 250 ms costs no real time.
+The master is the sans-I/O MasterProtocol, driven directly: what it sends is delivered
+to the env and slave service objects (EnvService, SlaveService, with only zenoh
+replaced), their answers come back to it, and when nothing is queued the clock jumps to
+the protocol's deadline, so a resend interval of 250 ms costs no real time.
 """
 
 from __future__ import annotations
 
 import logging
+import re
 from collections import deque
 from pathlib import Path
 
@@ -21,14 +23,15 @@ from dsarsa.common.errors import ConfigError
 from dsarsa.common.journal import Header, JournalWriter
 from dsarsa.common.journal import read as read_journal
 from dsarsa.common.link import Latency
-from dsarsa.common.transport import Received
+from dsarsa.common.transport import DropLog, Received
 from dsarsa.common.wire import Keys, Replay, encode
 from dsarsa.deploy.compose import run_once
 from dsarsa.envsvc.build import replay_env, world_spaces
 from dsarsa.envsvc.service import EnvService
 from dsarsa.master.options import MasterOptions
-from dsarsa.master.service import Abort, MasterService
-from dsarsa.master.service import resume as resume_journal
+from dsarsa.master.protocol import MasterProtocol, Resumed
+from dsarsa.master.replay import run_streams
+from dsarsa.master.resume import resume as resume_journal
 from dsarsa.slave.service import SlaveService
 
 RID = "resend-1"
@@ -39,26 +42,12 @@ class Clock:
     def __init__(self):
         self.now = 0.0
 
-    def __call__(self) -> float:
-        return self.now
-
 
 class MasterRx:
-    """The master's inbox: what the bus delivered, else the clock moves to the deadline."""
+    """What the bus delivered to the master, in order."""
 
-    def __init__(self, clock: Clock):
+    def __init__(self):
         self.items: deque[Received] = deque()
-        self.clock = clock
-
-    def get(self, deadline):
-        if self.items:
-            return self.items.popleft()
-        assert deadline is not None, "the master would wait for ever"
-        self.clock.now = max(self.clock.now, deadline)
-        return None
-
-    def set_link(self, *args):
-        pass
 
 
 class Bus:
@@ -70,7 +59,7 @@ class Bus:
         self.rng = np.random.default_rng(seed)
         self.lose = lose  # or a predicate (key, n) -> bool
         self.step_keys = {keys.cmd, keys.episode, keys.obs, keys.feedback}
-        self.to_master: MasterRx | None = None
+        self.to_master = MasterRx()
         self.env: EnvService | None = None
         self.slaves: list[SlaveService] = []
         self.lost = self.sent = 0
@@ -83,22 +72,23 @@ class Bus:
         self.lost += gone
         return gone
 
-    def outbox(self, to_master: bool):
+    def outbox(self):
+        """A role's outbox: its puts go to the master."""
         bus = self
 
         class Out:
             def put(self, key: str, payload: bytes) -> None:
-                if bus._lost(key):
-                    return
-                if to_master:
+                if not bus._lost(key):
                     bus.to_master.items.append(Received(key, payload))
-                else:
-                    bus.deliver(key, payload)
 
             def close(self):
                 pass
 
         return Out()
+
+    def from_master(self, key: str, payload: bytes) -> None:
+        if not self._lost(key):
+            self.deliver(key, payload)
 
     def deliver(self, key: str, payload: bytes) -> None:
         k = self.keys
@@ -115,7 +105,86 @@ class EnvRx:
 
 
 def new_env(bus: Bus) -> EnvService:
-    return EnvService(bus.keys, bus.outbox(True), EnvRx(), 0.0, Latency())
+    return EnvService(bus.keys, bus.outbox(), EnvRx(), 0.0, Latency())
+
+
+class Wired:
+    """A master protocol on a bus, on a fake clock."""
+
+    def __init__(self, proto: MasterProtocol, bus: Bus, clock: Clock):
+        self.proto, self.bus, self.clock = proto, bus, clock
+
+    def drive(self) -> MasterProtocol:
+        """Until the batch is over (Stop included)."""
+        proto, bus, clock = self.proto, self.bus, self.clock
+        items = bus.to_master.items
+        while True:
+            for key, payload in proto.take():
+                bus.from_master(key, payload)
+            if proto.done:
+                return proto
+            if items:
+                item = items.popleft()
+                if item.alive is None:
+                    proto.receive(item.key, item.payload, clock.now)
+                else:
+                    proto.alive(item.key, item.alive, clock.now)
+            else:
+                assert proto.deadline is not None, "the master would wait for ever"
+                clock.now = max(clock.now, proto.deadline)
+                proto.tick(clock.now)
+
+    def run(self):
+        """The batch's last run, (output, extra); it must succeed."""
+        proto = self.drive()
+        assert proto.error is None, proto.error
+        return proto.outputs[-1], proto.extras[-1]
+
+    @property
+    def resent(self) -> int:
+        return self.proto.ctx.resent
+
+    @property
+    def events(self) -> list[str]:
+        return self.proto.events
+
+    @property
+    def drop(self):
+        return self.proto.ctx.drop
+
+    @property
+    def reports(self) -> dict:
+        return self.proto.ctx.reports
+
+    @property
+    def journal(self):
+        return self.proto.journal
+
+    def fails(self, pattern: str) -> str:
+        """The batch must end with an error matching `pattern`."""
+        proto = self.drive()
+        assert proto.error is not None and re.search(pattern, proto.error), proto.error
+        return proto.error
+
+
+def options(journal: Path | None = None, **kw) -> MasterOptions:
+    base = dict(
+        out=journal.with_suffix(".json") if journal else Path("unused.json"),
+        step_timeout=2.0,
+        env_timeout=10.0,
+        ready_timeout=10.0,
+        progress_every=10**9,
+        resend_ms=250.0,
+        on_slave_loss="wait",
+        journal=journal,
+    )
+    base.update(kw)
+    return MasterOptions(**base)
+
+
+def master(cfg: RunConfig, bus: Bus, opts: MasterOptions, writer=None, resumed=None) -> MasterProtocol:
+    streams = (lambda run: run_streams(opts.journal, run)) if opts.journal is not None else None
+    return MasterProtocol(cfg, world_spaces(cfg), bus.keys, opts, DropLog(log), writer, streams, resumed)
 
 
 def wire(
@@ -128,40 +197,32 @@ def wire(
     journal: Path | None = None,
     bus: Bus | None = None,
     resume: bool = False,
-):
+    slaves=None,
+) -> tuple[Wired, Bus, Clock]:
     """A master, and (unless `bus` is given: the roles that outlived a master) an env
-    service and the slaves, on a fresh bus; with `resume`, the master resumes `journal`."""
+    service and the slaves `slaves` (default: all), on a fresh bus, their tokens present;
+    with `resume`, the master resumes `journal`."""
     keys = Keys(RID)
     clock = Clock()
     if bus is None:
         bus = Bus(keys, loss, seed, lose)
         bus.env = new_env(bus)
-        bus.slaves = [SlaveService(k, keys, bus.outbox(True), log) for k in cfg.slave_ks]
-    bus.to_master = rx = MasterRx(clock)
-    opts = MasterOptions(
-        out=journal.with_suffix(".json") if journal else Path("unused.json"),
-        step_timeout=2.0,
-        env_timeout=10.0,
-        ready_timeout=10.0,
-        progress_every=10**9,
-        resend_ms=resend_ms,
-        on_slave_loss=on_slave_loss,
-        journal=journal,
-        resume=resume,
-    )
+        bus.slaves = [SlaveService(k, keys, bus.outbox(), log) for k in (slaves or cfg.slave_ks)]
+    bus.to_master.items.clear()
+    opts = options(journal, resend_ms=resend_ms, on_slave_loss=on_slave_loss, resume=resume)
+    resumed = None
     if resume:
         writer, folded, outputs, extras = resume_journal(cfg, opts, RID, replay_env)
+        resumed = Resumed(outputs, extras, folded.run, folded.loop, folded.request, folded.parts)
     else:
         writer = None if journal is None else JournalWriter.create(journal, Header(RID, cfg.to_dict(), cfg.seed))
-    svc = MasterService(cfg, world_spaces(cfg), keys, bus.outbox(False), rx, opts, writer)
-    if resume:
-        svc.resumed = (folded, outputs, extras)
-    svc.clock = clock
-    svc.progress_out = False
-    for who in [keys.alive_env, *(keys.alive_slave(k) for k in cfg.slave_ks)]:
-        rx.items.append(Received(who, alive=True))
-    svc.wait_present()
-    return svc, bus, clock
+    proto = master(cfg, bus, opts, writer, resumed)
+    for who in [keys.alive_env, *(keys.alive_slave(s.k) for s in bus.slaves)]:
+        bus.to_master.items.append(Received(who, alive=True))
+    proto.begin(clock.now)
+    w = Wired(proto, bus, clock)
+    w.resumed = resumed
+    return w, bus, clock
 
 
 def standard(record) -> tuple:
@@ -180,7 +241,7 @@ def standard(record) -> tuple:
 def test_a_lossy_bus_costs_time_never_results(world, flags, loss):
     cfg = RunConfig(world=world, runs=1, **flags).resolve()
     svc, bus, clock = wire(cfg, loss, seed=3)
-    output, extra = svc.run_one(0)
+    output, extra = svc.run()
     assert bus.lost > 0
     assert standard(output.record) == standard(run_once(cfg, 0).record)
     assert output.lags == run_once(cfg, 0).lags
@@ -209,7 +270,7 @@ def test_each_kind_of_lost_step_message_is_resent(what):
         return False
 
     svc, bus, clock = wire(cfg, 0.0, lose=lose)
-    output, extra = svc.run_one(0)
+    output, extra = svc.run()
     assert bus.lost == 1 and svc.resent == 1
     assert standard(output.record) == standard(run_once(cfg, 0).record)
     assert clock.now == pytest.approx(0.25)
@@ -218,7 +279,7 @@ def test_each_kind_of_lost_step_message_is_resent(what):
 def test_duplicates_of_a_resend_are_not_counted_as_hostile_drops():
     cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=3, delay="1", steps=200, runs=1).resolve()
     svc, bus, _ = wire(cfg, 0.1, seed=5)
-    svc.run_one(0)
+    svc.run()
     assert svc.resent > 0
     assert set(svc.drop.counts) <= {"duplicate"}, svc.drop.counts
 
@@ -226,8 +287,7 @@ def test_duplicates_of_a_resend_are_not_counted_as_hostile_drops():
 def test_an_env_that_never_answers_still_ends_the_run_after_env_timeout():
     cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=1, delay="1", steps=50, runs=1).resolve()
     svc, bus, clock = wire(cfg, 0.0, lose=lambda key, n: key == Keys(RID).obs and n > 20)
-    with pytest.raises(Abort, match="env service silent for 10 s"):
-        svc.run_one(0)
+    svc.fails("env service silent for 10 s")
     assert 9.9 <= clock.now - 0.0 and svc.resent >= 39  # every 250 ms for 10 s
 
 
@@ -248,7 +308,7 @@ def test_under_wait_a_silent_slave_is_waited_for_and_the_run_is_exact():
     cfg = RunConfig(world="cliff-noisy", algo="dsarsa-x", kmax=3, delay="2", steps=300, runs=1).resolve()
     keys = Keys(RID)
     svc, bus, clock = wire(cfg, 0.0, lose=_silent_slave(keys, 2, 100, 30))  # 30 x 250 ms: 7.5 s
-    output, extra = svc.run_one(0)
+    output, extra = svc.run()
     assert bus.lost == 30 and clock.now >= 7.5
     assert standard(output.record) == standard(run_once(cfg, 0).record)
     assert not extra["slave_faults"]
@@ -259,7 +319,7 @@ def test_under_skip_a_silent_slave_is_left_out_and_demoted():
     cfg = RunConfig(world="cliff-noisy", algo="dsarsa-x", kmax=3, delay="2", steps=300, runs=1).resolve()
     keys = Keys(RID)
     svc, bus, clock = wire(cfg, 0.0, lose=_silent_slave(keys, 2, 100, 30), on_slave_loss="skip")
-    output, extra = svc.run_one(0)
+    output, extra = svc.run()
     faults = extra["slave_faults"]["2"]
     assert faults["missed"] >= 3 and faults["demoted_spans"]
     assert any("slave 2 missed 3 deadlines in a row" in e for e in svc.events)
@@ -316,18 +376,18 @@ def test_a_restarted_slave_rejoins_from_the_journal_with_its_exact_state(world, 
                 bus.to_master.items.append(Received(keys.alive_slave(2), alive=False))
                 if fresh:  # (or the old one is back, stale)
                     bus.slaves = [s for s in bus.slaves if s.k != 2]
-                    bus.slaves.append(SlaveService(2, keys, bus.outbox(True), log))
+                    bus.slaves.append(SlaveService(2, keys, bus.outbox(), log))
                 bus.to_master.items.append(Received(keys.alive_slave(2), alive=True))
                 return  # this feedback reached no one
         original(key, payload)
 
     bus.deliver = deliver
-    output, _ = svc.run_one(0)
+    output, _ = svc.run()
     assert n_fb[0] > kill_at
     assert standard(output.record) == standard(run_once(cfg, 0).record)
     assert any("slave 2 rejoined: replayed" in e for e in svc.events), svc.events
     twin_svc, twin_bus, _ = wire(cfg, 0.0, journal=tmp_path / "twin.dsj")
-    twin_svc.run_one(0)
+    twin_svc.run()
     new = next(s for s in bus.slaves if s.k == 2)
     twin = next(s for s in twin_bus.slaves if s.k == 2)
     assert new.replayed >= kill_at - 1 and (new is twin) is False
@@ -354,7 +414,7 @@ def test_without_a_journal_a_lost_slave_is_left_out():
     keys = Keys(RID)
     svc, bus, _ = wire(cfg, 0.0)
     _kill(bus, keys, 1, 30)
-    output, extra = svc.run_one(0)
+    output, extra = svc.run()
     assert extra["participants"][-1][2] == [0, 2]
     assert any("slave 1 lost (token gone); going on with 2 slave(s)" in e for e in svc.events)
 
@@ -364,42 +424,21 @@ def test_a_lost_slave_that_never_returns_holds_the_run_only_for_rejoin_timeout(t
     keys = Keys(RID)
     svc, bus, clock = wire(cfg, 0.0, journal=tmp_path / "j.dsj")
     _kill(bus, keys, 1, 30)
-    output, extra = svc.run_one(0)
+    output, extra = svc.run()
     assert 60.0 <= clock.now < 62.0
     assert any("slave 1 did not rejoin within 60 s" in e for e in svc.events), svc.events
     assert len(output.record.predicted_delay) == 100 and extra["participants"][-1][2] == [0, 2]
 
 
 def test_a_slave_started_after_the_run_began_joins_it_from_the_journal(tmp_path):
-    """As `dsarsa slave --k K` started by hand mid-run: not there at Start (the run goes on
+    """As `dsarsa slave --k K` started by hand mid-run: gone before Start (the run goes on
     without it), its token appears at the 60th feedback, and it is caught up and taken in."""
     cfg = RunConfig(world="cliff-noisy", algo="dsarsa-x", kmax=3, delay="2", steps=300, runs=1).resolve()
     keys = Keys(RID)
-    clock = Clock()
-    bus = Bus(keys, 0.0, 0)
-    bus.to_master = rx = MasterRx(clock)
-
-    class EnvRx:
-        def set_link(self, *args):
-            pass
-
-    bus.env = EnvService(keys, bus.outbox(True), EnvRx(), 0.0, Latency())
-    bus.slaves = [SlaveService(k, keys, bus.outbox(True), log) for k in (0, 1, 3)]
-    opts = MasterOptions(out=Path("unused.json"), ready_timeout=1.0, progress_every=10**9, journal=tmp_path / "j.dsj")
-    svc = MasterService(
-        cfg,
-        world_spaces(cfg),
-        keys,
-        bus.outbox(False),
-        rx,
-        opts,
-        JournalWriter.create(tmp_path / "j.dsj", Header(RID, cfg.to_dict(), cfg.seed)),
-    )
-    svc.clock, svc.progress_out = clock, False
-    for who in [keys.alive_env, *(keys.alive_slave(k) for k in (0, 1, 3))]:
-        rx.items.append(Received(who, alive=True))
-    while rx.items:  # the tokens (wait_present would wait for 2)
-        svc.next_message(0.0)
+    svc, bus, _ = wire(cfg, 0.0, journal=tmp_path / "j.dsj", slaves=(0, 1, 3))
+    rx = bus.to_master
+    rx.items.append(Received(keys.alive_slave(2), alive=True))  # present, then gone before Start
+    rx.items.append(Received(keys.alive_slave(2), alive=False))
     n_fb, original = [0], bus.deliver
 
     def deliver(key, payload):
@@ -407,33 +446,33 @@ def test_a_slave_started_after_the_run_began_joins_it_from_the_journal(tmp_path)
         if key == keys.feedback:
             n_fb[0] += 1
             if n_fb[0] == 60:
-                bus.slaves.append(SlaveService(2, keys, bus.outbox(True), log))
+                bus.slaves.append(SlaveService(2, keys, bus.outbox(), log))
                 rx.items.append(Received(keys.alive_slave(2), alive=True))
 
     bus.deliver = deliver
-    output, extra = svc.run_one(0)
+    output, extra = svc.run()
     parts = extra["participants"]
     assert parts[0][2] == [0, 1, 3] and parts[-1][2] == [0, 1, 2, 3], parts
     assert any("slave 2 rejoined: replayed 6" in e for e in svc.events), svc.events
-    joined, twin = next(s for s in bus.slaves if s.k == 2), SlaveService(2, keys, bus.outbox(True), log)
+    joined, twin = next(s for s in bus.slaves if s.k == 2), SlaveService(2, keys, bus.outbox(), log)
     assert 60 <= joined.replayed <= 62
-    twin.handle(keys.start, encode(RID, 0, svc.start_message(svc.run_seed)))
+    ctx = svc.proto.ctx
+    twin.handle(keys.start, encode(RID, 0, ctx.start_message(ctx.run_seed)))
     twin.on_replay(
         Replay(2, 0, False, [r.feedback for r in read_journal(tmp_path / "j.dsj") if type(r).__name__ == "Step"])
     )
     assert _learner_state(joined) == _learner_state(twin)  # as if it had been there
 
 
-def test_under_wait_a_slave_silent_past_slave_timeout_is_taken_out_and_named(tmp_path, capsys):
+def test_under_wait_a_slave_silent_past_slave_timeout_is_taken_out_and_named(tmp_path):
     """A slave that lives but answers nothing (not reading, or stopped): after
     --slave-timeout it is taken out as lost, and the master names it on stdout for dsarsa
     up to restart; without a rejoin within --rejoin-timeout the run goes on without it."""
     cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=100, runs=1).resolve()
     keys = Keys(RID)
     svc, bus, clock = wire(cfg, 0.0, lose=_silent_slave(keys, 1, 40, 10**9), journal=tmp_path / "j.dsj")
-    svc.progress_out = True
-    output, extra = svc.run_one(0)
-    assert "restart slave 1" in capsys.readouterr().out
+    output, extra = svc.run()
+    assert "restart slave 1" in svc.proto.ctx.events.lines
     assert any("slave 1 silent for 30 s (--slave-timeout): taken out" in e for e in svc.events), svc.events
     assert any("slave 1 did not rejoin within 60 s" in e for e in svc.events)
     assert 90.0 <= clock.now < 95.0 and extra["participants"][-1][2] == [0, 2]
@@ -480,14 +519,14 @@ def test_a_restarted_env_service_is_rebuilt_from_the_journal_and_the_run_is_exac
     keys = Keys(RID)
     svc, bus, _ = wire(cfg, 0.0, journal=tmp_path / "j.dsj")
     envs = _replace_env_at(bus, keys, at)
-    output, extra = svc.run_one(0)
+    output, extra = svc.run()
     twin = run_once(cfg, 0)
     assert len(envs) == 2 and envs[1].replayed >= at - 1
     assert standard(output.record) == standard(twin.record)
     assert extra["env_lags"] == twin.lags
     assert any("env service rejoined: replayed" in e for e in svc.events), svc.events
     twin_svc, twin_bus, _ = wire(cfg, 0.0, journal=tmp_path / "twin.dsj")  # no fault
-    twin_svc.run_one(0)
+    twin_svc.run()
     assert _env_state(envs[1]) == _env_state(twin_bus.env)
 
 
@@ -523,7 +562,7 @@ def test_a_lost_env_replay_is_sent_again(tmp_path):
         original(key, payload)
 
     bus.deliver = deliver
-    output, _ = svc.run_one(0)
+    output, _ = svc.run()
     assert dropped[0] == 1
     assert standard(output.record) == standard(run_once(cfg, 0).record)
 
@@ -532,8 +571,7 @@ def test_an_env_that_never_returns_ends_the_run_after_rejoin_timeout(tmp_path):
     cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=300, runs=1).resolve()
     svc, bus, clock = wire(cfg, 0.0, journal=tmp_path / "j.dsj")
     _replace_env_at(bus, Keys(RID), 50, back=False)
-    with pytest.raises(Abort, match="env service is gone and did not rejoin within 60 s"):
-        svc.run_one(0)
+    svc.fails("env service is gone and did not rejoin within 60 s")
     assert 60 <= clock.now < 75
 
 
@@ -541,8 +579,7 @@ def test_without_a_journal_a_lost_env_ends_the_run_at_once():
     cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=300, runs=1).resolve()
     svc, bus, clock = wire(cfg, 0.0)
     _replace_env_at(bus, Keys(RID), 50, back=False)
-    with pytest.raises(Abort, match="liveliness token vanished"):
-        svc.run_one(0)
+    svc.fails("liveliness token vanished")
     assert clock.now < 5
 
 
@@ -563,16 +600,6 @@ def _kill_master_at(bus: Bus, keys: Keys, at: int) -> None:
     bus.deliver = deliver
 
 
-def _batch(svc: MasterService, cfg: RunConfig, first: int = 0, outputs=None, resumed=None) -> list:
-    outputs = list(outputs or [])
-    for run in range(first, cfg.runs):
-        rebuilt = resumed if resumed is not None and resumed.loop is not None and resumed.run == run else None
-        out = svc.run_one(run, rebuilt)[0]
-        svc.journal.end(run, svc.core.steps, len(out.record.episode_lengths))  # as serve() does
-        outputs.append(out)
-    return outputs
-
-
 @pytest.mark.parametrize("survivors, torn", [(True, False), (False, False), (False, True)])
 def test_a_killed_master_resumes_from_the_journal_and_the_batch_is_exact(survivors, torn, tmp_path):
     """The master dies at the 700th command of a 2-run batch (run 1, its 100th): a new
@@ -585,7 +612,7 @@ def test_a_killed_master_resumes_from_the_journal_and_the_batch_is_exact(survivo
     svc, bus, _ = wire(cfg, 0.0, journal=journal)
     _kill_master_at(bus, keys, 700)
     with pytest.raises(Killed):
-        _batch(svc, cfg)
+        svc.drive()
     svc.journal.abandon()
     if torn:
         with open(journal, "ab") as f:
@@ -593,16 +620,17 @@ def test_a_killed_master_resumes_from_the_journal_and_the_batch_is_exact(survivo
     bus.deliver = Bus.deliver.__get__(bus)
     if not survivors:
         bus.env = new_env(bus)
-        bus.slaves = [SlaveService(k, keys, bus.outbox(True), log) for k in cfg.slave_ks]
+        bus.slaves = [SlaveService(k, keys, bus.outbox(), log) for k in cfg.slave_ks]
     svc2, _, _ = wire(cfg, 0.0, journal=journal, bus=bus, resume=True)
-    folded, outputs, extras = svc2.resumed
-    assert len(outputs) == 1 and folded.run == 1 and folded.core.steps == 100
-    outputs = _batch(svc2, cfg, 1, outputs, folded)
+    resumed = svc2.resumed
+    assert len(resumed.outputs) == 1 and resumed.run == 1 and resumed.loop.core.steps == 100
+    svc2.run()
+    outputs = svc2.proto.outputs
     for run, out in enumerate(outputs):
         twin = run_once(cfg, run)
         assert standard(out.record) == standard(twin.record)
         assert out.lags == twin.lags
-    assert extras[0]["env_lags"] == run_once(cfg, 0).lags
+    assert resumed.extras[0]["env_lags"] == run_once(cfg, 0).lags
     assert any("resumed from the journal at step 100" in e for e in svc2.events), svc2.events
 
 
@@ -636,15 +664,13 @@ def test_without_a_journal_the_routers_death_is_named_as_such():
         original(key, payload)
 
     bus.deliver = deliver
-    with pytest.raises(Abort, match="the router is gone"):
-        svc.run_one(0)
+    svc.fails("the router is gone")
 
 
 def test_a_lost_stop_is_sent_again_until_every_role_has_reported():
     cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=50, runs=1).resolve()
     keys = Keys(RID)
     svc, bus, _ = wire(cfg, 0.0)
-    svc.run_one(0)
     lost, original = [0], bus.deliver
 
     def deliver(key, payload):
@@ -654,7 +680,7 @@ def test_a_lost_stop_is_sent_again_until_every_role_has_reported():
         original(key, payload)
 
     bus.deliver = deliver
-    svc.stop("done")
+    svc.run()
     assert lost[0] == 1
     assert set(svc.reports) == {"env", "slave0", "slave1", "slave2"}
 
@@ -665,8 +691,6 @@ def test_stop_waits_for_the_report_of_a_role_whose_token_vanished_before_it_was_
     cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=50, runs=1).resolve()
     keys = Keys(RID)
     svc, bus, _ = wire(cfg, 0.0)
-    svc.run_one(0)
-    assert {("env", 0), ("slave", 0), ("slave", 1), ("slave", 2)} <= svc.present
     original = bus.deliver
 
     def deliver(key, payload):
@@ -676,5 +700,5 @@ def test_stop_waits_for_the_report_of_a_role_whose_token_vanished_before_it_was_
         original(key, payload)
 
     bus.deliver = deliver
-    svc.stop("done")
+    svc.run()
     assert set(svc.reports) == {"env", "slave0", "slave1", "slave2"}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 
 import msgpack
@@ -477,41 +478,28 @@ def test_kernel_select_on_a_nan_row_picks_what_select_picks():
                     assert fast.select(q[0], 0, 3, code, param, u0, u1, np.zeros(3), 0) == want, (row, text)
 
 
-def _master(items):
-    """A MasterService whose receive path returns `items` (then nothing) and whose sends
-    are recorded."""
+def _master():
+    """A master protocol, begun, whose sends and drops are recorded."""
     from pathlib import Path
 
     from dsarsa.common.config import RunConfig
+    from dsarsa.common.transport import DropLog
     from dsarsa.envsvc.build import world_spaces
     from dsarsa.master.options import MasterOptions
-    from dsarsa.master.service import MasterService
-
-    class Rx:
-        def __init__(self):
-            self.items = list(items)
-
-        def get(self, deadline):
-            return self.items.pop(0) if self.items else None
-
-        def set_link(self, *args):
-            pass
+    from dsarsa.master.protocol import MasterProtocol
 
     cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=3, steps=10, runs=1).resolve()
-    opts = MasterOptions(
-        out=Path("unused.json"), step_timeout=0.01, env_timeout=0.01, ready_timeout=0.01, progress_every=10**9
-    )
-    svc = MasterService(cfg, world_spaces(cfg), Keys(RID), _Out(), Rx(), opts)
-    svc.run = 0
-    return svc
+    opts = MasterOptions(out=Path("unused.json"), env_timeout=1.0, ready_timeout=5.0, progress_every=10**9)
+    proto = MasterProtocol(cfg, world_spaces(cfg), Keys(RID), opts, DropLog(logging.getLogger("test")))
+    proto.begin(0.0)
+    return proto
 
 
 def test_the_master_assembles_an_env_report_only_from_consistent_parts():
-    from dsarsa.common.transport import Received
-    from dsarsa.master.service import Abort
+    from dsarsa.master.context import Abort
+    from dsarsa.master.ending import Report
 
-    keys = Keys(RID)
-    key = keys.report("env")
+    key = Keys(RID).report("env")
     junk = [
         EnvReport(0, 2, [1], [1], [1]),
         EnvReport(5, 6, [1], [1], [1]),
@@ -519,28 +507,32 @@ def test_the_master_assembles_an_env_report_only_from_consistent_parts():
         EnvReport(0, 1, [1, 2], [1], [1]),
     ]
     real = EnvReport(0, 1, [5, 5], [0, 1], [0, 1])
-    svc = _master([Received(key, encode(RID, 0, b)) for b in junk[1:]] + [Received(key, encode(RID, 0, real))])
-    rep = svc.env_report(2)
-    assert rep.lags == [5, 5] and svc.drop.counts == {"range": 1}  # the unequal lists
-    svc = _master([Received(key, encode(RID, 0, b)) for b in junk])
-    with pytest.raises(Abort):  # never complete: an Abort, not a KeyError
-        svc.env_report(2)
+    ctx = _master().ctx
+    report = Report(ctx, 2, 0.0)
+    for body in junk[1:] + [real]:
+        report.on_message(key, body, 0.0)
+    assert report.over(0.0) and report.report.lags == [5, 5] and ctx.drop.counts == {"range": 1}  # unequal lists
+    ctx = _master().ctx
+    report = Report(ctx, 2, 0.0)
+    for body in junk:
+        report.on_message(key, body, 0.0)
+    assert not report.over(0.0)
+    report.on_time(0.5)  # not yet: End again at 1 s
+    with pytest.raises(Abort, match="no env report within 1 s"):  # never complete: an Abort, not a KeyError
+        report.on_time(1.0)
 
 
 def test_the_master_keeps_drop_reports_only_from_its_roles_on_their_keys():
-    from dsarsa.common.transport import Received
-
     keys = Keys(RID)
-    svc = _master([])
+    proto = _master()
     for key, body in [
         (keys.report("x"), DropReport("slave", 2, {"stale": 1})),
         (keys.report("slave/99"), DropReport("slave", 99, {"stale": 1})),
         (keys.report("slave/2"), DropReport("slave", 2, {"stale": 4})),
     ]:
-        svc.rx.items.append(Received(key, encode(RID, 5, body)))
-        good = svc.next_message(0.0)
-    assert good == ("report", None) and svc.reports == {"slave2": {"stale": 4}}
-    assert svc.drop.counts == {"range": 2}
+        proto.receive(key, encode(RID, 5, body), 0.0)
+    assert proto.ctx.reports == {"slave2": {"stale": 4}}
+    assert proto.ctx.drop.counts == {"range": 2}
 
 
 def _started(name: str):

@@ -1,0 +1,295 @@
+"""One step's exchanges (Algorithm 2, lines 5-9), with their deadlines and resends.
+
+- ObsWait: the env's Observation, the answer to the episode's start (line 5) or to the
+  step's command (line 8), sent again every --resend-ms until it comes, for --env-timeout.
+- Collect: the members' proposals for a Feedback (lines 9 and 7), until --step-timeout;
+  the Feedback is sent again every --resend-ms while answers are missing.
+- Confirm: the members' Acks of an episode's last Feedback, which asks for no proposal.
+
+A role answers a resend from its cache, so a lost message costs one --resend-ms.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+from dsarsa.common.messages import Feedback, Observation, Proposal
+from dsarsa.common.wire import Ack, Drop, EpisodeStart
+from dsarsa.master.context import ENV, Abort, Context
+from dsarsa.master.faults import Demotion
+from dsarsa.master.rejoin import Rejoin
+
+ENV_POLL = 1.0
+"""Seconds between the checks of a lost env's rejoin (at least --resend-ms)."""
+
+
+class ObsWait:
+    """The Observation of (episode, step), the answer to `request`."""
+
+    def __init__(self, ctx: Context, rejoin: Rejoin, demotion: Demotion, early: deque, request, now: float):
+        self.ctx, self.rejoin, self.demotion, self.request = ctx, rejoin, demotion, request
+        first = isinstance(request, EpisodeStart)
+        self.at = (request.episode, 0 if first else request.step + 1)
+        self.key_out = ctx.keys.episode if first else ctx.keys.cmd
+        self.obs: Observation | None = None
+        while early and self.obs is None:  # real-time mode: the env ran ahead
+            body = early.popleft()
+            if (body.episode, body.step) == self.at:
+                self.obs = body
+            else:
+                ctx.drop(Drop("stale", f"observation {body.episode}/{body.step}, expected {self.at}"), ctx.keys.obs)
+        self._restart(now)
+
+    def _restart(self, now: float) -> None:
+        """The env's silence counts from now."""
+        self.deadline = now + self.ctx.opts.env_timeout
+        self.again = self.ctx.resend_at(self.deadline, now)
+        self.poll = now + max(self.ctx.resend, ENV_POLL)
+
+    def _env_away(self) -> bool:
+        roster = self.ctx.roster
+        return ENV not in roster.present or roster.env_rejoining
+
+    @property
+    def wake(self) -> float:
+        if self._env_away():
+            lost = self.ctx.roster.env_lost
+            return self.poll if lost is None else min(lost + self.ctx.opts.rejoin_timeout, self.poll)
+        return self.again
+
+    def _check_env(self, now: float) -> None:
+        """A lost env ends the run, unless it is waited for (wait, with a journal) and
+        --rejoin-timeout has not passed."""
+        ctx = self.ctx
+        roster = ctx.roster
+        episode, step = self.at
+        if not ctx.rejoins or roster.env_lost is None:
+            raise Abort(
+                f"{roster.gone('the env service is gone')} (its liveliness token vanished; "
+                f"waiting for episode {episode} step {step})"
+            )
+        if now >= roster.env_lost + ctx.opts.rejoin_timeout:
+            raise Abort(
+                f"the env service is gone and did not rejoin within "
+                f"{ctx.opts.rejoin_timeout:g} s (waiting for episode {episode} step {step})"
+            )
+
+    def on_message(self, key: str, body, now: float) -> None:
+        ctx = self.ctx
+        if self._env_away():
+            self._restart(now)
+        if key == ctx.keys.obs and type(body) is Observation:
+            if (body.episode, body.step) == self.at:
+                self.rejoin.env_unconfirmed = False
+                self.obs = body
+                return
+            older = (body.episode, body.step) < self.at
+            ctx.drop(
+                Drop(
+                    "duplicate" if older else "stale",
+                    f"observation {body.episode}/{body.step}, expected {self.at[0]}/{self.at[1]}",
+                ),
+                key,
+            )
+        elif isinstance(body, Proposal):
+            if body.k in self.demotion.demoted:
+                self.demotion.heard(body, now)
+            ctx.drop(late(ctx, body), key)
+
+    def on_time(self, now: float) -> None:
+        ctx = self.ctx
+        if self._env_away():
+            self._check_env(now)
+            if now >= self.poll:
+                if ctx.roster.env_rejoining and ENV in ctx.roster.present:  # its Ready may be lost
+                    ctx.send_start()
+                self._restart(now)
+            return
+        if now < self.again:
+            return
+        if now >= self.deadline:
+            raise Abort(
+                f"env service silent for {ctx.opts.env_timeout:g} s "
+                f"(waiting for episode {self.at[0]} step {self.at[1]})"
+            )
+        if self.rejoin.env_unconfirmed:  # a rebuilt env's replay may be lost: all again
+            self.rejoin.replay_env(again=True)
+        else:
+            ctx.send(self.key_out, self.request)  # resend
+        ctx.resent += 1
+        self.again = ctx.resend_at(self.deadline, now)
+
+    def over(self, now: float) -> bool:
+        if self.obs is not None:
+            return True
+        if self._env_away():
+            self._check_env(now)
+        return False
+
+
+def late(ctx: Context, p: Proposal) -> Drop:
+    """The drop of a proposal for another step: the echo of a resent feedback, or late."""
+    if (p.episode, p.step) in ctx.resent_steps:
+        return Drop("duplicate", f"proposal of slave {p.k} for {p.episode}/{p.step}, answered")
+    return Drop("late", f"proposal of slave {p.k} for {p.episode}/{p.step}")
+
+
+class Collect:
+    """Line 7: the members' proposals for `fb`, until the deadline. Demoted slaves are not
+    waited for; a lost slave is, under wait, until it rejoins or --rejoin-timeout ends. A
+    present slave silent for --step-timeout is waited for under wait (until
+    --slave-timeout), and left out under skip."""
+
+    def __init__(self, ctx: Context, rejoin: Rejoin, demotion: Demotion, early: deque, fb: Feedback, now: float):
+        self.ctx, self.rejoin, self.demotion, self.early, self.fb = ctx, rejoin, demotion, early, fb
+        self.at = (fb.episode, fb.step)
+        self.got: dict[int, Proposal] = {}
+        self.began = now
+        self.deadline = now + ctx.opts.step_timeout
+        self.wake = ctx.resend_at(self.deadline, now)
+        self.finished = False
+        self._size = -1  # the members' count that _wait_for and _have were taken at
+        self._wait_for: set[int] = set()
+        self._have = 0
+        rejoin.pending_fb = fb
+
+    def _waiting_for(self) -> set[int]:
+        members = self.ctx.roster.members
+        if len(members) != self._size:  # a member may leave or join while we wait
+            self._size = len(members)
+            self._wait_for = (members - self.demotion.demoted) or set(members)
+            self._have = len(self._wait_for & self.got.keys())
+        return self._wait_for
+
+    def _have_all(self) -> bool:
+        return self._have >= len(self._waiting_for())
+
+    def on_message(self, key: str, body, now: float) -> None:
+        ctx = self.ctx
+        if type(body) is not Proposal:
+            if key == ctx.keys.obs and type(body) is Observation:
+                self.early.append(body)  # real-time mode: the env runs ahead
+            return
+        k = body.k
+        if key != (ctx.prop_keys.get(k) or ctx.keys.proposal(k)):
+            ctx.drop(Drop("range", f"proposal of slave {k} on {key}"), key)
+        elif (body.episode, body.step) != self.at:
+            if k in self.demotion.demoted:
+                self.demotion.heard(body, now)
+            ctx.drop(late(ctx, body), key)
+        elif k in self.got:
+            if self.got[k] == body:
+                ctx.drop(Drop("duplicate", f"proposal of slave {k}, answered again"), key)
+            else:
+                ctx.drop(Drop("stale", f"conflicting or non-member proposal of slave {k}"), key)
+        elif k not in ctx.roster.members:
+            ctx.drop(Drop("stale", f"conflicting or non-member proposal of slave {k}"), key)
+        else:
+            wait_for = self._waiting_for()
+            self.got[k] = body
+            self._have += k in wait_for
+            if self.rejoin.unconfirmed:  # only after a rejoin
+                self.rejoin.unconfirmed.discard(k)
+            if k in self.demotion.demoted:
+                self.demotion.heard(body, now)
+
+    def on_time(self, now: float) -> None:
+        if now < self.wake:
+            return
+        ctx = self.ctx
+        if self._have_all():  # only a lost slave is awaited
+            self.deadline = self.wake = now + ctx.resend
+            return
+        if now < self.deadline:
+            ctx.send(ctx.keys.feedback, self.fb)  # resend
+            self.rejoin.replay_again(self.got.keys())
+            ctx.resent += 1
+            if not ctx.resent_steps or ctx.resent_steps[-1] != self.at:
+                ctx.resent_steps.append(self.at)
+            self.wake = ctx.resend_at(self.deadline, now)
+            return
+        if not ctx.roster.members:
+            raise Abort(ctx.roster.gone("every slave is gone"))
+        timeout = ctx.opts.step_timeout
+        if self.got and ctx.waits:  # present but silent: wait on, resending
+            silent = sorted(self._waiting_for() - self.got.keys())
+            waited = now - self.began
+            if waited >= ctx.opts.slave_timeout:
+                self.rejoin.give_up(silent, waited, now)
+                self.wake = now  # judged again at once
+                return
+            ctx.event(f"slaves {silent} silent for {timeout:g} s at step {self.at[1]}; waiting (--on-slave-loss wait)")
+        elif self.got:
+            self.finished = True  # skip: on without the silent ones
+            return
+        else:  # nothing at all: the run cannot choose without a proposal, so it waits on
+            ctx.event(f"no proposal for step {self.at[1]} within {timeout:g} s; waiting on")
+        self.deadline = now + timeout
+        self.wake = ctx.resend_at(self.deadline, now)
+
+    def over(self, now: float) -> bool:
+        if not (self.finished or (self._have_all() and not self.rejoin.awaiting(now))):
+            return False
+        self.rejoin.pending_fb = None
+        if not self.got:
+            raise Abort(self.ctx.roster.gone("every slave is gone"))
+        return True
+
+    def proposals(self) -> list[Proposal]:
+        """The answers, in k order; their members' fault records updated."""
+        got = self.got
+        self.demotion.account(self.at[1], self.ctx.roster.members, got.keys())
+        return [got[k] for k in sorted(got)]
+
+
+class Confirm:
+    """An episode's last Feedback asks for no proposal: the members' Acks, resending it
+    every --resend-ms, until --step-timeout (as for a proposal)."""
+
+    def __init__(self, ctx: Context, rejoin: Rejoin, demotion: Demotion, fb: Feedback, now: float):
+        self.ctx, self.rejoin, self.demotion, self.fb = ctx, rejoin, demotion, fb
+        self.acked: set[int] = set()
+        self.began = now
+        self.deadline = now + ctx.opts.step_timeout
+        self.wake = ctx.resend_at(self.deadline, now)
+        self.finished = False
+        rejoin.pending_fb = fb
+
+    def on_message(self, key: str, body, now: float) -> None:
+        fb = self.fb
+        if (
+            type(body) is Ack
+            and key == self.ctx.prop_keys.get(body.k)
+            and (body.episode, body.step) == (fb.episode, fb.step)
+        ):
+            self.acked.add(body.k)
+            self.rejoin.unconfirmed.discard(body.k)
+
+    def on_time(self, now: float) -> None:
+        if now < self.wake:
+            return
+        ctx, fb = self.ctx, self.fb
+        if now >= self.deadline:
+            missing = sorted(ctx.roster.members - self.demotion.demoted - self.acked)
+            ctx.event(
+                f"slaves {missing} did not acknowledge the last step {fb.step} of "
+                f"episode {fb.episode} within {ctx.opts.step_timeout:g} s"
+                + ("; waiting (--on-slave-loss wait)" if ctx.waits else "")
+            )
+            if not ctx.waits:
+                self.finished = True
+                return
+            if now - self.began >= ctx.opts.slave_timeout:
+                self.rejoin.give_up(missing, now - self.began, now)
+            self.deadline = now + ctx.opts.step_timeout
+        ctx.send(ctx.keys.feedback, fb)  # resend
+        self.rejoin.replay_again(self.acked)
+        ctx.resent += 1
+        self.wake = ctx.resend_at(self.deadline, now)
+
+    def over(self, now: float) -> bool:
+        wait_for = self.ctx.roster.members - self.demotion.demoted
+        if self.finished or (wait_for <= self.acked and not self.rejoin.awaiting(now)):
+            self.rejoin.pending_fb = None
+            return True
+        return False
