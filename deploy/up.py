@@ -1,9 +1,10 @@
 """`dsarsa up`: the distributed run on one machine: a router, the env service, the master
-and kmax+1 slaves, each its own process (subprocess, never a fork of a Zenoh process).
+and the kmax+1 slaves, each role its own process (subprocess, never a fork of a Zenoh
+process); the slaves --slaves-per-process to a process (default one).
 
 Every process gets its own session and process group and one log file in the run folder;
-the slaves are spread over --cpus by affinity. Progress streams from the master. Ctrl-C or
-SIGTERM stops everything, and no process is left behind.
+the slave processes are spread over --cpus by affinity. Progress streams from the master.
+Ctrl-C or SIGTERM stops everything, and no process is left behind.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from dsarsa.common.errors import EXIT_WORLD, ConfigError, require
 from dsarsa.common.fileio import atomic_write, read_bounded
 from dsarsa.common.journal import FILE_NAME as JOURNAL_FILE
 from dsarsa.common.link import MAX_TICK_MS
+from dsarsa.common.roles import MAX_K, parse_slaves, slaves_name
 from dsarsa.common.wire import RUN_ID, Keys
 from dsarsa.deploy.compose import check_config
 from dsarsa.deploy.report import summary
@@ -66,12 +68,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="plain TCP with no credentials and no access control (benchmarks, debugging)",
     )
-    g.add_argument("--cpus", help="CPUs for the slaves, e.g. 0,1 or 0-3 (default: all)")
+    g.add_argument("--cpus", help="CPUs for the slave processes, e.g. 0,1 or 0-3, one each in turn (default: all)")
+    g.add_argument(
+        "--slaves-per-process",
+        metavar="G",
+        type=int,
+        default=1,
+        help="slaves hosted by one slave process, one zenoh session for them all (default "
+        "%(default)s: a process per slave). Groups are consecutive ks, G to a process, cut at "
+        "every external slave (a last group may be smaller); to the master each slave is "
+        "still its own. A group's certificate is slaves-LO-HI and grants exactly its slaves' keys",
+    )
     g.add_argument(
         "--external-slaves",
-        metavar="K,K",
+        metavar="K,LO-HI",
         default="",
-        help="slaves not started here: they join from other hosts through the router",
+        help="slaves not started here: they join from other hosts through the router; K is one "
+        "slave (certificate slave-K), LO-HI one process hosting the slaves LO..HI (`dsarsa slave "
+        "--k LO-HI`, certificate slaves-LO-HI). They are never in a group started here",
     )
     g.add_argument("--run-id", help="key namespace dsarsa/RUN_ID (default: random)")
     g.add_argument("--run-dir", help="folder for the logs (default: OUT without .json, plus .run)")
@@ -122,16 +136,44 @@ def parse_cpus(text: str | None) -> list[int]:
     return sorted(set(cpus))
 
 
-def parse_external(text: str, slave_ks: list[int]) -> list[int]:
-    """The --external-slaves ks: a subset of the run's slaves, which up does not start."""
+def external_processes(text: str, slave_ks: list[int]) -> list[tuple[int, ...]]:
+    """The --external-slaves processes, each a K or LO-HI of the run's slaves, which up
+    does not start; one named twice is one, a k in two of them is refused."""
     if not text:
         return []
     parts = text.split(",")
-    require(all(p.isdigit() for p in parts), f"--external-slaves must be like 2,3, got {text!r}")
-    ks = sorted({int(p) for p in parts})
-    bad = [k for k in ks if k not in slave_ks]
+    require(
+        all(re.fullmatch(r"\d+(-\d+)?", p) for p in parts),
+        f"--external-slaves must be like 2,3 or 4-7, got {text!r}",
+    )
+    procs = sorted({parse_slaves(p, "--external-slaves") for p in parts})
+    ks = [k for ks in procs for k in ks]
+    bad = sorted({k for k in ks if k not in slave_ks})
     require(not bad, f"--external-slaves {bad} are not slaves of this run (its slaves are {slave_ks})")
-    return ks
+    twice = sorted({k for k in ks if ks.count(k) > 1})
+    require(not twice, f"--external-slaves {text!r}: slave(s) {twice} in two processes")
+    return procs
+
+
+def parse_external(text: str, slave_ks: list[int]) -> list[int]:
+    """The --external-slaves ks: a subset of the run's slaves, which up does not start."""
+    return sorted(k for ks in external_processes(text, slave_ks) for k in ks)
+
+
+def slave_groups(slave_ks: list[int], external: list[int], per_process: int) -> list[tuple[int, ...]]:
+    """The slave processes up starts: the run's slaves that are not external, in runs of
+    consecutive ks (an external slave ends a run), each run cut into groups of
+    `per_process` from its lowest k (its last group may be smaller)."""
+    require(1 <= per_process <= MAX_K + 1, f"--slaves-per-process must be in [1, {MAX_K + 1}], got {per_process}")
+    runs: list[list[int]] = []
+    for k in sorted(slave_ks):
+        if k in external:
+            runs.append([])
+        elif runs and runs[-1] and runs[-1][-1] == k - 1:
+            runs[-1].append(k)
+        else:
+            runs.append([k])
+    return [tuple(run[i : i + per_process]) for run in runs for i in range(0, len(run), per_process)]
 
 
 _PR_SET_PDEATHSIG = 1
@@ -161,19 +203,32 @@ def free_endpoint(scheme: str = "tcp") -> str:
         return f"{scheme}/127.0.0.1:{s.getsockname()[1]}"
 
 
-def slave_name(k: int) -> str:
-    return f"slave-{k}"
+def process_name(ks: tuple[int, ...]) -> str:
+    """A slave process's name in the run folder (its log, pids.json): slave3, slaves0-7."""
+    return slaves_name(ks).replace("-", "", 1)
+
+
+def slaves_arg(ks: tuple[int, ...]) -> str:
+    """`dsarsa slave --k` of a slave process: K, or LO-HI."""
+    return str(ks[0]) if len(ks) == 1 else f"{ks[0]}-{ks[-1]}"
 
 
 def run_credentials(
-    run_dir: Path, run_id: str, slave_ks: list[int], external: list[int], host: str
+    run_dir: Path,
+    run_id: str,
+    slave_ks: list[int],
+    local: list[tuple[int, ...]],
+    external: list[tuple[int, ...]],
+    host: str,
 ) -> dict[str, list[str]]:
     """Each role's flags for a secure run: the run folder's CA (made once, then reused),
-    a bundle per role started here, and the router's access-control policy."""
+    a bundle per process started here (a group's names it, slaves-LO-HI), and the
+    router's access-control policy: a subject per process, local or external."""
     authority = Authority.open(run_dir)
     policy = authority.folder / "acl.json"
-    atomic_write(policy, json.dumps(access_control(Keys(run_id), slave_ks), indent=1))
-    names = ["env", "master", *(slave_name(k) for k in slave_ks if k not in external)]
+    groups = [ks for ks in local + external if len(ks) > 1]
+    atomic_write(policy, json.dumps(access_control(Keys(run_id), slave_ks, groups), indent=1))
+    names = ["env", "master", *(slaves_name(ks) for ks in local)]
     flags = {name: ["--credentials", str(authority.bundle(name))] for name in names}
     flags["router"] = ["--credentials", str(authority.bundle("router", (host,))), "--acl", str(policy)]
     return flags
@@ -371,7 +426,10 @@ def main(args: argparse.Namespace) -> int:
     require(0 <= args.max_restarts <= 1000, f"--max-restarts must be in [0, 1000], got {args.max_restarts}")
     require(0 <= args.restart_backoff <= 600, f"--restart-backoff must be in [0, 600] s, got {args.restart_backoff}")
     cpus = parse_cpus(args.cpus)
+    external_procs = external_processes(args.external_slaves, cfg.slave_ks)
     external = parse_external(args.external_slaves, cfg.slave_ks)
+    local = slave_groups(cfg.slave_ks, external, args.slaves_per_process)
+    host = {k: process_name(ks) for ks in local for k in ks}  # the process hosting slave k
     run_id = args.run_id = args.run_id or os.urandom(4).hex()
     require(RUN_ID.match(run_id) is not None, f"--run-id must be 1 to 64 letters, digits, _ or -, got {run_id!r}")
     scheme = "tcp" if args.insecure else "tls"
@@ -398,9 +456,9 @@ def main(args: argparse.Namespace) -> int:
         save_flags(run_dir, args)
     if args.insecure:
         print("dsarsa up: INSECURE: plain TCP, no authentication, no access control", flush=True)
-        creds = {name: ["--insecure"] for name in ("router", "env", "master", *map(slave_name, cfg.slave_ks))}
+        creds = {name: ["--insecure"] for name in ("router", "env", "master", *map(slaves_name, local))}
     else:
-        creds = run_credentials(run_dir, run_id, cfg.slave_ks, external, endpoint_host(endpoint))
+        creds = run_credentials(run_dir, run_id, cfg.slave_ks, local, external_procs, endpoint_host(endpoint))
     print(f"dsarsa up: run {run_id}, router {endpoint}, logs in {run_dir}/", flush=True)
     signal.signal(signal.SIGTERM, _terminate)
     fleet = Fleet(run_dir, append=bool(args.resume))
@@ -423,13 +481,14 @@ def main(args: argparse.Namespace) -> int:
                 else f"dsarsa credentials issue --run {run_dir} --role slave --k K --out BUNDLE, then "
             )
             print(
-                f"dsarsa up: waiting for external slave(s) k={','.join(map(str, external))}: {issue}"
+                f"dsarsa up: waiting for external slave(s) k={','.join(map(slaves_arg, external_procs))}: {issue}"
                 f"dsarsa slave --k K --run-id {run_id} --connect {endpoint} "
                 + ("--insecure" if args.insecure else "--credentials BUNDLE"),
                 flush=True,
             )
-        for i, k in enumerate(k for k in cfg.slave_ks if k not in external):
-            fleet.start(f"slave{k}", ["slave", "--k", str(k), *role, *creds[slave_name(k)]], [cpus[i % len(cpus)]])
+        for i, ks in enumerate(local):  # round-robin over the CPUs, a process at a time
+            argv = ["slave", "--k", slaves_arg(ks), *role, *creds[slaves_name(ks)]]
+            fleet.start(process_name(ks), argv, [cpus[i % len(cpus)]])
         master_argv = [
             "master",
             *run_flags(args),
@@ -479,8 +538,8 @@ def main(args: argparse.Namespace) -> int:
             if line:
                 print(f"  {line.rstrip()}", flush=True)
                 asked = re.fullmatch(r"restart slave (\d+)", line.strip())
-                if asked and f"slave{asked[1]}" in fleet.procs:  # silent past --slave-timeout
-                    fleet.signal([f"slave{asked[1]}"], signal.SIGKILL)
+                if asked and int(asked[1]) in host:  # silent past --slave-timeout: kill its process
+                    fleet.signal([host[int(asked[1])]], signal.SIGKILL)
             for n in others:
                 rc = fleet.procs[n].poll()
                 if rc in (None, 0) or n in failed or n in due or master.poll() is not None:

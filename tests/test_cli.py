@@ -222,6 +222,9 @@ def test_up_checks_the_masters_flags_before_starting_anything(flag, value, fragm
         (["--cpus", "1-0"], "--cpus must be like 0,1 or 0-3 (ranges low to high), got '1-0'"),
         (["--listen", "tls/127.0.0.1:0"], "port 0 makes the router pick one the roles cannot know"),
         (["--seed", "1180591620717411303424"], "--seed must be in [0, 2**63 - 1 - runs]"),
+        (["--slaves-per-process", "0"], "--slaves-per-process must be in [1, 1025], got 0"),
+        (["--external-slaves", "0,0-1"], "--external-slaves '0,0-1': slave(s) [0] in two processes"),
+        (["--external-slaves", "1-1"], "--external-slaves must be K or LO-HI"),
     ],
 )
 def test_up_refuses_flags_that_would_fail_after_the_start(flags, fragment, tmp_path, capsys):
@@ -229,6 +232,13 @@ def test_up_refuses_flags_that_would_fail_after_the_start(flags, fragment, tmp_p
     rc, _, err = run_cli(["up", "--world", "cliff", "--kmax", "1", "--steps", "10", *flags, "--out", str(out)], capsys)
     assert rc == 2 and err.count("\n") == 1 and fragment in err, err
     assert not out.with_suffix(".run").exists()
+
+
+@pytest.mark.parametrize("k", ["3-1", "2-2", "0,2", "-1", "1025", "0-1025", "k"])
+def test_a_slave_process_takes_k_or_lo_hi_and_a_bad_one_is_one_line_exit_2(k, capsys):
+    rc, _, err = run_cli(["slave", "--k", k, "--run-id", "r", "--insecure", "--connect", "tcp/127.0.0.1:9"], capsys)
+    assert rc == 2 and err.count("\n") == 1, err
+    assert f"--k must be K or LO-HI (a group of consecutive slaves, LO < HI), every k in [0, 1024], got '{k}'" in err
 
 
 def test_out_and_run_dir_are_checked_before_any_work(tmp_path, capsys):

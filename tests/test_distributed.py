@@ -24,12 +24,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dsarsa.common.credentials import Bundle
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.transport import CONNECT_S
 from dsarsa.deploy.cli import main
 from dsarsa.deploy.compose import run_once
 from dsarsa.deploy.runargs import ArgumentParser, add_run_arguments, config_from_args
-from dsarsa.deploy.up import free_endpoint, parse_external
+from dsarsa.deploy.up import external_processes, free_endpoint, parse_external, run_credentials, slave_groups
 from dsarsa.master.results import results as payload
 from tests.conftest import GRACE, HANG_CAP, Output, cpu_seconds, describe, left_behind, running, tree_bytes, wait_for
 
@@ -208,8 +209,8 @@ def test_the_left_behind_check_waits_for_exiting_children_and_names_one_that_sta
                 os.kill(pid, signal.SIGKILL)
 
 
-def run_equal(up, *flags: str) -> dict:
-    u = up(*flags)
+def run_equal(up, *flags: str, up_flags: tuple[str, ...] = ()) -> dict:
+    u = up(*flags, *up_flags)
     rc, data = u.finish()
     assert rc == 0, u.dump()
     cfg = config(*flags)
@@ -285,6 +286,17 @@ def test_realtime_dsarsa_x_settles_on_the_measured_delay(up):
     assert chosen == measured, (measured, collections.Counter(run["predicted_delay"][300:]))
 
 
+GROUPED = ("--world", "cliff", "--kmax", "5", "--steps", "600", "--runs", "1")
+
+
+def test_slaves_four_to_a_process_equal_run_and_each_is_a_slave_of_its_own(up, tmp_path):
+    data = run_equal(up, *GROUPED, up_flags=("--slaves-per-process", "4"))
+    assert data["runs"][0]["participants"] == [[0, 600, [0, 1, 2, 3, 4, 5]]]
+    pids = json.loads((tmp_path / "out.run" / "pids.json").read_text())
+    assert set(pids) == {"router", "env", "master", "slaves0-3", "slaves4-5"}, pids
+    assert set(data["distributed"]["drops"]) >= {f"slave{k}" for k in range(6)}, data["distributed"]  # each reported
+
+
 def test_sigkill_of_one_slave_mid_run_restarts_it_and_the_runs_equal_run(up):
     """up restarts the killed slave; under wait the master holds the step until it has
     rejoined from the journal, so the runs equal dsarsa run's, participants included."""
@@ -346,6 +358,54 @@ def test_a_slave_that_stops_reading_its_subscriber_costs_time_and_the_runs_equal
     assert standard(data) == standard(reference(*flags)), u.dump()
     events = " | ".join(data["distributed"]["events"])
     assert "slave 2 rejoined: replayed" in events, events
+
+
+def test_sigkill_of_a_group_process_mid_run_restarts_it_its_slaves_rejoin_and_the_runs_equal_run(up):
+    """Slaves 0-2 share a process: up restarts it, and the master sees each of the three
+    tokens vanish and come back and replays each from the journal."""
+    flags = ("--world", "cliff", "--kmax", "5", "--steps", "1200", "--runs", "1")
+    u = up(*flags, "--slaves-per-process", "3", "--progress-every", "200")
+    u.wait_for("step 200 ")
+    os.kill(u.pids()["slaves0-2"], signal.SIGKILL)
+    rc, data = u.finish()
+    assert rc == 0, u.dump()
+    text = "".join(u.lines)
+    assert "slaves0-2 exited with status -9; restarting it in 0.5 s (1 of 3" in text, text
+    assert "slaves3-5 exited" not in text, text
+    assert standard(data) == standard(reference(*flags)), u.dump()
+    assert data["runs"][0]["participants"] == [[0, 1200, [0, 1, 2, 3, 4, 5]]]
+    events = " | ".join(data["distributed"]["events"])
+    assert all(f"slave {k} rejoined: replayed" in events for k in (0, 1, 2)), events
+    assert not any(f"slave {k} rejoined" in events for k in (3, 4, 5)), events
+
+
+def test_a_group_that_stops_reading_is_killed_on_the_masters_word_restarted_and_the_runs_equal_run(up, tmp_path):
+    """The process of slaves 2-3 stops reading (fault injection for slave 2): the master
+    names its silent slaves, up kills the process hosting them and restarts it, and both
+    rejoin. The runs equal dsarsa run's."""
+    flags = ("--world", "cliff", "--kmax", "3", "--steps", "800", "--runs", "1")
+    marker = tmp_path / "stalled"
+    u = up(
+        *flags,
+        "--slaves-per-process",
+        "2",
+        "--progress-every",
+        "100",
+        "--step-timeout",
+        "0.5",
+        "--slave-timeout",
+        "2",
+        env={"DSARSA_FAULT_STOP_READING": f"2:300:{marker}"},
+    )
+    rc, data = u.finish()
+    assert rc == 0, u.dump()
+    assert marker.exists(), "the fault was not injected"
+    text = "".join(u.lines)
+    assert "restart slave 2" in text and "slaves2-3 exited with status -9; restarting it" in text, text
+    assert "slaves0-1 exited" not in text, text
+    assert standard(data) == standard(reference(*flags)), u.dump()
+    events = " | ".join(data["distributed"]["events"])
+    assert "slave 2 rejoined: replayed" in events and "slave 3 rejoined: replayed" in events, events
 
 
 def test_with_no_restarts_a_killed_slave_is_left_out_and_up_says_so(up):
@@ -733,10 +793,34 @@ def test_slaves_in_network_namespaces_join_through_connect(up, hosts, tmp_path):
 
 def test_external_slaves_must_be_slaves_of_the_run():
     assert parse_external("", [0, 1, 2, 3]) == [] and parse_external("3,1,3", [0, 1, 2, 3]) == [1, 3]
+    assert external_processes("3,0-1,3", [0, 1, 2, 3]) == [(0, 1), (3,)]
     with pytest.raises(ConfigError, match=r"--external-slaves \[5\] are not slaves of this run"):
         parse_external("1,5", [0, 1, 2, 3])
-    with pytest.raises(ConfigError, match="--external-slaves must be like 2,3, got '1;3'"):
+    with pytest.raises(ConfigError, match="--external-slaves must be like 2,3 or 4-7, got '1;3'"):
         parse_external("1;3", [0, 1, 2, 3])
+    with pytest.raises(ConfigError, match=r"slave\(s\) \[1\] in two processes"):
+        parse_external("0-1,1-2", [0, 1, 2, 3])
+    with pytest.raises(ConfigError, match="--external-slaves must be K or LO-HI .* got '2-1'"):
+        parse_external("2-1", [0, 1, 2, 3])
+
+
+def test_groups_are_consecutive_local_slaves_cut_at_every_external_one():
+    ks = list(range(10))
+    assert slave_groups(ks, [], 1) == [(k,) for k in ks]
+    assert slave_groups(ks, [], 4) == [(0, 1, 2, 3), (4, 5, 6, 7), (8, 9)]
+    assert slave_groups(ks, [3, 4, 9], 3) == [(0, 1, 2), (5, 6, 7), (8,)]
+    assert slave_groups([3], [], 8) == [(3,)] and slave_groups(ks, ks, 2) == []
+    for g in (0, 1026):
+        with pytest.raises(ConfigError, match=f"--slaves-per-process must be in \\[1, 1025\\], got {g}"):
+            slave_groups(ks, [], g)
+
+
+def test_a_secure_runs_policy_has_a_subject_per_process_local_or_external(tmp_path):
+    flags = run_credentials(tmp_path, "r1", list(range(6)), [(0, 1), (4,), (5,)], [(2, 3)], "127.0.0.1")
+    acl = json.loads((tmp_path / "credentials" / "acl.json").read_text())
+    assert [s["id"] for s in acl["subjects"]] == ["env", "master", "slaves-0-1", "slaves-2-3", "slave-4", "slave-5"]
+    assert set(flags) == {"router", "env", "master", "slaves-0-1", "slave-4", "slave-5"}  # none for external ones
+    assert Bundle.load(flags["slaves-0-1"][1]).certificate().subject.rfc4514_string() == "CN=slaves-0-1"
 
 
 PAUSABLE = (
