@@ -10,8 +10,9 @@ kmax, lock-step; (3) with --secure, the same `dsarsa up` on mutual TLS with its 
 credentials and access control; (4) with --journal, the insecure `dsarsa up` with
 --no-journal, against (2), which writes its run journal as `dsarsa up` does by default
 (the two alternate their order from one repeat to the next). Decision latency is the
-master's time from an observation received to its command published. Ratios are medians
-of the per-repeat pair ratios.
+master's time from an observation's arrival to the arrival of the last proposal its step
+waited for (the service's results) and the driver's from its fan-out put to its last
+answer (the floor). Ratios are medians of the per-repeat pair ratios.
 """
 
 from __future__ import annotations
@@ -71,6 +72,7 @@ def drive(n: int, endpoint: str, steps: int) -> None:
                 seen += 1
         env, fan = s.declare_publisher("bench/env"), s.declare_publisher("bench/fan")
         lat = []
+        print("go", flush=True)  # bench_cpu reads the processes' CPU from here
         t0 = time.perf_counter()
         for _ in range(steps):
             env.put(PAYLOAD)
@@ -81,10 +83,11 @@ def drive(n: int, endpoint: str, steps: int) -> None:
                 back.recv()
             lat.append(time.perf_counter() - t)
         elapsed = time.perf_counter() - t0
-        env.put(b"stop")
-        fan.put(b"stop")
         lat.sort()
         print(json.dumps([steps / elapsed, lat[len(lat) // 2] * 1e3, lat[int(len(lat) * 0.99)] * 1e3]), flush=True)
+        time.sleep(0.3)  # the echoes live on while bench_cpu reads their CPU
+        env.put(b"stop")
+        fan.put(b"stop")
         alive.undeclare()
 
 
