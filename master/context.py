@@ -107,6 +107,7 @@ class Roster:
     rejoining: set[int] = field(default_factory=set)  # sent Start mid-run, awaiting their Ready
     env_lost: float | None = None  # since when the env is gone or rejoining
     env_rejoining: bool = False  # sent Start mid-run, awaiting its Ready
+    joins: int = 0  # slaves taken back into a run so far (a step's silence counts from the last)
 
     def gone(self, what: str) -> str:
         """What vanished, or the router if this master's own token vanished with it."""

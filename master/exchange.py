@@ -144,7 +144,8 @@ class Collect:
         self.ctx, self.rejoin, self.demotion, self.early, self.fb = ctx, rejoin, demotion, early, fb
         self.at = (fb.episode, fb.step)
         self.got: dict[int, Proposal] = {}
-        self.began = now
+        self.began = now  # since when the silent are silent (a rejoin starts it again)
+        self._joins = ctx.roster.joins
         self.deadline = now + ctx.opts.step_timeout
         self.wake = ctx.resend_at(self.deadline, now)
         self.finished = False
@@ -197,6 +198,8 @@ class Collect:
         if now < self.wake:
             return
         ctx = self.ctx
+        if ctx.roster.joins != self._joins:  # a slave rejoined: its silence counts from now
+            self._joins, self.began = ctx.roster.joins, now
         if self._have_all():  # only a lost slave is awaited
             self.deadline = self.wake = now + ctx.resend
             return
@@ -249,7 +252,8 @@ class Confirm:
     def __init__(self, ctx: Context, rejoin: Rejoin, demotion: Demotion, fb: Feedback, now: float):
         self.ctx, self.rejoin, self.demotion, self.fb = ctx, rejoin, demotion, fb
         self.acked: set[int] = set()
-        self.began = now
+        self.began = now  # since when the silent are silent (a rejoin starts it again)
+        self._joins = ctx.roster.joins
         self.deadline = now + ctx.opts.step_timeout
         self.wake = ctx.resend_at(self.deadline, now)
         self.finished = False
@@ -269,6 +273,8 @@ class Confirm:
         if now < self.wake:
             return
         ctx, fb = self.ctx, self.fb
+        if ctx.roster.joins != self._joins:  # a slave rejoined: its silence counts from now
+            self._joins, self.began = ctx.roster.joins, now
         if now >= self.deadline:
             missing = sorted(ctx.roster.members - self.demotion.demoted - self.acked)
             ctx.event(

@@ -62,6 +62,8 @@ class Rejoin:
             self.unconfirmed.add(k)
         ctx.roster.lost.pop(k, None)
         ctx.roster.members.add(k)
+        if not again:
+            ctx.roster.joins += 1
         if self.demotion is not None:
             self.demotion.joined(k)
         if not again:

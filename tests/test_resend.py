@@ -478,6 +478,44 @@ def test_under_wait_a_slave_silent_past_slave_timeout_is_taken_out_and_named(tmp
     assert 90.0 <= clock.now < 95.0 and extra["participants"][-1][2] == [0, 2]
 
 
+def test_a_restarted_slave_gets_its_own_slave_timeout_before_it_is_taken_out_again(tmp_path):
+    """A slave silent past --slave-timeout is taken out and (dsarsa up's part, here by
+    hand) restarted; the new process is slow to answer its first step (it loads, it learns
+    the replay): more than a resend, less than --slave-timeout. Its silence counts from its
+    return, so it is taken out once, not again, and the run is exact."""
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=100, runs=1).resolve()
+    keys = Keys(RID)
+    restarted = [False]
+    slow = [0]  # proposals of the new slave 1 lost so far
+
+    def lose(key: str, n: int) -> bool:
+        if key != keys.proposal(1):
+            return False
+        if restarted[0]:
+            slow[0] += 1
+            return slow[0] <= 8  # 8 resends, 2 s of its 30 s --slave-timeout
+        return n > 120  # the old process stops answering
+
+    svc, bus, clock = wire(cfg, 0.0, lose=lose, journal=tmp_path / "j.dsj")
+    proto = svc.proto
+    original_tick = proto.tick
+
+    def tick(now):
+        original_tick(now)
+        if "restart slave 1" in proto.ctx.events.lines and not restarted[0]:  # dsarsa up's part
+            restarted[0] = True
+            bus.slaves = [s for s in bus.slaves if s.k != 1] + [SlaveService(1, keys, bus.outbox(), log)]
+            bus.to_master.items.append(Received(keys.alive_slave(1), alive=False))
+            bus.to_master.items.append(Received(keys.alive_slave(1), alive=True))
+
+    proto.tick = tick
+    output, extra = svc.run()
+    taken = [e for e in svc.events if "slave 1 silent for" in e and "taken out" in e]
+    assert restarted[0] and slow[0] > 8 and len(taken) == 1, svc.events
+    assert any("slave 1 rejoined: replayed" in e for e in svc.events), svc.events
+    assert standard(output.record) == standard(run_once(cfg, 0).record)
+
+
 # -- the env service and the master recover too ------------------------------------------------
 
 
