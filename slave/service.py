@@ -30,8 +30,9 @@ from dsarsa.slave.build import build_learner, check_learners
 class SlaveService(ControlRole):
     role = "slave"
 
-    def __init__(self, k: int, keys: Keys, out: Outbox, log):
+    def __init__(self, k: int, keys: Keys, out: Outbox, log, compiled: bool = False):
         self.k, self.keys, self.out, self.log = k, keys, out, log
+        self.compiled = compiled  # Algorithm 1's kernel compiled (a group) or interpreted (one slave)
         self.proposal_key = keys.proposal(k)
         self.drop = DropLog(log)
         self.run = -1
@@ -52,7 +53,7 @@ class SlaveService(ControlRole):
             return
         spaces = Spaces(*start.spaces)  # the world's sizes, from the master
         check_learners(cfg, spaces)  # the model-size rule (may refuse)
-        learner = build_learner(cfg, spaces, start.seed, [self.k], compiled=False)  # Alg. 2 line 3 (may refuse)
+        learner = build_learner(cfg, spaces, start.seed, [self.k], compiled=self.compiled)  # Alg. 2 line 3
         self.run, self.learner = run, learner
         self.built = (cfg, spaces, start.seed)
         self.limits = Limits(spaces.n_states, spaces.n_actions, max(cfg.slave_ks))
@@ -97,7 +98,7 @@ class SlaveService(ControlRole):
         if rep.first == 0:  # the stream from its start: a fresh learner takes it
             assert self.built is not None, "handle() passes a replay only once a run is built"
             cfg, spaces, seed = self.built
-            self.learner = build_learner(cfg, spaces, seed, [self.k], compiled=False)
+            self.learner = build_learner(cfg, spaces, seed, [self.k], compiled=self.compiled)
             self.expect, self.last_fb, self.answer, self.replayed = (0, 0), None, [], 0
         if rep.first != self.replayed:
             self.drop(
@@ -216,7 +217,10 @@ def serve(ks: Sequence[int], run_id: str, link: Link, master_timeout: float) -> 
         inbox.side(keys.to_all)
         inbox.watch(keys.alive_master)
         rx = Receiver(inbox)
-        group = SlaveGroup([SlaveService(k, keys, out, role_logger(f"slave{k}")) for k in ks])
+        # A group runs the compiled kernel: its process loads numba once for G slaves (about
+        # 0.5 s, and 100 MB), which one slave's process would pay for a step it spends in zenoh.
+        compiled = len(ks) > 1
+        group = SlaveGroup([SlaveService(k, keys, out, role_logger(f"slave{k}"), compiled) for k in ks])
         tokens = [declare_token(session, keys.alive_slave(k)) for k in ks]  # once subscribed
         log.info("ready on %s", keys.root)
         master_gone: float | None = time.monotonic()
