@@ -24,7 +24,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -133,8 +132,9 @@ def service(python: str, kmax: int, steps: int, secure: bool, group: int, folder
     return rate, per_step(pids, first[1], last[1], last[0] - first[0])
 
 
-def floor(kmax: int, steps: int):
-    """The floor of bench_distributed: (steps/s, {role: (µs/step, wake-ups/step)})."""
+def floor(kmax: int, steps: int, peer: bool = False):
+    """The floor of bench_distributed: (steps/s, {role: (µs/step, wake-ups/step)});
+    `peer`: its echoes dial the driver directly, with no router in the step's path."""
     endpoint = free_endpoint("tcp")
     router = subprocess.Popen(
         [sys.executable, "-m", "dsarsa.deploy.cli", "router", "--listen", endpoint, "--insecure"],
@@ -144,19 +144,25 @@ def floor(kmax: int, steps: int):
         start_new_session=True,
     )
     procs = []
+    extra = ["--peer"] if peer else []
     try:
         router.stdout.readline()  # type: ignore[union-attr]  # "ready ..."
-        procs = [
-            subprocess.Popen([sys.executable, str(DISTRIBUTED), "--echo", str(k), "--connect", endpoint])
-            for k in range(-1, kmax + 1)
-        ]
+        if peer:
+            endpoint = free_endpoint("tcp")  # the driver's own
         driver = subprocess.Popen(
-            [sys.executable, str(DISTRIBUTED), "--drive", str(kmax + 1), "--connect", endpoint, "--steps", str(steps)],
+            [sys.executable, str(DISTRIBUTED), "--drive", str(kmax + 1), "--connect", endpoint, "--steps", str(steps)]
+            + extra,
             stdout=subprocess.PIPE,
             text=True,
         )
+        procs = [
+            subprocess.Popen([sys.executable, str(DISTRIBUTED), "--echo", str(k), "--connect", endpoint, *extra])
+            for k in range(-1, kmax + 1)
+        ]
         procs.append(driver)
-        pids = {router.pid: "router", driver.pid: "master", procs[0].pid: "env"}
+        pids = {driver.pid: "master", procs[0].pid: "env"}
+        if not peer:
+            pids[router.pid] = "router"
         pids.update({p.pid: f"slave {k}" for k, p in zip(range(kmax + 1), procs[1:])})
         a = b = None
         rate = 0.0
@@ -206,14 +212,20 @@ def main() -> int:
     p.add_argument("--slaves-per-process", type=int, default=1, metavar="G")
     p.add_argument("--python", action="append", default=[], help="another tree's python, run alternately")
     p.add_argument("--no-floor", action="store_true")
+    p.add_argument("--floor-only", action="store_true", help="no service run")
+    p.add_argument("--peer-floor", action="store_true", help="also the floor with peer links and no router")
     args = p.parse_args()
-    trees = [sys.executable, *args.python]
-    names = ["floor"] * (not args.no_floor) + [f"tree {i}" for i in range(len(trees))]
+    trees = [] if args.floor_only else [sys.executable, *args.python]
+    names = (
+        ["floor"] * (not args.no_floor) + ["peer floor"] * args.peer_floor + [f"tree {i}" for i in range(len(trees))]
+    )
     got: dict[str, list[dict[str, float]]] = {n: [] for n in names}
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(args.repeat):
             if not args.no_floor:
                 got["floor"].append(summary(*floor(args.kmax, args.steps)))
+            if args.peer_floor:
+                got["peer floor"].append(summary(*floor(args.kmax, args.steps, peer=True)))
             order = list(enumerate(trees)) if i % 2 == 0 else list(reversed(list(enumerate(trees))))
             for j, python in order:
                 rate, roles = service(python, args.kmax, args.steps, args.secure, args.slaves_per_process, Path(tmp))
@@ -225,9 +237,9 @@ def main() -> int:
     for i, python in enumerate(trees):
         print(f"  tree {i}: {python}")
     cols = list(next(iter(got.values()))[0])
-    print(f"{'':8}" + "".join(f"{c:>13}" for c in cols))
+    print(f"{'':10}" + "".join(f"{c:>13}" for c in cols))
     for name, rows in got.items():
-        print(f"{name:8}" + "".join(f"{statistics.median(r[c] for r in rows):>13,.1f}" for c in cols))
+        print(f"{name:10}" + "".join(f"{statistics.median(r[c] for r in rows):>13,.1f}" for c in cols))
     return 0
 
 

@@ -39,10 +39,11 @@ from dsarsa.deploy.up import free_endpoint  # noqa: E402
 PAYLOAD = b"x" * 50
 
 
-def echo(k: int, endpoint: str, callback: bool = False) -> None:
-    """A slave (k >= 0) or env (k = -1) echo: answer each put on bench/<role> at once."""
+def echo(k: int, endpoint: str, callback: bool = False, peer: bool = False) -> None:
+    """A slave (k >= 0) or env (k = -1) echo: answer each put on bench/<role> at once;
+    `peer`: a peer that dials the driver, with no router between them."""
     role = "env" if k < 0 else "fan"
-    with open_session(Link("client", (endpoint,))) as s:
+    with open_session(Link("peer" if peer else "client", (endpoint,))) as s:
         if callback:
             inbox: queue.SimpleQueue = queue.SimpleQueue()
             sub = s.declare_subscriber(f"bench/{role}", (lambda x: inbox.put(x), inbox))
@@ -60,9 +61,10 @@ def echo(k: int, endpoint: str, callback: bool = False) -> None:
         token.undeclare()
 
 
-def drive(n: int, endpoint: str, steps: int) -> None:
-    """The floor's master: print steps/s and fan-out/fan-in p50/p99 (ms) as JSON."""
-    with open_session(Link("client", (endpoint,))) as s:
+def drive(n: int, endpoint: str, steps: int, peer: bool = False) -> None:
+    """The floor's master: print steps/s and fan-out/fan-in p50/p99 (ms) as JSON;
+    `peer`: a peer listening on `endpoint`, which the echoes dial."""
+    with open_session(Link("peer", listen=(endpoint,)) if peer else Link("client", (endpoint,))) as s:
         back = s.declare_subscriber("bench/back/**", zenoh.handlers.FifoChannel(256))
         tokens: queue.SimpleQueue = queue.SimpleQueue()
         alive = s.liveliness().declare_subscriber("bench/alive/**", (lambda x: tokens.put(x), tokens), history=True)
@@ -239,12 +241,13 @@ def main() -> int:
     p.add_argument("--drive", type=int, help=argparse.SUPPRESS)
     p.add_argument("--callback", action="store_true", help="floor echoes receive through a queue callback")
     p.add_argument("--connect", help=argparse.SUPPRESS)
+    p.add_argument("--peer", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.drive is not None:
-        drive(args.drive, args.connect, args.steps)
+        drive(args.drive, args.connect, args.steps, args.peer)
         return 0
     if args.echo is not None:
-        echo(args.echo, args.connect, args.callback)  # SIGTERM keeps its default: it kills
+        echo(args.echo, args.connect, args.callback, args.peer)  # SIGTERM keeps its default: it kills
         return 0
     signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(143))
     modes = [] if args.floor_only else [False, True] if args.secure else [False]
