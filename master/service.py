@@ -56,10 +56,10 @@ class Stdout:
         log.info("%s", line)
 
 
-def drive(proto: MasterProtocol, inbox: Inbox, out: Outbox, on_run, stdout: Stdout) -> None:
+def drive(proto: MasterProtocol, inbox: Inbox, out: Outbox, on_run, stdout: Stdout, clock=time.monotonic) -> None:
     """Feed the protocol from the bus until it is done: Ctrl-C or SIGTERM stops the roles
-    and ends it (a second one ends it at once), and so does a failed journal write."""
-    clock = time.monotonic
+    and ends it (a second one ends it at once), and so does a failed journal write or a
+    fault of the master's own code (logged with its traceback)."""
     events = proto.ctx.events
     written = len(proto.outputs)
     interrupted = False
@@ -96,6 +96,11 @@ def drive(proto: MasterProtocol, inbox: Inbox, out: Outbox, on_run, stdout: Stdo
             proto.abort("interrupted (SIGINT/SIGTERM)", clock())
         except JournalError as exc:  # a failed write: the batch ends, with what it gathered
             proto.abort(str(exc), clock())
+        except Exception as exc:  # a fault of the master itself: logged, and the roles stopped
+            if proto.ctx.stopping:
+                raise
+            log.exception("internal error")
+            proto.abort(f"internal error: {type(exc).__name__}: {exc}", clock())
 
 
 def _interrupt(signum, frame) -> None:

@@ -740,3 +740,40 @@ def test_stop_waits_for_the_report_of_a_role_whose_token_vanished_before_it_was_
     bus.deliver = deliver
     svc.run()
     assert set(svc.reports) == {"env", "slave0", "slave1", "slave2"}
+
+
+def test_a_fault_of_the_masters_own_code_stops_every_role_and_keeps_the_runs(tmp_path):
+    """The shell's drive(): an exception out of the protocol (a bug) is logged, the batch
+    ends with an internal error, Stop still goes out, and the finished runs are kept."""
+    from dsarsa.master.service import Stdout, drive
+
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=50, runs=2).resolve()
+    keys = Keys(RID)
+    svc, bus, clock = wire(cfg, 0.0)
+    proto = svc.proto
+    sent: list[str] = []
+
+    class Out:
+        def put(self, key, payload):
+            sent.append(key)
+            bus.from_master(key, payload)
+
+    class Inbox:
+        def get(self, deadline):
+            if bus.to_master.items:
+                return bus.to_master.items.popleft()
+            clock.now = max(clock.now, deadline)
+            return None
+
+    receive = proto.receive
+
+    def faulty(key, payload, now):
+        if len(proto.outputs) == 1 and key == keys.obs:  # run 1's first observation
+            raise RuntimeError("a bug")
+        receive(key, payload, now)
+
+    proto.receive = faulty
+    drive(proto, Inbox(), Out(), lambda: None, Stdout(), lambda: clock.now)
+    assert proto.done and proto.error == "internal error: RuntimeError: a bug"
+    assert len(proto.outputs) == 1 and keys.stop in sent
+    assert set(proto.ctx.reports) == {"env", "slave0", "slave1", "slave2"}
