@@ -161,11 +161,13 @@ class MasterProtocol:
     @property
     def deadline(self) -> float | None:
         """When to call tick() next (None: done)."""
+        if self.done:
+            return None
         wake = self.phase.wake
         release = self.intake.next_release() if self.intake is not None else None
         if release is not None and release < wake:
             return release
-        return None if self.done or wake == float("inf") else wake
+        return None if wake == float("inf") else wake
 
     def take(self) -> list[tuple[str, bytes]]:
         """The messages to send, in order, as (key, payload)."""
@@ -189,10 +191,10 @@ class MasterProtocol:
         handled here (a role's DropReport; the Ready of a role that rejoins)."""
         ctx = self.ctx
         got = decode(payload, ctx.keys.run_id, ctx.limits)
-        if type(got) is Drop:
+        if isinstance(got, Drop):
             ctx.drop(got, key)
             return None
-        body = got.body  # type: ignore[union-attr]
+        body = got.body
         if type(body) is DropReport:
             member = "env" if body.role == "env" else f"slave/{body.k}"
             if key != ctx.keys.report(member) or (body.role == "slave" and body.k not in ctx.prop_keys):
@@ -200,8 +202,8 @@ class MasterProtocol:
             else:
                 ctx.reports[member.replace("/", "")] = body.drops
             return None
-        if got.run != ctx.run:  # type: ignore[union-attr]
-            ctx.drop(Drop("stale", f"{type(body).__name__} of run {got.run}"), key)  # type: ignore[union-attr]
+        if got.run != ctx.run:
+            ctx.drop(Drop("stale", f"{type(body).__name__} of run {got.run}"), key)
             return None
         if type(body) is Ready:
             roster = ctx.roster
@@ -302,7 +304,9 @@ class MasterProtocol:
     def _track(self, fb: Feedback, proposals, chosen) -> None:
         if chosen is None:
             return
-        steps = self.loop.core.steps  # type: ignore[union-attr]  # observers run within a run
+        core = self.ctx.core
+        assert core is not None, "observers run within a run"
+        steps = core.steps
         track(self.participants, steps - 1, [p.k for p in proposals])
         if steps % self.opts.progress_every == 0:
             self._progress(self._now)
