@@ -17,7 +17,7 @@ frozen dataclass costs four times as much to build, and every step builds kmax+2
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import overload
 
@@ -94,6 +94,11 @@ class Proposals(Sequence[Proposal]):
         if isinstance(i, slice):
             return [self[j] for j in range(len(self.ks))[i]]
         return Proposal(self.episode, self.step, self.ks[i], self.actions[i], self.confidences[i])
+
+    def __iter__(self) -> Iterator[Proposal]:
+        ep, step = self.episode, self.step
+        for k, a, c in zip(self.ks, self.actions, self.confidences):
+            yield Proposal(ep, step, k, a, c)
 
     def __repr__(self) -> str:
         return f"Proposals({list(self)!r})"

@@ -597,15 +597,16 @@ def decode(data: bytes, run_id: str, limits: Limits | None = None) -> Message | 
         return Drop("malformed", "trailing bytes after the message")
     except (ValueError, TypeError, msgpack.UnpackException) as exc:
         return Drop("malformed", f"not msgpack: {type(exc).__name__}")
-    if not isinstance(obj, list) or len(obj) < 4:
+    if type(obj) is not list or len(obj) < 4:
         return Drop("malformed", "not an envelope [schema, run id, kind, run, ...]")
-    schema, rid, code, run, *f = obj
-    if schema != SCHEMA or isinstance(schema, bool):
+    schema, rid, code, run = obj[0], obj[1], obj[2], obj[3]
+    if schema != SCHEMA or type(schema) is bool:
         return Drop("schema", f"schema {schema!r}, expected {SCHEMA}")
     if rid != run_id:
         return Drop("run-id", f"run id {str(rid)[:70]!r}, expected {run_id!r}")
-    if not isinstance(code, int) or isinstance(code, bool) or not 0 <= code < len(KINDS):
+    if type(code) is not int or not 0 <= code < len(KINDS):
         return Drop("kind", f"unknown kind {code!r}")
+    f = obj[4:]
     if limits is not None and type(run) is int and run >= 0:
         body = _step_body(code, f, limits)
         if body is not None:

@@ -149,16 +149,19 @@ class Collect:
         self.deadline = now + ctx.opts.step_timeout
         self.wake = ctx.resend_at(self.deadline, now)
         self.finished = False
+        # The sets this phase reads on every proposal (each is changed in place, never replaced,
+        # while a step is collected).
+        self._members, self._demoted, self._prop_keys = ctx.roster.members, demotion.demoted, ctx.prop_keys
         self._size = -1  # the members' count that _wait_for and _have were taken at
         self._wait_for: set[int] = set()
         self._have = 0
         rejoin.pending_fb = fb
 
     def _waiting_for(self) -> set[int]:
-        members = self.ctx.roster.members
+        members = self._members
         if len(members) != self._size:  # a member may leave or join while we wait
             self._size = len(members)
-            self._wait_for = (members - self.demotion.demoted) or set(members)
+            self._wait_for = (members - self._demoted) or set(members)
             self._have = len(self._wait_for & self.got.keys())
         return self._wait_for
 
@@ -166,15 +169,30 @@ class Collect:
         return self._have >= len(self._waiting_for())
 
     def on_message(self, key: str, body, now: float) -> None:
-        ctx = self.ctx
         if type(body) is not Proposal:
-            if key == ctx.keys.obs and type(body) is Observation:
+            if key == self.ctx.keys.obs and type(body) is Observation:
                 self.early.append(body)  # real-time mode: the env runs ahead
             return
-        k = body.k
-        if key != (ctx.prop_keys.get(k) or ctx.keys.proposal(k)):
+        k, got = body.k, self.got
+        if (
+            body.step == self.at[1]
+            and k not in got
+            and key == self._prop_keys.get(k)
+            and k in self._members
+            and body.episode == self.at[0]
+        ):  # the common case: a member's first answer to this step, on its key
+            wait_for = self._waiting_for()
+            got[k] = body
+            self._have += k in wait_for
+            if self.rejoin.unconfirmed:  # only after a rejoin
+                self.rejoin.unconfirmed.discard(k)
+            if k in self._demoted:
+                self.demotion.heard(body, now)
+            return
+        ctx = self.ctx
+        if key != self._prop_keys.get(k):
             ctx.drop(Drop("range", f"proposal of slave {k} on {key}"), key)
-        elif (body.episode, body.step) != self.at:
+        elif body.step != self.at[1] or body.episode != self.at[0]:
             if k in self.demotion.demoted:
                 self.demotion.heard(body, now)
             ctx.drop(late(ctx, body), key)
@@ -183,16 +201,8 @@ class Collect:
                 ctx.drop(Drop("duplicate", f"proposal of slave {k}, answered again"), key)
             else:
                 ctx.drop(Drop("stale", f"conflicting or non-member proposal of slave {k}"), key)
-        elif k not in ctx.roster.members:
+        else:  # not a member
             ctx.drop(Drop("stale", f"conflicting or non-member proposal of slave {k}"), key)
-        else:
-            wait_for = self._waiting_for()
-            self.got[k] = body
-            self._have += k in wait_for
-            if self.rejoin.unconfirmed:  # only after a rejoin
-                self.rejoin.unconfirmed.discard(k)
-            if k in self.demotion.demoted:
-                self.demotion.heard(body, now)
 
     def on_time(self, now: float) -> None:
         if now < self.wake:
@@ -231,7 +241,7 @@ class Collect:
         self.wake = ctx.resend_at(self.deadline, now)
 
     def over(self, now: float) -> bool:
-        if not (self.finished or (self._have_all() and not self.rejoin.awaiting(now))):
+        if not self.finished and (self._have < len(self._waiting_for()) or self.rejoin.awaiting(now)):
             return False
         self.rejoin.pending_fb = None
         if not self.got:

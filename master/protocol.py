@@ -118,11 +118,12 @@ class MasterProtocol:
             intake.push((key, payload), now)  # held for the link's latency
             return
         try:
-            self._receive(key, payload, now)
+            phase = self.phase
+            phase.on_message(key, self._admit(key, payload), now)
+            if phase.over(now):  # the common case, a proposal of a step still open, ends here
+                self._advance(now)
         except Abort as exc:
             self._fail(str(exc), now)
-            return
-        self._settle(now)
 
     def alive(self, key: str, alive: bool, now: float) -> None:
         """A liveliness token under `key` appeared (True) or vanished (False)."""
@@ -144,7 +145,7 @@ class MasterProtocol:
             intake = self.intake
             if intake is not None:
                 while (held := intake.pop(now)) is not None:
-                    self._receive(held[0], held[1], now)
+                    self.phase.on_message(held[0], self._admit(*held), now)
                     self._advance(now)
             self.phase.on_time(now)
         except Abort as exc:
@@ -182,10 +183,6 @@ class MasterProtocol:
         return self.ctx.events.kept
 
     # -- inputs -------------------------------------------------------------------------
-    def _receive(self, key: str, payload: bytes, now: float) -> None:
-        body = self._admit(key, payload)
-        self.phase.on_message(key, body, now)
-
     def _admit(self, key: str, payload: bytes):
         """The body of a valid message of this run, or None when it was dropped or
         handled here (a role's DropReport; the Ready of a role that rejoins)."""
@@ -223,7 +220,7 @@ class MasterProtocol:
             self._fail(str(exc), now)
 
     def _advance(self, now: float) -> None:
-        """Move on while the phase is over."""
+        """Move on while the phase is over (it is: the caller asked it)."""
         self._now = now
         while not self.done and self.phase.over(now):
             self._next(now)

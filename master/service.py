@@ -60,13 +60,14 @@ def drive(proto: MasterProtocol, inbox: Inbox, out: Outbox, on_run, stdout: Stdo
     """Feed the protocol from the bus until it is done: Ctrl-C or SIGTERM stops the roles
     and ends it (a second one ends it at once), and so does a failed journal write or a
     fault of the master's own code (logged with its traceback)."""
-    events = proto.ctx.events
-    written = len(proto.outputs)
+    events, outputs = proto.ctx.events, proto.outputs
+    take, put, get, receive = proto.take, out.put, inbox.get, proto.receive
+    written = len(outputs)
     interrupted = False
     while True:
         try:
-            for key, payload in proto.take():
-                out.put(key, payload)
+            for key, payload in take():
+                put(key, payload)
             if events.fresh or events.notes or events.lines:
                 for text in events.fresh:
                     log.warning("%s", text)
@@ -77,16 +78,16 @@ def drive(proto: MasterProtocol, inbox: Inbox, out: Outbox, on_run, stdout: Stdo
                 events.fresh.clear()
                 events.notes.clear()
                 events.lines.clear()
-            if len(proto.outputs) != written:
-                written = len(proto.outputs)
+            if len(outputs) != written:
+                written = len(outputs)
                 on_run()
             if proto.done:
                 return
-            item = inbox.get(proto.deadline)
+            item = get(proto.deadline)
             if item is None:
                 proto.tick(clock())
             elif item.alive is None:
-                proto.receive(item.key, item.payload, clock())
+                receive(item.key, item.payload, clock())
             else:
                 proto.alive(item.key, item.alive, clock())
         except KeyboardInterrupt:
