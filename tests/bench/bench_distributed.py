@@ -118,16 +118,26 @@ def floor(n: int, endpoint: str, steps: int, callback: bool = False) -> tuple[fl
             p.wait()
 
 
-def distributed(kmax: int, steps: int, folder: Path, secure: bool, journal: bool = True) -> tuple[float, float, float]:
+def distributed(
+    kmax: int,
+    steps: int,
+    folder: Path,
+    secure: bool,
+    journal: bool = True,
+    python: str = sys.executable,
+    group: int = 1,
+) -> tuple[float, float, float]:
     """One `dsarsa up`: secure (mutual TLS, credentials, access control) or --insecure (plain
-    TCP); with its run journal (the default) or --no-journal."""
+    TCP); with its run journal (the default) or --no-journal; of the tree whose venv's
+    python is `python`; with `group` slaves a process (--slaves-per-process)."""
     mode = ("secure" if secure else "insecure") + ("" if journal else "-nojournal")
     out = Path(tempfile.mkdtemp(prefix=f"up-k{kmax}-{mode}-", dir=folder)) / "up.json"  # fresh: no stale result
     flags = ["--listen", free_endpoint("tls")] if secure else ["--insecure", "--listen", free_endpoint("tcp")]
     flags += [] if journal else ["--no-journal"]
+    flags += ["--slaves-per-process", str(group)] if group > 1 else []
     up = subprocess.Popen(
         [
-            sys.executable,
+            python,
             "-m",
             "dsarsa.deploy.cli",
             "up",
@@ -209,6 +219,50 @@ def ratio(num: list[tuple[float, float, float]], den: list[tuple[float, float, f
     return f"{median(pairs):.2f} ({pairs[0]:.2f}-{pairs[-1]:.2f})"
 
 
+def compare(args) -> int:
+    """--compare: per kmax and repeat, the floor, then every (tree, G, security) in an order
+    that alternates from one repeat to the next; one row each: medians, and the median of
+    the per-repeat ratios to the floor."""
+    trees = [sys.executable, *args.python]
+    groups = [int(g) for g in args.slaves_per_process.split(",")]
+    configs = [(t, g, sec) for t in range(len(trees)) for g in groups for sec in (False, True)]
+    configs = [c for c in configs if c[0] == 0 or c[1] == 1]  # other trees: one process per slave
+    for i, t in enumerate(trees):
+        print(f"tree {i}: {t}", flush=True)
+    print(
+        f"medians of {args.repeat} repeats of {args.steps} steps; /floor: median of the per-repeat ratios", flush=True
+    )
+    print(f"{'kmax':>4} {'run':<22} {'steps/s':>8} {'p50 ms':>7} {'p99 ms':>7} {'/floor':>18} {'p99/floor p99':>13}")
+    with tempfile.TemporaryDirectory() as tmp:
+        for kmax in [int(k) for k in args.kmax.split(",")]:
+            fl: list = []
+            got: dict = {c: [] for c in configs}
+            for i in range(args.repeat):
+                fl.append(floor_once(kmax, args.steps, False))
+                for c in configs if i % 2 == 0 else list(reversed(configs)):
+                    t, g, sec = c
+                    try:
+                        got[c].append(distributed(kmax, args.steps, Path(tmp), sec, python=trees[t], group=g))
+                    except Exception as exc:
+                        print(f"{kmax:>4} tree {t} G {g} {'secure' if sec else 'insecure'}: {exc}", flush=True)
+                        got[c].append(None)
+            print(f"{kmax:>4} {'floor':<22} {medians(fl, 8)}", flush=True)
+            for c, runs in got.items():
+                t, g, sec = c
+                pairs = [(r, f) for r, f in zip(runs, fl) if r is not None]
+                name = f"tree {t} G {g} {'secure' if sec else 'insecure'}"
+                if not pairs:
+                    print(f"{kmax:>4} {name:<22} failed", flush=True)
+                    continue
+                p99 = median([r[2] / f[2] for r, f in pairs])
+                print(
+                    f"{kmax:>4} {name:<22} {medians([r for r, _ in pairs], 8)} "
+                    f"{ratio([r for r, _ in pairs], [f for _, f in pairs]):>18} {p99:>13.2f}",
+                    flush=True,
+                )
+    return 0
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--steps", type=int, default=2000)
@@ -242,7 +296,16 @@ def main() -> int:
     p.add_argument("--callback", action="store_true", help="floor echoes receive through a queue callback")
     p.add_argument("--connect", help=argparse.SUPPRESS)
     p.add_argument("--peer", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument(
+        "--compare",
+        action="store_true",
+        help="one row per tree, G and security against the floor (with --python and --slaves-per-process)",
+    )
+    p.add_argument("--python", action="append", default=[], help="with --compare: another tree's python")
+    p.add_argument("--slaves-per-process", default="1", help="with --compare: the G to run, e.g. 1,8")
     args = p.parse_args()
+    if args.compare:
+        return compare(args)
     if args.drive is not None:
         drive(args.drive, args.connect, args.steps, args.peer)
         return 0
