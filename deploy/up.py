@@ -155,6 +155,19 @@ def external_processes(text: str, slave_ks: list[int]) -> list[tuple[int, ...]]:
     return procs
 
 
+def master_said(log_path: Path) -> str | None:
+    """The master's last line of its own (`dsarsa master: ...`) in its log, which says why
+    it ended, or None."""
+    try:
+        with open(log_path, "rb") as f:  # the log's last 64 KiB: the line is near its end
+            f.seek(max(0, f.seek(0, os.SEEK_END) - (1 << 16)))
+            text = f.read().decode("utf-8", "replace")
+    except OSError:
+        return None
+    lines = [ln.removeprefix("dsarsa master: ") for ln in text.splitlines() if ln.startswith("dsarsa master: ")]
+    return lines[-1] if lines else None
+
+
 def parse_external(text: str, slave_ks: list[int]) -> list[int]:
     """The --external-slaves ks: a subset of the run's slaves, which up does not start."""
     return sorted(k for ks in external_processes(text, slave_ks) for k in ks)
@@ -581,7 +594,15 @@ def main(args: argparse.Namespace) -> int:
         fleet.close()
     data = read_own_results(out, run_id)
     if data is None:
-        print(f"dsarsa up: the master wrote no results for run {run_id} (see {run_dir}/master.log)", file=sys.stderr)
+        said = master_said(run_dir / "master.log")
+        if said is not None:  # its own resume hint is given here with the run's folder
+            said = said.split("; the journal ")[0].split("; resume it with ")[0]
+        print(
+            f"dsarsa up: the master wrote no results for run {run_id}: "
+            + (said or f"see {run_dir}/master.log")
+            + (f"; once the cause is fixed, resume the run: dsarsa up --resume {run_dir}" if args.journal else ""),
+            file=sys.stderr,
+        )
         failed.setdefault("master", -1)
     else:
         print(summary(data, time.perf_counter() - t0, defaulted(args)))

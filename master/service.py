@@ -28,14 +28,24 @@ from dsarsa.master.resume import resume
 log = role_logger("master")
 
 
+class ResultsError(Exception):
+    """The results file cannot be written (a full disk, a read-only folder); the message
+    names the file and the reason."""
+
+
 def write_results(cfg: RunConfig, path, proto: MasterProtocol) -> dict:
+    """The results of the batch so far, written atomically to `path` (nothing is left
+    behind when the write fails: ResultsError)."""
     data = results(cfg, proto.outputs + [None] * (cfg.runs - len(proto.outputs)))
     for run, extra in zip(data["runs"], proto.extras):
         run.update(extra)
     data["distributed"] = proto.summary()
     if proto.partial is not None:
         data["partial_run"] = proto.partial
-    write_json(path, data)
+    try:
+        write_json(path, data)
+    except OSError as exc:
+        raise ResultsError(f"cannot write the results to {path} ({exc.strerror or exc})") from None
     return data
 
 
@@ -95,7 +105,7 @@ def drive(proto: MasterProtocol, inbox: Inbox, out: Outbox, on_run, stdout: Stdo
                 return
             interrupted = True
             proto.abort("interrupted (SIGINT/SIGTERM)", clock())
-        except JournalError as exc:  # a failed write: the batch ends, with what it gathered
+        except (JournalError, ResultsError) as exc:  # a failed write: the batch ends, with what it gathered
             proto.abort(str(exc), clock())
         except Exception as exc:  # a fault of the master itself: logged, and the roles stopped
             if proto.ctx.stopping:
@@ -141,7 +151,11 @@ def serve(
             proto.begin(time.monotonic())
             drive(proto, inbox, out, lambda: write_results(cfg, path, proto), Stdout())
         finally:
-            data = write_results(cfg, path, proto)
+            unwritten = None
+            try:
+                write_results(cfg, path, proto)
+            except ResultsError as exc:
+                unwritten = str(exc)
             if journal is not None:
                 try:
                     journal.close(proto.error)
@@ -150,14 +164,23 @@ def serve(
             token.undeclare()
             inbox.close()
             out.close()
-    error = proto.error
-    if error:
-        if error.startswith("interrupted"):
-            print(
-                f"dsarsa master: interrupted; wrote {len(data['runs'])} finished run(s) and the partial one to {path}",
-                file=sys.stderr,
-            )
-            return 130
-        print(f"dsarsa master: error: {error}; wrote {len(data['runs'])} finished run(s) to {path}", file=sys.stderr)
+    return ending(proto, path, opts.journal, unwritten)
+
+
+def ending(proto: MasterProtocol, path, journal, unwritten: str | None) -> int:
+    """The master's last line on stderr and its exit status: 0 done, 130 interrupted, 1
+    an error. When the results could not be written (`unwritten`), the line says so and
+    how to resume from the journal, which holds every step up to the failure."""
+    n, error = len(proto.outputs), proto.error
+    if unwritten is not None:
+        again = f"; the journal {journal} holds the batch: resume it with dsarsa up --resume" if journal else ""
+        print(f"dsarsa master: error: {error or 'done'}; {unwritten}{again}", file=sys.stderr)
         return 1
-    return 0
+    if error is None:
+        return 0
+    if error.startswith("interrupted"):
+        print(f"dsarsa master: interrupted; wrote {n} finished run(s) and the partial one to {path}", file=sys.stderr)
+        return 130
+    again = "; resume it with dsarsa up --resume" if journal else ""
+    print(f"dsarsa master: error: {error}; wrote {n} finished run(s) to {path}{again}", file=sys.stderr)
+    return 1

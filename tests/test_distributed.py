@@ -1044,3 +1044,25 @@ def test_a_clean_run_stops_every_role_on_stop_without_signals(up):
     rc, data = u.finish()
     assert rc == 0, u.dump()
     assert "did not stop on Stop" not in "".join(u.lines), u.dump()
+
+
+def test_up_says_why_the_master_wrote_no_results_from_its_last_line(tmp_path):
+    """dsarsa up, when the master wrote no results, names the master's own last line (the
+    file it could not write, and why) from the end of a long log, or None without one."""
+    from dsarsa.deploy.up import master_said
+
+    log = tmp_path / "master.log"
+    log.write_text(
+        "dsarsa master: error: an older line\n"
+        + "x" * 200_000
+        + "\n2026 master WARNING something\n"
+        + "dsarsa master: error: journal j.dsj: cannot write (No space left on device); "
+        "cannot write the results to a.json (No space left on device)\n"
+    )
+    said = master_said(log)
+    assert said == (
+        "error: journal j.dsj: cannot write (No space left on device); "
+        "cannot write the results to a.json (No space left on device)"
+    )
+    log.write_text("2026 master INFO env and 4 slave(s) present\n")
+    assert master_said(log) is None and master_said(tmp_path / "missing.log") is None

@@ -777,3 +777,50 @@ def test_a_fault_of_the_masters_own_code_stops_every_role_and_keeps_the_runs(tmp
     assert proto.done and proto.error == "internal error: RuntimeError: a bug"
     assert len(proto.outputs) == 1 and keys.stop in sent
     assert set(proto.ctx.reports) == {"env", "slave0", "slave1", "slave2"}
+
+
+def test_a_results_file_that_cannot_be_written_is_one_line_and_the_batch_ends_with_what_it_gathered(
+    tmp_path, monkeypatch, capsys
+):
+    """A full disk at the results file: the write is refused as one ResultsError naming
+    the file and the reason (nothing left behind), a failure after a run ends the batch
+    through the protocol (every role stopped), and the master's last line says so, and
+    how to resume, with exit status 1."""
+    import errno
+
+    from dsarsa.master import service
+
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=50, runs=2).resolve()
+    svc, bus, clock = wire(cfg, 0.0)
+    proto = svc.proto
+    out = tmp_path / "a.json"
+
+    def full(path, payload):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(service, "write_json", full)
+    with pytest.raises(service.ResultsError, match=f"cannot write the results to {out} \\(No space left on device\\)"):
+        service.write_results(cfg, out, proto)
+
+    class Out:
+        def put(self, key, payload):
+            bus.from_master(key, payload)
+
+    class Inbox:
+        def get(self, deadline):
+            if bus.to_master.items:
+                return bus.to_master.items.popleft()
+            clock.now = max(clock.now, deadline)
+            return None
+
+    service.drive(
+        proto, Inbox(), Out(), lambda: service.write_results(cfg, out, proto), service.Stdout(), lambda: clock.now
+    )
+    assert proto.done and len(proto.outputs) == 1  # the first run's results could not be written: no second
+    assert proto.error == f"cannot write the results to {out} (No space left on device)"
+    assert set(proto.ctx.reports) == {"env", "slave0", "slave1", "slave2"}  # Stop reached every role
+    assert list(tmp_path.iterdir()) == []
+    status = service.ending(proto, out, tmp_path / "j.dsj", proto.error)
+    err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("dsarsa master:")]
+    assert status == 1 and len(err) == 1
+    assert "No space left on device" in err[0] and "resume it with dsarsa up --resume" in err[0]
