@@ -174,7 +174,8 @@ def ending(proto: MasterProtocol, path, journal, unwritten: str | None) -> int:
     n, error = len(proto.outputs), proto.error
     if unwritten is not None:
         again = f"; the journal {journal} holds the batch: resume it with dsarsa up --resume" if journal else ""
-        print(f"dsarsa master: error: {error or 'done'}; {unwritten}{again}", file=sys.stderr)
+        why = unwritten if error in (None, unwritten) else f"{error}; {unwritten}"
+        print(f"dsarsa master: error: {why}{again}", file=sys.stderr)
         return 1
     if error is None:
         return 0
