@@ -124,10 +124,3 @@ class Rejoin:
                     f"slave {k} did not rejoin within {timeout:g} s; going on with {len(roster.members)} slave(s)"
                 )
         return bool(roster.lost)
-
-    def next_timeout(self) -> float | None:
-        """When the first lost slave's --rejoin-timeout ends (None: none is awaited)."""
-        lost = self.ctx.roster.lost
-        if not (self.ctx.waits and lost):
-            return None
-        return min(lost.values()) + self.ctx.opts.rejoin_timeout

@@ -333,15 +333,14 @@ def test_a_stopped_slave_is_killed_after_slave_timeout_restarted_and_the_runs_eq
     assert "slave 1 rejoined: replayed" in events, events
 
 
-def test_a_slave_that_stops_reading_its_subscriber_costs_time_and_the_runs_equal_run(up, tmp_path):
-    """Slave 2's process lives and keeps its token, but stops reading its subscriber
-    after 300 feedbacks (fault injection), so zenoh's queue toward it fills: the master
-    waits --slave-timeout, names it, up kills it (which frees the router of its link) and
-    restarts it, and it rejoins. The runs equal dsarsa run's."""
-    flags = ("--world", "cliff", "--kmax", "3", "--steps", "1500", "--runs", "1")
+def _stop_reading_at_300(up, tmp_path, flags, *extra):
+    """`dsarsa up` with the process of slave 2 no longer reading after 300 feedbacks (fault
+    injection), short deadlines, and the run finished well: (the run, its results, its
+    stdout)."""
     marker = tmp_path / "stalled"
     u = up(
         *flags,
+        *extra,
         "--progress-every",
         "100",
         "--step-timeout",
@@ -353,7 +352,16 @@ def test_a_slave_that_stops_reading_its_subscriber_costs_time_and_the_runs_equal
     rc, data = u.finish()
     assert rc == 0, u.dump()
     assert marker.exists(), "the fault was not injected"
-    text = "".join(u.lines)
+    return u, data, "".join(u.lines)
+
+
+def test_a_slave_that_stops_reading_its_subscriber_costs_time_and_the_runs_equal_run(up, tmp_path):
+    """Slave 2's process lives and keeps its token, but stops reading its subscriber
+    after 300 feedbacks (fault injection), so zenoh's queue toward it fills: the master
+    waits --slave-timeout, names it, up kills it (which frees the router of its link) and
+    restarts it, and it rejoins. The runs equal dsarsa run's."""
+    flags = ("--world", "cliff", "--kmax", "3", "--steps", "1500", "--runs", "1")
+    u, data, text = _stop_reading_at_300(up, tmp_path, flags)
     assert "restart slave 2" in text and "slave2 exited with status -9; restarting it" in text, text
     assert standard(data) == standard(reference(*flags)), u.dump()
     events = " | ".join(data["distributed"]["events"])
@@ -384,23 +392,7 @@ def test_a_group_that_stops_reading_is_killed_on_the_masters_word_restarted_and_
     names its silent slaves, up kills the process hosting them and restarts it, and both
     rejoin. The runs equal dsarsa run's."""
     flags = ("--world", "cliff", "--kmax", "3", "--steps", "800", "--runs", "1")
-    marker = tmp_path / "stalled"
-    u = up(
-        *flags,
-        "--slaves-per-process",
-        "2",
-        "--progress-every",
-        "100",
-        "--step-timeout",
-        "0.5",
-        "--slave-timeout",
-        "2",
-        env={"DSARSA_FAULT_STOP_READING": f"2:300:{marker}"},
-    )
-    rc, data = u.finish()
-    assert rc == 0, u.dump()
-    assert marker.exists(), "the fault was not injected"
-    text = "".join(u.lines)
+    u, data, text = _stop_reading_at_300(up, tmp_path, flags, "--slaves-per-process", "2")
     assert "restart slave 2" in text and "slaves2-3 exited with status -9; restarting it" in text, text
     assert "slaves0-1 exited" not in text, text
     assert standard(data) == standard(reference(*flags)), u.dump()

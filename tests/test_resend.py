@@ -167,6 +167,26 @@ class Wired:
         return proto.error
 
 
+def shell(bus: Bus, clock: Clock):
+    """(inbox, outbox, keys sent) for the master shell's drive(): the inbox hands over what
+    the bus delivered, else moves the clock to the deadline; the outbox puts on the bus."""
+    sent: list[str] = []
+
+    class Out:
+        def put(self, key, payload):
+            sent.append(key)
+            bus.from_master(key, payload)
+
+    class Inbox:
+        def get(self, deadline):
+            if bus.to_master.items:
+                return bus.to_master.items.popleft()
+            clock.now = max(clock.now, deadline)
+            return None
+
+    return Inbox(), Out(), sent
+
+
 def options(journal: Path | None = None, **kw) -> MasterOptions:
     base = dict(
         out=journal.with_suffix(".json") if journal else Path("unused.json"),
@@ -751,20 +771,7 @@ def test_a_fault_of_the_masters_own_code_stops_every_role_and_keeps_the_runs(tmp
     keys = Keys(RID)
     svc, bus, clock = wire(cfg, 0.0)
     proto = svc.proto
-    sent: list[str] = []
-
-    class Out:
-        def put(self, key, payload):
-            sent.append(key)
-            bus.from_master(key, payload)
-
-    class Inbox:
-        def get(self, deadline):
-            if bus.to_master.items:
-                return bus.to_master.items.popleft()
-            clock.now = max(clock.now, deadline)
-            return None
-
+    inbox, out, sent = shell(bus, clock)
     receive = proto.receive
 
     def faulty(key, payload, now):
@@ -773,7 +780,7 @@ def test_a_fault_of_the_masters_own_code_stops_every_role_and_keeps_the_runs(tmp
         receive(key, payload, now)
 
     proto.receive = faulty
-    drive(proto, Inbox(), Out(), lambda: None, Stdout(), lambda: clock.now)
+    drive(proto, inbox, out, lambda: None, Stdout(), lambda: clock.now)
     assert proto.done and proto.error == "internal error: RuntimeError: a bug"
     assert len(proto.outputs) == 1 and keys.stop in sent
     assert set(proto.ctx.reports) == {"env", "slave0", "slave1", "slave2"}
@@ -802,19 +809,9 @@ def test_a_results_file_that_cannot_be_written_is_one_line_and_the_batch_ends_wi
     with pytest.raises(service.ResultsError, match=f"cannot write the results to {out} \\(No space left on device\\)"):
         service.write_results(cfg, out, proto)
 
-    class Out:
-        def put(self, key, payload):
-            bus.from_master(key, payload)
-
-    class Inbox:
-        def get(self, deadline):
-            if bus.to_master.items:
-                return bus.to_master.items.popleft()
-            clock.now = max(clock.now, deadline)
-            return None
-
+    inbox, outbox, _ = shell(bus, clock)
     service.drive(
-        proto, Inbox(), Out(), lambda: service.write_results(cfg, out, proto), service.Stdout(), lambda: clock.now
+        proto, inbox, outbox, lambda: service.write_results(cfg, out, proto), service.Stdout(), lambda: clock.now
     )
     assert proto.done and len(proto.outputs) == 1  # the first run's results could not be written: no second
     assert proto.error == f"cannot write the results to {out} (No space left on device)"

@@ -29,6 +29,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
+from bench_distributed import start_router  # noqa: E402  (this folder: the floor's router)
+
 from dsarsa.deploy.up import free_endpoint  # noqa: E402
 
 TICK = os.sysconf("SC_CLK_TCK")
@@ -136,17 +138,10 @@ def floor(kmax: int, steps: int, peer: bool = False):
     """The floor of bench_distributed: (steps/s, {role: (µs/step, wake-ups/step)});
     `peer`: its echoes dial the driver directly, with no router in the step's path."""
     endpoint = free_endpoint("tcp")
-    router = subprocess.Popen(
-        [sys.executable, "-m", "dsarsa.deploy.cli", "router", "--listen", endpoint, "--insecure"],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
+    router = start_router(endpoint)
     procs = []
     extra = ["--peer"] if peer else []
     try:
-        router.stdout.readline()  # type: ignore[union-attr]  # "ready ..."
         if peer:
             endpoint = free_endpoint("tcp")  # the driver's own
         driver = subprocess.Popen(

@@ -179,9 +179,8 @@ def distributed(
     return run["steps_per_s"], run["decision_ms"]["p50"], run["decision_ms"]["p99"]
 
 
-def floor_once(kmax: int, steps: int, callback: bool) -> tuple[float, float, float]:
-    """The floor at one kmax, behind a router of its own (as `dsarsa up` has), on plain TCP."""
-    endpoint = free_endpoint("tcp")
+def start_router(endpoint: str) -> subprocess.Popen:
+    """A plain-TCP router of the floor's own on `endpoint`, once it says it is ready."""
     router = subprocess.Popen(
         [sys.executable, "-m", "dsarsa.deploy.cli", "router", "--listen", endpoint, "--insecure"],
         cwd=ROOT,
@@ -189,8 +188,15 @@ def floor_once(kmax: int, steps: int, callback: bool) -> tuple[float, float, flo
         stderr=subprocess.DEVNULL,
         start_new_session=True,
     )
+    router.stdout.readline()  # type: ignore[union-attr]  # "ready ..."
+    return router
+
+
+def floor_once(kmax: int, steps: int, callback: bool) -> tuple[float, float, float]:
+    """The floor at one kmax, behind a router of its own (as `dsarsa up` has), on plain TCP."""
+    endpoint = free_endpoint("tcp")
+    router = start_router(endpoint)
     try:
-        router.stdout.readline()  # "ready ..."
         return floor(kmax + 1, endpoint, steps, callback)
     finally:
         os.killpg(router.pid, signal.SIGTERM)
