@@ -105,6 +105,35 @@ def access_control(keys: Keys, slave_ks: Sequence[int], groups: Sequence[Sequenc
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
+STEP_RATE = 5000.0
+"""Hz: the most messages a session may put on one of a role's step keys (a slave's
+proposal key, the env's observation key) at the router. A role sends at most one on it
+per step round trip, which is at least 0.5 ms on the bare bus here (tests/bench), so
+legitimate traffic never comes 0.2 ms apart; a flood is cut to this rate."""
+
+CONTROL_RATE = 50.0
+"""Hz: the same for a role's Ready and DropReport keys, each sent once per Start or Stop
+(resent at most every --resend-ms)."""
+
+
+def rate_limits(keys: Keys, slave_ks: Sequence[int]) -> list[dict]:
+    """The router's `downsampling` section: on what a session puts (ingress), each key a
+    role sends on is held to STEP_RATE or CONTROL_RATE, one rule a key so that a group's
+    slaves keep their own budgets. The env's report (many parts at once) is not limited."""
+
+    def rule(key: str, freq: float) -> dict:
+        return {"key_expr": key, "freq": freq}
+
+    rules = [rule(keys.obs, STEP_RATE), rule(keys.ready("env"), CONTROL_RATE)]
+    for k in slave_ks:
+        rules += [
+            rule(keys.proposal(k), STEP_RATE),
+            rule(keys.ready(f"slave/{k}"), CONTROL_RATE),
+            rule(keys.report(f"slave/{k}"), CONTROL_RATE),
+        ]
+    return [{"id": "roles", "flows": ["ingress"], "messages": ["put"], "rules": rules}]
+
+
 def endpoint_host(endpoint: str) -> str:
     """The host of tcp/HOST:PORT or tls/HOST:PORT (brackets of an IPv6 address removed)."""
     rest = endpoint.split("/", 1)[-1].split("#")[0]

@@ -100,6 +100,7 @@ class Link:
     listen: tuple[str, ...] = ()
     credentials: Bundle | None = None
     access: dict | None = None
+    limits: list | None = None  # a router's downsampling rules (common.access.rate_limits)
 
     def __post_init__(self) -> None:
         require(self.mode in ("client", "peer", "router"), f"--mode must be client, peer or router, got {self.mode!r}")
@@ -159,6 +160,8 @@ def session_config(link: Link) -> zenoh.Config:
         # close_link_on_expiration stays off: zenoh 1.10.2 panics ("handle should be set")
         # in its expiration task whenever a link closes under the low-latency transport, and
         # the queued transport is not known to be free of it.
+    if link.mode == "router":
+        router_settings(conf, link.limits)
     if link.access is not None:
         # Sessions: one a role, and slack for a restart; one certificate cannot open hundreds.
         conf.insert_json5("transport/unicast/max_sessions", str(len(link.access["subjects"]) + 8))
@@ -167,6 +170,27 @@ def session_config(link: Link) -> zenoh.Config:
         except zenoh.ZError as exc:
             raise ConfigError(f"--acl: zenoh refuses the policy: {exc}") from None
     return conf
+
+
+BLOCK_CLOSE_US = 1_000_000
+"""µs: how long the router waits to queue a blocking message (a declaration, a token) to
+a session that does not drain before it closes that session (zenoh's default is 5 s)."""
+
+
+def router_settings(conf: zenoh.Config, limits: list | None) -> None:
+    """What keeps one session from stalling the router for the others: every put a
+    session sends is forwarded as droppable, whatever its publisher asked (a blocking
+    flood would otherwise hold the router's forwarding until the receiver's link is
+    closed); a session that does not drain is closed after BLOCK_CLOSE_US; and with
+    `limits`, each role key is held to its rate (downsampling)."""
+    conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close", str(BLOCK_CLOSE_US))
+    overwrite = {"id": "drop", "flows": ["ingress"], "messages": ["put", "delete"], "key_exprs": ["**"]}
+    conf.insert_json5("qos/network", json.dumps([{**overwrite, "overwrite": {"congestion_control": "drop"}}]))
+    if limits:
+        try:
+            conf.insert_json5("downsampling", json.dumps(limits))
+        except zenoh.ZError as exc:
+            raise ConfigError(f"--limits: zenoh refuses the rate limits: {exc}") from None
 
 
 def _open(conf: zenoh.Config):
@@ -237,14 +261,18 @@ class _Alarm(threading.Thread):
                     self.cond.notify()
 
     def run(self) -> None:
-        with self.cond:
-            while not self.closed:
+        while True:
+            with self.cond:
+                if self.closed:
+                    return
                 now = time.monotonic()
                 if now < self.at:
                     self.cond.wait(self.at - now)
                     continue
                 self.at = now + WAKE
-                self.ring()
+            # Rung outside the lock: the wake put blocks while the loop's channel is full
+            # (a flood), and the loop must still get the lock in request() to drain it.
+            self.ring()
 
     def close(self) -> None:
         with self.cond:

@@ -6,6 +6,7 @@ It prints `ready <endpoints>` on stdout once listening, then serves until SIGTER
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import signal
@@ -33,6 +34,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="POLICY.json",
         help="the run's access-control policy (dsarsa up writes one); needed with --credentials",
     )
+    p.add_argument(
+        "--limits",
+        metavar="LIMITS.json",
+        help="the run's rate limits, zenoh's downsampling rules (dsarsa up writes them): the most "
+        "messages a second one session may put on each role key",
+    )
 
 
 def load_policy(path: str) -> dict:
@@ -51,6 +58,19 @@ def load_policy(path: str) -> dict:
     return policy
 
 
+def load_limits(path: str) -> list:
+    data = read_bounded(path, MAX_POLICY, "--limits")
+    try:
+        limits = json.loads(data)
+    except (ValueError, RecursionError) as exc:
+        raise ConfigError(f"--limits {path!r}: cannot read rate limits ({type(exc).__name__})") from None
+    require(
+        isinstance(limits, list) and all(isinstance(x, dict) and isinstance(x.get("rules"), list) for x in limits),
+        f"--limits {path}: rate limits must be a JSON list of zenoh downsampling items, each with its rules",
+    )
+    return limits
+
+
 def main(args: argparse.Namespace) -> int:
     require(args.listen or args.connect, "dsarsa router needs --listen ENDPOINT (or --connect)")
     require(
@@ -60,6 +80,8 @@ def main(args: argparse.Namespace) -> int:
     )
     require(not (args.insecure and args.acl), "--acl needs TLS: it names certificates (drop --insecure)")
     link = Link.from_args(args, "router", load_policy(args.acl) if args.acl else None)
+    if args.limits:
+        link = dataclasses.replace(link, limits=load_limits(args.limits))
     log = role_logger("router")
     if not USER_RUNTIME:
         os.environ["ZENOH_RUNTIME"] = ROUTER_RUNTIME  # read by zenoh when the session opens
