@@ -24,7 +24,7 @@ from dataclasses import fields
 from pathlib import Path
 from typing import IO
 
-from dsarsa.common.access import access_control, check_endpoint, endpoint_host
+from dsarsa.common.access import access_control, check_endpoint, endpoint_host, rate_limits
 from dsarsa.common.config import RunConfig
 from dsarsa.common.credentials import Authority
 from dsarsa.common.errors import EXIT_WORLD, ConfigError, require
@@ -472,6 +472,9 @@ def main(args: argparse.Namespace) -> int:
         creds = {name: ["--insecure"] for name in ("router", "env", "master", *map(slaves_name, local))}
     else:
         creds = run_credentials(run_dir, run_id, cfg.slave_ks, local, external_procs, endpoint_host(endpoint))
+    limits = run_dir / "limits.json"
+    atomic_write(limits, json.dumps(rate_limits(Keys(run_id), cfg.slave_ks), indent=1))
+    creds["router"] += ["--limits", str(limits)]
     print(f"dsarsa up: run {run_id}, router {endpoint}, logs in {run_dir}/", flush=True)
     signal.signal(signal.SIGTERM, _terminate)
     fleet = Fleet(run_dir, append=bool(args.resume))
@@ -553,6 +556,11 @@ def main(args: argparse.Namespace) -> int:
                 asked = re.fullmatch(r"restart slave (\d+)", line.strip())
                 if asked and int(asked[1]) in host:  # silent past --slave-timeout: kill its process
                     fleet.signal([host[int(asked[1])]], signal.SIGKILL)
+                elif line.strip() == "restart router" and "router" not in due and "router" not in failed:
+                    # The bus is silent with every role present: the router, which every
+                    # message passes through, is killed and restarted (died(), below).
+                    print("  the bus is silent with every role present: restarting the router", flush=True)
+                    fleet.signal(["router"], signal.SIGKILL)
             for n in others:
                 rc = fleet.procs[n].poll()
                 if rc in (None, 0) or n in failed or n in due or master.poll() is not None:

@@ -139,6 +139,8 @@ class Context:
         self.resent = 0  # step messages sent again (answers missing)
         self.resent_steps: deque[tuple[int, int]] = deque(maxlen=64)  # feedback resent
         self.reports: dict[str, dict] = {}  # each role's DropReport: slaveK or env -> counts
+        self.quiet_since: float | None = None  # since when an awaited answer has not come, roles present
+        self.restart_asked = float("-inf")  # when a router restart was last asked for
 
     def send(self, key: str, body) -> None:
         # A Stop before the first run carries run 0: every role's decode admits it.
@@ -151,6 +153,32 @@ class Context:
     def say(self, line: str) -> None:
         """A line on stdout, where dsarsa up reads the master."""
         self.events.lines.append(line)
+
+    def silent(self, now: float, since: float, what: str) -> None:
+        """Nothing awaited has come since `since` (`what` says what), though its roles'
+        tokens are present: the bus may be wedged rather than a role gone. Without a journal
+        to rejoin from, or under skip, the run ends. Under wait with a journal the master
+        waits on, resending, and asks dsarsa up to restart the router, the one process
+        every message passes through (the roles then rejoin from the journal); the run ends
+        once the silence has lasted --rejoin-timeout."""
+        if not self.rejoins:
+            raise Abort(what)
+        if self.quiet_since is None:
+            self.quiet_since = since
+        quiet = now - self.quiet_since
+        if quiet >= self.opts.rejoin_timeout:
+            raise Abort(
+                f"{what}; the bus stayed silent for {quiet:.0f} s (--rejoin-timeout {self.opts.rejoin_timeout:g}) "
+                "with every role present"
+            )
+        if now - self.restart_asked >= self.opts.env_timeout:  # once every --env-timeout
+            self.restart_asked = now
+            self.event(f"{what}, with every role present: waiting on (--on-slave-loss wait); restart the router")
+            self.say("restart router")
+
+    def heard(self) -> None:
+        """An awaited answer came: the bus is not silent."""
+        self.quiet_since = None
 
     def resend_at(self, deadline: float, now: float) -> float:
         """When to send an awaited message again: --resend-ms from now, not past the deadline."""

@@ -1,8 +1,9 @@
 """The end of a run and of the batch: the env's report, and Stop.
 
 - Report: End(steps), sent again every max(1 s, --resend-ms) until the env's report is
-  whole, for --env-timeout. A report may come in many parts; parts are grouped by the
-  count they claim, so a stray part cannot spoil the real set.
+  whole; no report part for --env-timeout is a silence (Context.silent). A report may
+  come in many parts; parts are grouped by the count they claim, so a stray part cannot
+  spoil the real set.
 - Stopping: Stop, sent again every max(0.5 s, --resend-ms) while the DropReport of a role
   present when Stop was first sent is missing, for STOP_FOR s (dsarsa up's SIGTERM comes
   after). The roles are taken once, at the first Stop: a role reports and then exits, and
@@ -12,7 +13,7 @@
 from __future__ import annotations
 
 from dsarsa.common.wire import Drop, End, EnvReport, Stop
-from dsarsa.master.context import Abort, Context
+from dsarsa.master.context import Context
 
 STOP_FOR = 2.0
 """Seconds Stop is sent for while reports are missing."""
@@ -39,6 +40,7 @@ class Report:
             return
         parts = self.groups.setdefault(body.parts, {})
         parts[body.part] = body  # part < parts: decode checked it
+        self.ctx.heard()
         if len(parts) == body.parts:
             ordered = [parts[i] for i in range(body.parts)]
             self.report = EnvReport(
@@ -54,7 +56,9 @@ class Report:
         if now < self.wake:
             return
         if now >= self.deadline:
-            raise Abort(f"no env report within {self.ctx.opts.env_timeout:g} s")
+            timeout = self.ctx.opts.env_timeout
+            self.ctx.silent(now, now - timeout, f"no env report within {timeout:g} s")
+            self.deadline = now + timeout
         self._send(now)
 
     def over(self, now: float) -> bool:

@@ -1,7 +1,9 @@
 """One step's exchanges (Algorithm 2, lines 5-9), with their deadlines and resends.
 
 - ObsWait: the env's Observation, the answer to the episode's start (line 5) or to the
-  step's command (line 8), sent again every --resend-ms until it comes, for --env-timeout.
+  step's command (line 8), sent again every --resend-ms until it comes. An env present
+  but silent for --env-timeout ends the run, or under wait with a journal is waited on
+  (Context.silent).
 - Collect: the members' proposals for a Feedback (lines 9 and 7), until --step-timeout;
   the Feedback is sent again every --resend-ms while answers are missing.
 - Confirm: the members' Acks of an episode's last Feedback, which asks for no proposal.
@@ -82,6 +84,7 @@ class ObsWait:
             if (body.episode, body.step) == self.at:
                 self.rejoin.env_unconfirmed = False
                 self.obs = body
+                ctx.heard()
                 return
             older = (body.episode, body.step) < self.at
             ctx.drop(
@@ -108,10 +111,12 @@ class ObsWait:
         if now < self.again:
             return
         if now >= self.deadline:
-            raise Abort(
-                f"env service silent for {ctx.opts.env_timeout:g} s "
-                f"(waiting for episode {self.at[0]} step {self.at[1]})"
+            timeout = ctx.opts.env_timeout
+            episode, step = self.at
+            ctx.silent(
+                now, now - timeout, f"env service silent for {timeout:g} s (waiting for episode {episode} step {step})"
             )
+            self.deadline = now + timeout
         if self.rejoin.env_unconfirmed:  # a rebuilt env's replay may be lost: all again
             self.rejoin.replay_env(again=True)
         else:
@@ -182,6 +187,8 @@ class Collect:
             and body.episode == self.at[0]
         ):  # the common case: a member's first answer to this step, on its key
             wait_for = self._waiting_for()
+            if not got:
+                self.ctx.heard()
             got[k] = body
             self._have += k in wait_for
             if self.rejoin.unconfirmed:  # only after a rejoin
@@ -235,6 +242,12 @@ class Collect:
         elif self.got:
             self.finished = True  # skip: on without the silent ones
             return
+        elif now - self.began >= ctx.opts.env_timeout:  # nothing at all, for as long as the env may be silent
+            ctx.silent(
+                now,
+                self.began,
+                f"no proposal for step {self.at[1]} of episode {self.at[0]} within {now - self.began:.0f} s",
+            )
         else:  # nothing at all: the run cannot choose without a proposal, so it waits on
             ctx.event(f"no proposal for step {self.at[1]} within {timeout:g} s; waiting on")
         self.deadline = now + timeout

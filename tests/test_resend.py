@@ -821,3 +821,57 @@ def test_a_results_file_that_cannot_be_written_is_one_line_and_the_batch_ends_wi
     err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("dsarsa master:")]
     assert status == 1 and len(err) == 1
     assert "No space left on device" in err[0] and "resume it with dsarsa up --resume" in err[0]
+
+
+def _silent_bus(keys: Keys, key: str, first: int, count: float):
+    """Lose `count` messages on `key` from its `first`: the bus silent for a while, every
+    role's token present."""
+    seen = [0]
+
+    def lose(k: str, n: int) -> bool:
+        if k != key:
+            return False
+        seen[0] += 1
+        return first <= seen[0] < first + count
+
+    return lose
+
+
+@pytest.mark.parametrize("what", ["obs", "proposals"])
+def test_a_silent_bus_with_every_role_present_is_waited_on_and_a_router_restart_asked(what, tmp_path):
+    """Nothing arrives for 15 s (60 resends), every token present: under wait with a journal
+    the master waits on, asks dsarsa up to restart the router once every --env-timeout,
+    and the run is exact."""
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=200, runs=1).resolve()
+    keys = Keys(RID)
+    if what == "obs":
+        lose = _silent_bus(keys, keys.obs, 50, 60)
+    else:  # every slave's proposals lost: 3 slaves x 60 resends
+        silent = [_silent_bus(keys, keys.proposal(k), 50, 60) for k in cfg.slave_ks]
+        lose = lambda key, n: any(f(key, n) for f in silent)  # noqa: E731
+    svc, bus, clock = wire(cfg, 0.0, lose=lose, journal=tmp_path / "j.dsj")
+    output, _ = svc.run()
+    assert svc.proto.ctx.events.lines.count("restart router") == 1, svc.proto.ctx.events.lines
+    assert any("with every role present: waiting on" in e for e in svc.events), svc.events
+    assert standard(output.record) == standard(run_once(cfg, 0).record)
+    assert 15.0 <= clock.now < 20.0
+
+
+@pytest.mark.parametrize("what", ["obs", "proposals"])
+def test_a_bus_silent_past_rejoin_timeout_ends_the_run_and_says_so(what, tmp_path):
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=1, delay="1", steps=200, runs=1).resolve()
+    keys = Keys(RID)
+    keys_lost = {keys.obs} if what == "obs" else {keys.proposal(k) for k in cfg.slave_ks}
+    svc, bus, clock = wire(cfg, 0.0, lose=lambda key, n: key in keys_lost and n > 40, journal=tmp_path / "j.dsj")
+    svc.fails(r"the bus stayed silent for 6\d s \(--rejoin-timeout 60\) with every role present")
+    assert 60.0 <= clock.now < 75.0
+    assert svc.proto.ctx.events.lines.count("restart router") == 5  # at 10, 20, .. 50 s; at 60 it ends
+
+
+def test_without_a_journal_a_silent_slave_set_ends_the_run_after_env_timeout():
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=1, delay="1", steps=200, runs=1).resolve()
+    keys = Keys(RID)
+    lost = {keys.proposal(k) for k in cfg.slave_ks}
+    svc, bus, clock = wire(cfg, 0.0, lose=lambda key, n: key in lost and n > 40)
+    svc.fails(r"no proposal for step \d+ of episode 0 within 1\d s")
+    assert 10.0 <= clock.now < 15.0 and "restart router" not in svc.proto.ctx.events.lines
