@@ -6,6 +6,11 @@ EXIT_WORLD = 3
 (a world that fails once fails again on the same requests)."""
 
 
+EXIT_LOG = 4
+"""A role's exit status when its work was done but its log could not be written (a full
+disk, a read-only folder): `dsarsa up` names the log and does not restart it."""
+
+
 class ConfigError(ValueError):
     """A setting or input file breaks a rule; the message names the value and the rule.
 

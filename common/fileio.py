@@ -1,4 +1,5 @@
-"""The project's two file primitives: an atomic write and a bounded read of a regular file.
+"""The project's file primitives: an atomic write, a bounded read of a regular file, and
+a role's log, whose failed writes are kept rather than raised.
 
 Every file dsarsa writes (results, journals' headers, credentials, CSVs, figures, reports)
 goes through `atomic_file`, so that a reader never sees half a file, a crash or a full
@@ -9,13 +10,15 @@ write. Every file it reads whose path may come from a user or a message goes thr
 
 from __future__ import annotations
 
+import logging
 import os
 import stat
+import sys
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import IO
+from typing import IO, ClassVar
 
 from dsarsa.common.errors import ConfigError
 
@@ -64,6 +67,41 @@ def atomic_write(path: str | Path, data: str | bytes, mode: int = 0o644, *, dura
     """Write `data` (text as UTF-8) to `path` with `atomic_file`."""
     with atomic_file(path, mode, text=isinstance(data, str), durable=durable) as f:
         f.write(data)
+
+
+class LogSink(logging.StreamHandler):
+    """A role's log on stderr (its log file under dsarsa up). A write that fails (a full
+    disk, a read-only folder) is kept, the first one's reason in `LogSink.failed`, and no
+    traceback is attempted on the same failing file; the role's work goes on, and its exit
+    status says so (errors.EXIT_LOG)."""
+
+    failed: ClassVar[str | None] = None
+
+    def handleError(self, record: logging.LogRecord) -> None:
+        exc = sys.exc_info()[1]
+        if LogSink.failed is None:
+            LogSink.failed = str(getattr(exc, "strerror", None) or exc)
+
+
+def say(line: str) -> None:
+    """A role's own last line on stderr; a failure to write it is kept as LogSink's."""
+    try:
+        print(line, file=sys.stderr, flush=True)
+    except OSError as exc:
+        LogSink.failed = LogSink.failed or str(exc.strerror or exc)
+
+
+def write_probe(folder: str | Path) -> str | None:
+    """Why a file cannot be written in `folder` now (the OS's reason), or None if it can:
+    a page written, synced and removed."""
+    try:
+        with tempfile.TemporaryFile(dir=folder) as f:
+            f.write(b"\0" * 4096)
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as exc:
+        return str(exc.strerror or exc)
+    return None
 
 
 def read_bounded(path: str | Path, limit: int, what: str) -> bytes:

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 from dsarsa.common.access import check_endpoint, endpoint_host
 from dsarsa.common.credentials import Bundle
 from dsarsa.common.errors import ConfigError, require
+from dsarsa.common.fileio import LogSink
 from dsarsa.common.link import DelayedIntake
 from dsarsa.common.wire import MAX_MESSAGE, Drop
 
@@ -468,7 +469,7 @@ def role_logger(name: str) -> logging.Logger:
     """A logger writing `time role level message` lines to stderr."""
     log = logging.getLogger(f"dsarsa.{name}")
     if not log.handlers:
-        h = logging.StreamHandler(sys.stderr)
+        h = LogSink(sys.stderr)
         h.setFormatter(logging.Formatter(f"%(asctime)s {name} %(levelname)s %(message)s"))
         log.addHandler(h)
         log.setLevel(logging.INFO)

@@ -6,7 +6,8 @@ import argparse
 import importlib
 import sys
 
-from dsarsa.common.errors import ConfigError
+from dsarsa.common.errors import EXIT_LOG, ConfigError
+from dsarsa.common.fileio import LogSink
 from dsarsa.common.provenance import describe
 from dsarsa.deploy.argparser import ArgumentParser
 
@@ -71,7 +72,8 @@ def main(argv: list[str] | None = None) -> int:
         argv = sys.argv[1:] if argv is None else argv
         command = next((a for a in argv if not a.startswith("-")), None)
         args = build_parser(command).parse_args(argv)
-        return int(importlib.import_module(args._module).main(args) or 0)
+        rc = int(importlib.import_module(args._module).main(args) or 0)
+        return EXIT_LOG if rc == 0 and LogSink.failed is not None else rc
     except ConfigError as exc:
         print(f"dsarsa: error: {exc}", file=sys.stderr)
         return 2

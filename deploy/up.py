@@ -27,8 +27,8 @@ from typing import IO
 from dsarsa.common.access import access_control, check_endpoint, endpoint_host, rate_limits
 from dsarsa.common.config import RunConfig
 from dsarsa.common.credentials import Authority
-from dsarsa.common.errors import EXIT_WORLD, ConfigError, require
-from dsarsa.common.fileio import atomic_write, read_bounded
+from dsarsa.common.errors import EXIT_LOG, EXIT_WORLD, ConfigError, require
+from dsarsa.common.fileio import atomic_write, read_bounded, write_probe
 from dsarsa.common.journal import FILE_NAME as JOURNAL_FILE
 from dsarsa.common.link import MAX_TICK_MS
 from dsarsa.common.roles import MAX_K, parse_slaves, slaves_name
@@ -247,6 +247,33 @@ def run_credentials(
     return flags
 
 
+def run_files(
+    args: argparse.Namespace,
+    run_dir: Path,
+    run_id: str,
+    slave_ks: list[int],
+    local: list[tuple[int, ...]],
+    external: list[tuple[int, ...]],
+    endpoint: str,
+) -> dict[str, list[str]]:
+    """The run folder's files before any process starts (up.json, unless resumed; the
+    credentials and policy, unless --insecure; the router's rate limits), and each
+    process's flags for them."""
+    if args.resume:
+        print(f"dsarsa up: resuming run {run_id} from {args.journal}", flush=True)
+    else:
+        save_flags(run_dir, args)
+    if args.insecure:
+        print("dsarsa up: INSECURE: plain TCP, no authentication, no access control", flush=True)
+        creds = {name: ["--insecure"] for name in ("router", "env", "master", *map(slaves_name, local))}
+    else:
+        creds = run_credentials(run_dir, run_id, slave_ks, local, external, endpoint_host(endpoint))
+    limits = run_dir / "limits.json"
+    atomic_write(limits, json.dumps(rate_limits(Keys(run_id), slave_ks), indent=1))
+    creds["router"] += ["--limits", str(limits)]
+    return creds
+
+
 def run_flags(args: argparse.Namespace) -> list[str]:
     """The `dsarsa run` flags of args, for the master."""
     out: list[str] = []
@@ -295,7 +322,10 @@ class Fleet:
             env=CHILD_ENV,
         )
         self.procs[name] = proc
-        atomic_write(self.run_dir / "pids.json", json.dumps({n: p.pid for n, p in self.procs.items()}))
+        try:
+            atomic_write(self.run_dir / "pids.json", json.dumps({n: p.pid for n, p in self.procs.items()}))
+        except OSError as exc:  # a full disk: the processes run on; only the record is stale
+            print(f"  cannot write {self.run_dir / 'pids.json'} ({exc.strerror or exc})", flush=True)
         return proc
 
     def signal(self, names, sig) -> None:
@@ -463,18 +493,10 @@ def main(args: argparse.Namespace) -> int:
     run_dir.mkdir(mode=0o700, parents=True, exist_ok=True)  # logs name the run id and port
     if args.journal is None and not args.no_journal:
         args.journal = str(run_dir / JOURNAL_FILE)  # master_flags passes it on
-    if args.resume:
-        print(f"dsarsa up: resuming run {run_id} from {args.journal}", flush=True)
-    else:
-        save_flags(run_dir, args)
-    if args.insecure:
-        print("dsarsa up: INSECURE: plain TCP, no authentication, no access control", flush=True)
-        creds = {name: ["--insecure"] for name in ("router", "env", "master", *map(slaves_name, local))}
-    else:
-        creds = run_credentials(run_dir, run_id, cfg.slave_ks, local, external_procs, endpoint_host(endpoint))
-    limits = run_dir / "limits.json"
-    atomic_write(limits, json.dumps(rate_limits(Keys(run_id), cfg.slave_ks), indent=1))
-    creds["router"] += ["--limits", str(limits)]
+    try:
+        creds = run_files(args, run_dir, run_id, cfg.slave_ks, local, external_procs, endpoint)
+    except OSError as exc:  # a full disk or a read-only folder, before any process starts
+        raise ConfigError(f"--run-dir {str(run_dir)!r} cannot be written ({exc.strerror or exc})") from None
     print(f"dsarsa up: run {run_id}, router {endpoint}, logs in {run_dir}/", flush=True)
     signal.signal(signal.SIGTERM, _terminate)
     fleet = Fleet(run_dir, append=bool(args.resume))
@@ -523,7 +545,7 @@ def main(args: argparse.Namespace) -> int:
         def recoverable(n: str, rc: int) -> bool:
             """Whether a process that died mid-run is restarted: it rebuilds from the
             journal (the router's clients reconnect to it by themselves)."""
-            if restarts.get(n, 0) >= args.max_restarts:
+            if restarts.get(n, 0) >= args.max_restarts or rc == EXIT_LOG:  # a log that failed fails again
                 return False
             if n == "master":  # killed; an error of its own is its answer
                 return rc < 0 and bool(args.journal)
@@ -625,6 +647,11 @@ def main(args: argparse.Namespace) -> int:
         if args.journal:
             where = run_dir if Path(args.journal) == run_dir / JOURNAL_FILE else args.journal
             print(f"  journal: {args.journal} (check it: dsarsa replay {where})")
+    unlogged = [n for n, rc in failed.items() if rc == EXIT_LOG]
+    if unlogged:
+        why = write_probe(run_dir) or "a write failed"
+        logs = ", ".join(str(run_dir / f"{n}.log") for n in unlogged)
+        print(f"dsarsa up: cannot write the log(s) {logs} ({why})", file=sys.stderr)
     if failed:
         print(
             "dsarsa up: failed roles: " + ", ".join(f"{n} (status {rc})" for n, rc in failed.items()), file=sys.stderr

@@ -9,12 +9,12 @@ after every finished run and at the end.
 from __future__ import annotations
 
 import signal
-import sys
 import time
 from functools import partial
 
 from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import ConfigError
+from dsarsa.common.fileio import say
 from dsarsa.common.journal import Header, JournalError, JournalWriter
 from dsarsa.common.protocols import Spaces
 from dsarsa.common.transport import DropLog, Inbox, Link, Outbox, declare_token, open_session, role_logger
@@ -175,13 +175,13 @@ def ending(proto: MasterProtocol, path, journal, unwritten: str | None) -> int:
     if unwritten is not None:
         again = f"; the journal {journal} holds the batch: resume it with dsarsa up --resume" if journal else ""
         why = unwritten if error in (None, unwritten) else f"{error}; {unwritten}"
-        print(f"dsarsa master: error: {why}{again}", file=sys.stderr)
+        say(f"dsarsa master: error: {why}{again}")
         return 1
     if error is None:
         return 0
     if error.startswith("interrupted"):
-        print(f"dsarsa master: interrupted; wrote {n} finished run(s) and the partial one to {path}", file=sys.stderr)
+        say(f"dsarsa master: interrupted; wrote {n} finished run(s) and the partial one to {path}")
         return 130
     again = "; resume it with dsarsa up --resume" if journal else ""
-    print(f"dsarsa master: error: {error}; wrote {n} finished run(s) to {path}{again}", file=sys.stderr)
+    say(f"dsarsa master: error: {error}; wrote {n} finished run(s) to {path}{again}")
     return 1

@@ -1058,3 +1058,21 @@ def test_up_says_why_the_master_wrote_no_results_from_its_last_line(tmp_path):
     )
     log.write_text("2026 master INFO env and 4 slave(s) present\n")
     assert master_said(log) is None and master_said(tmp_path / "missing.log") is None
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full (Linux)")
+def test_a_role_whose_log_cannot_be_written_does_its_work_and_up_names_the_log(up, tmp_path):
+    """The env's log is a full disk (every write ENOSPC): the run's results are whole and
+    equal dsarsa run's; the env exits with EXIT_LOG, which up does not restart, and up
+    names the log on one line and exits non-zero."""
+    run = ("--world", "cliff", "--kmax", "1", "--steps", "200", "--runs", "1")
+    run_dir = tmp_path / "out.run"
+    run_dir.mkdir()
+    (run_dir / "env.log").symlink_to("/dev/full")
+    u = up(*run, "--insecure")
+    rc, data = u.finish()
+    text = "".join(u.lines)
+    assert rc == 1 and data is not None, text
+    assert standard(data) == standard(reference(*run)), text
+    assert f"dsarsa up: cannot write the log(s) {run_dir}/env.log (" in text, text
+    assert "env (status 4)" in text and "restarting" not in text, text

@@ -3,6 +3,7 @@ on failure, and a bounded read that refuses what is not a regular file without w
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
@@ -85,3 +86,52 @@ def test_a_bounded_read_reads_up_to_its_limit(tmp_path):
     path = tmp_path / "small"
     path.write_bytes(b"x" * 8)
     assert read_bounded(path, 8, "--thing") == b"x" * 8
+
+
+@pytest.fixture
+def sink(monkeypatch):
+    monkeypatch.setattr(fileio.LogSink, "failed", None)
+    return fileio.LogSink
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full (Linux)")
+def test_a_log_on_a_full_disk_keeps_the_reason_and_never_raises(sink, capfd):
+    import logging
+
+    full = open("/dev/full", "w")  # every write: ENOSPC
+    log = logging.getLogger("test-fileio-full")
+    log.propagate = False
+    handler = sink(full)
+    log.addHandler(handler)
+    try:
+        log.warning("a line a full disk refuses")
+        log.warning("and another")
+    finally:
+        log.removeHandler(handler)
+        with contextlib.suppress(OSError):  # its buffer is flushed, and refused, once more
+            full.close()
+    assert sink.failed == "No space left on device"
+    assert "Traceback" not in capfd.readouterr().err  # none attempted on the failing file
+
+
+def test_a_stale_temporary_file_never_blocks_a_write(tmp_path):
+    """A temporary file left by a process killed mid-write (its name as atomic_file makes
+    them) is neither reused nor in the way; the next write succeeds beside it."""
+    path = tmp_path / "a.json"
+    stale = tmp_path / ".a.json.x1y2z3.tmp"
+    stale.write_text("")
+    atomic_write(path, "{}")
+    assert path.read_text() == "{}" and stale.exists()
+
+
+def test_a_command_that_did_its_work_but_not_its_log_exits_with_exit_log(sink, monkeypatch, tmp_path):
+    from dsarsa.common.errors import EXIT_LOG
+    from dsarsa.deploy import cli, figures
+
+    argv = ["figures", "--out", str(tmp_path)]
+    monkeypatch.setattr(figures, "main", lambda args: 0)
+    assert cli.main(argv) == 0
+    monkeypatch.setattr(sink, "failed", "No space left on device")
+    assert cli.main(argv) == EXIT_LOG
+    monkeypatch.setattr(figures, "main", lambda args: 1)
+    assert cli.main(argv) == 1  # a failure of its own is its answer
