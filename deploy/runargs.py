@@ -152,7 +152,8 @@ def add_master_arguments(p: argparse.ArgumentParser) -> None:
         "--env-timeout",
         type=float,
         default=d.env_timeout,
-        help="seconds of env silence after which the run stops (default %(default)s)",
+        help="seconds with no awaited answer, every role present, after which the run stops; under "
+        "wait with a journal it waits on and asks for a router restart, until --rejoin-timeout (default %(default)s)",
     )
     g.add_argument(
         "--ready-timeout",

@@ -22,7 +22,8 @@ class MasterOptions:
     step_timeout: float = 2.0
     """Seconds to wait for the slaves' proposals of a step."""
     env_timeout: float = 10.0
-    """Seconds of env silence after which the run stops."""
+    """Seconds with no awaited answer (every role present) after which the run stops; under
+    wait with a journal the master waits on and asks for a router restart (Context.silent)."""
     ready_timeout: float = 60.0
     """Seconds to wait for the env and the slaves to be present."""
     link_latency: Latency = field(default_factory=Latency)
