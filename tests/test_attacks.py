@@ -219,3 +219,21 @@ def test_the_router_refuses_rate_limits_that_are_not_downsampling_items_in_one_l
         assert main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert fragment in err and "\n" not in err, err
+
+
+@pytest.mark.distributed
+@pytest.mark.timeout(HANG_CAP)
+def test_a_router_silent_past_env_timeout_is_restarted_on_the_masters_word(up):  # noqa: F811
+    """The router frozen and never resumed, --env-timeout 3 (shorter than the lease): the
+    master prints `restart router`, dsarsa up kills and restarts it, every role rejoins
+    from the journal, and the runs equal."""
+    flags = (*RUN[:7], "3000", *RUN[8:])
+    u = up(*flags, "--progress-every", "250", "--env-timeout", "3")
+    u.wait_for("step 500 ")
+    os.kill(u.pids()["router"], signal.SIGSTOP)
+    u.wait_for("the bus is silent with every role present: restarting the router")
+    u.wait_for("router exited with status -9; restarting it")
+    data = finished_equal(u, flags)
+    events = data["distributed"]["events"]
+    assert any("with every role present: waiting on" in e for e in events), events
+    assert any("env service rejoined" in e for e in events), events
