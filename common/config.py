@@ -117,6 +117,80 @@ class DelaySchedule:
         return ",".join(f"{k}@{at}" for at, k in self.entries)
 
 
+MAX_RANDOM_DELAY = 1000
+"""The largest delay a random --delay may draw."""
+
+
+@dataclass(frozen=True)
+class DelayDistribution:
+    """A random delay, drawn for each command (beyond the paper, which has one constant
+    delay): `LO-HI`, uniform over LO..HI, or `K:P,K:P,...`, delay K with probability P."""
+
+    ks: tuple[int, ...]  # sorted, distinct
+    ps: tuple[float, ...]  # their probabilities, summing to 1
+    uniform: bool = False  # given as LO-HI
+
+    @classmethod
+    def parse(cls, text: str) -> DelayDistribution:
+        shown = text if len(text) <= 80 else text[:77] + "..."
+        lo, dash, hi = text.partition("-")
+        if dash:
+            if not (_NUMBER.fullmatch(lo) and _NUMBER.fullmatch(hi)) or not 0 <= int(lo) < int(hi):
+                raise ConfigError(f"--delay LO-HI needs whole numbers 0 <= LO < HI, got {shown!r}")
+            require(int(hi) <= MAX_RANDOM_DELAY, f"--delay LO-HI must have HI <= {MAX_RANDOM_DELAY}, got {shown!r}")
+            ks = tuple(range(int(lo), int(hi) + 1))
+            return cls(ks, tuple(1.0 / len(ks) for _ in ks), uniform=True)
+        parts = text.split(",")
+        require(len(parts) <= MAX_ENTRIES, f"--delay takes at most {MAX_ENTRIES} entries, got {len(parts)}")
+        pairs: list[tuple[int, float]] = []
+        for part in parts:
+            k_text, colon, p_text = part.strip().partition(":")
+            try:
+                p = float(p_text)
+            except ValueError:
+                p = -1.0
+            if not (colon and _NUMBER.fullmatch(k_text) and math.isfinite(p) and 0 < p <= 1):
+                raise ConfigError(f"--delay K:P,K:P,... needs whole K >= 0 and 0 < P <= 1, got {shown!r}")
+            k = int(k_text)
+            require(0 <= k <= MAX_RANDOM_DELAY, f"--delay K:P must have 0 <= K <= {MAX_RANDOM_DELAY}, got {shown!r}")
+            pairs.append((k, p))
+        named = [k for k, _ in pairs]
+        require(len(set(named)) == len(named), f"--delay K:P names each K once, got {shown!r}")
+        total = sum(p for _, p in pairs)
+        require(abs(total - 1.0) <= 1e-9, f"--delay K:P probabilities must sum to 1, got {total:g} in {shown!r}")
+        pairs.sort()
+        return cls(tuple(k for k, _ in pairs), tuple(p for _, p in pairs))
+
+    @property
+    def initial(self) -> int:
+        """The delay a known-delay learner is told by default: the most likely (the
+        smallest of equals)."""
+        best = max(self.ps)
+        return next(k for k, p in zip(self.ks, self.ps) if p == best)
+
+    @property
+    def max_delay(self) -> int:
+        return self.ks[-1]
+
+    def draw(self, rng) -> int:
+        """One command's delay, from `rng` (the delay line's Generator)."""
+        if self.uniform:
+            return self.ks[0] + int(rng.integers(len(self.ks)))
+        return self.ks[int(rng.choice(len(self.ks), p=self.ps))]
+
+    def __str__(self) -> str:
+        if self.uniform:
+            return f"{self.ks[0]}-{self.ks[-1]}"
+        return ",".join(f"{k}:{p:g}" for k, p in zip(self.ks, self.ps))
+
+
+def parse_delay(text: str | int) -> DelaySchedule | DelayDistribution:
+    """--delay: a constant K, a schedule K@STEP,..., or a random LO-HI or K:P,..."""
+    if isinstance(text, str) and ("-" in text.lstrip("-") or ":" in text):
+        return DelayDistribution.parse(text)
+    return DelaySchedule.parse(text)
+
+
 def parse_prefill(text: str | int, n_actions: int | None = None) -> str | int:
     """`hold`, `random`, or an action index."""
     if isinstance(text, int) or _NUMBER.fullmatch(str(text)):
@@ -233,7 +307,7 @@ class RunConfig:
         require(0.0 <= slip <= 1.0, f"--slip must be in [0, 1], got {slip}")
         gym = self.family == "gym"
         paper = GYM_DEFAULTS if gym else _PAPER[(self.family, slip > 0)]
-        schedule = DelaySchedule.parse(self.delay)
+        schedule = parse_delay(self.delay)
         prefill = parse_prefill(("random" if gym else "hold") if self.prefill is None else self.prefill)
         require(
             not (gym and prefill == "hold"),

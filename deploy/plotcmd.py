@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dsarsa.common.config import DEFAULT_SLIP, DelaySchedule, RunConfig
+from dsarsa.common.config import DEFAULT_SLIP, DelayDistribution, RunConfig, parse_delay
 from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.fileio import read_bounded
 from dsarsa.deploy.repro.metrics import matrix
@@ -240,13 +240,16 @@ def _rows(f: Results, quantity: str, unit: str, m: np.ndarray, stats) -> list[tu
 
 def _true_delay(ax, files: Sequence[Results], colors: dict[str, str]) -> None:
     """A dashed line at the true delay: one grey line if all files share it, else one in
-    each file's colour; a schedule is drawn as its steps."""
+    each file's colour; a schedule is drawn as its steps, a random delay as a band from its
+    smallest to its largest delay."""
     delays = {f.cfg.delay for f in files}
     for f in files:
-        sched = DelaySchedule.parse(f.cfg.delay)
+        sched = parse_delay(f.cfg.delay)
         color = "0.3" if len(delays) == 1 else colors[f.label]
         label = f"true delay k = {f.cfg.delay}"  # in the file's colour when they differ
-        if len(sched.entries) == 1:
+        if isinstance(sched, DelayDistribution):
+            ax.axhspan(sched.ks[0], sched.ks[-1], color=color, alpha=0.12, label=label)
+        elif len(sched.entries) == 1:
             ax.axhline(sched.initial, ls="--", lw=1.1, color=color, label=label)
         else:
             end = max(len(r["predicted_delay"]) for r in f.runs)

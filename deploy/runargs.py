@@ -25,7 +25,16 @@ def add_run_arguments(p: argparse.ArgumentParser, out_required: bool = True) -> 
     )
     g.add_argument("--slip", type=float, help="action noise: P(replaced by a random other action)")
     g.add_argument("--h", type=int, default=d.h, help="cliff states s_1..s_h (default %(default)s)")
-    g.add_argument("--delay", default=d.delay, help="true control delay K, or K@STEP,K@STEP,... (default %(default)s)")
+    g.add_argument(
+        "--delay",
+        default=d.delay,
+        help="true control delay K, or K@STEP,K@STEP,...; or random for each command: LO-HI "
+        "(uniform) or K:P,K:P,... (delay K with probability P). A random delay's link is "
+        "ordered: command n arrives at step max(n + d_n, the arrival of command n-1); each "
+        "step applies the newest arrived command and holds it while nothing newer comes; a "
+        "command overtaken on arrival is never applied; before the first arrival, the "
+        "prefill (default %(default)s)",
+    )
     g.add_argument(
         "--prefill", default=d.prefill, help="hold, random or an action index (default hold; random on gym:ID worlds)"
     )

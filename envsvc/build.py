@@ -11,7 +11,7 @@ from collections.abc import Iterable
 from importlib import resources
 from pathlib import Path
 
-from dsarsa.common.config import DEFAULT_SLIP, GYM_PREFIX, WORLD_NAMES, RunConfig, parse_prefill
+from dsarsa.common.config import DEFAULT_SLIP, GYM_PREFIX, WORLD_NAMES, RunConfig, parse_delay, parse_prefill
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.fileio import read_bounded
 from dsarsa.common.messages import Command, Observation
@@ -19,7 +19,6 @@ from dsarsa.common.protocols import Spaces, World
 from dsarsa.common.seeding import generator
 from dsarsa.common.wire import EpisodeStart
 from dsarsa.envsvc.core import EnvCore
-from dsarsa.envsvc.delayline import DelaySchedule
 from dsarsa.envsvc.gymworld import GymWorld, make_gym_env
 from dsarsa.envsvc.worlds import Cliff, Maze, Slippery, parse_maze
 
@@ -95,7 +94,7 @@ def build_env(cfg: RunConfig, seed: int, world: World | None = None) -> EnvCore:
     assert cfg.prefill is not None, "resolve() sets the prefill"
     return EnvCore(
         world,
-        DelaySchedule.parse(cfg.delay),
+        parse_delay(cfg.delay),
         cfg.prefill,
         generator(seed, "world"),
         generator(seed, "delay"),

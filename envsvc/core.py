@@ -7,10 +7,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from dsarsa.common.config import DelayDistribution, DelaySchedule
 from dsarsa.common.errors import require
 from dsarsa.common.messages import Command, Observation
 from dsarsa.common.protocols import World
-from dsarsa.envsvc.delayline import DelayLine, DelaySchedule
+from dsarsa.envsvc.delayline import DelayLine
 
 
 class EnvCore:
@@ -24,7 +25,7 @@ class EnvCore:
     def __init__(
         self,
         world: World,
-        schedule: DelaySchedule,
+        schedule: DelaySchedule | DelayDistribution,
         prefill: str | int,
         world_rng: np.random.Generator,
         delay_rng: np.random.Generator,

@@ -22,7 +22,7 @@ from typing import cast
 import gymnasium as gym
 import numpy as np
 
-from dsarsa.common.config import DelaySchedule, parse_prefill
+from dsarsa.common.config import DelayDistribution, DelaySchedule, parse_delay, parse_prefill
 from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.messages import Command
 from dsarsa.common.seeding import generator
@@ -54,7 +54,7 @@ class ActionDelay(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gym.Wrapper.__init__(self, env)
         spec = getattr(env, "spec", None)
         self._world = GymWorld(env, f"gym:{spec.id}" if spec is not None else type(env.unwrapped).__name__)
-        self._schedule = DelaySchedule.parse(delay)
+        self._schedule = parse_delay(delay)
         self._prefill = parse_prefill(prefill, self._world.n_actions)
         require(
             self._prefill != "hold",
@@ -65,7 +65,7 @@ class ActionDelay(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._over = False
 
     @property
-    def delay(self) -> DelaySchedule:
+    def delay(self) -> DelaySchedule | DelayDistribution:
         return self._schedule
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
