@@ -59,13 +59,15 @@ class DelayLine:
 
         The applied action is None for a `hold`; the sent step is None for any prefill.
         """
-        schedule = self.schedule
-        if isinstance(schedule, DelayDistribution):
-            applied = self._random(schedule, action, step)
-        else:
-            k = self._constant if self._constant is not None else schedule.at(global_step)
-            self._pending[step + k] = (action, step)
-            applied = self._pending.pop(step, None)
+        k = self._constant
+        if k is None:
+            schedule = self.schedule
+            if isinstance(schedule, DelayDistribution):
+                held = self._random(schedule, action, step)
+                return held if held is not None else self._prefill()
+            k = schedule.at(global_step)
+        self._pending[step + k] = (action, step)
+        applied = self._pending.pop(step, None)
         if applied is not None:
             return applied
         return self._prefill()
