@@ -68,7 +68,7 @@ def reference(flags: list[str]) -> list[dict]:
 
 def one(flags: list[str], plan, insecure: bool, tmp: Path, name: str) -> dict:
     out = tmp / f"{name}.json"
-    argv = [sys.executable, "-m", "dsarsa.deploy.cli", "up", *flags, "--out", str(out)]
+    argv = [sys.executable, "-m", "dsarsa.deploy.cli", "up", *flags, "--progress-every", "500", "--out", str(out)]
     argv += ["--insecure"] if insecure else []
     t0 = time.monotonic()
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
@@ -126,7 +126,7 @@ def main() -> int:
     if any(n.startswith("tcp") for n in names) and "tcp none" not in names:
         names.append("tcp none")
     flags = ["--world", "cliff", "--delay", "3", "--algo", "dsarsa-x", "--kmax", "5"]
-    flags += ["--steps", str(args.steps), "--runs", str(args.runs), "--progress-every", "500"]
+    flags += ["--steps", str(args.steps), "--runs", str(args.runs)]
     ref = reference(flags)
     got: dict[str, list[dict]] = {n: [] for n in names}
     with tempfile.TemporaryDirectory() as tmp:
