@@ -141,6 +141,7 @@ class Context:
         self.reports: dict[str, dict] = {}  # each role's DropReport: slaveK or env -> counts
         self.quiet_since: float | None = None  # since when an awaited answer has not come, roles present
         self.restart_asked = float("-inf")  # when a router restart was last asked for
+        self.last_heard = 0.0  # when the last message of the bus came (duplicates and drops included)
 
     def send(self, key: str, body) -> None:
         # A Stop before the first run carries run 0: every role's decode admits it.

@@ -35,7 +35,7 @@ from dsarsa.common.protocols import Drops, Spaces
 from dsarsa.common.seeding import generator, run_seed
 from dsarsa.common.wire import Drop, DropReport, EpisodeStart, Keys, Ready, decode
 from dsarsa.master.build import build_loop, build_master
-from dsarsa.master.context import Abort, Context, Idle, Journal, Phase
+from dsarsa.master.context import ENV, Abort, Context, Idle, Journal, Phase
 from dsarsa.master.ending import Report, Stopping
 from dsarsa.master.exchange import Collect, Confirm, ObsWait
 from dsarsa.master.faults import Demotion
@@ -113,6 +113,7 @@ class MasterProtocol:
         """A message on `key`."""
         if self.done:
             return
+        self.ctx.last_heard = now
         intake = self.intake
         if intake is not None and key == self.ctx.keys.obs:
             intake.push((key, payload), now)  # held for the link's latency
@@ -148,10 +149,26 @@ class MasterProtocol:
                     self.phase.on_message(held[0], self._admit(*held), now)
                     self._advance(now)
             self.phase.on_time(now)
+            self._watch_bus(now)
         except Abort as exc:
             self._fail(str(exc), now)
             return
         self._settle(now)
+
+    def _watch_bus(self, now: float) -> None:
+        """Nothing at all on the bus for --env-timeout, not even an answer repeated from a
+        role's cache, while every role of the run is present and none is awaited back, or
+        while this master's own token is gone with every other (the router unreachable):
+        under wait with a journal the router is the suspect (Context.silent)."""
+        ctx = self.ctx
+        if not (ctx.in_run and ctx.rejoins) or now - ctx.last_heard < ctx.opts.env_timeout:
+            return
+        roster = ctx.roster
+        present = roster.present
+        awaited = roster.lost or roster.rejoining or roster.env_lost is not None  # quiet by design
+        everyone = not awaited and ENV in present and all(("slave", k) in present for k in roster.members)
+        if everyone or (roster.saw_self and ("master", 0) not in present):
+            ctx.silent(now, ctx.last_heard, f"nothing on the bus for {now - ctx.last_heard:.0f} s")
 
     def abort(self, reason: str, now: float) -> None:
         """End the batch for `reason` (SIGINT, a failed journal write): every role is
@@ -276,7 +293,7 @@ class MasterProtocol:
         )
         latency = self.opts.link_latency
         self.intake = DelayedIntake(latency, generator(ctx.run_seed, "link", 1)) if latency.active else None
-        self._run_t0 = now
+        self._run_t0 = ctx.last_heard = now
         self.participants = [] if resume is None or resume.parts is None else resume.parts
         self.decision = deque(maxlen=DECISIONS)
         self.early.clear()

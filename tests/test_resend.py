@@ -875,3 +875,42 @@ def test_without_a_journal_a_silent_slave_set_ends_the_run_after_env_timeout():
     svc, bus, clock = wire(cfg, 0.0, lose=lambda key, n: key in lost and n > 40)
     svc.fails(r"no proposal for step \d+ of episode 0 within 1\d s")
     assert 10.0 <= clock.now < 15.0 and "restart router" not in svc.proto.ctx.events.lines
+
+
+def test_a_bus_silent_mid_fan_out_is_taken_for_the_router_not_for_the_slaves_it_did_not_reach(tmp_path):
+    """The router stops in mid fan-out: slaves 0 and 1 answered step 50, slave 2 never got
+    its Feedback, and from then on nothing at all arrives (not even the answers the others
+    repeat from their caches). After --env-timeout the master asks for a router restart
+    instead of waiting --slave-timeout for slave 2; once the bus is back the run is exact."""
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=200, runs=1).resolve()
+    keys = Keys(RID)
+    wedged = [False]
+    svc, bus, clock = wire(cfg, 0.0, journal=tmp_path / "j.dsj")
+    deliver, to_master = bus.deliver, bus.to_master.items
+    seen = [0]
+
+    def partial(key, payload):
+        if key == keys.feedback and not wedged[0]:
+            seen[0] += 1
+            if seen[0] == 50:  # this Feedback reaches slaves 0 and 1 only; then the bus stops
+                for s in bus.slaves[:2]:
+                    s.handle(key, payload)
+                wedged[0] = True
+                wedged.append(clock.now)
+                return
+        if wedged[0] and clock.now < wedged[1] + 15.0:
+            return
+        deliver(key, payload)
+
+    class Wedged(deque):
+        def append(self, item):
+            if not (wedged[0] and len(wedged) > 1 and clock.now < wedged[1] + 15.0 and clock.now > wedged[1]):
+                super().append(item)
+
+    bus.deliver = partial
+    bus.to_master.items = Wedged(to_master)
+    output, _ = svc.run()
+    assert "restart router" in svc.proto.ctx.events.lines, svc.events
+    assert any("nothing on the bus for 10 s" in e for e in svc.events), svc.events
+    assert not any("--slave-timeout" in e for e in svc.events), svc.events
+    assert standard(output.record) == standard(run_once(cfg, 0).record)
