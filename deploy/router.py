@@ -42,12 +42,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def load_policy(path: str) -> dict:
-    data = read_bounded(path, MAX_POLICY, "--acl")
+def _read_json(path: str, flag: str, what: str):
+    """The JSON of a small regular file named by `flag`; any failure one ConfigError."""
+    data = read_bounded(path, MAX_POLICY, flag)
     try:
-        policy = json.loads(data)
+        return json.loads(data)
     except (ValueError, RecursionError) as exc:
-        raise ConfigError(f"--acl {path!r}: cannot read a policy ({type(exc).__name__})") from None
+        raise ConfigError(f"{flag} {path!r}: cannot read {what} ({type(exc).__name__})") from None
+
+
+def load_policy(path: str) -> dict:
+    policy = _read_json(path, "--acl", "a policy")
     require(
         isinstance(policy, dict)
         and policy.get("enabled") is True
@@ -59,11 +64,7 @@ def load_policy(path: str) -> dict:
 
 
 def load_limits(path: str) -> list:
-    data = read_bounded(path, MAX_POLICY, "--limits")
-    try:
-        limits = json.loads(data)
-    except (ValueError, RecursionError) as exc:
-        raise ConfigError(f"--limits {path!r}: cannot read rate limits ({type(exc).__name__})") from None
+    limits = _read_json(path, "--limits", "rate limits")
     require(
         isinstance(limits, list) and all(isinstance(x, dict) and isinstance(x.get("rules"), list) for x in limits),
         f"--limits {path}: rate limits must be a JSON list of zenoh downsampling items, each with its rules",

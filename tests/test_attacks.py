@@ -72,8 +72,8 @@ print("done", flush=True)
 def attacker(u, *plan: str, secure: bool = True) -> subprocess.Popen:
     """A client of `u`'s router with slave 1's bundle (none under --insecure), carrying
     out `plan`; its output is read when it ends."""
-    endpoint = next(ln for ln in u.lines if ln.startswith("dsarsa up: run ")).split("router ")[1].split(",")[0]
-    run_id = next(ln for ln in u.lines if ln.startswith("dsarsa up: run ")).split()[3].rstrip(",")
+    head = next(ln for ln in u.lines if ln.startswith("dsarsa up: run ")).split()
+    run_id, endpoint = head[3].rstrip(","), head[5].rstrip(",")
     bundle = str(u.run_dir / "credentials" / "slave-1.json") if secure else ""
     argv = [sys.executable, "-c", ATTACKER, endpoint, run_id, bundle, str(u.pids()["master"]), *plan]
     with open(u.run_dir / "attacker.log", "wb") as log:  # a file: a pipe left unread would block it

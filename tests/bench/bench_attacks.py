@@ -37,12 +37,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from dsarsa.deploy.compose import run_once  # noqa: E402
-from dsarsa.deploy.runargs import ArgumentParser, add_run_arguments, config_from_args  # noqa: E402
-from dsarsa.master.results import results  # noqa: E402
 from tests.test_attacks import ATTACKER  # noqa: E402
+from tests.test_distributed import reference, standard  # noqa: E402
 
-STANDARD = ("seed", "episode_returns", "episode_lengths", "step_rewards", "predicted_delay")
 ATTACKS = {
     "none": ((), False),
     "flood": (("flood", "5"), False),
@@ -53,17 +50,6 @@ ATTACKS = {
     "tcp flood": (("flood", "5"), True),
     "router stop": ("stop", False),
 }
-
-
-def standard(data: dict) -> list[dict]:
-    return [{k: r[k] for k in STANDARD if k in r} for r in data["runs"]]
-
-
-def reference(flags: list[str]) -> list[dict]:
-    p = ArgumentParser()
-    add_run_arguments(p)
-    cfg = config_from_args(p.parse_args([*flags, "--out", "unused.json"]))
-    return standard(results(cfg, [run_once(cfg, r) for r in range(cfg.runs)]))
 
 
 def one(flags: list[str], plan, insecure: bool, tmp: Path, name: str) -> dict:
@@ -127,7 +113,7 @@ def main() -> int:
         names.append("tcp none")
     flags = ["--world", "cliff", "--delay", "3", "--algo", "dsarsa-x", "--kmax", "5"]
     flags += ["--steps", str(args.steps), "--runs", str(args.runs)]
-    ref = reference(flags)
+    ref = standard(reference(*flags))
     got: dict[str, list[dict]] = {n: [] for n in names}
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(args.tries):
