@@ -10,7 +10,9 @@ from typing import TypedDict
 
 from dsarsa.common.errors import ConfigError, require
 
-ALGOS = ("sarsa", "dsarsa", "dsarsa-k", "dsarsa-x", "mbs-rmax")
+ALGOS = ("sarsa", "dsarsa", "dsarsa-k", "dsarsa-x", "dsarsa-r", "mbs-rmax")
+KMAX_ALGOS = ("dsarsa-x", "dsarsa-r")
+"""The algorithms bounded by --kmax rather than told --k."""
 
 
 class Defaults(TypedDict):
@@ -243,11 +245,16 @@ class RunConfig:
     """What the world applies before the first command arrives: hold, random or an action
     index (default hold; random on gym:ID worlds, which have no stay action)."""
     algo: str = "dsarsa-x"
-    """sarsa, dsarsa (Schuitema), dsarsa-k, dsarsa-x or mbs-rmax."""
+    """sarsa, dsarsa (Schuitema), dsarsa-k, dsarsa-x, dsarsa-r (random delays) or mbs-rmax."""
     k: int | None = None
     """The delay a known-delay learner is told (dsarsa, dsarsa-k, mbs-rmax); default: the initial --delay."""
     kmax: int | None = None
-    """dsarsa-x's bound: slaves k = 0..kmax (paper: 15, or 5 on the noisy maze)."""
+    """dsarsa-x's bound: slaves k = 0..kmax (paper: 15, or 5 on the noisy maze); dsarsa-r's
+    bound on a command's delay."""
+    ack: bool = False
+    """Each Observation carries the step of the command applied to produce it (none for
+    the prefill), as a plant echoes a sequence number; off, nothing of the delay crosses
+    the link."""
     alpha: float | None = None
     """Learning rate α."""
     gamma: float | None = None
@@ -294,7 +301,7 @@ class RunConfig:
         names = [
             n for n in ("alpha", "gamma", "lam", "policy") if getattr(self, n) is None and not (mbs and n != "gamma")
         ]
-        if self.algo == "dsarsa-x" and self.kmax is None:
+        if self.algo in KMAX_ALGOS and self.kmax is None:
             names.append("kmax")
         if self.episodes is None and self.steps is None:
             names.append("budget")
@@ -349,18 +356,18 @@ class RunConfig:
         if self.algo == "sarsa":
             require(self.k in (None, 0), f"--k does not apply to --algo sarsa (k = 0), got {self.k}")
             k = 0
-        elif self.algo == "dsarsa-x":
-            require(self.k is None, "--k does not apply to --algo dsarsa-x (use --kmax)")
+        elif self.algo in KMAX_ALGOS:
+            require(self.k is None, f"--k does not apply to --algo {self.algo} (use --kmax)")
             k = None
         else:
             k = schedule.initial if self.k is None else self.k
             require(k >= 0, f"--k must be >= 0, got {k}")
-        if self.algo == "dsarsa-x":
+        if self.algo in KMAX_ALGOS:
             kmax = paper["kmax"] if self.kmax is None else self.kmax
             require(kmax >= 0, f"--kmax must be >= 0, got {kmax}")
             require(kmax <= MAX_KMAX, f"--kmax must be <= {MAX_KMAX}, got {kmax}")
         else:
-            require(self.kmax is None, f"--kmax applies only to --algo dsarsa-x, got {self.kmax}")
+            require(self.kmax is None, f"--kmax applies only to --algo dsarsa-x or dsarsa-r, got {self.kmax}")
             kmax = None
         mbs = self.algo == "mbs-rmax"
         if mbs:
@@ -427,11 +434,12 @@ class RunConfig:
 
     @property
     def slave_ks(self) -> list[int]:
-        """The delays the slaves assume: 0..kmax for dsarsa-x, else the one k."""
-        if self.algo == "dsarsa-x":
-            assert self.kmax is not None, "resolve() sets kmax for dsarsa-x"
-            return list(range(self.kmax + 1))
-        assert self.k is not None, "resolve() sets k for every algorithm but dsarsa-x"
+        """The delays the slaves assume: 0..kmax for dsarsa-x, else the one k (dsarsa-r's
+        one slave is named by its bound kmax)."""
+        if self.algo in KMAX_ALGOS:
+            assert self.kmax is not None, "resolve() sets kmax for dsarsa-x and dsarsa-r"
+            return list(range(self.kmax + 1)) if self.algo == "dsarsa-x" else [self.kmax]
+        assert self.k is not None, "resolve() sets k for every algorithm but dsarsa-x and dsarsa-r"
         return [self.k]
 
     def to_dict(self) -> dict:

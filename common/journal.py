@@ -56,7 +56,7 @@ import msgpack
 
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.fileio import atomic_write
-from dsarsa.common.messages import Command, Feedback, Proposal
+from dsarsa.common.messages import NO_ACK, Command, Feedback, Proposal
 from dsarsa.common.provenance import provenance
 
 FORMAT = "dsarsa-journal/1"
@@ -154,9 +154,18 @@ def _bool(v) -> bool:
     return v
 
 
+def _ack(v, step: int) -> int:
+    if not 0 <= _int(v) < step:
+        raise ValueError(f"ack {v} at step {step}: not a step before it")
+    return v
+
+
 def _step(d: dict) -> Step:
-    e, n, a, r, s, done, trunc = d["fb"]
-    fb = Feedback(_int(e), _int(n), _int(a), _num(r), _int(s), _bool(done), _bool(trunc))
+    e, n, a, r, s, done, trunc, *ack = d["fb"]
+    if len(ack) > 1:
+        raise ValueError(f"a Feedback of {len(d['fb'])} fields, not 7 or 8")
+    n = _int(n)
+    fb = Feedback(_int(e), n, _int(a), _num(r), _int(s), _bool(done), _bool(trunc), _ack(ack[0], n) if ack else NO_ACK)
     proposals = [Proposal(fb.episode, fb.step, _int(k), _int(pa), _num(c)) for k, pa, c in d["proposals"]]
     cmd = d["command"]
     if cmd is None:
@@ -226,9 +235,12 @@ def _payload(rec: Record) -> dict:
 
 
 def _step_map(fb: Feedback, proposals: Sequence[Proposal], command) -> dict:
+    entry = [fb.episode, fb.step, fb.action, fb.reward, fb.state, fb.done, fb.truncated]
+    if fb.ack != NO_ACK:  # the ack, an 8th field, only when the Feedback has one
+        entry.append(fb.ack)
     return {
         "type": "step",
-        "fb": [fb.episode, fb.step, fb.action, fb.reward, fb.state, fb.done, fb.truncated],
+        "fb": entry,
         "proposals": [[p.k, p.action, p.confidence] for p in proposals],
         "command": None if command is None else list(command),
     }

@@ -22,11 +22,14 @@ from dataclasses import dataclass
 from typing import overload
 
 NO_ACTION = -1
+NO_ACK = -1
+"""An Observation's ack when no command produced it (the prefill), or acks are off."""
 
 
 @dataclass(slots=True)
 class Observation:
-    """What the env service reports after applying the action due at step n-1."""
+    """What the env service reports after applying the action due at step n-1; with
+    acks on (`--ack`), `ack` is the step of the command applied at step n-1."""
 
     episode: int
     step: int
@@ -34,11 +37,13 @@ class Observation:
     reward: float
     done: bool = False
     truncated: bool = False
+    ack: int = NO_ACK
 
 
 @dataclass(slots=True)
 class Feedback:
-    """What every slave receives: the executed a_{n-1} and the observation of step n."""
+    """What every slave receives: the executed a_{n-1} and the observation of step n
+    (with its ack, when acks are on)."""
 
     episode: int
     step: int
@@ -47,6 +52,7 @@ class Feedback:
     state: int
     done: bool = False
     truncated: bool = False
+    ack: int = NO_ACK
 
     @property
     def last(self) -> bool:

@@ -16,7 +16,9 @@ each role subscribes to its own folder plus `all/`:
     env/wake, slaves/wake, master/wake              session-local: wakes a role's own loop
 
 A message is a msgpack array [SCHEMA, run id, kind, run index, *fields]; the run index is
->= 0, or -1 (before the batch's first run) for a Stop and the DropReport answering it.
+>= 0, or -1 (before the batch's first run) for a Stop and the DropReport answering it. An
+Observation (6 fields) and a Feedback (7) carry their ack as one more field only when it
+is not NO_ACK (`--ack`), so a run without acks sends the same bytes as one before them.
 `decode` never raises: it returns the message or a `Drop` naming the reason.
 """
 
@@ -24,14 +26,15 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import final
+from typing import Any, final
 
 import msgpack
 
 from dsarsa.common.config import MAX_REWARD
 from dsarsa.common.errors import ConfigError
-from dsarsa.common.messages import NO_ACTION, Command, Feedback, Observation, Proposal
+from dsarsa.common.messages import NO_ACK, NO_ACTION, Command, Feedback, Observation, Proposal
 
 SCHEMA = 1
 MAX_MESSAGE = 1 << 20  # bytes; reports are split into parts far below this
@@ -182,7 +185,8 @@ class Ack:
 class Replay:
     """Part of the run's Feedback stream for slave k, which (re)joined mid-run: entries
     `first`, first+1, ... of the stream, each [episode, step, action, reward, state, done,
-    truncated]; `last` marks the part that ends with the Feedback now awaiting answers."""
+    truncated] and, when it has one, its ack; `last` marks the part that ends with the
+    Feedback now awaiting answers."""
 
     k: int
     first: int
@@ -281,9 +285,25 @@ class _Invalid(Exception):
 
 
 # -- encode -------------------------------------------------------------------------
-_STEP_FIELDS = {
-    Observation: lambda b: [b.episode, b.step, b.state, float(b.reward), b.done, b.truncated],
-    Feedback: lambda b: [b.episode, b.step, b.action, float(b.reward), b.state, b.done, b.truncated],
+def _feedback_fields(f: Feedback) -> list:
+    """A Feedback's fields, its ack last only when it has one."""
+    out = [f.episode, f.step, f.action, float(f.reward), f.state, f.done, f.truncated]
+    if f.ack != NO_ACK:
+        out.append(f.ack)
+    return out
+
+
+def _observation_fields(b: Observation) -> list:
+    """An Observation's fields, its ack last only when it has one."""
+    out = [b.episode, b.step, b.state, float(b.reward), b.done, b.truncated]
+    if b.ack != NO_ACK:
+        out.append(b.ack)
+    return out
+
+
+_STEP_FIELDS: dict[type, Callable[[Any], list]] = {
+    Observation: _observation_fields,
+    Feedback: _feedback_fields,
     Proposal: lambda b: [b.episode, b.step, b.k, b.action, float(b.confidence)],
     Command: lambda b: [b.episode, b.step, b.action],
 }
@@ -311,7 +331,7 @@ def encode(run_id: str, run: int, body) -> bytes:
             body.k,
             body.first,
             body.last,
-            [[f.episode, f.step, f.action, float(f.reward), f.state, f.done, f.truncated] for f in body.feedback],
+            [_feedback_fields(f) for f in body.feedback],
         ]
     elif isinstance(body, EnvReplay):
         fields_ = [
@@ -409,8 +429,12 @@ def _step_body(code: int, f: list, lim: Limits):
     """The step messages' common case, accepted in one test of exact types and ranges;
     None sends anything else to _body, which names the reason (fast accept, slow explain)."""
     n = len(f)
-    if code == _FB and n == 7:
-        ep, step, a, r, s, done, trunc = f
+    if code == _FB and (n == 7 or n == 8):
+        if n == 7:
+            ep, step, a, r, s, done, trunc = f
+            ack = NO_ACK
+        else:
+            ep, step, a, r, s, done, trunc, ack = f
         if (
             type(ep) is int
             and type(step) is int
@@ -425,8 +449,9 @@ def _step_body(code: int, f: list, lim: Limits):
             and (a == NO_ACTION) == (step == 0)
             and 0 <= s < lim.n_states
             and -MAX_REWARD <= r <= MAX_REWARD
+            and (n == 7 or (type(ack) is int and 0 <= ack < step))  # the command applied at n-1 was sent by then
         ):
-            return Feedback(ep, step, a, r, s, done, trunc)
+            return Feedback(ep, step, a, r, s, done, trunc, ack)
     elif code == _PROP and n == 5:
         ep, step, k, a, c = f
         if (
@@ -442,8 +467,12 @@ def _step_body(code: int, f: list, lim: Limits):
             and 0.0 <= c <= 1.0
         ):
             return Proposal(ep, step, k, a, c)
-    elif code == _OBS and n == 6:
-        ep, step, s, r, done, trunc = f
+    elif code == _OBS and (n == 6 or n == 7):
+        if n == 6:
+            ep, step, s, r, done, trunc = f
+            ack = NO_ACK
+        else:
+            ep, step, s, r, done, trunc, ack = f
         if (
             type(ep) is int
             and type(step) is int
@@ -455,8 +484,9 @@ def _step_body(code: int, f: list, lim: Limits):
             and step >= 0
             and 0 <= s < lim.n_states
             and -MAX_REWARD <= r <= MAX_REWARD
+            and (n == 6 or (type(ack) is int and 0 <= ack < step))
         ):
-            return Observation(ep, step, s, r, done, trunc)
+            return Observation(ep, step, s, r, done, trunc, ack)
     elif code == _CMD and n == 3:
         ep, step, a = f
         if (
@@ -481,26 +511,35 @@ def _entries(v, sizes: tuple[int, ...]) -> list:
     return v
 
 
+def _ack(f: list, n: int, step: int) -> int:
+    """The ack of a step message whose first `n` fields are the others: NO_ACK when it has
+    none, else the step of the command applied at step-1, which was sent by then."""
+    return _int(f[n], "ack", 0, step) if len(f) > n else NO_ACK
+
+
 def _body(code: int, f: list, lim: Limits | None):
-    def arity(n: int) -> None:
-        if len(f) != n:
-            raise _Invalid("malformed", f"{KINDS[code].__name__} takes {n} fields, got {len(f)}")
+    def arity(n: int, most: int | None = None) -> None:
+        if not n <= len(f) <= (n if most is None else most):
+            took = f"{n}" if most is None else f"{n} or {most}"
+            raise _Invalid("malformed", f"{KINDS[code].__name__} takes {took} fields, got {len(f)}")
 
     ns = lim.n_states if lim else None
     na = lim.n_actions if lim else None
     cls = KINDS[code]
     if cls is Observation:
-        arity(6)
+        arity(6, 7)
+        step = _int(f[1], "step", 0)
         return Observation(
             _int(f[0], "episode", 0),
-            _int(f[1], "step", 0),
+            step,
             _int(f[2], "state", 0, ns),
             _reward(f[3]),
             _bool(f[4], "done"),
             _bool(f[5], "truncated"),
+            _ack(f, 6, step),
         )
     if cls is Feedback:
-        arity(7)
+        arity(7, 8)
         step = _int(f[1], "step", 0)
         action = _int(f[2], "action", NO_ACTION, na)
         if (action == NO_ACTION) != (step == 0):
@@ -513,6 +552,7 @@ def _body(code: int, f: list, lim: Limits | None):
             _int(f[4], "state", 0, ns),
             _bool(f[5], "done"),
             _bool(f[6], "truncated"),
+            _ack(f, 7, step),
         )
     if cls is Proposal:
         arity(5)
@@ -564,7 +604,7 @@ def _body(code: int, f: list, lim: Limits | None):
     if cls is Replay:
         arity(4)
         fbs = []
-        for e in _entries(f[3], (7,)):
+        for e in _entries(f[3], (7, 8)):
             fb = _step_body(_FB, e, lim) if lim else None
             fbs.append(fb if fb is not None else _body(_FB, e, lim))
         return Replay(

@@ -45,13 +45,16 @@ def run_once(
     progress_every: int = 2000,
     observers: Sequence[Observer] = (),
     options: LearnerOptions | None = None,
+    told: bool = False,
 ) -> RunOutput:
     """Run `run` of a resolved config in this process: Algorithm 2's loop answered by
     direct calls to the env core and the learners; `options` replaces the learners'
-    settings (for diagnostics)."""
+    settings, and `told` tells dsarsa-r each command's arrival in advance (diagnostics)."""
     seed = run_seed(cfg.seed, run)
     env = build_env(cfg, seed)
-    learner = build_learner(cfg, spaces_of(env.world), seed, options=options)  # every slave of the run
+    learner = build_learner(  # every slave of the run
+        cfg, spaces_of(env.world), seed, options=options, told=env.line.arrivals_ahead if told else None
+    )
     master = build_master(cfg, seed)
     loop = build_loop(cfg, master, observers)
     on_observation, on_proposals, observe, step = (

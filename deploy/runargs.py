@@ -38,6 +38,12 @@ def add_run_arguments(p: argparse.ArgumentParser, out_required: bool = True) -> 
     g.add_argument(
         "--prefill", default=d.prefill, help="hold, random or an action index (default hold; random on gym:ID worlds)"
     )
+    g.add_argument(
+        "--ack",
+        action="store_true",
+        help="each observation carries the step of the command applied to produce it (none for the "
+        "prefill), as a plant echoes a sequence number; without it nothing about the delay crosses the link",
+    )
     g = p.add_argument_group("learner")
     g.add_argument("--algo", default=d.algo, help=f"{', '.join(ALGOS)} (default %(default)s)")
     g.add_argument("--k", type=int, help="delay a known-delay learner assumes (default: the true initial delay)")

@@ -281,8 +281,8 @@ def run_flags(args: argparse.Namespace) -> list[str]:
         v = getattr(args, f.name, None)
         if f.name == "terminal_update":
             out += [] if v else ["--no-terminal-update"]
-        elif f.name == "early_predict":
-            out += ["--early-predict"] if v else []
+        elif f.name in ("early_predict", "ack"):  # store_true flags
+            out += [f"--{f.name.replace('_', '-')}"] if v else []
         elif v is not None:
             out += [f"--{f.name.replace('_', '-')}", str(v)]
     return out

@@ -100,6 +100,7 @@ def build_env(cfg: RunConfig, seed: int, world: World | None = None) -> EnvCore:
         generator(seed, "delay"),
         max_steps=cfg.max_steps,
         budget=cfg.steps,
+        ack=cfg.ack,
     )
 
 
@@ -109,13 +110,15 @@ def apply_request(
     """One lock-step request to the env: an EpisodeStart resets it (Alg. 2 line 5), a
     Command is applied at the env's current step (line 8), and which command step was
     applied at which step is recorded. The env service applies live requests with it, and
-    a replay of the journal the same way."""
+    a replay of the journal the same way. With acks on, an observation's ack is the request
+    step of the command applied, which in real time (--tick-ms) is older than the env's
+    step."""
     if type(request) is EpisodeStart:
         return env.reset(request.episode)
     assert isinstance(request, Command)
     command_steps.append(request.step)
     applied_steps.append(env.step_index)
-    return env.step(Command(request.episode, env.step_index, request.action))
+    return env.step(Command(request.episode, env.step_index, request.action), request.step)
 
 
 def replay_env(

@@ -8,7 +8,9 @@ With a random delay (beyond the paper) the link is ordered, as TCP and zenoh are
 command n arrives at step max(n + d_n, the arrival of command n-1), d_n drawn from the
 line's Generator; at each step the world applies the newest command that has arrived and
 applies it again while nothing newer comes (zero-order hold); a command overtaken on
-arrival is never applied; before the first arrival, the prefill.
+arrival is never applied; before the first arrival, the prefill. The line draws each
+command's delay two commands ahead of its sending, so that a diagnostic can be told the
+delays of the commands about to be sent (`arrivals_ahead`) without changing the draws.
 """
 
 from __future__ import annotations
@@ -28,7 +30,21 @@ class DelayLine:
     take the prefill. (The paper has a constant delay; this is our choice.)
     """
 
-    __slots__ = ("schedule", "prefill", "n_actions", "rng", "_pending", "_constant", "_flight", "_arrival", "_held")
+    __slots__ = (
+        "schedule",
+        "prefill",
+        "n_actions",
+        "rng",
+        "_pending",
+        "_constant",
+        "_flight",
+        "_arrival",
+        "_held",
+        "_ahead",
+    )
+
+    #: random delay: how many commands ahead of the one sent its delay is drawn.
+    LOOKAHEAD = 2
 
     def __init__(
         self,
@@ -47,6 +63,7 @@ class DelayLine:
         self._flight: deque[tuple[int, int, int]] = deque()  # random delay: (arrival, action, sent step)
         self._arrival = 0  # random delay: the last command's arrival step
         self._held: tuple[int, int] | None = None  # random delay: the command applied last
+        self._ahead: deque[int] = deque()  # random delay: the delays of the next commands, drawn
 
     def reset(self) -> None:
         """A new episode: nothing is in flight."""
@@ -74,13 +91,30 @@ class DelayLine:
 
     def _random(self, dist: DelayDistribution, action: int, step: int) -> tuple[int, int] | None:
         """The random delay's rule (the module's docstring): the command applied at `step`."""
-        self._arrival = max(step + dist.draw(self.rng), self._arrival)
+        ahead = self._ahead
+        while len(ahead) <= self.LOOKAHEAD:
+            ahead.append(dist.draw(self.rng))
+        self._arrival = max(step + ahead.popleft(), self._arrival)
         flight = self._flight
         flight.append((self._arrival, action, step))
         while flight and flight[0][0] <= step:  # arrived; an older one arriving with it is overtaken
             _, a, sent = flight.popleft()
             self._held = (a, sent)
         return self._held
+
+    def arrivals_ahead(self, step: int) -> dict[int, int]:
+        """A diagnostic's view of a random delay before the command of `step` is sent: the
+        arrival step of every command still in flight and of the commands of `step` and
+        `step` + 1 (what a learner told each command's delay in advance would know)."""
+        dist = self.schedule
+        assert isinstance(dist, DelayDistribution), "arrivals_ahead: a random delay only"
+        ahead = self._ahead
+        while len(ahead) < self.LOOKAHEAD:
+            ahead.append(dist.draw(self.rng))
+        out = {sent: arrival for arrival, _, sent in self._flight}
+        out[step] = first = max(step + ahead[0], self._arrival)
+        out[step + 1] = max(step + 1 + ahead[1], first)
+        return out
 
     def _prefill(self) -> tuple[int | None, None]:
         if self.prefill == "hold":

@@ -44,7 +44,7 @@ class MasterCore:
         return self._chosen  # type: ignore[return-value]
 
     def feedback(self, obs: Observation) -> Feedback:
-        """Line 9: give all slaves a_n, r_{n+1} and s_{n+1}."""
+        """Line 9: give all slaves a_n, r_{n+1} and s_{n+1} (and the observation's ack)."""
         if obs.step == 0:
             self._last_action, self._return = NO_ACTION, 0.0
         else:
@@ -53,7 +53,9 @@ class MasterCore:
         if obs.done or obs.truncated:
             self.record.episode_returns.append(self._return)
             self.record.episode_lengths.append(obs.step)
-        return Feedback(obs.episode, obs.step, self._last_action, obs.reward, obs.state, obs.done, obs.truncated)
+        return Feedback(
+            obs.episode, obs.step, self._last_action, obs.reward, obs.state, obs.done, obs.truncated, obs.ack
+        )
 
     def decide(self, episode: int, step: int, proposals: Sequence[Proposal]) -> Command:
         """Lines 7-8: take the action of the most confident slave; its k is the predicted delay."""

@@ -134,7 +134,9 @@ class Replayer:
             self.bad(f"{where}: a step after the run's budget is spent")
         if (fb.episode, fb.step) != expect:
             self.bad(f"{where}: out of order, the loop expects episode {expect[0]} step {expect[1]}")
-        made = self.loop.on_observation(Observation(fb.episode, fb.step, fb.state, fb.reward, fb.done, fb.truncated))
+        made = self.loop.on_observation(
+            Observation(fb.episode, fb.step, fb.state, fb.reward, fb.done, fb.truncated, fb.ack)
+        )
         if made != fb:
             out.differ(where, f"the journal's Feedback {fb} is not the master's {made}")
         # The learners learn what the slaves got.

@@ -6,13 +6,14 @@ A slave is told its world's Spaces (in the master's Start); it never builds a wo
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 from dsarsa.common.config import MODEL_LIMIT, RunConfig
 from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.protocols import Learner, Spaces
 from dsarsa.common.seeding import generator
 from dsarsa.slave.bank import DSarsaBank, LearnerOptions
+from dsarsa.slave.jitter import DSarsaR
 from dsarsa.slave.mbs import MbsRmax
 from dsarsa.slave.policies import Policy
 
@@ -72,10 +73,12 @@ def build_learner(
     ks: Sequence[int] | None = None,
     options: LearnerOptions | None = None,
     compiled: bool = True,
+    told: Callable[[int], dict[int, int]] | None = None,
 ) -> Learner:
     """One learner object for the slaves `ks` (default: all of the run's slaves);
     `options` replaces the ones the config gives (for diagnostics); `compiled` runs
-    Algorithm 1's kernel compiled rather than interpreted (the same bits).
+    Algorithm 1's kernel compiled rather than interpreted (the same bits); `told` is
+    dsarsa-r's diagnostic (slave/jitter.py), the delay line's arrivals_ahead.
 
     Each slave k draws from generator(seed, 'slave', k) whatever else shares its object,
     so a bank of 16 and 16 banks of one are the same slaves.
@@ -100,5 +103,9 @@ def build_learner(
             terminal_update=cfg.terminal_update,
         )
     options = options or learner_options(cfg)
+    if cfg.algo == "dsarsa-r":
+        (k,) = ks
+        return DSarsaR(spaces.n_states, spaces.n_actions, k, options, generator(seed, "slave", k), cfg.ack, told)
+    require(told is None, f"only --algo dsarsa-r can be told the arrivals, not {cfg.algo}")
     rngs = [generator(seed, "slave", k) for k in ks]
     return DSarsaBank(spaces.n_states, spaces.n_actions, ks, options, rngs, compiled=compiled)

@@ -69,12 +69,21 @@ class SlaveService(ControlRole):
             return (fb.episode, fb.step) == (0, 0)
         return (fb.episode, fb.step) == self.expect or (fb.step == 0 and fb.episode > self.last_fb.episode)
 
-    def _take(self, fb: Feedback) -> None:
+    def _take(self, fb: Feedback, key: str) -> bool:
+        """Learn `fb`; False (dropped, nothing learned) if the learner refuses it: a
+        Feedback that is well formed and in order, but that no honest master could send
+        (dSARSA(λ)R's ack of a command older than one already applied)."""
         assert self.learner is not None, "feedback is taken only once a run's learner is built"
+        try:
+            answer = self.learner.observe(fb)  # line 9 in, line 7 out
+        except ValueError as exc:
+            self.drop(Drop("refused", str(exc)), key)
+            return False
         self.expect = (fb.episode, fb.step + 1)
-        self.last_fb, self.answer = fb, self.learner.observe(fb)  # line 9 in, line 7 out
+        self.last_fb, self.answer = fb, answer
         if fb.last:  # no proposal: say it was learned
             self.answer = [Ack(fb.episode, fb.step, self.k)]
+        return True
 
     def on_feedback(self, fb: Feedback) -> None:
         if not self._expected(fb):
@@ -87,9 +96,9 @@ class SlaveService(ControlRole):
                 self.keys.feedback,
             )
             return
-        self._take(fb)
-        for proposal in self.answer:
-            self.send(self.proposal_key, proposal)
+        if self._take(fb, self.keys.feedback):
+            for proposal in self.answer:
+                self.send(self.proposal_key, proposal)
 
     def on_replay(self, rep: Replay) -> None:
         """The run's Feedback so far, for a slave that (re)joined mid-run (a new process, or
@@ -112,8 +121,9 @@ class SlaveService(ControlRole):
                     self.keys.replay(self.k),
                 )
                 return
-            self._take(fb)
-        self.replayed += len(rep.feedback)
+            if not self._take(fb, self.keys.replay(self.k)):
+                return
+            self.replayed += 1
         if rep.last:
             self.log.info("rejoined run %d after %d replayed steps", self.run, self.replayed)
             for proposal in self.answer:

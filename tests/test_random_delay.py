@@ -58,14 +58,28 @@ def test_a_bad_random_delay_is_one_line_naming_the_rule(text, fragment):
 def test_the_ordered_links_rule_by_hand():
     """Delays 3,1,5,2,2,1,1,1 for commands 0..7 (actions 10+n), prefill hold:
     arrivals 3,3,7,7,7,7,7,8. Command 1 arrives at 3 with command 0, which it overtakes;
-    it is held at 4..6; commands 2..6 arrive at 7, and 6, the newest, is applied."""
+    it is held at 4..6; commands 2..6 arrive at 7, and 6, the newest, is applied. The
+    line draws two commands ahead, and its draws go on across episodes: the next
+    episode's first command takes the ninth draw (5)."""
     dist = parse_delay("1-5")
-    line = DelayLine(dist, "hold", 20, Scripted(d - 1 for d in (3, 1, 5, 2, 2, 1, 1, 1)))
+    line = DelayLine(dist, "hold", 20, Scripted(d - 1 for d in (3, 1, 5, 2, 2, 1, 1, 1, 5, 1)))
     got = [line.send(10 + n, n, n) for n in range(8)]
     assert got == [(None, None)] * 3 + [(11, 1)] * 4 + [(16, 6)]
     line.reset()  # a new episode: nothing in flight, nothing held
-    line.rng = Scripted([4])
-    assert line.send(30, 0, 8) == (None, None)
+    line.rng = Scripted([0] * 6)  # delay 1 for commands 2.. of the new episode
+    # arrivals 5 (the ninth draw), 5 (the tenth), then max(n + 1, 5): 4 is the newest at 5
+    assert [line.send(30 + n, n, 8 + n) for n in range(6)] == [(None, None)] * 5 + [(34, 4)]
+
+
+def test_a_diagnostic_is_told_the_arrivals_of_the_commands_in_flight_and_the_next_two():
+    """Delays 3,1,5,2 (commands 0..3): before command 2 is sent, command 1 is in flight
+    (arriving at 3, with 0 which it overtakes), and commands 2 and 3 will arrive at 7 and 7."""
+    line = DelayLine(parse_delay("1-5"), "hold", 20, Scripted(d - 1 for d in (3, 1, 5, 2, 2, 1)))
+    for n in range(2):
+        line.send(10 + n, n, n)
+    assert line.arrivals_ahead(2) == {0: 3, 1: 3, 2: 7, 3: 7}
+    line.send(12, 2, 2)  # telling changed no draw: the rule of the test above holds on
+    assert line.send(13, 3, 3) == (11, 1)
 
 
 def test_a_random_delay_run_is_reproducible_and_its_lags_are_measured():
