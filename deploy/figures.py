@@ -40,7 +40,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="folder for the PNGs, CSVs and summary.json")
     p.add_argument("--report", help="write the reproduction report here (default: OUT/REPRODUCTION.md)")
     p.add_argument("--runs", type=int, default=10, help="runs per curve (default %(default)s, as the paper)")
-    p.add_argument("--only", help="comma-separated figures: 1-14, scope, early, prefill, switch")
+    p.add_argument(
+        "--only",
+        help="comma-separated figures: 1-14, scope, early, prefill, switch, paper (all of those, the "
+        "default); random (the random-delay experiment, beyond the paper: run only when named)",
+    )
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes (default: all CPUs)")
     p.add_argument("--seed", type=int, default=0, help="root seed; run r of every curve uses seed+r")
     g = p.add_argument_group("budget (smaller than the paper's: for smoke tests)")

@@ -12,10 +12,18 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+from dsarsa.common.config import KMAX_ALGOS, DelayDistribution, parse_delay
 from dsarsa.common.provenance import describe
 from dsarsa.deploy.repro import rules
 from dsarsa.deploy.repro.rules import PAPER_BAND, PAPER_FIRST_EPISODE, PAPER_SETTLE_STEPS, as_good
-from dsarsa.deploy.repro.specs import ALGO_NAMES, WORLD_NAMES, WORLD_SHORT, initial_delay, switch_id
+from dsarsa.deploy.repro.specs import (
+    ALGO_NAMES,
+    RANDOM_GREEDIER_KEY,
+    WORLD_NAMES,
+    WORLD_SHORT,
+    initial_delay,
+    switch_id,
+)
 
 #: Per world, the paper's figures: comparison, true and wrong k, predicted delay.
 _WORLDS = (("fig2", "fig3", "fig4"), ("fig5", "fig6", "fig7"), ("fig9", "fig10", "fig11"), ("fig12", "fig13", "fig14"))
@@ -714,7 +722,7 @@ def _settings_table(summary: dict) -> str:
     )
     lines = [head, "|" + "---|" * 15]
     for s in summary["settings"]:
-        kk = f"kmax {s['kmax']}" if s["algo"] == "dsarsa-x" else f"k {s['k']}"
+        kk = f"kmax {s['kmax']}" if s["algo"] in KMAX_ALGOS else f"k {s['k']}"
         tk = f"{s['rmax_t']}, {s['rmax_k1']}" if s["algo"] == "mbs-rmax" else ""
         budget = f"{s['episodes']} ep." if s["episodes"] else f"{s['steps']} steps"
         extras = []
@@ -726,6 +734,8 @@ def _settings_table(summary: dict) -> str:
             extras.append("early predict")
         if s["prefill"] != "hold":
             extras.append(f"prefill {s['prefill']}")
+        if s.get("ack"):
+            extras.append("acks")
         a, g, lam = ("" if s[x] is None else f"{s[x]:g}" for x in ("alpha", "gamma", "lam"))  # None: not used
         lines.append(
             f"| {s['figure']} | {s['label']} | {s['world']} (slip {s['slip']:g}) | {s['delay']} | "
@@ -938,6 +948,116 @@ def _ablations(v: _View, rel: str) -> str:
     return "\n".join(parts)
 
 
+def _gap(m: float | None, low: float | None, high: float | None) -> str:
+    """The share of the gap from `low` (dsarsa-x) to `high` (the constant-delay reference)
+    that `m` closes."""
+    if m is None or low is None or high is None or high == low:
+        return "n/a"
+    return f"{(m - low) / (high - low):.0%}"
+
+
+def _mean(st: dict | None) -> float | None:
+    return None if not st else st.get("mean")
+
+
+def _holds(delay: str) -> tuple[float, float]:
+    """For two consecutive commands with independent delays from `delay` (and no older
+    command blocking them): P(the first is held two steps or more), P(it is overtaken)."""
+    dist = parse_delay(delay)
+    assert isinstance(dist, DelayDistribution), "the random-delay figures have random delays"
+    pairs = [(a, pa, b, pb) for a, pa in zip(dist.ks, dist.ps) for b, pb in zip(dist.ks, dist.ps)]
+    return sum(pa * pb for a, pa, b, pb in pairs if b > a), sum(pa * pb for a, pa, b, pb in pairs if b < a)
+
+
+def _random_table(v: _View, figs: Sequence[str]) -> list[str]:
+    """One world's table: each learner's metric under each delay, the told diagnostic and
+    the share of the gap each closes."""
+    metric = v.metric(figs[0])
+    told = v.d.get("told", {})
+    head = ["learner", *(v.f[f]["title"].split(": delay ", 1)[1].split(" on the ")[0] for f in figs)]
+    rows = [[v.label(figs[0], cid), *(_m(v.c(f, cid)[metric], 2) for f in figs)] for cid in v.ids(figs[0])]
+    if all(f in told for f in figs):
+        rows.append(["dSARSA(λ)R told each arrival (diagnostic)", *(_m(told[f][metric], 2) for f in figs)])
+    for name, get in (
+        ("with acks", lambda f: v.c(f, "r-ack")[metric]),
+        ("without acks", lambda f: v.c(f, "r")[metric]),
+        ("told (diagnostic)", lambda f: told.get(f, {}).get(metric)),
+    ):
+        rows.append(
+            [
+                f"gap closed by dSARSA(λ)R {name}",
+                *(_gap(_mean(get(f)), _mean(v.c(f, "x")[metric]), _mean(v.c(f, "reference")[metric])) for f in figs),
+            ]
+        )
+    what = "reward per step, whole run" if metric == "reward_all" else "mean return per episode"
+    return [f"{what} (mean ± sd over runs):", "", _table(head, rows), ""]
+
+
+def _random(v: _View, rel: str) -> str:
+    keys = [k for k in v.f if k.startswith("random-") and k != RANDOM_GREEDIER_KEY]
+    worlds = list(dict.fromkeys(v.setting(k, "x")["world"] for k in keys))
+    delays = {v.f[k]["title"].split(": delay ", 1)[1].split(" ")[0]: v.setting(k, "x")["delay"] for k in keys}
+    risk = "; ".join(
+        f"{name} {delay}: held two steps or more {_holds(delay)[0]:.0%}, overtaken {_holds(delay)[1]:.0%}"
+        for name, delay in delays.items()
+    )
+    x0 = next(iter(keys), None)
+    out = [
+        "## Beyond the paper: random delays",
+        "",
+        "Each command's delay is drawn anew (`--delay 3-7`, or a distribution), and the link is ordered: "
+        "command n arrives at step max(n + d_n, the arrival of command n-1), each step applies the newest "
+        "arrived command and holds it while nothing newer comes, and a command overtaken on arrival is never "
+        "applied. dSARSA(λ)R (slave/jitter.py) learns the applied actions' model, the delay distribution and "
+        "Q from the acknowledged commands (`--ack`), and scores each action by the expected value of holding "
+        "it from where the model expects it to take effect until the next command arrives. Without acks it "
+        "infers the applied command from the transition. The reference is dSARSA(λ)k on the constant "
+        "delay 5; the gap closed is (learner - dSARSA(λ)X) / (reference - dSARSA(λ)X). The diagnostic is "
+        "dSARSA(λ)R with acks told, before it acts, when its command and the next will arrive.",
+        "",
+    ]
+    if x0 is not None:
+        out += [f"The learners' bound is kmax = {v.setting(x0, 'x')['kmax']}.", ""]
+    for w in worlds:
+        figs = [k for k in keys if v.setting(k, "x")["world"] == w]
+        out += [f"### {WORLD_NAMES.get(w, w)}", "", *_random_table(v, figs)]
+        out += [f"![{f}]({rel}/{v.f[f]['png']})\n" for f in figs] + [""]
+    out += [
+        "### Where the gap comes from",
+        "",
+        "A command is held until the next one arrives, and the next one's delay is drawn after this one "
+        f"is sent. For two consecutive commands not blocked by older ones: {risk}. On the cliff, a RIGHT "
+        "from the state below the top falls off whenever it is held two steps, so a learner that cannot "
+        "know the next command's delay either takes that risk or waits below the top; the diagnostic, "
+        "told both arrivals, never has to. What remains between the diagnostic and the reference is the "
+        "exploration: every learner keeps its policy, and a random command held for several steps costs "
+        "several steps.",
+        "",
+    ]
+    if v.has(RANDOM_GREEDIER_KEY):
+        g = RANDOM_GREEDIER_KEY
+        metric = v.metric(g)
+        rows = [[v.label(g, cid), _m(v.c(g, cid)[metric], 2)] for cid in v.ids(g)]
+        rows.append(
+            [
+                "gap closed by dSARSA(λ)R with acks",
+                _gap(_mean(v.c(g, "r-ack")[metric]), _mean(v.c(g, "x")[metric]), _mean(v.c(g, "reference")[metric])),
+            ]
+        )
+        out += [
+            f"### {v.f[g]['title'].split(': ', 1)[1]}",
+            "",
+            f"The same cliff comparison with every learner on {_policy(v.setting(g, 'x')['policy'])}: "
+            "reward per step, whole run (mean ± sd over runs).",
+            "",
+            _table(["learner", "reward per step"], rows),
+            "",
+            f"![{g}]({rel}/{v.f[g]['png']})",
+            "",
+        ]
+    return "\n".join(out)
+
+
 def render(summary: dict, rel: str) -> str:
     """The whole report, from a `dsarsa figures` summary; `rel` is the figure folder
     relative to the report. Adds the claims to the summary."""
@@ -954,7 +1074,9 @@ def render(summary: dict, rel: str) -> str:
         "seed-to-seed spread); plots show the mean and the 25-75 percentile band.",
         "",
         f"Regenerate: `dsarsa figures --out docs/figures --report docs/REPRODUCTION.md --runs "
-        f"{summary['runs']} --seed {summary['seed']}`.",
+        f"{summary['runs']} --seed {summary['seed']}"
+        + (" --only paper,random" if any(key.startswith("random-") for key in v.f) else "")
+        + "`.",
         "",
         f"Elapsed: {summary['elapsed_seconds']:.1f} s in all ({t.get('pool_seconds', 0):.1f} s for "
         f"{t.get('tasks', 0)} runs, {t.get('total_steps', 0):,} steps, on {summary['jobs']} processes); "
@@ -997,6 +1119,8 @@ def render(summary: dict, rel: str) -> str:
     abl = _ablations(v, rel)
     if abl:
         out += ["## Ablations the paper did not run", "", abl]
+    if any(key.startswith("random-") for key in v.f):
+        out += [_random(v, rel), ""]
     if summary["settings"]:
         out += ["## Settings of every curve", "", _settings_table(summary), ""]
     return "\n".join(out) + "\n"

@@ -18,7 +18,7 @@ from dataclasses import replace
 from dsarsa.common.config import RunConfig
 from dsarsa.common.messages import Feedback, Proposal, Proposals
 from dsarsa.deploy.compose import run_once
-from dsarsa.deploy.repro.metrics import tie_counts, warmup_summary
+from dsarsa.deploy.repro.metrics import curve_metrics, tie_counts, warmup_summary
 from dsarsa.deploy.repro.specs import CurveRun, initial_delay
 from dsarsa.deploy.runcmd import execute
 from dsarsa.envsvc.build import build_world
@@ -114,18 +114,28 @@ def warmup_diagnostic(cfg: RunConfig, runs: int) -> dict:
     return out
 
 
+def told_diagnostic(cfg: RunConfig, runs: int) -> dict:
+    """dsarsa-r told each command's arrival in advance (the bound on what knowing the
+    delays is worth): `metrics.curve_metrics` of its runs."""
+    return curve_metrics(cfg, [run_once(cfg, r, told=True).record for r in range(runs)])
+
+
 # -- the diagnostics' tasks ------------------------------------------------------------------
 
 
 def diagnostic_tasks(per_fig: dict[str, dict[str, CurveRun]], runs: int) -> list[tuple]:
     """(summary key, curve id or None, function, config, runs) for the selected figures:
-    the warm-up diagnostic of Figure 2's dSARSA(λ)k, the ties of Figures 4 and 7."""
+    the warm-up diagnostic of Figure 2's dSARSA(λ)k, the ties of Figures 4 and 7, and the
+    told dSARSA(λ)R of each random-delay figure (keyed by figure)."""
     tasks: list[tuple] = []
     if "fig2" in per_fig:
         tasks.append(("warmup_fig2", None, warmup_diagnostic, per_fig["fig2"]["dsarsa-k"].config, runs))
     for key in ("fig4", "fig7"):
         for cid, run in per_fig.get(key, {}).items():
             tasks.append((f"ties_{key}", cid, tie_share, run.config, runs))
+    for key, fig in per_fig.items():
+        if key.startswith("random-"):
+            tasks.append(("told", key, told_diagnostic, fig["r-ack"].config, runs))
     return tasks
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
-from dsarsa.common.config import DelaySchedule, RunConfig
+from dsarsa.common.config import RunConfig, parse_delay
 from dsarsa.common.errors import require
 
 #: The worlds' names in prose and titles, and in the switch ablation's legend.
@@ -27,8 +27,17 @@ ALGO_NAMES = {
     "dsarsa": "dSARSA(λ)",
     "dsarsa-k": "dSARSA(λ)k",
     "dsarsa-x": "dSARSA(λ)X",
+    "dsarsa-r": "dSARSA(λ)R",
     "mbs-rmax": "MBS+R-max",
 }
+
+#: The random-delay experiment (beyond the paper): its worlds and its two delays.
+RANDOM_WORLDS = ("cliff", "wmaze", "gym:CliffWalking-v1")
+RANDOM_DELAYS = {"uniform": "3-7", "peaked": "3:0.1,4:0.2,5:0.4,6:0.2,7:0.1"}
+#: Its learners' bound, the delays dsarsa-k is told (the mode: for the uniform every
+#: delay is one, and we take the middle; and the maximum), and the constant reference.
+RANDOM_KMAX, RANDOM_MODE, RANDOM_MAX, RANDOM_REFERENCE = 10, 5, 7, "5"
+RANDOM_GREEDIER, RANDOM_GREEDIER_KEY = "softmax:1", "random-cliff-uniform-softmax1"
 
 
 @dataclass(frozen=True)
@@ -222,21 +231,88 @@ def _figure_table() -> tuple[Figure, ...]:
     return tuple(figs)
 
 
+def random_key(world: str, delay: str) -> str:
+    """The random-delay figure of `world` (a RANDOM_WORLDS entry) and delay name."""
+    return f"random-{'gym' if world.startswith('gym:') else world}-{delay}"
+
+
+def _random_table() -> tuple[Figure, ...]:
+    """The random-delay experiment: per world and delay, the learners, and the reference
+    (dsarsa-k on the constant delay 5, the same curve in both delays' figures)."""
+    r = {"algo": "dsarsa-r", "kmax": RANDOM_KMAX}
+    figs = []
+    for world in RANDOM_WORLDS:
+        name = WORLD_NAMES.get(world, world.removeprefix("gym:"))
+        for dname, delay in RANDOM_DELAYS.items():
+            d = {"delay": delay}
+            figs.append(
+                Figure(
+                    random_key(world, dname),
+                    f"Beyond the paper: delay {dname} {delay} on the {name}",
+                    world,
+                    "steps" if world == "cliff" else "episodes",
+                    (
+                        Curve("r-ack", "dSARSA(λ)R with acks", {**r, **d, "ack": True}),
+                        Curve("r", "dSARSA(λ)R without acks", {**r, **d}),
+                        Curve("x", f"dSARSA(λ)X (kmax={RANDOM_KMAX})", {"algo": "dsarsa-x", "kmax": RANDOM_KMAX, **d}),
+                        Curve(
+                            "k-mode", f"dSARSA(λ)k told k={RANDOM_MODE}", {"algo": "dsarsa-k", "k": RANDOM_MODE, **d}
+                        ),
+                        Curve("k-max", f"dSARSA(λ)k told k={RANDOM_MAX}", {"algo": "dsarsa-k", "k": RANDOM_MAX, **d}),
+                        Curve("sarsa", "Sarsa(λ)", {"algo": "sarsa", **d}),
+                        Curve(
+                            "reference",
+                            f"dSARSA(λ)k, constant delay {RANDOM_REFERENCE}",
+                            {"algo": "dsarsa-k", "delay": RANDOM_REFERENCE},
+                        ),
+                    ),
+                )
+            )
+    # The same comparison under a greedier policy on every learner: how much of the gap is
+    # the paper's exploration (softmax β = 0.2 on the cliff) meeting commands held long.
+    greedier = {"policy": RANDOM_GREEDIER, "delay": RANDOM_DELAYS["uniform"]}
+    figs.append(
+        Figure(
+            RANDOM_GREEDIER_KEY,
+            f"Beyond the paper: delay uniform {RANDOM_DELAYS['uniform']} on the cliff edge, "
+            f"every learner {RANDOM_GREEDIER}",
+            "cliff",
+            "steps",
+            (
+                Curve("r-ack", "dSARSA(λ)R with acks", {**r, **greedier, "ack": True}),
+                Curve("r", "dSARSA(λ)R without acks", {**r, **greedier}),
+                Curve("x", f"dSARSA(λ)X (kmax={RANDOM_KMAX})", {"algo": "dsarsa-x", "kmax": RANDOM_KMAX, **greedier}),
+                Curve(
+                    "reference",
+                    f"dSARSA(λ)k, constant delay {RANDOM_REFERENCE}",
+                    {"algo": "dsarsa-k", "delay": RANDOM_REFERENCE, "policy": RANDOM_GREEDIER},
+                ),
+            ),
+        )
+    )
+    return tuple(figs)
+
+
 FIGURES = _figure_table()
-BY_KEY = {f.key: f for f in FIGURES}
+RANDOM_FIGURES = _random_table()
+BY_KEY = {f.key: f for f in (*FIGURES, *RANDOM_FIGURES)}
 
 
 def parse_only(text: str | None) -> list[Figure]:
-    """The figures `--only` names (all when empty), in table order."""
+    """The figures `--only` names (the paper's and the ablations when empty, or named
+    `paper`; `random`, the random-delay experiment's), in table order."""
     if not text:
         return list(FIGURES)
-    picked = []
+    picked: list[Figure] = []
     for part in text.split(","):
         part = part.strip()
+        if part in ("paper", "random"):
+            picked += FIGURES if part == "paper" else RANDOM_FIGURES
+            continue
         key = f"fig{part}" if part.isdigit() else part
-        require(key in BY_KEY, f"--only: unknown figure {part!r} (1-14, scope, early, prefill, switch)")
+        require(key in BY_KEY, f"--only: unknown figure {part!r} (1-14, scope, early, prefill, switch, paper, random)")
         picked.append(BY_KEY[key])
-    return [f for f in FIGURES if f in picked]
+    return [f for f in (*FIGURES, *RANDOM_FIGURES) if f in picked]
 
 
 # -- budgets and configs -----------------------------------------------------------------
@@ -254,8 +330,9 @@ class Budget:
 
 
 def initial_delay(delay: str) -> int:
-    """The true k at step 0 of a resolved `delay` (a K or a K@STEP schedule)."""
-    return DelaySchedule.parse(delay).initial
+    """The true k at step 0 of a resolved `delay` (a K or a K@STEP schedule; a random
+    delay's most likely one)."""
+    return parse_delay(delay).initial
 
 
 def switch_step(steps: int) -> int:
@@ -275,7 +352,7 @@ def curve_config(fig: Figure, curve: Curve, budget: Budget, delay: str | None = 
     cfg = RunConfig(world=world, runs=budget.runs, seed=budget.seed, **s)
     if delay is not None:
         cfg = replace(cfg, delay=delay)
-    if cfg.family == "maze":
+    if cfg.family != "cliff":
         cap = budget.max_steps if budget.max_steps is not None else fig.max_steps
         cfg = replace(cfg, episodes=budget.episodes, max_steps=cap)
     else:
