@@ -248,11 +248,13 @@ class Message:
 
 @dataclass(frozen=True, slots=True)
 class Limits:
-    """What a valid step message may hold, known once the run's config is."""
+    """What a valid step message may hold, known once the run's config is: its sizes, and
+    whether an Observation or a Feedback may carry an ack (the run's --ack)."""
 
     n_states: int
     n_actions: int
     kmax: int
+    acks: bool = True
 
 
 DROP_REASONS = (
@@ -449,7 +451,7 @@ def _step_body(code: int, f: list, lim: Limits):
             and (a == NO_ACTION) == (step == 0)
             and 0 <= s < lim.n_states
             and -MAX_REWARD <= r <= MAX_REWARD
-            and (n == 7 or (type(ack) is int and 0 <= ack < step))  # the command applied at n-1 was sent by then
+            and (n == 7 or (lim.acks and type(ack) is int and 0 <= ack < step))  # applied at n-1: sent by then
         ):
             return Feedback(ep, step, a, r, s, done, trunc, ack)
     elif code == _PROP and n == 5:
@@ -484,7 +486,7 @@ def _step_body(code: int, f: list, lim: Limits):
             and step >= 0
             and 0 <= s < lim.n_states
             and -MAX_REWARD <= r <= MAX_REWARD
-            and (n == 6 or (type(ack) is int and 0 <= ack < step))
+            and (n == 6 or (lim.acks and type(ack) is int and 0 <= ack < step))
         ):
             return Observation(ep, step, s, r, done, trunc, ack)
     elif code == _CMD and n == 3:
@@ -511,10 +513,15 @@ def _entries(v, sizes: tuple[int, ...]) -> list:
     return v
 
 
-def _ack(f: list, n: int, step: int) -> int:
+def _ack(f: list, n: int, step: int, lim: Limits | None) -> int:
     """The ack of a step message whose first `n` fields are the others: NO_ACK when it has
-    none, else the step of the command applied at step-1, which was sent by then."""
-    return _int(f[n], "ack", 0, step) if len(f) > n else NO_ACK
+    none, else the step of the command applied at step-1, which was sent by then; none
+    may come in a run without acks."""
+    if len(f) <= n:
+        return NO_ACK
+    if lim is not None and not lim.acks:
+        raise _Invalid("range", "an ack, in a run without --ack")
+    return _int(f[n], "ack", 0, step)
 
 
 def _body(code: int, f: list, lim: Limits | None):
@@ -536,7 +543,7 @@ def _body(code: int, f: list, lim: Limits | None):
             _reward(f[3]),
             _bool(f[4], "done"),
             _bool(f[5], "truncated"),
-            _ack(f, 6, step),
+            _ack(f, 6, step, lim),
         )
     if cls is Feedback:
         arity(7, 8)
@@ -552,7 +559,7 @@ def _body(code: int, f: list, lim: Limits | None):
             _int(f[4], "state", 0, ns),
             _bool(f[5], "done"),
             _bool(f[6], "truncated"),
-            _ack(f, 7, step),
+            _ack(f, 7, step, lim),
         )
     if cls is Proposal:
         arity(5)

@@ -124,7 +124,7 @@ class Context:
         self.cfg, self.spaces, self.keys, self.opts, self.drop = cfg, spaces, keys, opts, drop
         self.ks: list[int] = list(cfg.slave_ks)
         self.prop_keys = {k: keys.proposal(k) for k in self.ks}
-        self.limits = Limits(spaces.n_states, spaces.n_actions, max(self.ks))
+        self.limits = Limits(spaces.n_states, spaces.n_actions, max(self.ks), cfg.ack)
         self.resend = opts.resend_ms / 1000.0
         self.waits = opts.on_slave_loss == "wait"
         self.rejoins = opts.journal is not None and self.waits  # a lost env is waited for

@@ -192,8 +192,12 @@ def arrival_outcomes(
     j = t
     while states:
         nxt: dict[tuple[int, int], float] = {}
+        chain: dict[int, tuple[list[tuple[int, float]], float]] = {}  # c -> this step's moves
         for (c, x), pr in sorted(states.items()):  # sorted: the sums run in one order
-            moves, beyond = step(j, c, t)
+            got = chain.get(c)
+            if got is None:
+                got = chain[c] = step(j, c, t)
+            moves, beyond = got
             overtaken += pr * beyond  # command t+1 arrived too: t is overtaken
             for c2, w in moves:
                 if c2 == t:

@@ -56,7 +56,7 @@ class SlaveService(ControlRole):
         learner = build_learner(cfg, spaces, start.seed, [self.k], compiled=self.compiled)  # Alg. 2 line 3
         self.run, self.learner = run, learner
         self.built = (cfg, spaces, start.seed)
-        self.limits = Limits(spaces.n_states, spaces.n_actions, max(cfg.slave_ks))
+        self.limits = Limits(spaces.n_states, spaces.n_actions, max(cfg.slave_ks), cfg.ack)
         self.expect, self.last_fb, self.answer, self.replayed = (0, 0), None, [], 0
         self.log.info("run %d: seed %d, %s k=%d", run, start.seed, cfg.algo, self.k)
         self.hello()

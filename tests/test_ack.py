@@ -3,6 +3,8 @@ master's Feedback, the wire, the journal and its replay; and its absence without
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import msgpack
 import numpy as np
 import pytest
@@ -202,6 +204,21 @@ def test_a_forged_ack_is_dropped_with_its_reason(ack, step, reason):
         for lim in (LIM, None):
             got = decode(msgpack.packb(forged, use_bin_type=True), RID, lim)
             assert isinstance(got, Drop) and got.reason == reason, (got, lim)
+
+
+def test_a_run_without_acks_drops_any_ack_even_an_honest_looking_one():
+    """Without --ack nothing about the delay crosses the link: a well-formed ack in a run
+    without acks (a lying env or master) is dropped, on both message kinds and in a Replay."""
+    off = replace(LIM, acks=False)
+    for data in (_raw(OBS, 0, 5, 3, -1.0, False, False, 2), _raw(FB, 0, 5, 1, -1.0, 3, False, False, 2)):
+        got = decode(data, RID, off)
+        assert isinstance(got, Drop) and got.reason == "range" and "without --ack" in got.detail
+        assert not isinstance(decode(data, RID, LIM), Drop)  # the same message where acks are on
+    rep = encode(RID, 0, Replay(0, 0, True, [Feedback(0, 1, 1, -1.0, 3, False, False, 0)]))
+    got = decode(rep, RID, off)
+    assert isinstance(got, Drop) and got.reason == "range"
+    plain = encode(RID, 0, Feedback(0, 5, 1, -1.0, 3))
+    assert decode(plain, RID, off).body == Feedback(0, 5, 1, -1.0, 3)
 
 
 def test_one_field_too_many_is_malformed():
