@@ -951,8 +951,10 @@ def _ablations(v: _View, rel: str) -> str:
 def _gap(m: float | None, low: float | None, high: float | None) -> str:
     """The share of the gap from `low` (dsarsa-x) to `high` (the constant-delay reference)
     that `m` closes."""
-    if m is None or low is None or high is None or high == low:
+    if m is None or low is None or high is None:
         return "n/a"
+    if high <= low:
+        return "no gap: dSARSA(λ)X is at or above the reference"
     return f"{(m - low) / (high - low):.0%}"
 
 
@@ -1029,9 +1031,9 @@ def _random(v: _View, rel: str) -> str:
         f"is sent. For two consecutive commands not blocked by older ones: {risk}. On the cliff, a RIGHT "
         "from the state below the top falls off whenever it is held two steps, so a learner that cannot "
         "know the next command's delay either takes that risk or waits below the top; the diagnostic, "
-        "told both arrivals, never has to. What remains between the diagnostic and the reference is the "
-        "exploration: every learner keeps its policy, and a random command held for several steps costs "
-        "several steps.",
+        "told both arrivals, never has to. Hypothesis, which the last table tests: what remains between "
+        "the diagnostic and the reference is the exploration, since every learner keeps its policy and a "
+        "random command held for several steps costs several steps.",
         "",
     ]
     if v.has(RANDOM_GREEDIER_KEY):
