@@ -34,12 +34,17 @@ class ObsWait:
         self.at = (request.episode, 0 if first else request.step + 1)
         self.key_out = ctx.keys.episode if first else ctx.keys.cmd
         self.obs: Observation | None = None
-        while early and self.obs is None:  # real-time mode: the env ran ahead
+        self.early = early
+        ahead: list[Observation] = []
+        while early:  # real-time mode: the env ran ahead; later ones wait for their step
             body = early.popleft()
-            if (body.episode, body.step) == self.at:
+            if (body.episode, body.step) == self.at and self.obs is None:
                 self.obs = body
+            elif (body.episode, body.step) > self.at:
+                ahead.append(body)
             else:
                 ctx.drop(Drop("stale", f"observation {body.episode}/{body.step}, expected {self.at}"), ctx.keys.obs)
+        early.extend(ahead)
         self._restart(now)
 
     def _restart(self, now: float) -> None:
@@ -86,13 +91,11 @@ class ObsWait:
                 self.obs = body
                 ctx.heard()
                 return
-            older = (body.episode, body.step) < self.at
+            if (body.episode, body.step) > self.at:  # real-time mode: it came before its step
+                self.early.append(body)
+                return
             ctx.drop(
-                Drop(
-                    "duplicate" if older else "stale",
-                    f"observation {body.episode}/{body.step}, expected {self.at[0]}/{self.at[1]}",
-                ),
-                key,
+                Drop("duplicate", f"observation {body.episode}/{body.step}, expected {self.at[0]}/{self.at[1]}"), key
             )
         elif isinstance(body, Proposal):
             if body.k in self.demotion.demoted:

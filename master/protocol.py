@@ -48,6 +48,8 @@ from dsarsa.master.rejoin import Rejoin, Streams
 
 DECISIONS = 10_000
 """Decision times kept for the p50/p99 of the results: the last DECISIONS steps."""
+EARLY = 1024
+"""Observations kept that came before their step (real time: the env runs ahead)."""
 
 
 @dataclass
@@ -95,7 +97,9 @@ class MasterProtocol:
         self.demotion: Demotion | None = None
         self.participants: list = []
         self.decision: deque[float] = deque(maxlen=DECISIONS)
-        self.early: deque = deque()  # real-time mode: observations that came before their step
+        # Real-time mode: observations that came before their step, in the order they came
+        # (at most EARLY: a flood of forged ones cannot grow it without bound).
+        self.early: deque = deque(maxlen=EARLY)
         self.intake: DelayedIntake | None = None  # --link-latency on the env's observations
         self._resumed_run = False
         self._run_t0 = 0.0
