@@ -1,5 +1,8 @@
 """Benchmark: in-process steps/s of dsarsa-x (kmax 15), dsarsa-k and mbs-rmax on wmaze, delay 5, one core.
 
+And of dsarsa-r (kmax 10, acks) on wmaze with the random delay 3-7, which runs interpreted
+Python (no target).
+
 Run: .venv/bin/python tests/bench/bench_inprocess.py [--steps N] [--repeats R]
 Prints the process's first run (the compiled kernel's load included) and, after it, each
 repeat and the median. Not a timed test: the targets (100,000, 400,000 and 200,000
@@ -31,8 +34,9 @@ def main() -> None:
         "dsarsa-x kmax=15": RunConfig(world="wmaze", algo="dsarsa-x", kmax=15, delay="5", steps=a.steps),
         "dsarsa-k k=5": RunConfig(world="wmaze", algo="dsarsa-k", k=5, delay="5", steps=a.steps),
         "mbs-rmax k=5": RunConfig(world="wmaze", algo="mbs-rmax", k=5, delay="5", steps=a.steps),
+        "dsarsa-r kmax=10": RunConfig(world="wmaze", algo="dsarsa-r", kmax=10, ack=True, delay="3-7", steps=a.steps),
     }
-    print(f"in-process, wmaze, delay 5, {a.steps} steps, {a.repeats} repeats (steps/s)")
+    print(f"in-process, wmaze, delay 5 (dsarsa-r: 3-7), {a.steps} steps, {a.repeats} repeats (steps/s)")
     for name, cfg in cases.items():
         cfg = cfg.resolve()
         t0 = time.perf_counter()
