@@ -3,7 +3,9 @@
 Lock-step (default): each Command for the expected step is applied at once and answered
 with the next Observation. Real-time (--tick-ms T): once an episode's first command is in,
 the world advances every T ms with the newest command received, holding it otherwise; the
-service records which command step each applied step used.
+service records which command step each applied step used. A command the master sends
+again (its awaited observation was lost) is answered with the observation that followed
+it, from the episode's last RECENT, since real time never sends an old one on its own.
 """
 
 from __future__ import annotations
@@ -25,6 +27,9 @@ from dsarsa.envsvc.gymworld import WorldError
 
 log = role_logger("env")
 
+RECENT = 1024
+"""Real time: how many of the episode's last observations are kept to be sent again."""
+
 
 class EnvService(ControlRole):
     role = "env"
@@ -44,6 +49,9 @@ class EnvService(ControlRole):
         self.next_tick: float | None = None
         self._last_obs: Observation | None = None  # the last answer, sent again to a resend
         self._last_cmd: Command | None = None  # lock-step: the command it answered
+        # Real time: the episode's last observations by step, sent again when the master
+        # resends the command before one (a lost observation is never sent on its own).
+        self._recent: dict[int, Observation] = {}
         self.quiet = False  # replaying: apply, do not answer
         self.replayed = 0  # EnvReplay entries applied
 
@@ -71,6 +79,7 @@ class EnvService(ControlRole):
     def _fresh(self) -> None:
         self.command_steps, self.applied_steps = [], []
         self.newest, self.next_tick, self._last_obs, self._last_cmd = None, None, None, None
+        self._recent.clear()
         self.replayed = 0
 
     def _answer(self, obs: Observation) -> None:
@@ -115,6 +124,7 @@ class EnvService(ControlRole):
             self.drop(Drop("stale", f"episode {ep.episode} after {env.episode}"), self.keys.episode)
             return
         self.newest, self.next_tick, self._last_cmd = None, None, None
+        self._recent.clear()
         self._last_obs = obs = apply_request(env, ep, self.command_steps, self.applied_steps)
         self._answer(obs)  # Alg. 2 line 5
 
@@ -135,11 +145,17 @@ class EnvService(ControlRole):
                 assert self._last_obs is not None, "the answer to the last command (or to its episode's start)"
                 self._answer(self._last_obs)
             return
+        newest = self.newest
+        if self.tick and newest is not None and cmd.episode == env.episode and cmd.step <= newest.step:
+            again = self._recent.get(cmd.step + 1)
+            if again is not None:  # sent again: the observation awaited after it was lost
+                self._answer(again)
+                return
         if cmd.episode != env.episode or self._episode_over():
             self.drop(Drop("stale", f"command for episode {cmd.episode} step {cmd.step}"), self.keys.cmd)
             return
         if self.tick:
-            if cmd == self.newest:  # resent: already taken
+            if cmd == self.newest:  # resent, and its observation is no longer kept
                 return
             if cmd.step > env.step_index or (self.newest is not None and cmd.step <= self.newest.step):
                 self.drop(Drop("stale", f"command for step {cmd.step}"), self.keys.cmd)
@@ -160,6 +176,10 @@ class EnvService(ControlRole):
     def _apply(self, cmd: Command) -> None:
         assert self.env is not None, "handle() passes a request only once a run is built"
         obs = apply_request(self.env, cmd, self.command_steps, self.applied_steps)
+        if self.tick:
+            recent = self._recent
+            recent[obs.step] = obs
+            recent.pop(obs.step - RECENT, None)
         self._last_obs = obs
         self._answer(obs)
         if obs.done or obs.truncated:

@@ -67,3 +67,50 @@ def test_an_observation_older_than_the_awaited_one_is_dropped_as_a_duplicate():
     assert drops.seen == [("stale", "observation 0/3, expected (0, 5)")] and list(early) == [obs(9)]
     w.on_message(ctx.keys.obs, obs(4), 0.01)
     assert drops.seen[-1] == ("duplicate", "observation 0/4, expected 0/5") and w.obs is None
+
+
+class _Out:
+    def __init__(self):
+        self.sent: list = []
+
+    def put(self, key, payload):
+        self.sent.append((key, payload))
+
+
+class _Rx:
+    def set_link(self, *args):
+        pass
+
+
+def test_a_real_time_env_answers_a_resent_command_with_the_observation_that_followed_it():
+    """The master awaits observation 3 (it was lost on the bus) and sends command 2 again:
+    the env, which has run on to step 6 holding command 2, sends observation 3 again."""
+    from dsarsa.common.link import Latency
+    from dsarsa.common.wire import EpisodeStart, Start, decode, encode
+    from dsarsa.envsvc.build import world_spaces
+    from dsarsa.envsvc.service import EnvService
+
+    cfg = RunConfig(world="cliff", delay="0", algo="dsarsa-k", k=2, steps=100).resolve()
+    keys, out = Keys("t-1"), _Out()
+    env = EnvService(keys, out, _Rx(), 10.0, Latency())
+    sp = world_spaces(cfg)
+    env.handle(keys.start, encode("t-1", 0, Start(7, cfg.to_dict(), (sp.n_states, sp.n_actions, sp.r_max))))
+    env.handle(keys.episode, encode("t-1", 0, EpisodeStart(0)))
+    for step in range(3):
+        env.handle(keys.cmd, encode("t-1", 0, Command(0, step, 2)))
+        env.on_tick(float(step))
+    for t in range(3, 6):
+        env.on_tick(float(t))  # command 2 held
+    sent = [decode(p, "t-1").body for k, p in out.sent if k == keys.obs]
+    assert [o.step for o in sent] == list(range(7))
+    env.handle(keys.cmd, encode("t-1", 0, Command(0, 2, 2)))  # resent: observation 3 was lost
+    again = [decode(p, "t-1").body for k, p in out.sent if k == keys.obs][7:]
+    assert again == [sent[3]] and not any(env.drop.counts.values())
+    for t in range(6, 100):  # the master catches up to command 97; the budget ends the episode at 100
+        if t <= 97:
+            env.handle(keys.cmd, encode("t-1", 0, Command(0, t, 1)))
+        env.on_tick(float(t))
+    assert env.next_tick is None and env._last_obs is not None and env._last_obs.truncated
+    env.handle(keys.cmd, encode("t-1", 0, Command(0, 97, 2)))  # the master, behind, lost 98
+    last = decode(out.sent[-1][1], "t-1").body
+    assert last.step == 98 and not any(env.drop.counts.values())
