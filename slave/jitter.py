@@ -263,16 +263,13 @@ class DSarsaR:
     def _roll(self, x: int, a: int | None) -> int:
         return x if a is None else self.ml[x * self.n_actions + a]
 
-    def _act(self, i: int) -> int:
-        return self._actions[i]
-
     def values(self, t: int) -> list[float]:
         """V(a) of the module's docstring for the command sent at step t."""
         A, S_t = self.n_actions, self._states[t]
         if self.told is not None:
             return self._told_values(t)
         tables = self.delays.tables()
-        outcomes, _ = arrival_outcomes(tables, t, self.tracker.newest, S_t, self._act, self._roll)
+        outcomes, _ = arrival_outcomes(tables, t, self.tracker.newest, S_t, self._actions.__getitem__, self._roll)
         total = sum(w for w, _, _ in outcomes)
         if total <= 0.0:
             return self.Q[S_t * A : S_t * A + A]

@@ -18,6 +18,7 @@ from dsarsa.deploy.repro import rules
 from dsarsa.deploy.repro.rules import PAPER_BAND, PAPER_FIRST_EPISODE, PAPER_SETTLE_STEPS, as_good
 from dsarsa.deploy.repro.specs import (
     ALGO_NAMES,
+    RANDOM_DELAYS,
     RANDOM_GREEDIER_KEY,
     WORLD_NAMES,
     WORLD_SHORT,
@@ -971,12 +972,17 @@ def _holds(delay: str) -> tuple[float, float]:
     return sum(pa * pb for a, pa, b, pb in pairs if b > a), sum(pa * pb for a, pa, b, pb in pairs if b < a)
 
 
+def _delay_name(delay: str) -> str:
+    """A random-delay figure's delay as its column says it: its name, then the delay."""
+    return f"{next(name for name, d in RANDOM_DELAYS.items() if d == delay)} {delay}"
+
+
 def _random_table(v: _View, figs: Sequence[str]) -> list[str]:
     """One world's table: each learner's metric under each delay, the told diagnostic and
     the share of the gap each closes."""
     metric = v.metric(figs[0])
     told = v.d.get("told", {})
-    head = ["learner", *(v.f[f]["title"].split(": delay ", 1)[1].split(" on the ")[0] for f in figs)]
+    head = ["learner", *(_delay_name(v.setting(f, "x")["delay"]) for f in figs)]
     rows = [[v.label(figs[0], cid), *(_m(v.c(f, cid)[metric], 2) for f in figs)] for cid in v.ids(figs[0])]
     if all(f in told for f in figs):
         rows.append(["dSARSA(λ)R told each arrival (diagnostic)", *(_m(told[f][metric], 2) for f in figs)])
@@ -998,10 +1004,10 @@ def _random_table(v: _View, figs: Sequence[str]) -> list[str]:
 def _random(v: _View, rel: str) -> str:
     keys = [k for k in v.f if k.startswith("random-") and k != RANDOM_GREEDIER_KEY]
     worlds = list(dict.fromkeys(v.setting(k, "x")["world"] for k in keys))
-    delays = {v.f[k]["title"].split(": delay ", 1)[1].split(" ")[0]: v.setting(k, "x")["delay"] for k in keys}
+    delays = list(dict.fromkeys(v.setting(k, "x")["delay"] for k in keys))
     risk = "; ".join(
-        f"{name} {delay}: held two steps or more {_holds(delay)[0]:.0%}, overtaken {_holds(delay)[1]:.0%}"
-        for name, delay in delays.items()
+        f"{_delay_name(delay)}: held two steps or more {_holds(delay)[0]:.0%}, overtaken {_holds(delay)[1]:.0%}"
+        for delay in delays
     )
     x0 = next(iter(keys), None)
     out = [
