@@ -1,18 +1,19 @@
-"""The one shared module that imports zenoh: sessions, the receive loop, liveliness, and
-the link-latency intake.
+"""The one shared module that imports zenoh: sessions, the receive loop, liveliness, and the
+link-latency intake.
 
 Every session has multicast scouting and gossip off (the roles dial explicit endpoints),
 zenoh's queued transport (lowlatency off, QoS on: zenoh's defaults) and a single-threaded
-runtime with handover (ZENOH_RUNTIME, set here before zenoh is imported; the router
-overrides it). Publishers drop on congestion and are not express, so messages batch; the
-master resends a step message whose answers are missing, so a drop costs --resend-ms. The
-queued transport is the one whose congestion control holds: the low-latency one writes to
-the socket in the router's forwarding path whatever the congestion control, so a slow link
-can wedge the router for a whole lease (tests/bench/bench_stall.py shows it at kmax 31).
+runtime with handover; the router's has two workers per pool (ZENOH_RUNTIME, which zenoh
+reads once, when a process's first session opens). Publishers drop on congestion and are not
+express, so messages batch; the master resends a step message whose answers are missing, so
+a drop costs --resend-ms. The queued transport is the one whose congestion control holds:
+the low-latency one writes to the socket in the router's forwarding path whatever the
+congestion control, so a slow link can wedge the router for a whole lease
+(tests/bench/bench_stall.py shows it at kmax 31).
 
-Each role's step messages arrive on one subscription whose FifoChannel the role's loop
-reads itself; control and liveliness come through pump threads that wake that loop (see
-Inbox). No callback runs Python code.
+Each role's step messages arrive on one subscription whose FifoChannel the role's loop reads
+itself; control and liveliness come through pump threads that wake that loop (see Inbox). No
+callback runs Python code.
 """
 
 from __future__ import annotations
@@ -31,6 +32,8 @@ from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass
 
+import zenoh
+
 from dsarsa.common.access import check_endpoint, endpoint_host
 from dsarsa.common.credentials import Bundle
 from dsarsa.common.errors import ConfigError, require
@@ -42,10 +45,13 @@ RUNTIME = (
     "(acc: (handover: app), net: (handover: app), rx: (handover: app), tx: (handover: app), "
     "app: (worker_threads: 1, max_blocking_threads: 2))"
 )
-USER_RUNTIME = "ZENOH_RUNTIME" in os.environ
-os.environ.setdefault("ZENOH_RUNTIME", RUNTIME)
-
-import zenoh  # noqa: E402  (after ZENOH_RUNTIME)
+#: The router serves every link: on the roles' single worker, one client whose socket
+#: does not drain (a close that lingers on unsent data) would stall the whole router.
+ROUTER_RUNTIME = (
+    "(app: (worker_threads: 2), net: (worker_threads: 2), rx: (worker_threads: 2), tx: (worker_threads: 2))"
+)
+USER_RUNTIME = os.environ.get("ZENOH_RUNTIME")
+"""The user's ZENOH_RUNTIME, if any: it replaces the role's."""
 
 CONNECT_S = 60
 """Seconds a role keeps trying to reach its router before it gives up with the reason."""
@@ -194,11 +200,36 @@ def router_settings(conf: zenoh.Config, limits: list | None) -> None:
             raise ConfigError(f"--limits: zenoh refuses the rate limits: {exc}") from None
 
 
-def _open(conf: zenoh.Config):
+def log_zenoh(level: str = "warn") -> None:
+    """zenoh's own log (a session it closes, a link it refuses) at `level` or RUST_LOG's,
+    without colour, on stderr: the role's log. Once per process, before its session."""
+    os.environ.setdefault("NO_COLOR", "1")
+    zenoh.init_log_from_env_or(level)
+
+
+def watch_sessions(session, log: logging.Logger):
+    """Logs each session that opens or closes a link to this one, by its certificate's
+    common name (or "no certificate") and zenoh id; the listener, kept while the log is
+    wanted."""
+
+    def seen(event) -> None:
+        link = event.link
+        who = link.auth_identifier or "no certificate"
+        what = "opened" if event.kind == zenoh.SampleKind.PUT else "closed"
+        log.info("session %s: %s (zid %s, %s)", what, who, link.zid, link.dst)
+
+    return session.info.declare_link_events_listener(seen)
+
+
+def _open(conf: zenoh.Config, runtime: str):
     """zenoh.open in a helper thread, the main thread waiting in short joins: a role
     still dialling its router (up to CONNECT_S) ends at once on SIGTERM or Ctrl-C, which
-    Python runs only between bytecodes of the main thread."""
+    Python runs only between bytecodes of the main thread. ZENOH_RUNTIME is `runtime`
+    while it opens and as it was afterwards, so that no process this one starts takes a
+    role's runtime for its user's."""
     got: dict = {}
+    before = os.environ.get("ZENOH_RUNTIME")
+    os.environ["ZENOH_RUNTIME"] = runtime
 
     def dial() -> None:
         try:
@@ -208,8 +239,14 @@ def _open(conf: zenoh.Config):
 
     t = threading.Thread(target=dial, name="zenoh-open", daemon=True)
     t.start()
-    while t.is_alive():
-        t.join(0.1)
+    try:
+        while t.is_alive():
+            t.join(0.1)
+    finally:
+        if before is None:
+            os.environ.pop("ZENOH_RUNTIME", None)
+        else:
+            os.environ["ZENOH_RUNTIME"] = before
     if "error" in got:
         raise got["error"]
     return got["session"]
@@ -218,7 +255,8 @@ def _open(conf: zenoh.Config):
 @contextmanager
 def open_session(link: Link):
     try:
-        session = _open(session_config(link))
+        runtime = USER_RUNTIME or (ROUTER_RUNTIME if link.mode == "router" else RUNTIME)
+        session = _open(session_config(link), runtime)
     except zenoh.ZError as exc:
         where = ", ".join(link.connect or link.listen)
         raise ConfigError(

@@ -8,20 +8,20 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import signal
 import threading
 
 from dsarsa.common.errors import ConfigError, require
 from dsarsa.common.fileio import read_bounded
-from dsarsa.common.transport import USER_RUNTIME, WAKE, Link, add_session_arguments, open_session, role_logger
-
-#: The router serves every link: with the roles' single-worker runtime, one slow client's
-#: socket would stall the whole router until the leases expire.
-ROUTER_RUNTIME = (
-    "(app: (worker_threads: 2), net: (worker_threads: 2), rx: (worker_threads: 2), tx: (worker_threads: 2))"
+from dsarsa.common.transport import (
+    WAKE,
+    Link,
+    add_session_arguments,
+    log_zenoh,
+    open_session,
+    role_logger,
+    watch_sessions,
 )
-
 
 MAX_POLICY = 4 << 20
 """Bytes: an access-control policy is a few KiB a slave."""
@@ -84,15 +84,16 @@ def main(args: argparse.Namespace) -> int:
     if args.limits:
         link = dataclasses.replace(link, limits=load_limits(args.limits))
     log = role_logger("router")
-    if not USER_RUNTIME:
-        os.environ["ZENOH_RUNTIME"] = ROUTER_RUNTIME  # read by zenoh when the session opens
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda signum, frame: stop.set())
-    with open_session(link):
+    log_zenoh()
+    with open_session(link) as session:
+        watching = watch_sessions(session, log)
         log.info("router up, listening on %s", ", ".join(args.listen))
         print("ready " + " ".join(args.listen), flush=True)
         while not stop.wait(WAKE):  # a bounded wait, so the handler gets to run
             pass
+        watching.undeclare()
     log.info("router stopped")
     return 0

@@ -3,8 +3,8 @@ floods a role key at full speed or subscribes and never reads, and the router is
 In each case the run ends with status 0 and its runs equal `dsarsa run`'s.
 
 The unit tests check what makes it so: the inbox's alarm never holds its lock while its
-wake put blocks on a full channel, and the router's rate limits give every role key its
-own budget.
+wake put blocks on a full channel, the router's rate limits give every role key its own
+budget, and the router serves on several workers, whatever process started it.
 """
 
 from __future__ import annotations
@@ -20,9 +20,10 @@ from pathlib import Path
 import pytest
 
 from dsarsa.common.access import CONTROL_RATE, STEP_RATE, rate_limits
-from dsarsa.common.transport import _Alarm
+from dsarsa.common.transport import USER_RUNTIME, Link, _Alarm, open_session
 from dsarsa.common.wire import Keys
-from tests.conftest import HANG_CAP
+from dsarsa.deploy.up import free_endpoint
+from tests.conftest import HANG_CAP, stop, wait_for
 from tests.test_distributed import reference, standard, up  # noqa: F401  (up: the fixture)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -140,6 +141,60 @@ def test_the_rate_limits_give_each_role_key_its_own_budget_and_leave_the_env_rep
     assert 1 / STEP_RATE < 0.5e-3  # below the bare bus's fastest round trip here
 
 
+OWN_RUNTIME = pytest.mark.skipif(USER_RUNTIME is not None, reason="ZENOH_RUNTIME is set: every role takes it")
+
+
+@OWN_RUNTIME
+def test_a_session_leaves_zenoh_runtime_as_it_found_it():
+    """A role's runtime is in the environment only while its session opens, so a process
+    started afterwards (dsarsa up from a test or a bench) does not take it for its user's."""
+    assert "ZENOH_RUNTIME" not in os.environ
+    with open_session(Link("peer", listen=(free_endpoint(),))):
+        assert "ZENOH_RUNTIME" not in os.environ
+    assert "ZENOH_RUNTIME" not in os.environ
+
+
+def _threads(pid: int) -> set[str]:
+    task = Path(f"/proc/{pid}/task")
+    names = set()
+    for t in task.iterdir():
+        try:
+            names.add((t / "comm").read_text().strip())
+        except OSError:  # a thread that ended meanwhile
+            pass
+    return names
+
+
+@OWN_RUNTIME
+@pytest.mark.distributed
+@pytest.mark.timeout(HANG_CAP)
+def test_the_router_serves_on_two_workers_even_when_its_parent_opened_a_session():
+    """zenoh closes a link with SO_LINGER (10 s), so closing a client whose socket does not
+    drain blocks the worker that closes it: on a single worker every other session would
+    wait. The router's link pools have two workers, also when the process that started it
+    had opened a role's session (and so chosen a role's single-worker runtime)."""
+    with open_session(Link("peer", listen=(free_endpoint(),))):
+        pass
+    endpoint = free_endpoint()
+    argv = [sys.executable, "-m", "dsarsa.deploy.cli", "router", "--listen", endpoint, "--insecure"]
+    proc = subprocess.Popen(
+        argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, start_new_session=True
+    )
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().startswith("ready"), "the router did not start"
+        with open_session(Link("client", connect=(endpoint,))):
+            wanted = {"rx-0", "rx-1", "tx-0", "tx-1"}
+            wait_for(
+                lambda: wanted <= _threads(proc.pid),
+                lambda: sorted(_threads(proc.pid)),
+                stall=10.0,
+                what=f"the router's threads {sorted(wanted)}",
+                dump=lambda: str(sorted(_threads(proc.pid))),
+            )
+    finally:
+        stop(proc)
+
+
 # -- attacks on a real run ----------------------------------------------------------------
 
 RUN = ("--world", "cliff", "--delay", "3", "--kmax", "3", "--steps", "12000", "--runs", "1", "--seed", "7")
@@ -163,15 +218,15 @@ def test_a_stolen_slave_bundle_flooding_its_own_key_costs_no_result_and_no_token
 @pytest.mark.timeout(HANG_CAP)
 def test_a_stolen_slave_bundle_that_floods_then_never_reads_costs_no_result(up):  # noqa: F811
     """The flood, then a subscription to the feedback that is never read, for 3 s and
-    closed, then again until the run ends: status 0 and runs equal. (A session that never
-    reads can wedge the router once its lease ends; the master then has it restarted, and
-    every role rejoins: docs/security.md.)"""
+    closed, then again until the run ends: status 0, runs equal, and no role lost its
+    token, though the router closes the session that never reads once its lease ends."""
     u = up(*RUN, "--progress-every", "500")
     u.wait_for("step 500 ")
     a = attacker(u, "flood", "5", "sink", "3", "sink", "end")
-    finished_equal(u, RUN)
+    data = finished_equal(u, RUN)
     out = attacked(u, a)
     assert out.count("sink ") == 2, out
+    assert not losses(data), data["distributed"]["events"]
 
 
 @pytest.mark.distributed
