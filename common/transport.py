@@ -207,16 +207,19 @@ def log_zenoh(level: str = "warn") -> None:
     zenoh.init_log_from_env_or(level)
 
 
-def watch_sessions(session, log: logging.Logger):
+def watch_sessions(session, log: logging.Logger, closed: Callable[[str], None] | None = None):
     """Logs each session that opens or closes a link to this one, by its certificate's
-    common name (or "no certificate") and zenoh id; the listener, kept while the log is
-    wanted."""
+    common name (or "no certificate"), zenoh id and address, and tells `closed` of each
+    close; the listener, kept while it is wanted."""
 
     def seen(event) -> None:
         link = event.link
         who = link.auth_identifier or "no certificate"
         what = "opened" if event.kind == zenoh.SampleKind.PUT else "closed"
-        log.info("session %s: %s (zid %s, %s)", what, who, link.zid, link.dst)
+        text = f"session of {who} {what} (zid {link.zid}, {link.dst})"
+        log.info("%s", text)
+        if closed is not None and what == "closed":
+            closed(text)
 
     return session.info.declare_link_events_listener(seen)
 

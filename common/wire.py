@@ -11,6 +11,7 @@ each role subscribes to its own folder plus `all/`:
     master/proposal/<k>           slave -> master   Proposal          (Alg. 2 line 7)
     master/ready/<role>           any -> master     Ready (the hello answering Start)
     master/report/<role>          any -> master     EnvReport, DropReport
+    master/router                 router -> master  RouterNote (a session the router saw close)
     all/start, all/end, all/stop  master -> all     Start, End, Stop
     alive/env, alive/master, alive/slave/<k>        liveliness tokens
     env/wake, slaves/wake, master/wake              session-local: wakes a role's own loop
@@ -19,6 +20,7 @@ A message is a msgpack array [SCHEMA, run id, kind, run index, *fields]; the run
 >= 0, or -1 (before the batch's first run) for a Stop and the DropReport answering it. An
 Observation (6 fields) and a Feedback (7) carry their ack as one more field only when it
 is not NO_ACK (`--ack`), so a run without acks sends the same bytes as one before them.
+A RouterNote always carries run -1: the router knows the run's keys, not its runs.
 `decode` never raises: it returns the message or a `Drop` naming the reason.
 """
 
@@ -58,6 +60,7 @@ class Keys:
         self.feedback = f"{root}/slaves/feedback"
         self.to_slaves = f"{root}/slaves/**"
         self.obs = f"{root}/master/obs"
+        self.router_note = f"{root}/master/router"
         self.to_master = f"{root}/master/**"
         self.start = f"{root}/all/start"
         self.end = f"{root}/all/end"
@@ -211,6 +214,18 @@ class EnvReplay:
 
 
 @dataclass(frozen=True, slots=True)
+class RouterNote:
+    """The router saw a session close (its certificate's name, zenoh id and address): the
+    master records it among its events."""
+
+    text: str
+
+
+MAX_NOTE = 300
+"""Characters of a RouterNote's text."""
+
+
+@dataclass(frozen=True, slots=True)
 class DropReport:
     """A role's drop counts per reason, sent on Stop."""
 
@@ -234,6 +249,7 @@ KINDS = (
     Ack,
     Replay,
     EnvReplay,
+    RouterNote,
 )
 _CODE = {cls: i for i, cls in enumerate(KINDS)}
 
@@ -324,8 +340,8 @@ def encode(run_id: str, run: int, body) -> bytes:
         fields_ = [body.episode]
     elif isinstance(body, End):
         fields_ = [body.steps]
-    elif isinstance(body, Stop):
-        fields_ = [body.reason]
+    elif isinstance(body, (Stop, RouterNote)):
+        fields_ = [body.reason if isinstance(body, Stop) else body.text]
     elif isinstance(body, Ack):
         fields_ = [body.episode, body.step, body.k]
     elif isinstance(body, Replay):
@@ -422,9 +438,9 @@ _SCALARS = (type(None), bool, int, float, str)
 
 
 _OBS, _FB, _PROP, _CMD = (KINDS.index(c) for c in (Observation, Feedback, Proposal, Command))
-_BEFORE_RUNS = frozenset(KINDS.index(c) for c in (Stop, DropReport))
+_BEFORE_RUNS = frozenset(KINDS.index(c) for c in (Stop, DropReport, RouterNote))
 """The kinds that may carry run -1 (a role's run before its first): the Stop that ends a
-batch and the DropReport that answers it."""
+batch, the DropReport that answers it, and a RouterNote (always -1)."""
 
 
 def _step_body(code: int, f: list, lim: Limits):
@@ -597,6 +613,9 @@ def _body(code: int, f: list, lim: Limits | None):
     if cls is Stop:
         arity(1)
         return Stop(_str(f[0], "reason"))
+    if cls is RouterNote:
+        arity(1)
+        return RouterNote(_str(f[0], "note", MAX_NOTE))
     if cls is EnvReport:
         arity(6)
         parts = _int(f[1], "parts", 1)

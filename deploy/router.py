@@ -22,6 +22,7 @@ from dsarsa.common.transport import (
     role_logger,
     watch_sessions,
 )
+from dsarsa.common.wire import MAX_NOTE, Keys, RouterNote, encode
 
 MAX_POLICY = 4 << 20
 """Bytes: an access-control policy is a few KiB a slave."""
@@ -29,6 +30,11 @@ MAX_POLICY = 4 << 20
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_session_arguments(p, mode="router")
+    p.add_argument(
+        "--run-id",
+        help="the run whose master is told of each session that closes (dsarsa up passes it); "
+        "without it the router only logs them",
+    )
     p.add_argument(
         "--acl",
         metavar="POLICY.json",
@@ -87,9 +93,16 @@ def main(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda signum, frame: stop.set())
+    keys = Keys(args.run_id) if args.run_id else None
     log_zenoh()
     with open_session(link) as session:
-        watching = watch_sessions(session, log)
+        note = session.declare_publisher(keys.router_note) if keys is not None else None
+
+        def tell(text: str) -> None:  # on zenoh's thread: one droppable put
+            if note is not None and keys is not None:
+                note.put(encode(keys.run_id, -1, RouterNote(text[:MAX_NOTE])))
+
+        watching = watch_sessions(session, log, tell if note is not None else None)
         log.info("router up, listening on %s", ", ".join(args.listen))
         print("ready " + " ".join(args.listen), flush=True)
         while not stop.wait(WAKE):  # a bounded wait, so the handler gets to run

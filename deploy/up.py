@@ -504,7 +504,9 @@ def main(args: argparse.Namespace) -> int:
     role = ["--run-id", run_id, "--connect", endpoint]
     failed: dict[str, int] = {}
     try:
-        router = fleet.start("router", ["router", "--listen", endpoint, *creds["router"]], stdout=subprocess.PIPE)
+        router = fleet.start(
+            "router", ["router", "--run-id", run_id, "--listen", endpoint, *creds["router"]], stdout=subprocess.PIPE
+        )
         line = _read_line(router, 20.0)
         if not line or not line.startswith("ready"):
             raise ConfigError(f"the router did not start on {endpoint} (see {run_dir}/router.log)")

@@ -33,7 +33,7 @@ from dsarsa.common.link import DelayedIntake
 from dsarsa.common.messages import Command, Feedback, Observation
 from dsarsa.common.protocols import Drops, Spaces
 from dsarsa.common.seeding import generator, run_seed
-from dsarsa.common.wire import Drop, DropReport, EpisodeStart, Keys, Ready, decode
+from dsarsa.common.wire import Drop, DropReport, EpisodeStart, Keys, Ready, RouterNote, decode
 from dsarsa.master.build import build_loop, build_master
 from dsarsa.master.context import ENV, Abort, Context, Idle, Journal, Phase
 from dsarsa.master.ending import Report, Stopping
@@ -50,6 +50,9 @@ DECISIONS = 10_000
 """Decision times kept for the p50/p99 of the results: the last DECISIONS steps."""
 EARLY = 1024
 """Observations kept that came before their step (real time: the env runs ahead)."""
+ROUTER_NOTES = 100
+"""Router notes (a session that closed mid-run) recorded as events in a batch; later ones
+are dropped and counted."""
 
 
 @dataclass
@@ -91,6 +94,7 @@ class MasterProtocol:
             self._resume = resumed if resumed.loop is not None else None
         self.phase: Phase = Idle()
         self.done = False
+        self._notes = 0  # router notes recorded
         self.error: str | None = None
         self.partial: dict | None = None  # the unfinished run's results, when the batch failed
         self.loop: MasterLoop | None = None
@@ -213,6 +217,13 @@ class MasterProtocol:
             ctx.drop(got, key)
             return None
         body = got.body
+        if type(body) is RouterNote:
+            if key != ctx.keys.router_note or self._notes >= ROUTER_NOTES:
+                ctx.drop(Drop("range", f"router note on {key}, or more than {ROUTER_NOTES}"), key)
+            elif ctx.in_run:  # between runs a closing session is a role's own end
+                self._notes += 1
+                ctx.event(f"router: {body.text}")
+            return None
         if type(body) is DropReport:
             member = "env" if body.role == "env" else f"slave/{body.k}"
             if key != ctx.keys.report(member) or (body.role == "slave" and body.k not in ctx.prop_keys):

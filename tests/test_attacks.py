@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 from dsarsa.common.access import CONTROL_RATE, STEP_RATE, rate_limits
-from dsarsa.common.transport import USER_RUNTIME, Link, _Alarm, open_session
+from dsarsa.common.transport import LEASE_MS, USER_RUNTIME, Link, _Alarm, open_session
 from dsarsa.common.wire import Keys
 from dsarsa.deploy.up import free_endpoint
 from tests.conftest import HANG_CAP, stop, wait_for
@@ -219,14 +219,20 @@ def test_a_stolen_slave_bundle_flooding_its_own_key_costs_no_result_and_no_token
 def test_a_stolen_slave_bundle_that_floods_then_never_reads_costs_no_result(up):  # noqa: F811
     """The flood, then a subscription to the feedback that is never read, for 3 s and
     closed, then again until the run ends: status 0, runs equal, and no role lost its
-    token, though the router closes the session that never reads once its lease ends."""
+    token, though the router closes the session that never reads once its lease ends
+    (and says so in its log and the master's events)."""
     u = up(*RUN, "--progress-every", "500")
     u.wait_for("step 500 ")
     a = attacker(u, "flood", "5", "sink", "3", "sink", "end")
     data = finished_equal(u, RUN)
     out = attacked(u, a)
     assert out.count("sink ") == 2, out
-    assert not losses(data), data["distributed"]["events"]
+    events = data["distributed"]["events"]
+    assert not losses(data), events
+    held = float(out.split("sink ")[2].split()[0])
+    if held > LEASE_MS / 1000 + 2:  # its lease ended mid-run
+        assert any("router: session of slave-1 closed" in e for e in events), events
+        assert "session of slave-1 closed" in (u.run_dir / "router.log").read_text()
 
 
 @pytest.mark.distributed

@@ -24,12 +24,12 @@ from dsarsa.common.journal import Header, JournalWriter
 from dsarsa.common.journal import read as read_journal
 from dsarsa.common.link import Latency
 from dsarsa.common.transport import DropLog, Received
-from dsarsa.common.wire import Keys, Replay, encode
+from dsarsa.common.wire import Keys, Replay, RouterNote, encode
 from dsarsa.deploy.compose import run_once
 from dsarsa.envsvc.build import replay_env, world_spaces
 from dsarsa.envsvc.service import EnvService
 from dsarsa.master.options import MasterOptions
-from dsarsa.master.protocol import MasterProtocol, Resumed
+from dsarsa.master.protocol import ROUTER_NOTES, MasterProtocol, Resumed
 from dsarsa.master.replay import run_streams
 from dsarsa.master.resume import resume as resume_journal
 from dsarsa.slave.service import SlaveService
@@ -914,3 +914,28 @@ def test_a_bus_silent_mid_fan_out_is_taken_for_the_router_not_for_the_slaves_it_
     assert any("nothing on the bus for 10 s" in e for e in svc.events), svc.events
     assert not any("--slave-timeout" in e for e in svc.events), svc.events
     assert standard(output.record) == standard(run_once(cfg, 0).record)
+
+
+def test_the_routers_notes_of_closed_sessions_are_events_of_the_run_and_bounded():
+    """A RouterNote on the router's key mid-run is an event ("router: ..."), up to
+    ROUTER_NOTES a batch; one on another key, or past the bound, is dropped and counted.
+    None changes the run."""
+    cfg = RunConfig(world="cliff", algo="dsarsa-k", delay="2", steps=200, runs=1).resolve()
+    keys = Keys(RID)
+
+    def note(i: int) -> bytes:
+        return encode(RID, -1, RouterNote(f"session of slave-1 closed (zid {i})"))
+
+    def lose(key: str, n: int) -> bool:
+        if n == 50:  # mid-run
+            for i in range(ROUTER_NOTES + 3):
+                bus.to_master.items.append(Received(keys.router_note, note(i)))
+            bus.to_master.items.append(Received(keys.obs, note(-1)))
+        return False
+
+    w, bus, _ = wire(cfg, 0.0, lose=lose)
+    out, _ = w.run()
+    noted = [e for e in w.events if "router: session of slave-1 closed" in e]
+    assert len(noted) == ROUTER_NOTES and noted[0].endswith("(zid 0)"), noted[:2]
+    assert w.drop.counts == {"range": 4}, w.drop.counts
+    assert standard(out.record) == standard(run_once(cfg, 0).record)

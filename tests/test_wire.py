@@ -16,6 +16,7 @@ from dsarsa.common.messages import NO_ACTION, Command, Feedback, Observation, Pr
 from dsarsa.common.wire import (
     KINDS,
     MAX_MESSAGE,
+    MAX_NOTE,
     MAX_REWARD,
     REPLAY_PART,
     REPORT_PART,
@@ -32,6 +33,7 @@ from dsarsa.common.wire import (
     Message,
     Ready,
     Replay,
+    RouterNote,
     Start,
     Stop,
     decode,
@@ -126,6 +128,7 @@ ONE_OF_EACH = [
     Ack(0, 7, 2),
     Replay(2, 0, True, [Feedback(0, 0, NO_ACTION, 0.0, 3), Feedback(0, 1, 1, -1.0, 4)]),
     EnvReplay(0, True, [EpisodeStart(0), Command(0, 0, 1), Command(0, 1, 2)]),
+    RouterNote("session of slave-1 closed (zid 5f1e, tls/127.0.0.1:40902)"),
 ]
 
 
@@ -592,3 +595,16 @@ def test_an_env_replay_with_a_bad_entry_is_dropped_with_its_reason(entries, reas
     data = msgpack.packb([SCHEMA, "r", KINDS.index(EnvReplay), 0, 0, True, entries])
     got = decode(data, "r", Limits(10, 4, 3))
     assert isinstance(got, Drop) and got.reason == reason, got
+
+
+def test_a_router_note_is_bounded_carries_run_minus_one_and_no_role_but_the_master_takes_it():
+    note = RouterNote("session of slave-1 closed (zid 5f1e, tls/127.0.0.1:40902)")
+    assert decode(encode(RID, -1, note), RID) == Message(-1, note)
+    long = decode(encode(RID, -1, RouterNote("x" * (MAX_NOTE + 1))), RID)
+    assert isinstance(long, Drop) and long.reason == "type", long
+    keys, roles = _roles()
+    for role, out, _, (name, _k) in roles:  # forged onto a role's own keys (anyone may, under --insecure)
+        for key in (keys.stop, keys.feedback, keys.cmd):
+            role.handle(key, encode(RID, -1, note))
+        assert out.sent == [], name
+        assert sum(role.drop.counter.counts.values()) == 3, (name, role.drop.counter.counts)
