@@ -58,7 +58,8 @@ with open_session(link) as s:
                 pub.put(b"\x93\x01\x02\x03 a flood, not a message")
                 n += 1
             pub.undeclare()
-            print(f"flood {n} puts in {time.monotonic() - t0:.1f} s", flush=True)
+            alive = "alive" if master_alive() else "gone"
+            print(f"flood {n} puts in {time.monotonic() - t0:.1f} s, master {alive}", flush=True)
         else:  # subscribes to every feedback with a 4-slot channel it never reads
             sub = s.declare_subscriber(keys.feedback, zenoh.handlers.FifoChannel(4))
             while time.monotonic() < end and master_alive():
@@ -198,6 +199,8 @@ def test_the_router_serves_on_two_workers_even_when_its_parent_opened_a_session(
 # -- attacks on a real run ----------------------------------------------------------------
 
 RUN = ("--world", "cliff", "--delay", "3", "--kmax", "3", "--steps", "12000", "--runs", "1", "--seed", "7")
+FLOOD_RUN = (*RUN[:7], "8000", *RUN[8:])
+"""A run that outlasts a 5 s flood begun at step 500, with steps to spare after it."""
 
 
 @pytest.mark.distributed
@@ -205,10 +208,11 @@ RUN = ("--world", "cliff", "--delay", "3", "--kmax", "3", "--steps", "12000", "-
 def test_a_stolen_slave_bundle_flooding_its_own_key_costs_no_result_and_no_token(up):  # noqa: F811
     """Slave 1's bundle floods its own proposal key with blocking puts for 5 s: status 0,
     runs equal, and no role lost its token (none was rebuilt by replay)."""
-    u = up(*RUN, "--progress-every", "500")
+    u = up(*FLOOD_RUN, "--progress-every", "500")
     u.wait_for("step 500 ")
     out = attacked(u, attacker(u, "flood", "5"))
-    data = finished_equal(u, RUN)
+    data = finished_equal(u, FLOOD_RUN)
+    assert "master alive" in out, f"the run ended before the flood did: lengthen FLOOD_RUN\n{out}"
     assert int(out.split("flood ")[1].split()[0]) > 10_000, out
     assert not losses(data), data["distributed"]["events"]
     assert data["distributed"]["drops"]["master"].get("malformed", 0) <= 5 * 1.2 * STEP_RATE  # held to its rate
@@ -238,11 +242,12 @@ def test_a_stolen_slave_bundle_that_floods_then_never_reads_costs_no_result(up):
 @pytest.mark.distributed
 @pytest.mark.timeout(HANG_CAP)
 def test_a_plain_tcp_flood_under_insecure_costs_no_result(up):  # noqa: F811
-    flags = (*RUN, "--insecure")
+    flags = (*FLOOD_RUN, "--insecure")
     u = up(*flags, "--progress-every", "500")
     u.wait_for("step 500 ")
     out = attacked(u, attacker(u, "flood", "5", secure=False))
-    data = finished_equal(u, RUN)
+    data = finished_equal(u, FLOOD_RUN)
+    assert "master alive" in out, f"the run ended before the flood did: lengthen FLOOD_RUN\n{out}"
     assert int(out.split("flood ")[1].split()[0]) > 50_000, out  # tens of thousands a second
     assert not losses(data), data["distributed"]["events"]
 

@@ -13,6 +13,7 @@ import os
 import signal
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -318,7 +319,7 @@ def secure(tmp_path):
         u.close()
 
 
-RUN = ("--world", "cliff", "--kmax", "3", "--steps", "12000", "--runs", "1", "--seed", "4")
+RUN = ("--world", "cliff", "--kmax", "3", "--steps", "9000", "--runs", "1", "--seed", "4")
 
 
 @pytest.mark.distributed
@@ -328,15 +329,19 @@ def test_outsiders_are_refused_and_a_slave_cannot_speak_for_another(secure, tmp_
     # A valid slave-1 certificate: it connects, but subscribing to ** shows it nothing,
     # and its forged proposals as slave 3, commands, Start and Stop are denied by the router.
     bundle = u.run_dir / "credentials" / "slave-1.json"
-    out = attack(u.endpoint, u.run_id, "attack", bundle, seconds=4.0)
-    assert "connected" in out and "seen 0 []" in out, out
-    # No certificate: the TLS handshake fails (and plain TCP to the TLS port too).
-    assert "refused" in attack(u.endpoint, u.run_id, "none")
-    assert "refused" in attack(u.endpoint.replace("tls/", "tcp/"), u.run_id, "none")
-    # A certificate with the right name from another CA: refused.
     foreign = tmp_path / "foreign.json"
     Authority.open(tmp_path / "elsewhere").issue("slave-1").save(foreign)
-    assert "refused" in attack(u.endpoint, u.run_id, "cert", foreign)
+    with ThreadPoolExecutor(4) as pool:  # the four attackers at once, while the run goes on
+        inside = pool.submit(attack, u.endpoint, u.run_id, "attack", bundle, seconds=4.0)
+        # No certificate: the TLS handshake fails (and plain TCP to the TLS port too).
+        bare = pool.submit(attack, u.endpoint, u.run_id, "none")
+        plain = pool.submit(attack, u.endpoint.replace("tls/", "tcp/"), u.run_id, "none")
+        # A certificate with the right name from another CA: refused.
+        other = pool.submit(attack, u.endpoint, u.run_id, "cert", foreign)
+        out = inside.result()
+        assert "connected" in out and "seen 0 []" in out, out
+        for refused in (bare, plain, other):
+            assert "refused" in refused.result()
     assert u.proc.poll() is None, "the run ended before the attacks did: lengthen RUN"
     rc, data = u.finish()
     assert rc == 0, "".join(u.lines)
