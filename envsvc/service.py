@@ -152,6 +152,10 @@ class EnvService(ControlRole):
                 self._answer(again)
                 return
         if cmd.episode != env.episode or self._episode_over():
+            again = self._recent.get(cmd.step + 1) if cmd.episode == env.episode else None
+            if again is not None:  # its first sending was lost, and the episode ended since
+                self._answer(again)
+                return
             self.drop(Drop("stale", f"command for episode {cmd.episode} step {cmd.step}"), self.keys.cmd)
             return
         if self.tick:

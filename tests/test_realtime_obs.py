@@ -114,3 +114,32 @@ def test_a_real_time_env_answers_a_resent_command_with_the_observation_that_foll
     env.handle(keys.cmd, encode("t-1", 0, Command(0, 97, 2)))  # the master, behind, lost 98
     last = decode(out.sent[-1][1], "t-1").body
     assert last.step == 98 and not any(env.drop.counts.values())
+
+
+def test_after_its_episode_ends_a_real_time_env_answers_a_command_it_never_got():
+    """The master, far behind the env's clock, lost command 40 and observation 41: when
+    it sends command 40 again the episode is over, and the env, which never had command 40,
+    sends observation 41 (a tick produced it under command 39)."""
+    from dsarsa.common.link import Latency
+    from dsarsa.common.wire import EpisodeStart, Start, decode, encode
+    from dsarsa.envsvc.build import world_spaces
+    from dsarsa.envsvc.service import EnvService
+
+    cfg = RunConfig(world="cliff", delay="0", algo="dsarsa-k", k=2, steps=60).resolve()
+    keys, out = Keys("t-1"), _Out()
+    env = EnvService(keys, out, _Rx(), 10.0, Latency())
+    sp = world_spaces(cfg)
+    env.handle(keys.start, encode("t-1", 0, Start(7, cfg.to_dict(), (sp.n_states, sp.n_actions, sp.r_max))))
+    env.handle(keys.episode, encode("t-1", 0, EpisodeStart(0)))
+    for t in range(60):  # commands 0..39 reach it; 40 is lost on the bus
+        if t < 40:
+            env.handle(keys.cmd, encode("t-1", 0, Command(0, t, 2)))
+        env.on_tick(float(t))
+    assert env._episode_over()
+    sent = {o.step: o for o in (decode(p, "t-1").body for k, p in out.sent if k == keys.obs)}
+    before = len(out.sent)
+    env.handle(keys.cmd, encode("t-1", 0, Command(0, 40, 1)))  # never arrived the first time
+    assert [decode(p, "t-1").body for _, p in out.sent[before:]] == [sent[41]]
+    assert not any(env.drop.counts.values())
+    env.handle(keys.cmd, encode("t-1", 0, Command(0, 70, 1)))  # no such observation: stale
+    assert env.drop.counts == {"stale": 1} and len(out.sent) == before + 1

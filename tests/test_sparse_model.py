@@ -268,6 +268,7 @@ def test_room_management_changes_no_bit(
     tight = TightBank(S, A, ks, opt, [generator(seed, "slave", k) for k in ks], compiled=compiled)
     alone = [TightBank(S, A, [k], opt, [generator(seed, "slave", k)], compiled=not compiled) for k in ks]
     room = len(roomy._live), len(roomy._hk)
+    first = len(tight._hk)
     for fb in feedbacks(data.draw, S, A, data.draw(st.integers(1, 3)), 40, ties):
         want = roomy.observe(fb)
         assert tight.observe(fb) == want
@@ -277,7 +278,10 @@ def test_room_management_changes_no_bit(
             np.testing.assert_array_equal(getattr(tight, name), ref, err_msg=name)
             np.testing.assert_array_equal(np.concatenate([getattr(s, name) for s in alone]), ref, err_msg=name)
     assert (len(roomy._live), len(roomy._hk)) == room  # the roomy bank never made room
-    assert tight.room["rehash"] >= (tight.model_size > 0)  # it starts with one slot for len(ks) slaves
+    # A step adds at most one count a slave, and asks for room first unless the table holds
+    # twice its counts and len(ks) more: at its first size, the step that made the last
+    # count would have asked.
+    assert tight.room["rehash"] >= (2 * tight.model_size > first)
     assert tight.room["grow"] >= (tight.live_traces > len(ks))
 
 
