@@ -340,8 +340,10 @@ def encode(run_id: str, run: int, body) -> bytes:
         fields_ = [body.episode]
     elif isinstance(body, End):
         fields_ = [body.steps]
-    elif isinstance(body, (Stop, RouterNote)):
-        fields_ = [body.reason if isinstance(body, Stop) else body.text]
+    elif isinstance(body, Stop):
+        fields_ = [body.reason]
+    elif isinstance(body, RouterNote):
+        fields_ = [body.text]
     elif isinstance(body, Ack):
         fields_ = [body.episode, body.step, body.k]
     elif isinstance(body, Replay):

@@ -145,17 +145,16 @@ class EnvService(ControlRole):
                 assert self._last_obs is not None, "the answer to the last command (or to its episode's start)"
                 self._answer(self._last_obs)
             return
-        newest = self.newest
-        if self.tick and newest is not None and cmd.episode == env.episode and cmd.step <= newest.step:
+        if (
+            self.tick
+            and cmd.episode == env.episode
+            and (self._episode_over() or (self.newest is not None and cmd.step <= self.newest.step))
+        ):  # sent again, or first come after the episode's end: the observation that followed it
             again = self._recent.get(cmd.step + 1)
-            if again is not None:  # sent again: the observation awaited after it was lost
+            if again is not None:
                 self._answer(again)
                 return
         if cmd.episode != env.episode or self._episode_over():
-            again = self._recent.get(cmd.step + 1) if cmd.episode == env.episode else None
-            if again is not None:  # its first sending was lost, and the episode ended since
-                self._answer(again)
-                return
             self.drop(Drop("stale", f"command for episode {cmd.episode} step {cmd.step}"), self.keys.cmd)
             return
         if self.tick:

@@ -82,20 +82,28 @@ class _Rx:
         pass
 
 
-def test_a_real_time_env_answers_a_resent_command_with_the_observation_that_followed_it():
-    """The master awaits observation 3 (it was lost on the bus) and sends command 2 again:
-    the env, which has run on to step 6 holding command 2, sends observation 3 again."""
+def _real_time_env(steps: int):
+    """(keys, outbox, env service) on 10 ms ticks, its cliff episode of `steps` begun."""
     from dsarsa.common.link import Latency
-    from dsarsa.common.wire import EpisodeStart, Start, decode, encode
+    from dsarsa.common.wire import EpisodeStart, Start, encode
     from dsarsa.envsvc.build import world_spaces
     from dsarsa.envsvc.service import EnvService
 
-    cfg = RunConfig(world="cliff", delay="0", algo="dsarsa-k", k=2, steps=100).resolve()
+    cfg = RunConfig(world="cliff", delay="0", algo="dsarsa-k", k=2, steps=steps).resolve()
     keys, out = Keys("t-1"), _Out()
     env = EnvService(keys, out, _Rx(), 10.0, Latency())
     sp = world_spaces(cfg)
     env.handle(keys.start, encode("t-1", 0, Start(7, cfg.to_dict(), (sp.n_states, sp.n_actions, sp.r_max))))
     env.handle(keys.episode, encode("t-1", 0, EpisodeStart(0)))
+    return keys, out, env
+
+
+def test_a_real_time_env_answers_a_resent_command_with_the_observation_that_followed_it():
+    """The master awaits observation 3 (it was lost on the bus) and sends command 2 again:
+    the env, which has run on to step 6 holding command 2, sends observation 3 again."""
+    from dsarsa.common.wire import decode, encode
+
+    keys, out, env = _real_time_env(100)
     for step in range(3):
         env.handle(keys.cmd, encode("t-1", 0, Command(0, step, 2)))
         env.on_tick(float(step))
@@ -120,17 +128,9 @@ def test_after_its_episode_ends_a_real_time_env_answers_a_command_it_never_got()
     """The master, far behind the env's clock, lost command 40 and observation 41: when
     it sends command 40 again the episode is over, and the env, which never had command 40,
     sends observation 41 (a tick produced it under command 39)."""
-    from dsarsa.common.link import Latency
-    from dsarsa.common.wire import EpisodeStart, Start, decode, encode
-    from dsarsa.envsvc.build import world_spaces
-    from dsarsa.envsvc.service import EnvService
+    from dsarsa.common.wire import decode, encode
 
-    cfg = RunConfig(world="cliff", delay="0", algo="dsarsa-k", k=2, steps=60).resolve()
-    keys, out = Keys("t-1"), _Out()
-    env = EnvService(keys, out, _Rx(), 10.0, Latency())
-    sp = world_spaces(cfg)
-    env.handle(keys.start, encode("t-1", 0, Start(7, cfg.to_dict(), (sp.n_states, sp.n_actions, sp.r_max))))
-    env.handle(keys.episode, encode("t-1", 0, EpisodeStart(0)))
+    keys, out, env = _real_time_env(60)
     for t in range(60):  # commands 0..39 reach it; 40 is lost on the bus
         if t < 40:
             env.handle(keys.cmd, encode("t-1", 0, Command(0, t, 2)))
