@@ -63,6 +63,34 @@ FLOOR = 0.05
 SURE = 0.95
 
 
+class Recent:
+    """A list indexed by step that keeps only its last `keep` items (at least): what the
+    learner reads of an episode's history lies within kmax + 3 steps of the newest, so an
+    endless episode costs bounded memory. Reading a trimmed step raises IndexError."""
+
+    __slots__ = ("keep", "base", "items")
+
+    def __init__(self, keep: int, first: list | None = None):
+        self.keep, self.base = keep, 0
+        self.items: list = list(first or [])
+
+    def append(self, x) -> None:
+        items = self.items
+        items.append(x)
+        if len(items) >= 2 * self.keep:
+            cut = len(items) - self.keep
+            del items[:cut]
+            self.base += cut
+
+    def __getitem__(self, i: int):
+        if i < self.base:
+            raise IndexError(f"step {i} is no longer kept (kept from {self.base})")
+        return self.items[i - self.base]
+
+    def __len__(self) -> int:
+        return self.base + len(self.items)
+
+
 class DSarsaR:
     """The slave of dSARSA(λ)R (the module's docstring), named by its bound kmax."""
 
@@ -102,10 +130,11 @@ class DSarsaR:
         self._reset()
 
     def _reset(self) -> None:
-        self._states: list[int] = []  # s_0 .. s_n
-        self._actions: list[int] = []  # a_0 .. a_{n-1}, as the master executed them
-        self._applied: list[int | None] = []  # b_0 .. b_{n-1}: the action applied (None: prefill, unknown)
-        self._rewards: list[float] = [0.0]  # r_0 .. r_n
+        keep = self.kmax + 4
+        self._states = Recent(keep)  # s_0 .. s_n
+        self._actions = Recent(keep)  # a_0 .. a_{n-1}, as the master executed them
+        self._applied = Recent(keep)  # b_0 .. b_{n-1}: the action applied (None: prefill, unknown)
+        self._rewards = Recent(keep, [0.0])  # r_0 .. r_n
         self._traces: dict[int, float] = {}
         self.tracker.reset()
 
@@ -269,7 +298,10 @@ class DSarsaR:
         if self.told is not None:
             return self._told_values(t)
         tables = self.delays.tables()
-        outcomes, _ = arrival_outcomes(tables, t, self.tracker.newest, S_t, self._actions.__getitem__, self._roll)
+        # Every command older than t-1-kmax has arrived by step t-1 on a link whose delays
+        # are at most kmax, so the chain starts no further back (its odds are the same).
+        newest = max(self.tracker.newest, t - 1 - self.kmax)
+        outcomes, _ = arrival_outcomes(tables, t, newest, S_t, self._actions.__getitem__, self._roll)
         total = sum(w for w, _, _ in outcomes)
         if total <= 0.0:
             return self.Q[S_t * A : S_t * A + A]

@@ -197,3 +197,33 @@ def test_a_slave_drops_an_ack_no_honest_link_sends_and_learns_the_next_feedback_
     assert (list(slave.learner.Q), slave.learner.tracker.newest, slave.learner._n) == before
     slave.handle(keys.feedback, encode("t-1", 0, Feedback(0, 8, 1, 1.0, 0, ack=4)))
     assert [m.body.step for _, m in out.sent[sent:]] == [8]
+
+
+def test_an_endless_episode_keeps_a_bounded_history_and_a_trimmed_step_cannot_be_read():
+    """5,000 steps of one episode, command n-3 applied at each step n: the learner keeps
+    no more than twice kmax + 4 steps of each list, and a step it no longer keeps raises."""
+    r = learner(kmax=4)
+    feed(r, [0] + [(n % 2, 1.0, n % 3, max(n - 3, -1) if n > 3 else NO_ACK) for n in range(1, 5001)])
+    for kept in (r._states, r._actions, r._applied, r._rewards):
+        assert len(kept.items) < 2 * (4 + 4) and len(kept) >= 5000
+    assert r._states[5000] == 5000 % 3
+    with pytest.raises(IndexError, match="no longer kept"):
+        r._states[100]
+
+
+def test_a_feed_that_stops_acknowledging_costs_the_same_per_decision_however_long_it_runs(monkeypatch):
+    """Acks until step 10, then NO_ACK for ever (a lie, or a delay past the bound): the
+    newest acknowledged command falls ever further back, but one decision reads the chain
+    for the last kmax + 1 commands only, at step 60 as at step 600."""
+    calls = []
+    real = Tables.arrived
+    monkeypatch.setattr(Tables, "arrived", lambda self, age: calls.append(age) or real(self, age))
+
+    def cost(steps: int) -> int:
+        r = learner(kmax=4)
+        feed(r, [0] + [(1, 1.0, 0, n - 3 if 3 < n <= 10 else NO_ACK) for n in range(1, steps)])
+        calls.clear()
+        r.values(steps - 1)
+        return len(calls)
+
+    assert cost(60) == cost(600) > 0
