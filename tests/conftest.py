@@ -17,7 +17,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import pytest
 
@@ -113,6 +113,30 @@ def left_behind(pids: dict[str, int], grace: float = GRACE) -> dict[str, int]:
 
 def describe(left: dict[str, int]) -> str:
     return ", ".join(f"{n} (pid {p})" for n, p in left.items())
+
+
+class Outbox:
+    """A role's outbox for tests without a bus: records each put as (key, payload), or as
+    (key, decoded Message) when given the run id to decode with."""
+
+    def __init__(self, run_id: str | None = None):
+        self.run_id = run_id
+        self.sent: list[tuple[str, Any]] = []
+
+    def put(self, key: str, payload: bytes) -> None:
+        from dsarsa.common.wire import decode
+
+        self.sent.append((key, payload if self.run_id is None else decode(payload, self.run_id)))
+
+    def close(self) -> None:
+        pass
+
+
+class NoLink:
+    """A receiver whose link settings do nothing (a role's service built without a bus)."""
+
+    def set_link(self, *args) -> None:
+        pass
 
 
 class Output:

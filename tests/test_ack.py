@@ -36,7 +36,7 @@ from dsarsa.deploy.up import run_flags
 from dsarsa.envsvc.build import apply_request, build_env, replay_env, world_spaces
 from dsarsa.envsvc.service import EnvService
 from dsarsa.master.replay import replay
-from tests.conftest import HANG_CAP
+from tests.conftest import HANG_CAP, NoLink, Outbox
 from tests.test_distributed import run_equal, up  # noqa: F401  (up: the fixture)
 
 RID = "t-ack"
@@ -110,26 +110,10 @@ def test_in_real_time_the_ack_is_the_step_of_the_request_applied_not_the_envs_st
     )
 
 
-class Out:
-    def __init__(self):
-        self.sent: list[tuple[str, bytes]] = []
-
-    def put(self, key: str, payload: bytes) -> None:
-        self.sent.append((key, payload))
-
-    def close(self) -> None:
-        pass
-
-
-class Rx:
-    def set_link(self, *args) -> None:
-        pass
-
-
 def test_the_real_time_env_service_sends_the_acks_of_the_commands_it_applied():
     cfg = RunConfig(world="cliff", delay="2", ack=True, algo="dsarsa-r", kmax=3, steps=100).resolve()
-    keys, out = Keys(RID), Out()
-    svc = EnvService(keys, out, Rx(), 5.0, Latency())
+    keys, out = Keys(RID), Outbox()
+    svc = EnvService(keys, out, NoLink(), 5.0, Latency())
     sp = world_spaces(cfg)
     svc.handle(keys.start, encode(RID, 0, Start(7, cfg.to_dict(), (sp.n_states, sp.n_actions, sp.r_max))))
     svc.handle(keys.episode, encode(RID, 0, EpisodeStart(0)))

@@ -14,13 +14,14 @@ import pytest
 
 from dsarsa.common.config import RunConfig
 from dsarsa.common.messages import NO_ACK, NO_ACTION, Feedback
-from dsarsa.common.wire import Keys, Start, decode, encode
+from dsarsa.common.wire import Keys, Start, encode
 from dsarsa.deploy.compose import run_once
 from dsarsa.slave.arrivals import AckTracker, DelayEstimate, Tables, arrival_outcomes
 from dsarsa.slave.bank import LearnerOptions
 from dsarsa.slave.jitter import DSarsaR
 from dsarsa.slave.policies import Policy
 from dsarsa.slave.service import SlaveService
+from tests.conftest import Outbox
 
 
 def learner(n_states=3, n_actions=2, kmax=4, acks=True, **told) -> DSarsaR:
@@ -171,19 +172,11 @@ def test_dsarsa_r_runs_in_process_with_and_without_acks_and_is_reproducible():
         assert set(a.record.predicted_delay) == {8}  # its one slave, named by its bound
 
 
-class _Out:
-    def __init__(self):
-        self.sent: list = []
-
-    def put(self, key, payload):
-        self.sent.append((key, decode(payload, "t-1")))
-
-
 def test_a_slave_drops_an_ack_no_honest_link_sends_and_learns_the_next_feedback_as_if_none_came():
     """A well-formed Feedback whose ack goes back to a command older than one applied (a
     lie only a stolen master bundle could put on the bus) is dropped and counted as
     refused; the learner learns nothing from it and answers the true next step."""
-    keys, out = Keys("t-1"), _Out()
+    keys, out = Keys("t-1"), Outbox("t-1")
     slave = SlaveService(10, keys, out, logging.getLogger("test-jitter"))
     cfg = RunConfig(world="cliff", delay="3-7", algo="dsarsa-r", kmax=10, ack=True, steps=50).to_dict()
     slave.handle(keys.start, encode("t-1", 0, Start(7, cfg, (10, 3, 10.0))))

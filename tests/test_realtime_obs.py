@@ -15,6 +15,7 @@ from dsarsa.common.wire import Keys
 from dsarsa.master.context import ENV, Context
 from dsarsa.master.exchange import ObsWait
 from dsarsa.master.options import MasterOptions
+from tests.conftest import NoLink, Outbox
 
 
 class Drops:
@@ -69,19 +70,6 @@ def test_an_observation_older_than_the_awaited_one_is_dropped_as_a_duplicate():
     assert drops.seen[-1] == ("duplicate", "observation 0/4, expected 0/5") and w.obs is None
 
 
-class _Out:
-    def __init__(self):
-        self.sent: list = []
-
-    def put(self, key, payload):
-        self.sent.append((key, payload))
-
-
-class _Rx:
-    def set_link(self, *args):
-        pass
-
-
 def _real_time_env(steps: int):
     """(keys, outbox, env service) on 10 ms ticks, its cliff episode of `steps` begun."""
     from dsarsa.common.link import Latency
@@ -90,8 +78,8 @@ def _real_time_env(steps: int):
     from dsarsa.envsvc.service import EnvService
 
     cfg = RunConfig(world="cliff", delay="0", algo="dsarsa-k", k=2, steps=steps).resolve()
-    keys, out = Keys("t-1"), _Out()
-    env = EnvService(keys, out, _Rx(), 10.0, Latency())
+    keys, out = Keys("t-1"), Outbox()
+    env = EnvService(keys, out, NoLink(), 10.0, Latency())
     sp = world_spaces(cfg)
     env.handle(keys.start, encode("t-1", 0, Start(7, cfg.to_dict(), (sp.n_states, sp.n_actions, sp.r_max))))
     env.handle(keys.episode, encode("t-1", 0, EpisodeStart(0)))

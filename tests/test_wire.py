@@ -40,6 +40,7 @@ from dsarsa.common.wire import (
     encode,
     report_parts,
 )
+from tests.conftest import NoLink, Outbox
 
 RID = "t-1"
 LIM = Limits(n_states=40, n_actions=4, kmax=15)
@@ -297,19 +298,6 @@ def test_fast_step_path_takes_every_well_formed_step_message(body):
 
 
 # -- the control half the env and slaves share (ControlRole) -----------------------------
-class _Out:
-    def __init__(self):
-        self.sent = []
-
-    def put(self, key, payload):
-        self.sent.append((key, decode(payload, RID)))
-
-
-class _Rx:
-    def set_link(self, *args):
-        pass
-
-
 def _roles():
     import logging
 
@@ -317,11 +305,11 @@ def _roles():
     from dsarsa.slave.service import SlaveService
 
     keys, log = Keys(RID), logging.getLogger("test-control")
-    slave_out, env_out = _Out(), _Out()
+    slave_out, env_out = Outbox(RID), Outbox(RID)
     roles = [
         (SlaveService(3, keys, slave_out, log), slave_out, "slave/3", ("slave", 3)),
         (
-            EnvService(keys, env_out, _Rx(), 0.0, __import__("dsarsa.common.link").common.link.Latency()),
+            EnvService(keys, env_out, NoLink(), 0.0, __import__("dsarsa.common.link").common.link.Latency()),
             env_out,
             "env",
             ("env", 0),
