@@ -18,8 +18,8 @@ from dsarsa.deploy.repro import rules
 from dsarsa.deploy.repro.rules import PAPER_BAND, PAPER_FIRST_EPISODE, PAPER_SETTLE_STEPS, as_good
 from dsarsa.deploy.repro.specs import (
     ALGO_NAMES,
+    RANDOM_ABLATIONS,
     RANDOM_DELAYS,
-    RANDOM_GREEDIER_KEY,
     WORLD_NAMES,
     WORLD_SHORT,
     initial_delay,
@@ -1002,7 +1002,7 @@ def _random_table(v: _View, figs: Sequence[str]) -> list[str]:
 
 
 def _random(v: _View, rel: str) -> str:
-    keys = [k for k in v.f if k.startswith("random-") and k != RANDOM_GREEDIER_KEY]
+    keys = [k for k in v.f if k.startswith("random-") and k not in RANDOM_ABLATIONS]
     worlds = list(dict.fromkeys(v.setting(k, "x")["world"] for k in keys))
     delays = list(dict.fromkeys(v.setting(k, "x")["delay"] for k in keys))
     risk = "; ".join(
@@ -1037,13 +1037,16 @@ def _random(v: _View, rel: str) -> str:
         f"is sent. For two consecutive commands not blocked by older ones: {risk}. On the cliff, a RIGHT "
         "from the state below the top falls off whenever it is held two steps, so a learner that cannot "
         "know the next command's delay either takes that risk or waits below the top; the diagnostic, "
-        "told both arrivals, never has to. Hypothesis, which the last table tests: what remains between "
-        "the diagnostic and the reference is the exploration, since every learner keeps its policy and a "
-        "random command held for several steps costs several steps.",
+        "told both arrivals, never has to. Two hypotheses for what remains between the diagnostic and the "
+        "reference, which the last two tables test: the exploration, since every learner keeps its policy "
+        "and a random command held for several steps costs several steps; and the discount, since with "
+        "the paper's γ a learner weighs a fall on a hold's second step at γ of its cost and the climb "
+        "back at γ² and less, so a RIGHT below the top is worth nearly as much to it as waiting.",
         "",
     ]
-    if v.has(RANDOM_GREEDIER_KEY):
-        g = RANDOM_GREEDIER_KEY
+    for g, change in RANDOM_ABLATIONS.items():
+        if not v.has(g):
+            continue
         metric = v.metric(g)
         rows = [[v.label(g, cid), _m(v.c(g, cid)[metric], 2)] for cid in v.ids(g)]
         rows.append(
@@ -1052,10 +1055,12 @@ def _random(v: _View, rel: str) -> str:
                 _gap(_mean(v.c(g, "r-ack")[metric]), _mean(v.c(g, "x")[metric]), _mean(v.c(g, "reference")[metric])),
             ]
         )
+        st = v.setting(g, "x")
+        what = _policy(st["policy"]) if "policy" in change else f"γ = {st['gamma']:g} (the paper's policy)"
         out += [
             f"### {v.f[g]['title'].split(': ', 1)[1]}",
             "",
-            f"The same cliff comparison with every learner on {_policy(v.setting(g, 'x')['policy'])}: "
+            f"The same cliff comparison with every learner on {what}: "
             "reward per step, whole run (mean ± sd over runs).",
             "",
             _table(["learner", "reward per step"], rows),

@@ -37,7 +37,14 @@ RANDOM_DELAYS = {"uniform": "3-7", "peaked": "3:0.1,4:0.2,5:0.4,6:0.2,7:0.1"}
 #: Its learners' bound, the delays dsarsa-k is told (the mode: for the uniform every
 #: delay is one, and we take the middle; and the maximum), and the constant reference.
 RANDOM_KMAX, RANDOM_MODE, RANDOM_MAX, RANDOM_REFERENCE = 10, 5, 7, "5"
+#: Two ablations of the cliff comparison under the uniform delay, each changing one
+#: setting on every learner: a greedier policy, and a discount that looks further ahead.
 RANDOM_GREEDIER, RANDOM_GREEDIER_KEY = "softmax:1", "random-cliff-uniform-softmax1"
+RANDOM_FARSIGHTED, RANDOM_FARSIGHTED_KEY = 0.8, "random-cliff-uniform-gamma0.8"
+RANDOM_ABLATIONS: dict[str, dict[str, object]] = {
+    RANDOM_GREEDIER_KEY: {"policy": RANDOM_GREEDIER},
+    RANDOM_FARSIGHTED_KEY: {"gamma": RANDOM_FARSIGHTED},
+}
 
 
 @dataclass(frozen=True)
@@ -268,28 +275,32 @@ def _random_table() -> tuple[Figure, ...]:
                     ),
                 )
             )
-    # The same comparison under a greedier policy on every learner: how much of the gap is
-    # the paper's exploration (softmax β = 0.2 on the cliff) meeting commands held long.
-    greedier = {"policy": RANDOM_GREEDIER, "delay": RANDOM_DELAYS["uniform"]}
-    figs.append(
-        Figure(
-            RANDOM_GREEDIER_KEY,
-            f"Beyond the paper: delay uniform {RANDOM_DELAYS['uniform']} on the cliff edge, "
-            f"every learner {RANDOM_GREEDIER}",
-            "cliff",
-            "steps",
-            (
-                Curve("r-ack", "dSARSA(λ)R with acks", {**r, **greedier, "ack": True}),
-                Curve("r", "dSARSA(λ)R without acks", {**r, **greedier}),
-                Curve("x", f"dSARSA(λ)X (kmax={RANDOM_KMAX})", {"algo": "dsarsa-x", "kmax": RANDOM_KMAX, **greedier}),
-                Curve(
-                    "reference",
-                    f"dSARSA(λ)k, constant delay {RANDOM_REFERENCE}",
-                    {"algo": "dsarsa-k", "delay": RANDOM_REFERENCE, "policy": RANDOM_GREEDIER},
+    # The same comparison with one setting changed on every learner: a greedier policy (how
+    # much of the gap is the paper's exploration, softmax β = 0.2 on the cliff, meeting
+    # commands held long), and γ = 0.8 (how much is the paper's γ = 0.2, which weighs a
+    # fall on a hold's second step at a fifth of its cost).
+    for key, change in RANDOM_ABLATIONS.items():
+        ((name, value),) = change.items()
+        what = value if name == "policy" else f"γ = {value}"
+        ab = {**change, "delay": RANDOM_DELAYS["uniform"]}
+        figs.append(
+            Figure(
+                key,
+                f"Beyond the paper: delay uniform {RANDOM_DELAYS['uniform']} on the cliff edge, every learner {what}",
+                "cliff",
+                "steps",
+                (
+                    Curve("r-ack", "dSARSA(λ)R with acks", {**r, **ab, "ack": True}),
+                    Curve("r", "dSARSA(λ)R without acks", {**r, **ab}),
+                    Curve("x", f"dSARSA(λ)X (kmax={RANDOM_KMAX})", {"algo": "dsarsa-x", "kmax": RANDOM_KMAX, **ab}),
+                    Curve(
+                        "reference",
+                        f"dSARSA(λ)k, constant delay {RANDOM_REFERENCE}",
+                        {"algo": "dsarsa-k", "delay": RANDOM_REFERENCE, **change},
+                    ),
                 ),
-            ),
+            )
         )
-    )
     return tuple(figs)
 
 
