@@ -109,6 +109,8 @@ class MasterProtocol:
         self._run_t0 = 0.0
         self._elapsed = 0.0
         self._t_obs = 0.0  # when the observation the next command answers came
+        self._t_cmd: float | None = None  # when the run's last command was sent
+        self._longest = 0.0  # the run's longest time between two commands sent
         self._now = 0.0
 
     # -- the shell's side ---------------------------------------------------------------
@@ -311,6 +313,7 @@ class MasterProtocol:
         self._run_t0 = ctx.last_heard = now
         self.participants = [] if resume is None or resume.parts is None else resume.parts
         self.decision = deque(maxlen=DECISIONS)
+        self._t_cmd, self._longest = None, 0.0
         self.early.clear()
         observers = [self._track] if journal is None else [journal.step, self._track]
         request: Command | EpisodeStart | Finished
@@ -347,6 +350,9 @@ class MasterProtocol:
         if type(request) is Command:
             ctx.send(ctx.keys.cmd, request)  # line 8
             self.decision.append(now - self._t_obs)
+            if self._t_cmd is not None:
+                self._longest = max(self._longest, now - self._t_cmd)
+            self._t_cmd = now
         elif type(request) is EpisodeStart:
             if self.journal is not None:
                 self.journal.episode(request.episode)
@@ -391,6 +397,7 @@ class MasterProtocol:
                 "decision_ms": {
                     q: float(np.percentile(decision, int(q[1:]))) * 1000 if decision else None for q in ("p50", "p99")
                 },
+                "longest_step_ms": self._longest * 1000,
                 "slave_faults": self.demotion.as_json(),
             }
         )

@@ -296,6 +296,28 @@ def test_each_kind_of_lost_step_message_is_resent(what):
     assert clock.now == pytest.approx(0.25)
 
 
+@pytest.mark.parametrize("what", ["none", "cmd", "obs", "feedback", "proposal"])
+def test_the_longest_step_of_a_run_is_what_a_lost_step_message_cost_it(what):
+    """On the fake clock a step takes no time unless it waits: one lost message mid-run
+    makes one step wait a resend_ms, and `longest_step_ms` says so."""
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=30, runs=1).resolve()
+    keys = Keys(RID)
+    target = {"cmd": keys.cmd, "obs": keys.obs, "feedback": keys.feedback, "proposal": keys.proposal(1)}.get(what)
+    seen: list[int] = []
+
+    def lose(key: str, n: int) -> bool:
+        if key == target:
+            seen.append(n)
+            return len(seen) == 10  # the tenth of its kind, well inside the run
+        return False
+
+    svc, bus, clock = wire(cfg, 0.0, lose=lose)
+    output, extra = svc.run()
+    assert bus.lost == (what != "none")
+    assert extra["longest_step_ms"] == pytest.approx(0.0 if what == "none" else 250.0)
+    assert standard(output.record) == standard(run_once(cfg, 0).record)
+
+
 def test_duplicates_of_a_resend_are_not_counted_as_hostile_drops():
     cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=3, delay="1", steps=200, runs=1).resolve()
     svc, bus, _ = wire(cfg, 0.1, seed=5)

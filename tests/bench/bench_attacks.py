@@ -18,7 +18,9 @@ run's own slave-1 bundle:
 
 The tries alternate the attacks' order. One row per attack: tries, status 0, runs equal
 to `dsarsa run`'s (computed here), the median wall time and its ratio to the unattacked
-median, router restarts the master asked for, and runs in which a role lost its token.
+median, the longest time between two steps of a try (the master's `longest_step_ms`,
+median and range over the tries), router restarts the master asked for, and runs in which
+a role lost its token.
 """
 
 from __future__ import annotations
@@ -91,9 +93,11 @@ def one(flags: list[str], plan, insecure: bool, tmp: Path, name: str) -> dict:
         attacker.wait(120)
     data = json.loads(out.read_text()) if out.exists() else None
     events = data["distributed"]["events"] if data else []
+    longest = [r.get("longest_step_ms") for r in data["runs"]] if data else []
     return {
         "rc": rc,
         "wall": wall,
+        "longest": max((v for v in longest if isinstance(v, (int, float))), default=None),
         "runs": standard(data) if data else None,
         "restarts": sum("restart the router" in e for e in events),
         "lost": any("lost (token gone)" in e for e in events),
@@ -123,20 +127,26 @@ def main() -> int:
                 r = one(flags, plan, insecure, Path(tmp), f"{n.replace(' ', '_').replace('+', '')}_{i}")
                 got[n].append(r)
                 ok = r["rc"] == 0 and r["runs"] == ref
-                print(f"try {i} {n:<13} rc {r['rc']} equal {ok} wall {r['wall']:.1f} s", flush=True)
+                gap = "?" if r["longest"] is None else f"{r['longest']:,.0f} ms"
+                print(f"try {i} {n:<13} rc {r['rc']} equal {ok} wall {r['wall']:.1f} s longest step {gap}", flush=True)
                 if r["rc"] != 0:
                     print(r["tail"], flush=True)
     base = {False: statistics.median(r["wall"] for r in got["none"])}
     if "tcp none" in got:
         base[True] = statistics.median(r["wall"] for r in got["tcp none"])
     print(f"\n{args.tries} tries each; flags: {' '.join(flags)}")
-    print(f"{'attack':<13} {'rc 0':>5} {'equal':>6} {'wall s':>7} {'/none':>6} {'restarts':>9} {'lost tokens':>12}")
+    print(
+        f"{'attack':<13} {'rc 0':>5} {'equal':>6} {'wall s':>7} {'/none':>6} {'longest ms':>16} "
+        f"{'restarts':>9} {'lost tokens':>12}"
+    )
     for n, rs in got.items():
         wall = statistics.median(r["wall"] for r in rs)
         ok, equal = sum(r["rc"] == 0 for r in rs), sum(r["runs"] == ref for r in rs)
         restarted, lost = sum(r["restarts"] > 0 for r in rs), sum(r["lost"] for r in rs)
         ratio = wall / base[ATTACKS[n][1]]
-        print(f"{n:<13} {ok:>5} {equal:>6} {wall:>7.1f} {ratio:>6.2f} {restarted:>9} {lost:>12}")
+        gaps = sorted(r["longest"] for r in rs if r["longest"] is not None)
+        span = f"{statistics.median(gaps):,.0f} ({gaps[0]:,.0f}-{gaps[-1]:,.0f})" if gaps else "?"
+        print(f"{n:<13} {ok:>5} {equal:>6} {wall:>7.1f} {ratio:>6.2f} {span:>16} {restarted:>9} {lost:>12}")
     return 0
 
 
