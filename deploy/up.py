@@ -644,7 +644,8 @@ def main(args: argparse.Namespace) -> int:
         for ev in dist.get("events", [])[:20]:
             print(f"  event: {ev}")
         if dist.get("error"):
-            print(f"  error: {dist['error']}")
+            again = f"; once the cause is fixed, resume the run: dsarsa up --resume {run_dir}" if args.journal else ""
+            print(f"  error: {dist['error']}{again}")
         print(f"  results: {out}")
         if args.journal:
             where = run_dir if Path(args.journal) == run_dir / JOURNAL_FILE else args.journal

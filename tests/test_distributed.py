@@ -63,7 +63,7 @@ class Up:
     UP_STOP = 60.0
     """Seconds `dsarsa up` gets to stop on SIGTERM (it SIGKILLs its roles 2 x 5 s after)."""
 
-    def __init__(self, tmp: Path, *flags: str, env: dict | None = None):
+    def __init__(self, tmp: Path, *flags: str, env: dict | None = None, preexec=None):
         self.out = tmp / "out.json"
         self.run_dir = tmp / "out.run"
         self.proc = subprocess.Popen(
@@ -74,6 +74,7 @@ class Up:
             text=True,
             start_new_session=True,
             env=None if env is None else {**os.environ, **env},
+            preexec_fn=preexec,
         )
         self.output = Output(self.proc.stdout)
         self.lines = self.output.lines
@@ -144,8 +145,8 @@ class Up:
 def up(tmp_path):
     started: list[Up] = []
 
-    def start(*flags: str, env: dict | None = None) -> Up:
-        u = Up(tmp_path, *flags, env=env)
+    def start(*flags: str, env: dict | None = None, preexec=None) -> Up:
+        u = Up(tmp_path, *flags, env=env, preexec=preexec)
         started.append(u)
         return u
 
@@ -596,6 +597,37 @@ def test_a_whole_tree_killed_mid_run_is_resumed_and_the_runs_equal_run(up, tmp_p
         [sys.executable, "-m", "dsarsa.deploy.cli", "replay", str(u.run_dir)], capture_output=True, text=True, cwd=ROOT
     )
     assert check.returncode == 0, check.stdout + check.stderr
+
+
+def test_a_journal_that_cannot_grow_ends_the_run_in_one_line_and_its_resume_equals_run(up):
+    """Every process of the run may write files of at most `cap` bytes (RLIMIT_FSIZE: to
+    the journal, a full disk, its next write fails with EFBIG). `dsarsa up` ends with one
+    error line naming the journal, the reason and how to resume, the journal is
+    whole, no temporary file is left, and `dsarsa up --resume` without the cap finishes
+    the batch equal to `dsarsa run`."""
+    import resource
+
+    cap = 48 * 1024  # the journal's size at about step 300 of run 0: the cap is met mid-run
+
+    def small_disk() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (cap, cap))
+
+    u = up(*FAULT, "--progress-every", "250", preexec=small_disk)
+    rc, data = u.finish()
+    text = "".join(u.lines)
+    assert rc == 1, u.dump()
+    journal = u.run_dir / "journal.dsj"
+    said = [ln for ln in u.lines if "error:" in ln]
+    assert len(said) == 1, text
+    assert f"journal {journal}: cannot write (File too large)" in said[0], said[0]
+    assert f"resume the run: dsarsa up --resume {u.run_dir}" in said[0], said[0]
+    assert "Traceback" not in text and "Traceback" not in (u.run_dir / "master.log").read_text()
+    assert journal.stat().st_size <= cap
+    assert not [p.name for p in [*u.run_dir.iterdir(), *u.out.parent.iterdir()] if ".tmp" in p.name]
+    r = up("--resume", str(u.run_dir))
+    rc, data = r.finish()
+    assert rc == 0, r.dump()
+    assert standard(data) == standard(reference(*FAULT)), r.dump()
 
 
 class Hosts:
