@@ -107,6 +107,7 @@ class MasterProtocol:
         self.intake: DelayedIntake | None = None  # --link-latency on the env's observations
         self._resumed_run = False
         self._run_t0 = 0.0
+        self._steps0 = 0  # the run's steps already taken when this master began it (a resume)
         self._elapsed = 0.0
         self._t_obs = 0.0  # when the observation the next command answers came
         self._t_cmd: float | None = None  # when the run's last command was sent
@@ -311,6 +312,7 @@ class MasterProtocol:
         latency = self.opts.link_latency
         self.intake = DelayedIntake(latency, generator(ctx.run_seed, "link", 1)) if latency.active else None
         self._run_t0 = ctx.last_heard = now
+        self._steps0 = core.steps
         self.participants = [] if resume is None or resume.parts is None else resume.parts
         self.decision = deque(maxlen=DECISIONS)
         self._t_cmd, self._longest = None, 0.0
@@ -393,7 +395,7 @@ class MasterProtocol:
                 "command_steps": rep.command_steps,
                 "applied_steps": rep.applied_steps,
                 "env_drops": rep.drops,
-                "steps_per_s": core.steps / max(self._elapsed, 1e-9),
+                "steps_per_s": (core.steps - self._steps0) / max(self._elapsed, 1e-9),
                 "decision_ms": {
                     q: float(np.percentile(decision, int(q[1:]))) * 1000 if decision else None for q in ("p50", "p99")
                 },
@@ -413,7 +415,7 @@ class MasterProtocol:
         assert core is not None, "progress is of a run under way"
         recent = core.record.predicted_delay[-200:]
         est = Counter(recent).most_common(1)[0][0] if recent else -1
-        rate = core.steps / max(now - self._run_t0, 1e-9)
+        rate = (core.steps - self._steps0) / max(now - self._run_t0, 1e-9)
         slow = len(self.demotion.demoted) if self.demotion is not None else 0
         demoted = f" ({slow} not waited for)" if slow else ""
         ctx.say(

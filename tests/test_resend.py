@@ -714,6 +714,27 @@ def test_a_killed_master_resumes_from_the_journal_and_the_batch_is_exact(survivo
     assert any("resumed from the journal at step 100" in e for e in svc2.events), svc2.events
 
 
+def test_a_resumed_run_reports_the_steps_per_second_of_the_steps_it_ran(tmp_path):
+    """Killed at the 200th command of 300, resumed: the rate counts only the steps the new
+    master took (one lost observation makes them take 0.25 s on the fake clock)."""
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=300, runs=1).resolve()
+    keys = Keys(RID)
+    journal = tmp_path / "j.dsj"
+    svc, bus, _ = wire(cfg, 0.0, journal=journal)
+    _kill_master_at(bus, keys, 200)
+    with pytest.raises(Killed):
+        svc.drive()
+    svc.journal.abandon()
+    bus.deliver = Bus.deliver.__get__(bus)
+    seen: list[int] = []
+    bus.lose = lambda key, n: key == keys.obs and (seen.append(n) or len(seen) == 10)
+    svc2, _, clock = wire(cfg, 0.0, journal=journal, bus=bus, resume=True)
+    done = svc2.resumed.loop.core.steps
+    _, extra = svc2.run()
+    assert 0 < done < 300 and clock.now == pytest.approx(0.25)
+    assert extra["steps_per_s"] == pytest.approx((300 - done) / 0.25)
+
+
 def test_resume_refuses_a_journal_of_another_config(tmp_path):
     cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=100, runs=1).resolve()
     journal = tmp_path / "j.dsj"
