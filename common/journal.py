@@ -426,11 +426,14 @@ class JournalWriter:
 
     A failed write (a full disk) truncates the file back to its last whole record and
     raises JournalError: the journal never holds a torn record while its writer lives.
+    When even that truncation fails, the writer writes nothing more (each write raises
+    JournalError), so the torn tail stays a tail, which a reader cuts.
     """
 
     def __init__(self, fd: int, path: Path, size: int, sync_every: float = SYNC_EVERY):
         self.fd, self.path, self.size = fd, path, size
         self.sync_every = sync_every
+        self.broken: str | None = None  # why the writer writes no more
         self._packb = msgpack.Packer(use_bin_type=True).pack
         self._synced = time.monotonic()
 
@@ -449,20 +452,27 @@ class JournalWriter:
         """An existing journal, for appending: its records are read (a corrupt middle is a
         ConfigError and the file is left as it is) and a torn tail is truncated away."""
         path = Path(path)
-        records, scan = read_all(path)
-        rec = Recovery(records)
-        fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CLOEXEC)
+        try:
+            records, scan = read_all(path)
+            rec = Recovery(records)
+            fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CLOEXEC)
+        except OSError as exc:  # unreadable, read-only, gone
+            raise JournalError(f"journal {path}: cannot open for appending ({exc.strerror or exc})") from None
         try:
             if scan.torn:
                 rec.cut, rec.note = scan.torn, scan.describe()
                 os.ftruncate(fd, scan.end)
                 os.fsync(fd)
-        except BaseException:
+        except BaseException as exc:
             os.close(fd)
+            if isinstance(exc, OSError):
+                raise JournalError(f"journal {path}: cannot cut its torn tail ({exc.strerror or exc})") from None
             raise
         return cls(fd, path, scan.end, sync_every), rec
 
     def _append(self, payload: bytes, sync: bool = False) -> None:
+        if self.broken is not None:
+            raise JournalError(self.broken)
         data = _HEAD.pack(len(payload), zlib.crc32(payload)) + payload
         start, end = self.size, self.size + len(data)
         try:
@@ -470,10 +480,13 @@ class JournalWriter:
             while n < len(data):  # a regular file writes all of it, but for a full disk
                 n += os.write(self.fd, memoryview(data)[n:])
         except BaseException as exc:  # never leave a torn record behind a live writer
-            if os.fstat(self.fd).st_size == end:
-                self.size = end  # whole, then interrupted (SIGTERM): it stays
-            else:
-                os.ftruncate(self.fd, start)
+            try:
+                if os.fstat(self.fd).st_size == end:
+                    self.size = end  # whole, then interrupted (SIGTERM): it stays
+                else:
+                    os.ftruncate(self.fd, start)
+            except OSError as cut:  # a torn record may stay: no record may follow it
+                self.broken = f"journal {self.path}: cannot cut a torn record ({cut.strerror or cut})"
             if isinstance(exc, OSError):
                 raise JournalError(f"journal {self.path}: cannot write ({exc.strerror or exc})") from exc
             raise

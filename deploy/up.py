@@ -490,10 +490,10 @@ def main(args: argparse.Namespace) -> int:
     )
     run_dir = Path(args.run_dir) if args.run_dir else out.with_suffix(".run")
     require(not run_dir.exists() or run_dir.is_dir(), f"--run-dir {str(run_dir)!r} exists and is not a folder")
-    run_dir.mkdir(mode=0o700, parents=True, exist_ok=True)  # logs name the run id and port
     if args.journal is None and not args.no_journal:
         args.journal = str(run_dir / JOURNAL_FILE)  # master_flags passes it on
     try:
+        run_dir.mkdir(mode=0o700, parents=True, exist_ok=True)  # logs name the run id and port
         creds = run_files(args, run_dir, run_id, cfg.slave_ks, local, external_procs, endpoint)
     except OSError as exc:  # a full disk or a read-only folder, before any process starts
         raise ConfigError(f"--run-dir {str(run_dir)!r} cannot be written ({exc.strerror or exc})") from None
@@ -503,6 +503,7 @@ def main(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     role = ["--run-id", run_id, "--connect", endpoint]
     failed: dict[str, int] = {}
+    said = None  # the master's last line of its own, as it came on its stdout
     try:
         router = fleet.start(
             "router", ["router", "--run-id", run_id, "--listen", endpoint, *creds["router"]], stdout=subprocess.PIPE
@@ -575,7 +576,9 @@ def main(args: argparse.Namespace) -> int:
                 time.sleep(0.1)
             else:
                 line = _read_line(master, 0.1 if due else 0.5)
-            if line:
+            if line and line.startswith("dsarsa master: "):  # why it ended: said once, below
+                said = line.rstrip().removeprefix("dsarsa master: ")
+            elif line:
                 print(f"  {line.rstrip()}", flush=True)
                 asked = re.fullmatch(r"restart slave (\d+)", line.strip())
                 if asked and int(asked[1]) in host:  # silent past --slave-timeout: kill its process
@@ -625,16 +628,13 @@ def main(args: argparse.Namespace) -> int:
     finally:
         fleet.close()
     data = read_own_results(out, run_id)
+    said = said or master_said(run_dir / "master.log")
+    if said is not None:  # its own resume hint is given here with the run's folder
+        said = said.split("; the journal ")[0].split("; resume it with ")[0]
+    why = said or f"see {run_dir}/master.log"
+    again = f"; once the cause is fixed, resume the run: dsarsa up --resume {run_dir}" if args.journal else ""
     if data is None:
-        said = master_said(run_dir / "master.log")
-        if said is not None:  # its own resume hint is given here with the run's folder
-            said = said.split("; the journal ")[0].split("; resume it with ")[0]
-        print(
-            f"dsarsa up: the master wrote no results for run {run_id}: "
-            + (said or f"see {run_dir}/master.log")
-            + (f"; once the cause is fixed, resume the run: dsarsa up --resume {run_dir}" if args.journal else ""),
-            file=sys.stderr,
-        )
+        print(f"dsarsa up: the master wrote no results for run {run_id}: {why}{again}", file=sys.stderr)
         failed.setdefault("master", -1)
     else:
         print(summary(data, time.perf_counter() - t0, defaulted(args)))
@@ -644,8 +644,9 @@ def main(args: argparse.Namespace) -> int:
         for ev in dist.get("events", [])[:20]:
             print(f"  event: {ev}")
         if dist.get("error"):
-            again = f"; once the cause is fixed, resume the run: dsarsa up --resume {run_dir}" if args.journal else ""
             print(f"  error: {dist['error']}{again}")
+        elif "master" in failed:  # the results on disk are of its last finished run
+            print(f"dsarsa up: the master ended with status {failed['master']}: {why}{again}", file=sys.stderr)
         print(f"  results: {out}")
         if args.journal:
             where = run_dir if Path(args.journal) == run_dir / JOURNAL_FILE else args.journal

@@ -8,7 +8,7 @@ import logging
 
 from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import ConfigError, require
-from dsarsa.common.journal import JournalWriter
+from dsarsa.common.journal import JournalError, JournalWriter
 from dsarsa.master.options import MasterOptions
 from dsarsa.master.outputs import experienced
 from dsarsa.master.replay import STANDARD, DeriveEnv, Replayer
@@ -24,7 +24,10 @@ def resume(cfg: RunConfig, opts: MasterOptions, run_id: str, env_replay: DeriveE
     taken from the results file when it holds that run."""
     if opts.journal is None or not opts.journal.is_file():
         raise ConfigError(f"--resume: no journal at {opts.journal} to resume from")
-    journal, recovery = JournalWriter.open_append(opts.journal)
+    try:
+        journal, recovery = JournalWriter.open_append(opts.journal)
+    except JournalError as exc:
+        raise ConfigError(f"--resume: {exc}") from None
     if recovery.cut:
         log.warning("%s: cut", recovery.note)
     try:

@@ -9,6 +9,7 @@ after every finished run and at the end.
 from __future__ import annotations
 
 import signal
+import sys
 import time
 from functools import partial
 
@@ -151,7 +152,7 @@ def serve(
             proto.begin(time.monotonic())
             drive(proto, inbox, out, lambda: write_results(cfg, path, proto), Stdout())
         finally:
-            unwritten = None
+            unwritten = unclosed = None
             try:
                 write_results(cfg, path, proto)
             except ResultsError as exc:
@@ -161,27 +162,47 @@ def serve(
                     journal.close(proto.error)
                 except JournalError as exc:
                     log.error("%s", exc)
+                    unclosed = str(exc)
             token.undeclare()
             inbox.close()
             out.close()
-    return ending(proto, path, opts.journal, unwritten)
+    return ending(proto, path, opts.journal, unwritten, unclosed)
 
 
-def ending(proto: MasterProtocol, path, journal, unwritten: str | None) -> int:
+def ending(proto: MasterProtocol, path, journal, unwritten: str | None, unclosed: str | None = None) -> int:
     """The master's last line on stderr and its exit status: 0 done, 130 interrupted, 1
     an error. When the results could not be written (`unwritten`), the line says so and
-    how to resume from the journal, which holds every step up to the failure."""
+    how to resume from the journal, which holds every step up to the failure. A journal
+    whose close record could not be written (`unclosed`) is an error too; its records
+    before it stay whole."""
     n, error = len(proto.outputs), proto.error
+    if unclosed is not None and unwritten is None and error is None:
+        last_words(f"dsarsa master: error: {unclosed}; the batch is done and its results are whole in {path}")
+        return 1
+    if unclosed is not None and error is not None and unclosed != error:
+        error = f"{error}; {unclosed}"
     if unwritten is not None:
         again = f"; the journal {journal} holds the batch: resume it with dsarsa up --resume" if journal else ""
         why = unwritten if error in (None, unwritten) else f"{error}; {unwritten}"
-        say(f"dsarsa master: error: {why}{again}")
+        last_words(f"dsarsa master: error: {why}{again}")
         return 1
     if error is None:
         return 0
     if error.startswith("interrupted"):
-        say(f"dsarsa master: interrupted; wrote {n} finished run(s) and the partial one to {path}")
+        last_words(f"dsarsa master: interrupted; wrote {n} finished run(s) and the partial one to {path}")
         return 130
     again = "; resume it with dsarsa up --resume" if journal else ""
-    say(f"dsarsa master: error: {error}; wrote {n} finished run(s) to {path}{again}")
+    last_words(f"dsarsa master: error: {error}; wrote {n} finished run(s) to {path}{again}")
     return 1
+
+
+def last_words(line: str) -> None:
+    """The master's last line: on stderr (its log under dsarsa up), and on stdout when that
+    is not a terminal (dsarsa up's pipe), so that dsarsa up has it even when the log's disk
+    is full."""
+    say(line)
+    try:
+        if not sys.stdout.isatty():
+            print(line, flush=True)
+    except (OSError, ValueError):  # the reader is gone, or stdout is closed
+        pass

@@ -599,7 +599,8 @@ def test_a_whole_tree_killed_mid_run_is_resumed_and_the_runs_equal_run(up, tmp_p
     assert check.returncode == 0, check.stdout + check.stderr
 
 
-def test_a_journal_that_cannot_grow_ends_the_run_in_one_line_and_its_resume_equals_run(up):
+@pytest.mark.parametrize("cap_kib", [48, 170])  # met in run 0 (no run written yet), and in run 1
+def test_a_journal_that_cannot_grow_ends_the_run_in_one_line_and_its_resume_equals_run(up, cap_kib):
     """Every process of the run may write files of at most `cap` bytes (RLIMIT_FSIZE: to
     the journal, a full disk, its next write fails with EFBIG). `dsarsa up` ends with one
     error line naming the journal, the reason and how to resume, the journal is
@@ -607,7 +608,7 @@ def test_a_journal_that_cannot_grow_ends_the_run_in_one_line_and_its_resume_equa
     the batch equal to `dsarsa run`."""
     import resource
 
-    cap = 48 * 1024  # the journal's size at about step 300 of run 0: the cap is met mid-run
+    cap = cap_kib * 1024  # the journal holds about 134 bytes a step: 48 KiB near step 350
 
     def small_disk() -> None:
         resource.setrlimit(resource.RLIMIT_FSIZE, (cap, cap))
@@ -624,6 +625,26 @@ def test_a_journal_that_cannot_grow_ends_the_run_in_one_line_and_its_resume_equa
     assert "Traceback" not in text and "Traceback" not in (u.run_dir / "master.log").read_text()
     assert journal.stat().st_size <= cap
     assert not [p.name for p in [*u.run_dir.iterdir(), *u.out.parent.iterdir()] if ".tmp" in p.name]
+    r = up("--resume", str(u.run_dir))
+    rc, data = r.finish()
+    assert rc == 0, r.dump()
+    assert standard(data) == standard(reference(*FAULT)), r.dump()
+
+
+def test_a_master_lost_for_good_after_a_finished_run_is_said_with_how_to_resume(up):
+    """The master is SIGKILLed in run 1 with no restart left (--max-restarts 0): the
+    results on disk are run 0's, with no error in them, so `dsarsa up` itself says the
+    master ended and how to resume, and the resume equals `dsarsa run`."""
+    u = up(*FAULT, "--progress-every", "250", "--max-restarts", "0")
+    u.wait_for("run 1 step 250 ")
+    os.kill(u.pids()["master"], signal.SIGKILL)
+    rc, data = u.finish()
+    assert rc == 1 and data is not None and len(data["runs"]) == 1 and data["incomplete"], u.dump()
+    said = [ln for ln in u.lines if "the master ended" in ln]
+    assert said == [
+        f"dsarsa up: the master ended with status -9: see {u.run_dir}/master.log; "
+        f"once the cause is fixed, resume the run: dsarsa up --resume {u.run_dir}\n"
+    ], "".join(u.lines)
     r = up("--resume", str(u.run_dir))
     rc, data = r.finish()
     assert rc == 0, r.dump()

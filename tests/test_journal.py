@@ -249,6 +249,52 @@ def test_a_failed_write_leaves_no_torn_record_behind(tmp_path, monkeypatch):
     assert J.read_all(path)[0] == [header(), J.RunBegin(0, 0), J.EpisodeBegin(0), J.Close(None)]
 
 
+def test_a_torn_record_that_cannot_be_cut_stops_the_writer_so_it_stays_a_tail(tmp_path, monkeypatch):
+    """The write fails half-way and so does the truncation: no record may follow the torn
+    one (it would become a corrupt middle), so every later write, the close record
+    included, is refused, and a reader cuts the torn tail."""
+    path = tmp_path / "j.dsj"
+    w = J.JournalWriter.create(path, header())
+    w.write(J.RunBegin(0, 0))
+    real = os.write
+
+    def half_then_full(fd, data):
+        if fd != w.fd:
+            return real(fd, data)
+        real(fd, bytes(data)[: len(data) // 2])
+        raise OSError(28, "No space left on device")
+
+    def no_cut(fd, size):
+        raise OSError(5, "Input/output error")
+
+    monkeypatch.setattr(J.os, "write", half_then_full)
+    monkeypatch.setattr(J.os, "ftruncate", no_cut)
+    with pytest.raises(J.JournalError, match="cannot write \\(No space left on device\\)"):
+        w.write(J.EpisodeBegin(0))
+    monkeypatch.undo()
+    torn = path.stat().st_size
+    with pytest.raises(J.JournalError, match="cannot cut a torn record \\(Input/output error\\)"):
+        w.close()
+    assert path.stat().st_size == torn  # nothing followed the torn record
+    records, scan = J.read_all(path)
+    assert records == [header(), J.RunBegin(0, 0)] and scan.torn
+
+
+def test_a_journal_that_cannot_be_opened_for_appending_is_one_journal_error(tmp_path, monkeypatch):
+    path = tmp_path / "j.dsj"
+    J.JournalWriter.create(path, header()).close()
+    real = os.open
+
+    def read_only(p, flags, *args):
+        if flags & os.O_WRONLY:
+            raise OSError(30, "Read-only file system")
+        return real(p, flags, *args)
+
+    monkeypatch.setattr(J.os, "open", read_only)
+    with pytest.raises(J.JournalError, match=f"journal {path}: cannot open for appending \\(Read-only file system\\)"):
+        J.JournalWriter.open_append(path)
+
+
 def test_the_header_records_the_code_and_a_journal_without_it_still_reads(tmp_path):
     path = tmp_path / "j.dsj"
     J.JournalWriter.create(path, J.Header("new", {}, 0)).close()

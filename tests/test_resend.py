@@ -845,10 +845,12 @@ def test_a_results_file_that_cannot_be_written_is_one_line_and_the_batch_ends_wi
     proto = svc.proto
     out = tmp_path / "a.json"
 
-    def full(path, payload):
+    from dsarsa.common import fileio
+
+    def full(*args, **kwargs):  # the temporary file is written; its rename finds the disk full
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(service, "write_json", full)
+    monkeypatch.setattr(fileio.os, "replace", full)
     with pytest.raises(service.ResultsError, match=f"cannot write the results to {out} \\(No space left on device\\)"):
         service.write_results(cfg, out, proto)
 
@@ -864,6 +866,19 @@ def test_a_results_file_that_cannot_be_written_is_one_line_and_the_batch_ends_wi
     err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("dsarsa master:")]
     assert status == 1 and len(err) == 1
     assert "No space left on device" in err[0] and "resume it with dsarsa up --resume" in err[0]
+
+
+def test_a_close_record_that_cannot_be_written_is_an_error_though_the_results_are_whole(tmp_path, capsys):
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=20, runs=1).resolve()
+    from dsarsa.master import service
+
+    svc, _, _ = wire(cfg, 0.0)
+    svc.run()
+    out = tmp_path / "a.json"
+    why = f"journal {tmp_path / 'j.dsj'}: cannot write (No space left on device)"
+    status = service.ending(svc.proto, out, tmp_path / "j.dsj", None, why)
+    err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("dsarsa master:")]
+    assert status == 1 and err == [f"dsarsa master: error: {why}; the batch is done and its results are whole in {out}"]
 
 
 def _silent_bus(keys: Keys, key: str, first: int, count: float):
