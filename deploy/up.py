@@ -625,6 +625,22 @@ def main(args: argparse.Namespace) -> int:
             fleet.stop(["master"])
         fleet.close()
         return 130
+    except OSError as exc:  # a process cannot be (re)started: its log cannot be opened, or no fork
+        named = f" {exc.filename}" if exc.filename else ""
+        resume = (
+            f"; once the cause is fixed, resume the run: dsarsa up --resume {run_dir}"
+            if args.journal and Path(args.journal).is_file()
+            else ""
+        )
+        print(
+            f"dsarsa up: cannot start a process of the run:{named} ({exc.strerror or exc}){resume}",
+            file=sys.stderr,
+            flush=True,
+        )
+        if "master" in fleet.procs:
+            fleet.stop(["master"])  # it writes what it has
+        fleet.close()
+        return 1
     finally:
         fleet.close()
     data = read_own_results(out, run_id)

@@ -651,6 +651,30 @@ def test_a_master_lost_for_good_after_a_finished_run_is_said_with_how_to_resume(
     assert standard(data) == standard(reference(*FAULT)), r.dump()
 
 
+def test_a_role_that_cannot_be_restarted_ends_up_in_one_line_and_the_resume_equals_run(up):
+    """Slave 2's log is made a folder, then slave 2 is SIGKILLed: `dsarsa up` cannot open
+    its log to restart it, says so in one line with how to resume, stops the master so it
+    writes what it has, and the resume equals `dsarsa run`."""
+    u = up(*FAULT, "--progress-every", "250")
+    u.wait_for("run 0 step 500 ")
+    log_path = u.run_dir / "slave2.log"
+    log_path.rename(u.run_dir / "slave2.old.log")
+    log_path.mkdir()
+    os.kill(u.pids()["slave2"], signal.SIGKILL)
+    rc, _ = u.finish()
+    assert rc == 1, u.dump()
+    said = [ln for ln in u.lines if "cannot start a process" in ln]
+    assert said == [
+        f"dsarsa up: cannot start a process of the run: {log_path} (Is a directory); "
+        f"once the cause is fixed, resume the run: dsarsa up --resume {u.run_dir}\n"
+    ], "".join(u.lines)
+    log_path.rmdir()
+    r = up("--resume", str(u.run_dir))
+    rc, data = r.finish()
+    assert rc == 0, r.dump()
+    assert standard(data) == standard(reference(*FAULT)), r.dump()
+
+
 class Hosts:
     """Separate hosts for slaves: one network namespace per host, joined to this machine by a
     veth pair (10.213.X.1/24 here, 10.213.X.2/24 inside). Traffic stays on those addresses.
