@@ -254,6 +254,12 @@ def test_out_and_run_dir_are_checked_before_any_work(tmp_path, capsys):
         ["up", "--world", "cliff", "--steps", "10", "--run-dir", str(afile), "--out", str(tmp_path / "r.json")], capsys
     )
     assert rc == 2 and "exists and is not a folder" in err, err
+    under = afile / "run"  # its parent is a file: the folder cannot be made
+    rc, _, err = run_cli(
+        ["up", "--world", "cliff", "--steps", "10", "--run-dir", str(under), "--out", str(tmp_path / "r.json")], capsys
+    )
+    assert rc == 2 and err.count("\n") == 1, err
+    assert f"--run-dir {str(under)!r} cannot be written (Not a directory)" in err, err
 
 
 def test_the_summary_of_no_finished_run_says_so():
