@@ -221,6 +221,7 @@ class Collect:
         if ctx.roster.joins != self._joins:  # a slave rejoined: its silence counts from now
             self._joins, self.began = ctx.roster.joins, now
         if self._have_all():  # only a lost slave is awaited
+            self.rejoin.start_again()
             self.deadline = self.wake = now + ctx.resend
             return
         if now < self.deadline:

@@ -73,9 +73,18 @@ class Rejoin:
         """A resend tick: a rejoined slave that has not answered may have lost its Replay
         (publishers drop under congestion), so it is sent again, whole (idempotent: a
         Replay from entry 0 starts a fresh learner)."""
+        self.start_again()
         for k in sorted(self.unconfirmed - set(answered)):
             if k in self.ctx.roster.members:
                 self.replay_to(k, again=True)
+
+    def start_again(self) -> None:
+        """A resend tick: a present slave that was sent Start mid-run and has not answered
+        may have lost the Start or its Ready (a router restarted under them), so Start is
+        sent again (the roles that have it answer from their cache)."""
+        roster = self.ctx.roster
+        if any(("slave", k) in roster.present for k in sorted(roster.rejoining)):
+            self.ctx.send_start()
 
     def replay_env(self, again: bool = False) -> None:
         """The env built its core for this run: send it the run's requests so far, which

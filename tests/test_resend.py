@@ -436,6 +436,51 @@ def test_a_restarted_slave_rejoins_from_the_journal_with_its_exact_state(world, 
     assert _learner_state(new) == _learner_state(twin)
 
 
+@pytest.mark.parametrize("lost", ["start", "ready"])
+def test_a_rejoining_slave_whose_start_or_ready_is_lost_is_started_again(lost, tmp_path):
+    """Slave 2 is restarted at the 250th feedback, and the Start sent to it, or its Ready,
+    is lost (a router restarted under them): the master sends Start again on its resend
+    tick, the slave rejoins within a resend, and the run equals dsarsa run's."""
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=3, delay="2", steps=600, runs=1).resolve()
+    keys = Keys(RID)
+    svc, bus, clock = wire(cfg, 0.0, journal=tmp_path / "j.dsj")
+    n_fb, dropped, original = [0], [], bus.deliver
+
+    class LosesFirstReady:
+        def __init__(self, out):
+            self.out = out
+
+        def put(self, key, payload):
+            if key == keys.ready("slave/2") and not dropped:
+                dropped.append(key)
+                return
+            self.out.put(key, payload)
+
+        def close(self):
+            pass
+
+    def deliver(key, payload):
+        if key == keys.start and lost == "start" and n_fb[0] >= 250 and not dropped:
+            dropped.append(key)
+            return
+        if key == keys.feedback:
+            n_fb[0] += 1
+            if n_fb[0] == 250:
+                bus.to_master.items.append(Received(keys.alive_slave(2), alive=False))
+                out = bus.outbox() if lost == "start" else LosesFirstReady(bus.outbox())
+                bus.slaves = [s for s in bus.slaves if s.k != 2] + [SlaveService(2, keys, out, log)]
+                bus.to_master.items.append(Received(keys.alive_slave(2), alive=True))
+                return
+        original(key, payload)
+
+    bus.deliver = deliver
+    output, _ = svc.run()
+    assert dropped == [keys.start if lost == "start" else keys.ready("slave/2")]
+    assert any("slave 2 rejoined: replayed" in e for e in svc.events), svc.events
+    assert clock.now < 2.0  # a resend or a few, not --rejoin-timeout
+    assert standard(output.record) == standard(run_once(cfg, 0).record)
+
+
 def _kill(bus: Bus, keys: Keys, k: int, at: int) -> None:
     """Slave k's process dies at the at-th feedback, never to return."""
     n_fb, original = [0], bus.deliver
