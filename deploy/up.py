@@ -453,7 +453,53 @@ def load_flags(args: argparse.Namespace) -> None:
     args.run_dir = str(run_dir)
 
 
+class GoneQuiet:
+    """dsarsa up's stdout, which may be a pipe whose reader goes away (`dsarsa up ... |
+    head`): from the first failed write on, nothing more is written there (the stream's
+    descriptor is pointed at /dev/null) and the run goes on."""
+
+    def __init__(self, inner: IO[str]):
+        self.inner, self.gone = inner, False
+
+    def write(self, text: str) -> int:
+        if not self.gone:
+            try:
+                return self.inner.write(text)
+            except OSError:
+                self._lose()
+        return len(text)
+
+    def flush(self) -> None:
+        if not self.gone:
+            try:
+                self.inner.flush()
+            except OSError:
+                self._lose()
+
+    def _lose(self) -> None:
+        self.gone = True
+        try:
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, self.inner.fileno())
+            os.close(null)
+        except (OSError, ValueError):
+            pass
+
+    def __getattr__(self, name: str):
+        return getattr(self.inner, name)
+
+
 def main(args: argparse.Namespace) -> int:
+    stdout = sys.stdout
+    sys.stdout = GoneQuiet(stdout)
+    try:
+        return run_up(args)
+    finally:
+        sys.stdout = stdout
+
+
+def run_up(args: argparse.Namespace) -> int:
+    """`dsarsa up`: check every flag, start the run's processes, watch them, and report."""
     if args.resume:
         load_flags(args)
     require(

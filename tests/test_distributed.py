@@ -675,6 +675,29 @@ def test_a_role_that_cannot_be_restarted_ends_up_in_one_line_and_the_resume_equa
     assert standard(data) == standard(reference(*FAULT)), r.dump()
 
 
+def test_a_reader_that_closes_ups_stdout_costs_the_run_nothing(tmp_path):
+    """`dsarsa up ... | head -1`: the reader of its stdout goes away after the first line.
+    The run goes on to the end, with status 0 and runs equal to `dsarsa run`'s."""
+    out = tmp_path / "out.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dsarsa.deploy.cli", "up", *FAULT, "--progress-every", "100", "--out", str(out)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+    )
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().startswith(b"dsarsa up: run ")
+        proc.stdout.close()  # as head does
+        rc = proc.wait(HANG_CAP)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    err = proc.stderr.read().decode() if proc.stderr else ""
+    assert rc == 0 and "Traceback" not in err, err
+    assert standard(json.loads(out.read_text())) == standard(reference(*FAULT))
+
+
 class Hosts:
     """Separate hosts for slaves: one network namespace per host, joined to this machine by a
     veth pair (10.213.X.1/24 here, 10.213.X.2/24 inside). Traffic stays on those addresses.
