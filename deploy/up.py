@@ -453,6 +453,13 @@ def load_flags(args: argparse.Namespace) -> None:
     args.run_dir = str(run_dir)
 
 
+def resume_hint(args: argparse.Namespace, run_dir: Path) -> str:
+    """How to go on with a run that ended early: its resume command, when it has a journal."""
+    if not (args.journal and Path(args.journal).is_file()):
+        return ""
+    return f"; once the cause is fixed, resume the run: dsarsa up --resume {run_dir}"
+
+
 class GoneQuiet:
     """dsarsa up's stdout, which may be a pipe whose reader goes away (`dsarsa up ... |
     head`): from the first failed write on, nothing more is written there (the stream's
@@ -673,13 +680,8 @@ def run_up(args: argparse.Namespace) -> int:
         return 130
     except OSError as exc:  # a process cannot be (re)started: its log cannot be opened, or no fork
         named = f" {exc.filename}" if exc.filename else ""
-        resume = (
-            f"; once the cause is fixed, resume the run: dsarsa up --resume {run_dir}"
-            if args.journal and Path(args.journal).is_file()
-            else ""
-        )
         print(
-            f"dsarsa up: cannot start a process of the run:{named} ({exc.strerror or exc}){resume}",
+            f"dsarsa up: cannot start a process of the run:{named} ({exc.strerror or exc}){resume_hint(args, run_dir)}",
             file=sys.stderr,
             flush=True,
         )
@@ -694,7 +696,7 @@ def run_up(args: argparse.Namespace) -> int:
     if said is not None:  # its own resume hint is given here with the run's folder
         said = said.split("; the journal ")[0].split("; resume it with ")[0]
     why = said or f"see {run_dir}/master.log"
-    again = f"; once the cause is fixed, resume the run: dsarsa up --resume {run_dir}" if args.journal else ""
+    again = resume_hint(args, run_dir)
     if data is None:
         print(f"dsarsa up: the master wrote no results for run {run_id}: {why}{again}", file=sys.stderr)
         failed.setdefault("master", -1)

@@ -225,20 +225,25 @@ def test_a_garbage_length_is_refused_without_a_large_allocation(tmp_path, length
     assert peak < 1 << 20, peak
 
 
-def test_a_failed_write_leaves_no_torn_record_behind(tmp_path, monkeypatch):
-    path = tmp_path / "j.dsj"
-    w = J.JournalWriter.create(path, header())
-    w.write(J.RunBegin(0, 0))
-    size = path.stat().st_size
+def half_then_full(w):
+    """os.write that writes half of a record of `w`'s journal, then finds the disk full."""
     real = os.write
 
-    def half_then_full(fd, data):
+    def write(fd, data):
         if fd != w.fd:
             return real(fd, data)
         real(fd, bytes(data)[: len(data) // 2])
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(J.os, "write", half_then_full)
+    return write
+
+
+def test_a_failed_write_leaves_no_torn_record_behind(tmp_path, monkeypatch):
+    path = tmp_path / "j.dsj"
+    w = J.JournalWriter.create(path, header())
+    w.write(J.RunBegin(0, 0))
+    size = path.stat().st_size
+    monkeypatch.setattr(J.os, "write", half_then_full(w))
     with pytest.raises(J.JournalError, match="No space left on device"):
         s = step(0)
         w.step(s.feedback, s.proposals, s.proposals[2])
@@ -256,18 +261,11 @@ def test_a_torn_record_that_cannot_be_cut_stops_the_writer_so_it_stays_a_tail(tm
     path = tmp_path / "j.dsj"
     w = J.JournalWriter.create(path, header())
     w.write(J.RunBegin(0, 0))
-    real = os.write
-
-    def half_then_full(fd, data):
-        if fd != w.fd:
-            return real(fd, data)
-        real(fd, bytes(data)[: len(data) // 2])
-        raise OSError(28, "No space left on device")
 
     def no_cut(fd, size):
         raise OSError(5, "Input/output error")
 
-    monkeypatch.setattr(J.os, "write", half_then_full)
+    monkeypatch.setattr(J.os, "write", half_then_full(w))
     monkeypatch.setattr(J.os, "ftruncate", no_cut)
     with pytest.raises(J.JournalError, match="cannot write \\(No space left on device\\)"):
         w.write(J.EpisodeBegin(0))

@@ -725,6 +725,18 @@ def _kill_master_at(bus: Bus, keys: Keys, at: int) -> None:
     bus.deliver = deliver
 
 
+def _master_killed_at(cfg: RunConfig, journal: Path, at: int) -> Bus:
+    """A batch whose master dies at its at-th command, its journal abandoned as a kill
+    leaves it: the bus, with the roles that outlived the master, delivering again."""
+    svc, bus, _ = wire(cfg, 0.0, journal=journal)
+    _kill_master_at(bus, Keys(RID), at)
+    with pytest.raises(Killed):
+        svc.drive()
+    svc.journal.abandon()
+    bus.deliver = Bus.deliver.__get__(bus)
+    return bus
+
+
 @pytest.mark.parametrize("survivors, torn", [(True, False), (False, False), (False, True)])
 def test_a_killed_master_resumes_from_the_journal_and_the_batch_is_exact(survivors, torn, tmp_path):
     """The master dies at the 700th command of a 2-run batch (run 1, its 100th): a new
@@ -734,15 +746,10 @@ def test_a_killed_master_resumes_from_the_journal_and_the_batch_is_exact(survivo
     cfg = RunConfig(world="cliff-noisy", algo="dsarsa-x", kmax=3, delay="3", steps=600, runs=2).resolve()
     keys = Keys(RID)
     journal = tmp_path / "j.dsj"
-    svc, bus, _ = wire(cfg, 0.0, journal=journal)
-    _kill_master_at(bus, keys, 700)
-    with pytest.raises(Killed):
-        svc.drive()
-    svc.journal.abandon()
+    bus = _master_killed_at(cfg, journal, 700)
     if torn:
         with open(journal, "ab") as f:
             f.write(b"\x40\x00\x00\x00garbage")  # a record cut short by the kill
-    bus.deliver = Bus.deliver.__get__(bus)
     if not survivors:
         bus.env = new_env(bus)
         bus.slaves = [SlaveService(k, keys, bus.outbox(), log) for k in cfg.slave_ks]
@@ -765,12 +772,7 @@ def test_a_resumed_run_reports_the_steps_per_second_of_the_steps_it_ran(tmp_path
     cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=2, delay="1", steps=300, runs=1).resolve()
     keys = Keys(RID)
     journal = tmp_path / "j.dsj"
-    svc, bus, _ = wire(cfg, 0.0, journal=journal)
-    _kill_master_at(bus, keys, 200)
-    with pytest.raises(Killed):
-        svc.drive()
-    svc.journal.abandon()
-    bus.deliver = Bus.deliver.__get__(bus)
+    bus = _master_killed_at(cfg, journal, 200)
     seen: list[int] = []
     bus.lose = lambda key, n: key == keys.obs and (seen.append(n) or len(seen) == 10)
     svc2, _, clock = wire(cfg, 0.0, journal=journal, bus=bus, resume=True)
