@@ -238,3 +238,35 @@ def test_interrupt_writes_the_finished_figures_and_an_incomplete_summary(tmp_pat
     assert not report.exists()
     err = capsys.readouterr().err
     assert "interrupted after" in err and "summary.json" in err
+
+
+def test_the_discount_sweep_compares_each_discount_and_each_learner_at_its_best():
+    from dsarsa.deploy.repro.report import _discount_sweep, _View
+    from dsarsa.deploy.repro.specs import RANDOM_ABLATIONS
+
+    # reward per step of r-ack, r, x, reference at each discount
+    table = {0.2: (4.5, 3.8, 4.0, 6.5), 0.5: (5.1, 3.9, 4.1, 8.1), 0.8: (7.5, 4.0, 4.4, 7.0), 0.9: (6.0, 4.1, 4.5, 6.0)}
+    keys = {0.2: "random-cliff-uniform", **{c["gamma"]: k for k, c in RANDOM_ABLATIONS.items() if "gamma" in c}}
+    assert set(keys) == set(table)
+    figures, settings = {}, []
+    for g, key in keys.items():
+        curves = {
+            cid: {"label": cid.upper(), "reward_all": {"mean": m, "sd": 0.1}}
+            for cid, m in zip(("r-ack", "r", "x", "reference"), table[g])
+        }
+        figures[key] = {"kind": "steps", "png": f"{key}.png", "title": f"T: {key}", "curves": curves}
+        settings += [{"figure": key, "id": cid, "gamma": g} for cid in curves]
+    text = "\n".join(_discount_sweep(_View({"figures": figures, "settings": settings}), "."))
+    rows = {line.split(" | ")[0].strip("| "): line for line in text.splitlines() if line.startswith("| ")}
+    assert rows["0.2 (the paper's)"].endswith("| 20% |")  # (4.5 - 4.0) / (6.5 - 4.0)
+    assert rows["0.5"].endswith("| 25% |")  # (5.1 - 4.1) / (8.1 - 4.1)
+    assert rows["0.8"].endswith("| 119% |")  # (7.5 - 4.4) / (7.0 - 4.4)
+    assert rows["0.9"].endswith("| 100% |")
+    # each at its best: r-ack 7.5 (0.8), r 4.1 (0.9), x 4.5 (0.9), reference 8.1 (0.5)
+    assert rows["each learner's best"] == (
+        "| each learner's best | 7.50 (γ 0.8) | 4.10 (γ 0.9) | 4.50 (γ 0.9) | 8.10 (γ 0.5) | 83% |"
+    )  # (7.5 - 4.5) / (8.1 - 4.5)
+    assert text.count("](./random-cliff-uniform-gamma") == 3
+    # without the sweep's figures there is no sweep
+    only = {"random-cliff-uniform": figures["random-cliff-uniform"]}
+    assert _discount_sweep(_View({"figures": only, "settings": settings}), ".") == []

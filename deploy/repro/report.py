@@ -23,6 +23,7 @@ from dsarsa.deploy.repro.specs import (
     WORLD_NAMES,
     WORLD_SHORT,
     initial_delay,
+    random_key,
     switch_id,
 )
 
@@ -956,7 +957,7 @@ def _gap(m: float | None, low: float | None, high: float | None) -> str:
         return "n/a"
     if high <= low:
         return "no gap: dSARSA(λ)X is at or above the reference"
-    return f"{(m - low) / (high - low):.0%}"
+    return f"{(m - low) / (high - low):.0%}".replace("-0%", "0%")
 
 
 def _mean(st: dict | None) -> float | None:
@@ -1045,7 +1046,7 @@ def _random(v: _View, rel: str) -> str:
         "",
     ]
     for g, change in RANDOM_ABLATIONS.items():
-        if not v.has(g):
+        if "policy" not in change or not v.has(g):
             continue
         metric = v.metric(g)
         rows = [[v.label(g, cid), _m(v.c(g, cid)[metric], 2)] for cid in v.ids(g)]
@@ -1055,12 +1056,10 @@ def _random(v: _View, rel: str) -> str:
                 _gap(_mean(v.c(g, "r-ack")[metric]), _mean(v.c(g, "x")[metric]), _mean(v.c(g, "reference")[metric])),
             ]
         )
-        st = v.setting(g, "x")
-        what = _policy(st["policy"]) if "policy" in change else f"γ = {st['gamma']:g} (the paper's policy)"
         out += [
             f"### {v.f[g]['title'].split(': ', 1)[1]}",
             "",
-            f"The same cliff comparison with every learner on {what}: "
+            f"The same cliff comparison with every learner on {_policy(v.setting(g, 'x')['policy'])}: "
             "reward per step, whole run (mean ± sd over runs).",
             "",
             _table(["learner", "reward per step"], rows),
@@ -1068,7 +1067,54 @@ def _random(v: _View, rel: str) -> str:
             f"![{g}]({rel}/{v.f[g]['png']})",
             "",
         ]
+    out += _discount_sweep(v, rel)
     return "\n".join(out)
+
+
+#: The discount sweep's columns: the curves it compares.
+SWEPT = ("r-ack", "r", "x", "reference")
+
+
+def _discount_sweep(v: _View, rel: str) -> list[str]:
+    """The cliff comparison under the uniform delay at each discount of the sweep (its first
+    row is the comparison itself), the gap each discount leaves, and each learner at the
+    discount best for it."""
+    base = random_key("cliff", "uniform")
+    figs = [base, *(g for g, change in RANDOM_ABLATIONS.items() if "gamma" in change)]
+    figs = [f for f in figs if all(c in v.ids(f) and _mean(v.c(f, c)["reward_all"]) is not None for c in SWEPT)]
+    if len(figs) < 2:
+        return []
+    gamma = {f: v.setting(f, "x")["gamma"] for f in figs}
+    mean: dict[tuple[str, str], float] = {(f, c): v.c(f, c)["reward_all"]["mean"] for f in figs for c in SWEPT}
+    head = ["γ", *(v.label(base, c) for c in SWEPT), "gap closed by dSARSA(λ)R with acks"]
+    rows = [
+        [
+            f"{gamma[f]:g}" + (" (the paper's)" if f == base else ""),
+            *(_m(v.c(f, c)["reward_all"], 2) for c in SWEPT),
+            _gap(mean[(f, "r-ack")], mean[(f, "x")], mean[(f, "reference")]),
+        ]
+        for f in figs
+    ]
+    best = {c: max(figs, key=lambda f: mean[(f, c)]) for c in SWEPT}
+    rows.append(
+        [
+            "each learner's best",
+            *(f"{mean[(best[c], c)]:.2f} (γ {gamma[best[c]]:g})" for c in SWEPT),
+            _gap(mean[(best["r-ack"], "r-ack")], mean[(best["x"], "x")], mean[(best["reference"], "reference")]),
+        ]
+    )
+    return [
+        f"### delay uniform {RANDOM_DELAYS['uniform']} on the cliff edge: the discount sweep",
+        "",
+        "The cliff comparison with every learner on each discount (the paper's policy), reward per step, "
+        "whole run (mean ± sd over runs). The last row takes each learner at the discount best for it, "
+        "chosen on the same runs it reports, which favours every learner alike.",
+        "",
+        _table(head, rows),
+        "",
+        *(f"![{f}]({rel}/{v.f[f]['png']})\n" for f in figs[1:]),
+        "",
+    ]
 
 
 def render(summary: dict, rel: str) -> str:

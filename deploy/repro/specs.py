@@ -37,13 +37,14 @@ RANDOM_DELAYS = {"uniform": "3-7", "peaked": "3:0.1,4:0.2,5:0.4,6:0.2,7:0.1"}
 #: Its learners' bound, the delays dsarsa-k is told (the mode: for the uniform every
 #: delay is one, and we take the middle; and the maximum), and the constant reference.
 RANDOM_KMAX, RANDOM_MODE, RANDOM_MAX, RANDOM_REFERENCE = 10, 5, 7, "5"
-#: Two ablations of the cliff comparison under the uniform delay, each changing one
-#: setting on every learner: a greedier policy, and a discount that looks further ahead.
+#: Ablations of the cliff comparison under the uniform delay, each changing one setting on
+#: every learner: a greedier policy, and the discount sweep, whose discounts look further
+#: ahead than the cliff's γ = 0.2 (the comparison itself is the sweep's first row).
 RANDOM_GREEDIER, RANDOM_GREEDIER_KEY = "softmax:1", "random-cliff-uniform-softmax1"
-RANDOM_FARSIGHTED, RANDOM_FARSIGHTED_KEY = 0.8, "random-cliff-uniform-gamma0.8"
+RANDOM_DISCOUNTS = (0.5, 0.8, 0.9)
 RANDOM_ABLATIONS: dict[str, dict[str, object]] = {
     RANDOM_GREEDIER_KEY: {"policy": RANDOM_GREEDIER},
-    RANDOM_FARSIGHTED_KEY: {"gamma": RANDOM_FARSIGHTED},
+    **{f"random-cliff-uniform-gamma{g:g}": {"gamma": g} for g in RANDOM_DISCOUNTS},
 }
 
 
@@ -277,8 +278,8 @@ def _random_table() -> tuple[Figure, ...]:
             )
     # The same comparison with one setting changed on every learner: a greedier policy (how
     # much of the gap is the paper's exploration, softmax β = 0.2 on the cliff, meeting
-    # commands held long), and γ = 0.8 (how much is the paper's γ = 0.2, which weighs a
-    # fall on a hold's second step at a fifth of its cost).
+    # commands held long), and each discount of the sweep (how much is the paper's γ = 0.2,
+    # which weighs a fall on a hold's second step at a fifth of its cost).
     for key, change in RANDOM_ABLATIONS.items():
         ((name, value),) = change.items()
         what = value if name == "policy" else f"γ = {value}"
