@@ -1,7 +1,7 @@
 """Random delays over the bus: the learners in real time on a jittered link.
 
     .venv/bin/python tests/bench/bench_random_tick.py [--runs 3] [--steps 3000] [--seed 0]
-        [--only NAME,...] [--insecure] [--dir DIR] [--json FILE]
+        [--only NAME,...] [--gamma G] [--insecure] [--dir DIR] [--json FILE]
 
 Each row is one `dsarsa up` (secure unless --insecure), on the cliff in real time:
 
@@ -10,7 +10,8 @@ Each row is one `dsarsa up` (secure unless --insecure), on the cliff in real tim
 
 so the control delay is the link's own: each master-env message is held 25 ± 12 ms and
 the env advances every 10 ms with the newest command. The rows without jitter hold every
-message 25 ms. For each row: the exit status, the reward per step (mean ± sd over runs),
+message 25 ms. `--gamma G` gives every learner the discount G (default: the paper's
+cliff γ). For each row: the exit status, the reward per step (mean ± sd over runs),
 the delay the commands met (the results' experienced_delay: its spread, 5th-95th
 percentile, and its mode), the share of steps at which dSARSA(λ)X chose the mode, and the
 wall time. Real time is not reproducible: the same seed gives another run.
@@ -52,7 +53,8 @@ def one_row(args: argparse.Namespace, name: str, folder: Path) -> dict:
     out = folder / f"{name}.json"
     run = f"--world cliff --delay 0 --tick-ms 10 --link-latency-ms {latency} --steps {args.steps} --runs {args.runs}"
     cmd = [args.python, "-m", "dsarsa.deploy.cli", "up", *run.split(), "--seed", str(args.seed), "--out", str(out)]
-    cmd += [*flags, *(["--insecure"] if args.insecure else [])]
+    cmd += [*flags, *(["--gamma", str(args.gamma)] if args.gamma is not None else [])]
+    cmd += ["--insecure"] if args.insecure else []
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True)
     row: dict = {"name": name, "link": latency, "flags": " ".join(flags), "rc": proc.returncode}
@@ -80,6 +82,7 @@ def main() -> int:
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--only", help=f"comma-separated rows of {', '.join(ROWS)}")
+    p.add_argument("--gamma", type=float, help="every learner's discount (default: the paper's)")
     p.add_argument("--insecure", action="store_true")
     p.add_argument("--python", default=sys.executable)
     p.add_argument("--dir", help="where the results go (default: a temporary folder)")
