@@ -130,7 +130,7 @@ class Tables:
     """The arrival chain's numbers for one estimate p, as Python floats: the hazard and
     the CDF of each age, and the hold distribution after each arrival age."""
 
-    __slots__ = ("kmax", "hazard", "cdf", "holds")
+    __slots__ = ("kmax", "hazard", "cdf", "holds", "_moves")
 
     def __init__(self, p: np.ndarray):
         kmax = self.kmax = len(p) - 1
@@ -149,6 +149,8 @@ class Tables:
                 self.holds.append([(1, 1.0)])
             else:
                 self.holds.append([(1 + d - lo, pl[d] / tail) for d in range(lo, kmax + 1) if pl[d] > 0.0])
+        #: step()'s moves by (j - c, last - c), which is all they depend on, relative to c.
+        self._moves: dict[tuple[int, int], tuple[list[tuple[int, float]], float]] = {}
 
     def arrives(self, age: int) -> float:
         """The hazard of the first pending command at `age`."""
@@ -173,6 +175,15 @@ class Tables:
             i += 1
         return out, q
 
+    def moves(self, age: int, span: int) -> tuple[list[tuple[int, float]], float]:
+        """step(j, c, c + span) with j = c + age, its commands given as offsets from c
+        (computed once per estimate: the chain asks for the same few again and again)."""
+        got = self._moves.get((age, span))
+        if got is None:
+            out, q = self.step(age, 0, span)
+            got = self._moves[(age, span)] = (out, q)
+        return got
+
 
 def arrival_outcomes(
     tables: Tables, t: int, newest: int, s: int, act, roll
@@ -185,9 +196,10 @@ def arrival_outcomes(
     prefill, which the model takes as no move, a choice). Returns the outcomes
     (probability, arrival step A_t, predicted state at A_t) in which command t is applied,
     and the probability that it is overtaken on arrival (never applied)."""
-    step = tables.step
+    moves_of = tables.moves
     states: dict[tuple[int, int], float] = {(newest, s): 1.0}
     out: dict[tuple[int, int], float] = {}
+    after: dict[tuple[int, int], int] = {}  # (c, x) -> roll(x, act(c)): the model does not change here
     overtaken = 0.0
     j = t
     while states:
@@ -196,14 +208,20 @@ def arrival_outcomes(
         for (c, x), pr in sorted(states.items()):  # sorted: the sums run in one order
             got = chain.get(c)
             if got is None:
-                got = chain[c] = step(j, c, t)
+                got = chain[c] = moves_of(j - c, t - c)
             moves, beyond = got
             overtaken += pr * beyond  # command t+1 arrived too: t is overtaken
-            for c2, w in moves:
+            for off, w in moves:
+                c2 = c + off
                 if c2 == t:
-                    out[(j, x)] = out.get((j, x), 0.0) + pr * w
+                    key = (j, x)
+                    out[key] = out.get(key, 0.0) + pr * w
                 else:  # the newest arrived (or still the held one) applies at step j
-                    key = (c2, roll(x, act(c2) if c2 >= 0 else None))
+                    key = (c2, x)
+                    y = after.get(key)
+                    if y is None:
+                        y = after[key] = roll(x, act(c2) if c2 >= 0 else None)
+                    key = (c2, y)
                     nxt[key] = nxt.get(key, 0.0) + pr * w
         states = nxt
         j += 1

@@ -306,14 +306,17 @@ class DSarsaR:
         if total <= 0.0:
             return self.Q[S_t * A : S_t * A + A]
         V = [0.0] * A
-        top = tables.kmax + 1
-        chains: dict[tuple[int, int], list[float]] = {}
+        holds_at = tables.holds
+        top = max(holds_at[j - t][-1][0] for _, j, _ in outcomes)  # the longest hold any outcome has
+        chains: dict[int, list[list[float]]] = {}  # x -> each action's hold values
+        hold = self._hold_values
         for w, j, x in outcomes:
-            holds = tables.holds[j - t]
+            holds = holds_at[j - t]
+            of_x = chains.get(x)
+            if of_x is None:
+                of_x = chains[x] = [hold(x, a, top) for a in range(A)]
             for a in range(A):
-                chain = chains.get((x, a))
-                if chain is None:
-                    chain = chains[(x, a)] = self._hold_values(x, a, top)
+                chain = of_x[a]
                 v = 0.0
                 for h, ph in holds:
                     v += ph * chain[h]

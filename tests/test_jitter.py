@@ -78,6 +78,18 @@ def test_one_step_of_the_chain_by_hand():
     assert tables.holds[1] == [(1, 0.5), (2, 0.5)] and tables.holds[2] == [(1, 1.0)]
 
 
+def test_a_chain_step_depends_only_on_the_ages_so_its_moves_are_kept_as_offsets():
+    """moves(j - c, last - c) is step(j, c, last) with each command written as its offset
+    from c, for every c, and asking again returns what was kept."""
+    tables = Tables(np.array([0.05, 0.1, 0.2, 0.3, 0.25, 0.1]))
+    for c in (-1, 0, 3, 17):
+        for age in range(0, 9):
+            for span in range(1, 8):
+                moves, beyond = tables.step(c + age, c, c + span)
+                assert tables.moves(age, span) == ([(i - c, w) for i, w in moves], beyond)
+    assert tables.moves(4, 3) is tables.moves(4, 3)
+
+
 def test_where_and_when_a_command_takes_effect_by_hand():
     """p = (0, 1/2, 1/2), t = 1, nothing arrived by step 0, the state at step 1 is 0, every
     command's action adds 1 to the state and the prefill leaves it.
@@ -211,6 +223,7 @@ def test_a_feed_that_stops_acknowledging_costs_the_same_per_decision_however_lon
     calls = []
     real = Tables.arrived
     monkeypatch.setattr(Tables, "arrived", lambda self, age: calls.append(age) or real(self, age))
+    monkeypatch.setattr(Tables, "moves", lambda self, age, span: self.step(age, 0, span))  # every chain step counted
 
     def cost(steps: int) -> int:
         r = learner(kmax=4)
