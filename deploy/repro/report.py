@@ -1113,7 +1113,6 @@ def _discount_sweep(v: _View, rel: str) -> list[str]:
         _table(head, rows),
         "",
         *(f"![{f}]({rel}/{v.f[f]['png']})\n" for f in figs[1:]),
-        "",
     ]
 
 
