@@ -180,8 +180,7 @@ class Tables:
         (computed once per estimate: the chain asks for the same few again and again)."""
         got = self._moves.get((age, span))
         if got is None:
-            out, q = self.step(age, 0, span)
-            got = self._moves[(age, span)] = (out, q)
+            got = self._moves[(age, span)] = self.step(age, 0, span)
         return got
 
 
