@@ -267,6 +267,8 @@ def test_the_discount_sweep_compares_each_discount_and_each_learner_at_its_best(
         "| each learner's best | 7.50 (γ 0.8) | 4.10 (γ 0.9) | 4.50 (γ 0.9) | 8.10 (γ 0.5) | 83% |"
     )  # (7.5 - 4.5) / (8.1 - 4.5)
     assert text.count("](./random-cliff-uniform-gamma") == 3
-    # without the sweep's figures there is no sweep
+    # without the sweep's figures, or without the paper's γ to compare them with, no sweep
     only = {"random-cliff-uniform": figures["random-cliff-uniform"]}
     assert _discount_sweep(_View({"figures": only, "settings": settings}), ".") == []
+    no_base = {k: f for k, f in figures.items() if k != "random-cliff-uniform"}
+    assert _discount_sweep(_View({"figures": no_base, "settings": settings}), ".") == []

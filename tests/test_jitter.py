@@ -90,6 +90,73 @@ def test_a_chain_step_depends_only_on_the_ages_so_its_moves_are_kept_as_offsets(
     assert tables.moves(4, 3) is tables.moves(4, 3)
 
 
+def plain_outcomes(tables: Tables, t: int, newest: int, s: int, act, roll):
+    """The chain of arrival_outcomes written plainly: each step's moves asked of step(),
+    each successor asked of roll, nothing kept between them."""
+    states, out, overtaken, j = {(newest, s): 1.0}, {}, 0.0, t
+    while states:
+        nxt: dict = {}
+        for (c, x), pr in sorted(states.items()):
+            moves, beyond = tables.step(j, c, t)
+            overtaken += pr * beyond
+            for c2, w in moves:
+                key = (j, x) if c2 == t else (c2, roll(x, act(c2) if c2 >= 0 else None))
+                target = out if c2 == t else nxt
+                target[key] = target.get(key, 0.0) + pr * w
+        states, j = nxt, j + 1
+    return [(w, j, x) for (j, x), w in sorted(out.items())], overtaken
+
+
+def plain_values(r: DSarsaR, t: int) -> list[float]:
+    """values() written plainly: every hold value computed for every outcome, kmax + 1 long."""
+    tables, A = r.delays.tables(), r.n_actions
+    newest = max(r.tracker.newest, t - 1 - r.kmax)
+    outcomes, _ = plain_outcomes(tables, t, newest, r._states[t], r._actions.__getitem__, r._roll)
+    total = sum(w for w, _, _ in outcomes)
+    if total <= 0.0:
+        return r.Q[r._states[t] * A : r._states[t] * A + A]
+    V = [0.0] * A
+    for w, j, x in outcomes:
+        for a in range(A):
+            chain, v = r._hold_values(x, a, r.kmax + 1), 0.0
+            for h, ph in tables.holds[j - t]:
+                v += ph * chain[h]
+            V[a] += w * v
+    return [v / total for v in V]
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_chain_and_the_values_are_bit_for_bit_their_plain_forms(seed):
+    """On random delay estimates, states, commands and models, arrival_outcomes and values()
+    give exactly (==, not approximately) what the plain forms above give."""
+    rng = np.random.default_rng(seed)
+    kmax, S, A = int(rng.integers(2, 8)), int(rng.integers(2, 9)), int(rng.integers(2, 4))
+    for _ in range(20):
+        p = rng.random(kmax + 1) * (rng.random(kmax + 1) < 0.7)
+        p = p / p.sum() if p.sum() > 0 else np.full(kmax + 1, 1.0 / (kmax + 1))
+        tables = Tables(p)
+        t = int(rng.integers(0, 3 * kmax))
+        newest = int(rng.integers(max(-1, t - 1 - kmax), t))
+        acts = rng.integers(0, A, size=t).tolist()
+        ml = rng.integers(0, S, size=S * A).tolist()
+
+        def roll(x, a, ml=ml):
+            return x if a is None else ml[x * A + a]
+
+        s0 = int(rng.integers(0, S))
+        for _ in range(2):  # the second time, from the moves tables keeps
+            assert arrival_outcomes(tables, t, newest, s0, acts.__getitem__, roll) == plain_outcomes(
+                tables, t, newest, s0, acts.__getitem__, roll
+            )
+    r, c = learner(n_states=S, n_actions=A, kmax=kmax), -1
+    r.observe(Feedback(0, 0, NO_ACTION, 0.0, 0))
+    for n in range(1, 300):  # random steps, the newest applied command moving on at random
+        c = max(min(n - 1, c + int(rng.integers(0, 3))), n - 1 - kmax)
+        fb = Feedback(0, n, int(rng.integers(0, A)), float(rng.random()), int(rng.integers(0, S)), ack=c)
+        r.observe(fb)
+        assert r.values(n) == plain_values(r, n)
+
+
 def test_where_and_when_a_command_takes_effect_by_hand():
     """p = (0, 1/2, 1/2), t = 1, nothing arrived by step 0, the state at step 1 is 0, every
     command's action adds 1 to the state and the prefill leaves it.

@@ -1082,7 +1082,7 @@ def _discount_sweep(v: _View, rel: str) -> list[str]:
     base = random_key("cliff", "uniform")
     figs = [base, *(g for g, change in RANDOM_ABLATIONS.items() if "gamma" in change)]
     figs = [f for f in figs if all(c in v.ids(f) and _mean(v.c(f, c)["reward_all"]) is not None for c in SWEPT)]
-    if len(figs) < 2:
+    if base not in figs or len(figs) < 2:
         return []
     gamma = {f: v.setting(f, "x")["gamma"] for f in figs}
     mean: dict[tuple[str, str], float] = {(f, c): v.c(f, c)["reward_all"]["mean"] for f in figs for c in SWEPT}
@@ -1108,11 +1108,12 @@ def _discount_sweep(v: _View, rel: str) -> list[str]:
         "",
         "The cliff comparison with every learner on each discount (the paper's policy), reward per step, "
         "whole run (mean ± sd over runs). The last row takes each learner at the discount best for it, "
-        "chosen on the same runs it reports, which favours every learner alike.",
+        "chosen on the same runs it reports: the maximum of noisy means is optimistic, the more so the "
+        "wider a learner's spread over runs.",
         "",
         _table(head, rows),
         "",
-        *(f"![{f}]({rel}/{v.f[f]['png']})\n" for f in figs[1:]),
+        *(f"![{f}]({rel}/{v.f[f]['png']})\n" for f in figs if f != base),
     ]
 
 
