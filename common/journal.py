@@ -463,10 +463,11 @@ class JournalWriter:
                 rec.cut, rec.note = scan.torn, scan.describe()
                 os.ftruncate(fd, scan.end)
                 os.fsync(fd)
-        except BaseException as exc:
+        except OSError as exc:
             os.close(fd)
-            if isinstance(exc, OSError):
-                raise JournalError(f"journal {path}: cannot cut its torn tail ({exc.strerror or exc})") from None
+            raise JournalError(f"journal {path}: cannot cut its torn tail ({exc.strerror or exc})") from None
+        except BaseException:
+            os.close(fd)
             raise
         return cls(fd, path, scan.end, sync_every), rec
 

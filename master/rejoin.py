@@ -83,7 +83,7 @@ class Rejoin:
         may have lost the Start or its Ready (a router restarted under them), so Start is
         sent again (the roles that have it answer from their cache)."""
         roster = self.ctx.roster
-        if any(("slave", k) in roster.present for k in sorted(roster.rejoining)):
+        if any(("slave", k) in roster.present for k in roster.rejoining):
             self.ctx.send_start()
 
     def replay_env(self, again: bool = False) -> None:
