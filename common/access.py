@@ -1,7 +1,8 @@
 """Who may do what on a run's bus: zenoh's access-control policy, derived from the run's
 keys. The router enforces it; subjects are certificate common names (router, env, master,
 slave-K, slaves-LO-HI: common/roles.py), one per process, and anything a rule does not
-allow is denied. A group's rules are exactly the union of its slaves'.
+allow is denied. A group's rules are its slaves' with one change: it puts its slaves'
+answers on its own answers key, never on a slave's proposal key.
 
 Flows are the router's view: `ingress` is what a client sends it, `egress` what it sends
 a client. Subscribing needs both halves (declare ingress, the data egress); a declared
@@ -49,8 +50,11 @@ def role_grants(keys: Keys, name: str) -> dict[str, list[str]]:
     ks = slaves_of(name)
     if ks is None:
         raise ConfigError(f"no role is named {name!r} (env, master, slave-K or slaves-LO-HI)")
-    return {  # a group's: the union of its slaves' keys
-        "put": [key for k in ks for key in (keys.proposal(k), keys.ready(f"slave/{k}"), keys.report(f"slave/{k}"))],
+    # One slave answers on its proposal key; a group answers for all its slaves on its own
+    # answers key, and has each slave's Ready and DropReport keys.
+    answers = [keys.proposal(ks[0])] if len(ks) == 1 else [keys.answers(ks[0], ks[-1])]
+    return {
+        "put": answers + [key for k in ks for key in (keys.ready(f"slave/{k}"), keys.report(f"slave/{k}"))],
         "publish_into": [keys.to_master],
         "subscribe": [keys.to_slaves, keys.to_all],
         "token": [keys.alive_slave(k) for k in ks],
@@ -116,7 +120,7 @@ CONTROL_RATE = 50.0
 (resent at most every --resend-ms)."""
 
 
-def rate_limits(keys: Keys, slave_ks: Sequence[int]) -> list[dict]:
+def rate_limits(keys: Keys, slave_ks: Sequence[int], groups: Sequence[Sequence[int]] = ()) -> list[dict]:
     """The router's `downsampling` section: on what a session puts (ingress), each key a
     role sends on is held to STEP_RATE or CONTROL_RATE, one rule a key so that a group's
     slaves keep their own budgets. The env's report (many parts at once) is not limited."""
@@ -131,6 +135,9 @@ def rate_limits(keys: Keys, slave_ks: Sequence[int]) -> list[dict]:
             rule(keys.ready(f"slave/{k}"), CONTROL_RATE),
             rule(keys.report(f"slave/{k}"), CONTROL_RATE),
         ]
+    for g in slave_processes(slave_ks, groups):
+        if len(g) > 1:
+            rules.append(rule(keys.answers(g[0], g[-1]), STEP_RATE))
     return [{"id": "roles", "flows": ["ingress"], "messages": ["put"], "rules": rules}]
 
 

@@ -9,6 +9,8 @@ each role subscribes to its own folder plus `all/`:
     slaves/feedback               master -> slaves  Feedback          (Alg. 2 line 9)
     master/obs                    env -> master     Observation
     master/proposal/<k>           slave -> master   Proposal          (Alg. 2 line 7)
+    master/answers/<lo>-<hi>      group -> master   Answers: the Proposals (or Acks) of a
+                                                    group's slaves lo..hi for one Feedback
     master/ready/<role>           any -> master     Ready (the hello answering Start)
     master/report/<role>          any -> master     EnvReport, DropReport
     master/router                 router -> master  RouterNote (a session the router saw close)
@@ -76,6 +78,19 @@ class Keys:
 
     def proposal(self, k: int) -> str:
         return f"{self.root}/master/proposal/{k}"
+
+    def answers(self, lo: int, hi: int) -> str:
+        """Where the group of slaves lo..hi (one process) sends its slaves' answers to a
+        Feedback, as one Answers message."""
+        return f"{self.root}/master/answers/{lo}-{hi}"
+
+    def answers_of(self, key: str) -> tuple[int, int] | None:
+        """(lo, hi) of a group's answers key (lo < hi), None for any other key."""
+        rest = str(key).removeprefix(f"{self.root}/master/answers/")
+        lo, _, hi = rest.partition("-")
+        if rest == key or not (lo.isdigit() and hi.isdigit() and len(lo) <= 5 and len(hi) <= 5):
+            return None
+        return (int(lo), int(hi)) if int(lo) < int(hi) else None
 
     def replay(self, k: int) -> str:
         """Where the master sends a rejoining slave k the run's Feedback so far."""
@@ -185,6 +200,15 @@ class Ack:
 
 
 @dataclass(frozen=True, slots=True)
+class Answers:
+    """The answers of a group's slaves to one Feedback, in one message: each a Proposal
+    or an Ack. The master takes each as if it came on its slave's own key, once it has
+    checked that the group's key covers that slave (a repeated one is a repeat there)."""
+
+    items: tuple = ()
+
+
+@dataclass(frozen=True, slots=True)
 class Replay:
     """Part of the run's Feedback stream for slave k, which (re)joined mid-run: entries
     `first`, first+1, ... of the stream, each [episode, step, action, reward, state, done,
@@ -250,6 +274,7 @@ KINDS = (
     Replay,
     EnvReplay,
     RouterNote,
+    Answers,
 )
 _CODE = {cls: i for i, cls in enumerate(KINDS)}
 
@@ -327,6 +352,12 @@ _STEP_FIELDS: dict[type, Callable[[Any], list]] = {
 }
 
 
+_ANSWER_FIELDS: dict[type, Callable[[Any], list]] = {
+    Proposal: _STEP_FIELDS[Proposal],
+    Ack: lambda b: [b.episode, b.step, b.k],
+}
+
+
 def encode(run_id: str, run: int, body) -> bytes:
     code = _CODE[type(body)]
     step_fields = _STEP_FIELDS.get(type(body))
@@ -346,6 +377,8 @@ def encode(run_id: str, run: int, body) -> bytes:
         fields_ = [body.text]
     elif isinstance(body, Ack):
         fields_ = [body.episode, body.step, body.k]
+    elif isinstance(body, Answers):
+        fields_ = [[_CODE[type(a)], *_ANSWER_FIELDS[type(a)](a)] for a in body.items]
     elif isinstance(body, Replay):
         fields_ = [
             body.k,
@@ -531,6 +564,26 @@ def _entries(v, sizes: tuple[int, ...]) -> list:
     return v
 
 
+MAX_ANSWERS = 1024
+"""Answers in one Answers message, at most: a group's slaves (MAX_K + 1 of them)."""
+
+_ACK = KINDS.index(Ack)
+
+
+def _list(v, name: str, most: int) -> list:
+    if not isinstance(v, list) or len(v) > most:
+        raise _Invalid("malformed", f"{name} must be a list of at most {most}")
+    return v
+
+
+def _answer(a, lim: Limits | None):
+    """One answer of an Answers message: [kind, *fields] of a Proposal or an Ack."""
+    if not isinstance(a, list) or not a or a[0] not in (_PROP, _ACK) or type(a[0]) is not int:
+        raise _Invalid("kind", "an answer must be [kind, *fields] of a Proposal or an Ack")
+    body = _step_body(_PROP, a[1:], lim) if lim is not None and a[0] == _PROP else None
+    return body if body is not None else _body(a[0], a[1:], lim)
+
+
 def _ack(f: list, n: int, step: int, lim: Limits | None) -> int:
     """The ack of a step message whose first `n` fields are the others: NO_ACK when it has
     none, else the step of the command applied at step-1, which was sent by then; none
@@ -645,6 +698,9 @@ def _body(code: int, f: list, lim: Limits | None):
             for e in _entries(f[2], (1, 3))
         ]
         return EnvReplay(_int(f[0], "first", 0), _bool(f[1], "last"), reqs)
+    if cls is Answers:
+        most = lim.kmax + 1 if lim is not None else MAX_ANSWERS  # one a slave of the run
+        return Answers(tuple(_answer(a, lim) for a in _list(f, "answers", most)))
     arity(3)
     if cls is Ack:
         return Ack(_int(f[0], "episode", 0), _int(f[1], "step", 0), _int(f[2], "k", 0, lim.kmax + 1 if lim else None))

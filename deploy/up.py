@@ -269,7 +269,8 @@ def run_files(
     else:
         creds = run_credentials(run_dir, run_id, slave_ks, local, external, endpoint_host(endpoint))
     limits = run_dir / "limits.json"
-    atomic_write(limits, json.dumps(rate_limits(Keys(run_id), slave_ks), indent=1))
+    groups = [ks for ks in local + external if len(ks) > 1]
+    atomic_write(limits, json.dumps(rate_limits(Keys(run_id), slave_ks, groups), indent=1))
     creds["router"] += ["--limits", str(limits)]
     return creds
 

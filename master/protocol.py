@@ -33,7 +33,7 @@ from dsarsa.common.link import DelayedIntake
 from dsarsa.common.messages import Command, Feedback, Observation
 from dsarsa.common.protocols import Drops, Spaces
 from dsarsa.common.seeding import generator, run_seed
-from dsarsa.common.wire import Drop, DropReport, EpisodeStart, Keys, Ready, RouterNote, decode
+from dsarsa.common.wire import Answers, Drop, DropReport, EpisodeStart, Keys, Ready, RouterNote, decode
 from dsarsa.master.build import build_loop, build_master
 from dsarsa.master.context import ENV, Abort, Context, Idle, Journal, Phase
 from dsarsa.master.ending import Report, Stopping
@@ -131,7 +131,12 @@ class MasterProtocol:
             return
         try:
             phase = self.phase
-            phase.on_message(key, self._admit(key, payload), now)
+            body = self._admit(key, payload)
+            if type(body) is Answers:  # a group's: each answer as if on its slave's own key
+                for slave_key, answer in self._answers(key, body):
+                    phase.on_message(slave_key, answer, now)
+            else:
+                phase.on_message(key, body, now)
             if phase.over(now):  # the common case, a proposal of a step still open, ends here
                 self._advance(now)
         except Abort as exc:
@@ -246,6 +251,25 @@ class MasterProtocol:
                 self.rejoin.replay_env()
                 return None
         return body
+
+    def _answers(self, key: str, body: Answers) -> list[tuple[str, object]]:
+        """The answers of a group's message with their slaves' own keys: those of slaves
+        the key covers (the access policy lets only that group put on it); any other is
+        dropped."""
+        ctx = self.ctx
+        group = ctx.keys.answers_of(key)
+        if group is None:
+            ctx.drop(Drop("range", f"answers on {key}"), key)
+            return []
+        lo, hi = group
+        prop_keys, out = ctx.prop_keys, []
+        for a in body.items:
+            k = a.k
+            if lo <= k <= hi and k in prop_keys:
+                out.append((prop_keys[k], a))
+            else:
+                ctx.drop(Drop("range", f"answer of slave {k} on {key}"), key)
+        return out
 
     # -- phases -------------------------------------------------------------------------
     def _settle(self, now: float) -> None:

@@ -23,7 +23,7 @@ from dsarsa.common.messages import Feedback, Proposal
 from dsarsa.common.protocols import Learner, Spaces
 from dsarsa.common.roles import slaves_name
 from dsarsa.common.transport import DropLog, Inbox, Link, Outbox, Receiver, declare_token, open_session, role_logger
-from dsarsa.common.wire import Ack, Drop, Keys, Limits, Message, Replay, Start, decode
+from dsarsa.common.wire import Ack, Answers, Drop, Keys, Limits, Message, Replay, Start, decode, encode
 from dsarsa.slave.build import build_learner, check_learners
 
 
@@ -43,6 +43,16 @@ class SlaveService(ControlRole):
         self.last_fb: Feedback | None = None  # the last Feedback learned, and its answer
         self.answer: Sequence[Proposal | Ack] = []
         self.replayed = 0  # Replay entries learned
+        self.held: list | None = None  # in a group: where its answers wait, as (run, answer)
+
+    def _answer(self) -> None:
+        """The answers to the last Feedback learned: sent on this slave's proposal key, or,
+        in a group, held for the group's one Answers message."""
+        if self.held is not None:
+            self.held += [(self.run, a) for a in self.answer]
+            return
+        for proposal in self.answer:
+            self.send(self.proposal_key, proposal)
 
     def on_start(self, run: int, start: Start) -> None:
         cfg = self.start_config(run, start, self.learner is not None)
@@ -88,8 +98,7 @@ class SlaveService(ControlRole):
     def on_feedback(self, fb: Feedback) -> None:
         if not self._expected(fb):
             if self.last_fb == fb:  # resent by the master: answer again, learn once
-                for proposal in self.answer:
-                    self.send(self.proposal_key, proposal)
+                self._answer()
                 return
             self.drop(
                 Drop("stale", f"feedback episode {fb.episode} step {fb.step}, expected {self.expect}"),
@@ -97,8 +106,7 @@ class SlaveService(ControlRole):
             )
             return
         if self._take(fb, self.keys.feedback):
-            for proposal in self.answer:
-                self.send(self.proposal_key, proposal)
+            self._answer()
 
     def on_replay(self, rep: Replay) -> None:
         """The run's Feedback so far, for a slave that (re)joined mid-run (a new process, or
@@ -126,8 +134,7 @@ class SlaveService(ControlRole):
             self.replayed += 1
         if rep.last:
             self.log.info("rejoined run %d after %d replayed steps", self.run, self.replayed)
-            for proposal in self.answer:
-                self.send(self.proposal_key, proposal)
+            self._answer()
 
     def handle(self, key: str, payload: bytes) -> str | None:
         """One data message; 'stop' when the slave is done."""
@@ -157,14 +164,35 @@ class SlaveGroup:
     """The slaves of one process, each a SlaveService exactly as alone. A message is
     decoded once for them all while their limits agree (they do once each has built its
     run), then each slave in turn takes it: a Feedback is learned and answered by each.
-    The group is done once every slave has handled a Stop."""
+    Two or more slaves send their answers to one message as one Answers message on the
+    group's key (one message a step into the master, not one a slave). The group is done
+    once every slave has handled a Stop."""
 
     def __init__(self, slaves: Sequence[SlaveService]):
         require(len(slaves) > 0, "a slave group holds at least one slave, got none")
         self.slaves = list(slaves)
         self.live = list(slaves)  # those that have not handled a Stop
-        self.run_id, self.feedback_key = slaves[0].keys.run_id, slaves[0].keys.feedback
+        first = slaves[0]
+        self.run_id, self.feedback_key, self.out = first.keys.run_id, first.keys.feedback, first.out
+        self.held: list[tuple[int, Proposal | Ack]] = []
+        self.answers_key = first.keys.answers(first.k, slaves[-1].k) if len(slaves) > 1 else None
+        if self.answers_key is not None:
+            for s in self.slaves:
+                s.held = self.held
         self._shared()
+
+    def _send_held(self) -> None:
+        """The answers held by the slaves, one Answers message per run they are of."""
+        held, key = self.held, self.answers_key
+        assert key is not None, "only a group of two or more holds answers"
+        i = 0
+        while i < len(held):
+            run, j = held[i][0], i
+            while j < len(held) and held[j][0] == run:
+                j += 1
+            self.out.put(key, encode(self.run_id, run, Answers(tuple(a for _, a in held[i:j]))))
+            i = j
+        held.clear()
 
     def _shared(self) -> None:
         """Whether the live slaves decode with the same limits, and which."""
@@ -179,6 +207,8 @@ class SlaveGroup:
             verdicts = [s.receive(key, got) for s in self.live]
         else:
             verdicts = [s.handle(key, payload) for s in self.live]
+        if self.held:
+            self._send_held()
         if "stop" in verdicts:
             self.live = [s for s, v in zip(self.live, verdicts) if v != "stop"]
             if not self.live:

@@ -23,8 +23,9 @@ from dsarsa.common.errors import ConfigError
 from dsarsa.common.journal import Header, JournalWriter
 from dsarsa.common.journal import read as read_journal
 from dsarsa.common.link import Latency
+from dsarsa.common.messages import Proposal
 from dsarsa.common.transport import DropLog, Received
-from dsarsa.common.wire import Keys, Replay, RouterNote, encode
+from dsarsa.common.wire import Answers, Keys, Replay, RouterNote, decode, encode
 from dsarsa.deploy.compose import run_once
 from dsarsa.envsvc.build import replay_env, world_spaces
 from dsarsa.envsvc.service import EnvService
@@ -32,7 +33,7 @@ from dsarsa.master.options import MasterOptions
 from dsarsa.master.protocol import ROUTER_NOTES, MasterProtocol, Resumed
 from dsarsa.master.replay import run_streams
 from dsarsa.master.resume import resume as resume_journal
-from dsarsa.slave.service import SlaveService
+from dsarsa.slave.service import SlaveGroup, SlaveService
 
 RID = "resend-1"
 log = logging.getLogger("test-resend")
@@ -65,7 +66,8 @@ class Bus:
         self.lost = self.sent = 0
 
     def _lost(self, key: str) -> bool:
-        if not (key in self.step_keys or key.startswith(self.keys.proposal(0)[:-1])):
+        answers = key.startswith(self.keys.proposal(0)[:-1]) or key.startswith(self.keys.answers(0, 1)[:-3])
+        if not (key in self.step_keys or answers):
             return False
         self.sent += 1
         gone = self.lose(key, self.sent) if self.lose else self.rng.random() < self.loss
@@ -267,6 +269,71 @@ def test_a_lossy_bus_costs_time_never_results(world, flags, loss):
     assert output.lags == run_once(cfg, 0).lags
     assert svc.resent > 0 and not extra["slave_faults"]
     assert clock.now > 0.25  # it waited for the resends
+
+
+def grouped(bus: Bus, groups) -> None:
+    """The bus's slaves hosted as `groups` (tuples of consecutive ks), each a process."""
+    bus.slaves = [SlaveGroup([SlaveService(k, bus.keys, bus.outbox(), log) for k in ks]) for ks in groups]
+
+
+@pytest.mark.parametrize("loss", [0.0, 0.2])
+def test_groups_answer_in_one_message_a_step_and_their_run_equals_run(loss):
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=5, delay="2", steps=300, runs=1).resolve()
+    svc, bus, clock = wire(cfg, loss, seed=4)
+    grouped(bus, [(0, 1, 2), (3,), (4, 5)])
+    seen: list[str] = []
+    bus.to_master.items = Seen(bus.to_master.items, seen)
+    output, extra = svc.run()
+    assert standard(output.record) == standard(run_once(cfg, 0).record)
+    assert not extra["slave_faults"] and (bus.lost > 0) == (loss > 0)
+    keys = bus.keys
+    step_keys = {key for key in seen if "/master/proposal/" in key or "/master/answers/" in key}
+    assert step_keys == {keys.answers(0, 2), keys.proposal(3), keys.answers(4, 5)}
+    counts = [seen.count(keys.answers(0, 2)), seen.count(keys.proposal(3)), seen.count(keys.answers(4, 5))]
+    assert min(counts) > 250
+    if loss == 0.0:  # one message a step from each process, nothing dropped
+        assert counts[0] == counts[1] == counts[2] and svc.drop.counts == {}
+
+
+class Seen(deque):
+    """The master's inbox, noting the key of each message it hands over."""
+
+    def __init__(self, items, seen: list[str]):
+        super().__init__(items)
+        self.seen = seen
+
+    def popleft(self):
+        item = super().popleft()
+        if item.alive is None:
+            self.seen.append(item.key)
+        return item
+
+
+def test_a_groups_answer_for_a_slave_its_key_does_not_cover_is_dropped_and_the_run_is_exact():
+    """A group's key is the proof of who sent it (the router's policy lets only that group
+    put on it): an answer in it for another slave is dropped as a range drop, however well
+    formed, and that slave's own answer decides."""
+    cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=3, delay="1", steps=60, runs=1).resolve()
+    svc, bus, clock = wire(cfg, 0.0)
+    grouped(bus, [(0, 1), (2, 3)])
+    keys, out = bus.keys, bus.outbox()
+    lies = 0
+
+    class Liar:  # speaks for slave 2 in the name of the group 0-1, before slave 2 does
+        def handle(self, key, payload):
+            nonlocal lies
+            fb = decode(payload, RID).body
+            if key == keys.feedback and not (fb.done or fb.truncated):  # a Feedback asking for proposals
+                lie = Answers((Proposal(fb.episode, fb.step, 2, 0, 1.0), Proposal(fb.episode, fb.step, 3, 0, 1.0)))
+                out.put(keys.answers(0, 1), encode(RID, 0, lie))
+                out.put(keys.answers(9, 12), encode(RID, 0, lie))  # a key no slave is under
+                lies += 1
+
+    bus.slaves.insert(0, Liar())
+    output, _ = svc.run()
+    assert lies > 40
+    assert standard(output.record) == standard(run_once(cfg, 0).record)
+    assert svc.drop.counts == {"range": 4 * lies}, svc.drop.counts
 
 
 @pytest.mark.parametrize("what", ["cmd", "episode", "obs", "feedback", "proposal"])

@@ -181,12 +181,14 @@ def test_the_policy_grants_each_role_exactly_its_own_keys():
         assert all(r.startswith(p["id"] + "-") for r in p["rules"]) and p["subjects"] == [p["id"]]
 
 
-def test_a_groups_grants_are_exactly_the_union_of_its_slaves_and_it_is_one_subject():
+def test_a_groups_grants_are_its_slaves_with_one_answers_key_for_their_proposals_and_it_is_one_subject():
     keys = Keys("r1")
     group = role_grants(keys, "slaves-1-3")
     alone = [role_grants(keys, f"slave-{k}") for k in (1, 2, 3)]
-    for what in ("put", "token"):
-        assert group[what] == [key for g in alone for key in g[what]], what
+    assert group["token"] == [key for g in alone for key in g["token"]]
+    # its slaves' Ready and DropReport keys, and its own answers key in place of their proposal keys
+    assert group["put"] == [keys.answers(1, 3)] + [key for g in alone for key in g["put"][1:]]
+    assert [g["put"][0] for g in alone] == [keys.proposal(k) for k in (1, 2, 3)]
     for what in ("publish_into", "subscribe", "watch"):
         assert group[what] == alone[0][what], what
     acl = access_control(keys, [0, 1, 2, 3, 4], [(1, 2, 3)])
@@ -503,11 +505,11 @@ sub = watch.declare_subscriber(keys.to_master, note)
 alive = watch.liveliness().declare_subscriber(keys.alive_any, note, history=True)
 g = session(group)
 tokens = [g.liveliness().declare_token(keys.alive_slave(k)) for k in ks]
-own = {keys.alive_slave(0), keys.proposal(0)}
+own = {keys.alive_slave(0), keys.answers(ks[0], ks[-2])}
 end, after = time.monotonic() + 60, None
 while time.monotonic() < end and (after is None or time.monotonic() < after):
-    for k in ks:
-        g.put(keys.proposal(k), b"")
+    for key in [keys.answers(ks[0], ks[-2]), keys.answers(ks[0], ks[-1]), *map(keys.proposal, ks)]:
+        g.put(key, b"")
     if after is None and own <= seen:
         after = time.monotonic() + 1.5  # as long again for what the router must refuse
     time.sleep(0.02)
@@ -552,14 +554,13 @@ def router(tmp_path):
 @pytest.mark.distributed
 @pytest.mark.timeout(HANG_CAP)
 def test_a_group_certificate_speaks_for_its_slaves_and_for_no_other(router):
-    """slaves-0-2 puts proposals and declares tokens as slaves 0..3: the master sees its
-    own slaves' keys and nothing of slave 3, which the router refuses."""
+    """slaves-0-2 puts answers for slaves 0-2 and 0-3, puts proposals as slaves 0..3 and
+    declares their tokens: the master sees the group's own answers key and its slaves'
+    tokens, and nothing else, which the router refuses."""
     endpoint, authority = router
     master, group = authority.bundle("master"), authority.bundle("slaves-0-2")
     proc = run([sys.executable, "-c", GROUP_PROBE, endpoint, "r1", str(master), str(group), "0,1,2,3"], cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-3000:]
     keys = Keys("r1")
     seen = set(json.loads(proc.stdout.splitlines()[-1]))
-    mine = {key for k in (0, 1, 2) for key in (keys.proposal(k), keys.alive_slave(k))}
-    assert mine <= seen, seen
-    assert keys.proposal(3) not in seen and keys.alive_slave(3) not in seen, seen
+    assert seen == {keys.answers(0, 2), *(keys.alive_slave(k) for k in (0, 1, 2))}, seen

@@ -12,7 +12,7 @@ import pytest
 import dsarsa.slave.service as service
 from dsarsa.common.config import RunConfig
 from dsarsa.common.messages import NO_ACTION, Feedback
-from dsarsa.common.wire import DropReport, Keys, Replay, Start, Stop, decode, encode
+from dsarsa.common.wire import Answers, DropReport, Keys, Replay, Start, Stop, decode, encode
 from dsarsa.slave.service import SlaveGroup, SlaveService
 
 RID = "g-1"
@@ -25,10 +25,15 @@ log = logging.getLogger("test-slave-group")
 class Out:
     def __init__(self):
         self.sent: list[tuple[str, object]] = []
+        self.messages: list[tuple[str, object]] = []  # as they were put, a group's Answers whole
 
     def put(self, key, payload):
         got = decode(payload, RID)
-        self.sent.append((key, got.run, got.body))
+        self.messages.append((key, got.body))
+        if isinstance(got.body, Answers):  # as its slaves would each send them alone
+            self.sent += [(Keys(RID).proposal(a.k), got.run, a) for a in got.body.items]
+        else:
+            self.sent.append((key, got.run, got.body))
 
 
 def stream(n: int, seed: int = 3) -> list[Feedback]:
@@ -75,6 +80,12 @@ def test_a_group_sends_what_its_slaves_alone_send_and_stops_when_all_have_stoppe
     assert together.sent == apart.sent
     proposals = [body for key, _, body in together.sent if key.startswith(PROPOSALS)]
     assert len(proposals) > 30  # the slaves learned and answered
+    # ... in one Answers message a Feedback, on the group's key, never on a slave's
+    answers = [(key, body) for key, body in together.messages if isinstance(body, Answers)]
+    assert {key for key, _ in answers} == {Keys(RID).answers(1, 3)}
+    assert not any(key.startswith(PROPOSALS) for key, _ in together.messages)
+    steps = [(a.episode, a.step) for _, body in answers for a in body.items[:1]]
+    assert len(steps) == len(answers) == sum(1 for key, _ in messages(cfg, 30) if key == Keys(RID).feedback)
     reports = [(key, body) for key, _, body in together.sent if isinstance(body, DropReport)]
     assert [key for key, _ in reports] == [Keys(RID).report(f"slave/{k}") for k in (1, 2, 3)]
     assert verdicts[-1] == "stop" and set(verdicts[:-1]) == {None} and group.live == []
@@ -95,6 +106,8 @@ def test_a_message_is_decoded_once_for_the_whole_group(monkeypatch):
         group.handle(key, payload)
     assert calls == [payload for _, payload in msgs]  # once each, for eight slaves
     assert sum(1 for key, _, _ in together.sent if key == Keys(RID).proposal(5)) >= 20
+    feedbacks = sum(1 for key, _ in msgs if key == Keys(RID).feedback)
+    assert len(together.messages) == feedbacks + 2 * 8 + 8  # one Answers a Feedback; each slave's Ready and report
 
 
 def test_a_bad_message_is_dropped_and_counted_by_every_slave_of_the_group():

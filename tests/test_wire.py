@@ -22,6 +22,7 @@ from dsarsa.common.wire import (
     REPORT_PART,
     SCHEMA,
     Ack,
+    Answers,
     Drop,
     DropReport,
     End,
@@ -88,6 +89,16 @@ bodies = st.one_of(
     st.builds(DropReport, st.sampled_from(["env", "slave"]), st.integers(0, 64), drops),
     st.builds(Ack, nat, nat, st.integers(0, LIM.kmax)),
     st.builds(
+        lambda items: Answers(tuple(items)),
+        st.lists(
+            st.one_of(
+                st.builds(Proposal, nat, nat, st.integers(0, LIM.kmax), action, st.floats(0.0, 1.0)),
+                st.builds(Ack, nat, nat, st.integers(0, LIM.kmax)),
+            ),
+            max_size=LIM.kmax + 1,
+        ),
+    ),
+    st.builds(
         Replay,
         st.integers(0, LIM.kmax),
         nat,
@@ -130,6 +141,7 @@ ONE_OF_EACH = [
     Replay(2, 0, True, [Feedback(0, 0, NO_ACTION, 0.0, 3), Feedback(0, 1, 1, -1.0, 4)]),
     EnvReplay(0, True, [EpisodeStart(0), Command(0, 0, 1), Command(0, 1, 2)]),
     RouterNote("session of slave-1 closed (zid 5f1e, tls/127.0.0.1:40902)"),
+    Answers((Proposal(0, 7, 3, 1, 0.25), Ack(0, 7, 4))),
 ]
 
 
@@ -158,7 +170,7 @@ def _raw(code, *fields, schema=SCHEMA, rid=RID, run=0):
     return msgpack.packb([schema, rid, code, run, *fields], use_bin_type=True)
 
 
-OBS, FB, PROP, CMD = (KINDS.index(c) for c in (Observation, Feedback, Proposal, Command))
+OBS, FB, PROP, CMD, ANS, ACK = (KINDS.index(c) for c in (Observation, Feedback, Proposal, Command, Answers, Ack))
 
 
 @pytest.mark.parametrize(
@@ -186,6 +198,12 @@ OBS, FB, PROP, CMD = (KINDS.index(c) for c in (Observation, Feedback, Proposal, 
         (_raw(PROP, 0, 1, 3, 2, math.nan), "range"),
         (_raw(PROP, 0, 1, 3, 2, "high"), "type"),
         (b"\x00" * (MAX_MESSAGE + 1), "malformed"),
+        (_raw(ANS, [PROP, 0, 1, 16, 2, 0.5]), "range"),  # an answer's k > kmax
+        (_raw(ANS, [PROP, 0, 1, 3, 2]), "malformed"),
+        (_raw(ANS, [CMD, 0, 1, 2]), "kind"),  # only a Proposal or an Ack
+        (_raw(ANS, [True, 0, 1, 3, 2, 0.5]), "kind"),
+        (_raw(ANS, 5), "kind"),
+        (_raw(ANS, *([ACK, 0, 1, 2] for _ in range(LIM.kmax + 2))), "malformed"),  # more than the run's slaves
     ],
 )
 def test_bad_messages_are_dropped_with_their_reason(data, reason):
@@ -225,6 +243,16 @@ def test_keys_are_under_the_run_namespace():
     assert k.who("dsarsa/abc/alive/slave/7") == ("slave", 7)
     assert k.who("dsarsa/abc/alive/env") == ("env", 0)
     assert k.who("dsarsa/abc/alive/slave/x") is None
+    assert k.answers_of(k.answers(2, 9)) == (2, 9) and k.answers(2, 9) == "dsarsa/abc/master/answers/2-9"
+    for other in (
+        "dsarsa/abc/master/answers/9-2",
+        "dsarsa/abc/master/answers/3-3",
+        "dsarsa/abc/master/answers/-3",
+        "dsarsa/abc/master/answers/1-2/x",
+        "dsarsa/xyz/master/answers/1-2",
+        k.proposal(1),
+    ):
+        assert k.answers_of(other) is None, other
     with pytest.raises(ValueError):
         Keys("a/b")
 
