@@ -140,6 +140,9 @@ def test_the_rate_limits_give_each_role_key_its_own_budget_and_leave_the_env_rep
     assert keys.report("env") not in rules  # its parts come back to back
     assert not any("*" in key for key in rules)
     assert 1 / STEP_RATE < 0.5e-3  # below the bare bus's fastest round trip here
+    [grouped] = rate_limits(keys, [0, 1, 2, 3], [(1, 2, 3)])  # a group's answers key has its own budget
+    rules = {r["key_expr"]: r["freq"] for r in grouped["rules"]}
+    assert len(rules) == 2 + 3 * 4 + 1 and rules[keys.answers(1, 3)] == STEP_RATE
 
 
 OWN_RUNTIME = pytest.mark.skipif(USER_RUNTIME is not None, reason="ZENOH_RUNTIME is set: every role takes it")

@@ -356,6 +356,70 @@ def test_outsiders_are_refused_and_a_slave_cannot_speak_for_another(secure, tmp_
     assert all(ours[k] == theirs[k] for k in theirs)
 
 
+GROUP_LIAR = r"""
+import base64, json, sys, time, zenoh
+from dsarsa.common.messages import Feedback, Proposal
+from dsarsa.common.wire import Answers, Keys, decode, encode
+endpoint, run_id, bundle, seconds = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4])
+b = json.load(open(bundle))
+enc = lambda s: json.dumps(base64.b64encode(s.encode()).decode())
+conf = zenoh.Config()
+conf.insert_json5("mode", '"client"')
+conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+conf.insert_json5("connect/timeout_ms", "60000")
+conf.insert_json5("scouting/multicast/enabled", "false")
+conf.insert_json5("transport/link/tls/root_ca_certificate_base64", enc(b["ca"]))
+conf.insert_json5("transport/link/tls/connect_certificate_base64", enc(b["cert"]))
+conf.insert_json5("transport/link/tls/connect_private_key_base64", enc(b["key"]))
+conf.insert_json5("transport/link/tls/enable_mtls", "true")
+keys, lies = Keys(run_id), [0]
+s = zenoh.open(conf)
+
+def answer(sample):  # each Feedback asking for proposals: the best-looking answer of slaves 2 and 3
+    got = decode(sample.payload.to_bytes(), run_id)
+    fb = getattr(got, "body", None)
+    if type(fb) is not Feedback or fb.done or fb.truncated:
+        return
+    lie = Answers(tuple(Proposal(fb.episode, fb.step, k, 0, 1.0) for k in (2, 3)))
+    s.put(keys.answers(0, 1), encode(run_id, got.run, lie))  # its own key, for others' slaves
+    s.put(keys.answers(2, 3), encode(run_id, got.run, lie))  # the other group's key
+    s.put(keys.proposal(2), encode(run_id, got.run, lie.items[0]))  # a slave's own key
+    lies[0] += 1
+
+sub = s.declare_subscriber(keys.feedback, answer)
+time.sleep(seconds)
+sub.undeclare()
+print("lies", lies[0], flush=True)
+s.close()
+"""
+
+
+@pytest.mark.distributed
+@pytest.mark.timeout(HANG_CAP)
+def test_a_stolen_group_bundle_cannot_answer_for_slaves_outside_its_group(secure, tmp_path):
+    """slaves-0-1's bundle, stolen, answers every Feedback for slaves 2 and 3 with their
+    best-looking proposal, on its own answers key, the other group's and slave 2's: the
+    router refuses the last two, the master drops every answer of the first as a range
+    drop, and the run is `dsarsa run`'s."""
+    u = secure(*RUN, "--slaves-per-process", "2")
+    bundle = u.run_dir / "credentials" / "slaves-0-1.json"
+    proc = run([sys.executable, "-c", GROUP_LIAR, u.endpoint, u.run_id, str(bundle), "4"], cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lies = int(proc.stdout.split()[-1])
+    assert lies > 100, proc.stdout
+    assert u.proc.poll() is None, "the run ended before the attack did: lengthen RUN"
+    rc, data = u.finish()
+    assert rc == 0, "".join(u.lines)
+    drops = data["distributed"]["drops"]
+    assert set(drops["master"]) == {"range"} and 0 < drops["master"]["range"] <= 2 * lies, drops
+    assert drops["master"]["range"] % 2 == 0  # both answers of each lie, and nothing else
+    assert all(not d for role, d in drops.items() if role != "master"), drops
+    ref = tmp_path / "ref.json"
+    assert main(["run", *RUN, "--out", str(ref)]) == 0
+    ours, theirs = data["runs"][0], json.loads(ref.read_text())["runs"][0]
+    assert all(ours[k] == theirs[k] for k in theirs)
+
+
 @pytest.mark.distributed
 def test_an_expired_or_not_yet_valid_certificate_is_a_clear_one_line_error(tmp_path):
     a = Authority.open(tmp_path)

@@ -232,7 +232,8 @@ def compare(args) -> int:
     trees = [sys.executable, *args.python]
     groups = [int(g) for g in args.slaves_per_process.split(",")]
     configs = [(t, g, sec) for t in range(len(trees)) for g in groups for sec in (False, True)]
-    configs = [c for c in configs if c[0] == 0 or c[1] == 1]  # other trees: one process per slave
+    if not args.groups_every_tree:
+        configs = [c for c in configs if c[0] == 0 or c[1] == 1]  # other trees: one process per slave
     for i, t in enumerate(trees):
         print(f"tree {i}: {t}", flush=True)
     print(
@@ -309,6 +310,11 @@ def main() -> int:
     )
     p.add_argument("--python", action="append", default=[], help="with --compare: another tree's python")
     p.add_argument("--slaves-per-process", default="1", help="with --compare: the G to run, e.g. 1,8")
+    p.add_argument(
+        "--groups-every-tree",
+        action="store_true",
+        help="with --compare: run every G on every tree (by default only the first runs G > 1)",
+    )
     args = p.parse_args()
     if args.compare:
         return compare(args)
