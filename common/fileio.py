@@ -83,6 +83,11 @@ class LogSink(logging.StreamHandler):
             LogSink.failed = str(getattr(exc, "strerror", None) or exc)
 
 
+RESUME_MARK = "; to resume: "
+"""Where a role's last line turns from why it ended to how to resume it: `dsarsa up`, which
+gives its own resume command (with the run's folder), keeps what comes before."""
+
+
 def say(line: str) -> None:
     """A role's own last line on stderr; a failure to write it is kept as LogSink's."""
     try:

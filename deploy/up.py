@@ -28,7 +28,7 @@ from dsarsa.common.access import access_control, check_endpoint, endpoint_host, 
 from dsarsa.common.config import RunConfig
 from dsarsa.common.credentials import Authority
 from dsarsa.common.errors import EXIT_LOG, EXIT_WORLD, ConfigError, require
-from dsarsa.common.fileio import atomic_write, read_bounded, write_probe
+from dsarsa.common.fileio import RESUME_MARK, atomic_write, read_bounded, write_probe
 from dsarsa.common.journal import FILE_NAME as JOURNAL_FILE
 from dsarsa.common.link import MAX_TICK_MS
 from dsarsa.common.roles import MAX_K, parse_slaves, slaves_name
@@ -166,6 +166,14 @@ def master_said(log_path: Path) -> str | None:
         return None
     lines = [ln.removeprefix("dsarsa master: ") for ln in text.splitlines() if ln.startswith("dsarsa master: ")]
     return lines[-1] if lines else None
+
+
+def master_reason(said: str | None, run_dir: Path) -> str:
+    """Why the master ended, from its last line `said` without its resume hint (dsarsa up
+    gives its own, with the run's folder), or where to look when it said nothing."""
+    if said is None:
+        return f"see {run_dir}/master.log"
+    return said.partition(RESUME_MARK)[0]
 
 
 def parse_external(text: str, slave_ks: list[int]) -> list[int]:
@@ -693,10 +701,7 @@ def run_up(args: argparse.Namespace) -> int:
     finally:
         fleet.close()
     data = read_own_results(out, run_id)
-    said = said or master_said(run_dir / "master.log")
-    if said is not None:  # its own resume hint is given here with the run's folder
-        said = said.split("; the journal ")[0].split("; resume it with ")[0]
-    why = said or f"see {run_dir}/master.log"
+    why = master_reason(said or master_said(run_dir / "master.log"), run_dir)
     again = resume_hint(args, run_dir)
     if data is None:
         print(f"dsarsa up: the master wrote no results for run {run_id}: {why}{again}", file=sys.stderr)

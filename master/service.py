@@ -15,7 +15,7 @@ from functools import partial
 
 from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import ConfigError
-from dsarsa.common.fileio import say
+from dsarsa.common.fileio import RESUME_MARK, say
 from dsarsa.common.journal import Header, JournalError, JournalWriter
 from dsarsa.common.protocols import Spaces
 from dsarsa.common.transport import DropLog, Inbox, Link, Outbox, declare_token, open_session, role_logger
@@ -182,7 +182,7 @@ def ending(proto: MasterProtocol, path, journal, unwritten: str | None, unclosed
     if unclosed is not None and error is not None and unclosed != error:
         error = f"{error}; {unclosed}"
     if unwritten is not None:
-        again = f"; the journal {journal} holds the batch: resume it with dsarsa up --resume" if journal else ""
+        again = f"{RESUME_MARK}dsarsa up --resume (the journal {journal} holds the batch)" if journal else ""
         why = unwritten if error in (None, unwritten) else f"{error}; {unwritten}"
         last_words(f"dsarsa master: error: {why}{again}")
         return 1
@@ -191,7 +191,7 @@ def ending(proto: MasterProtocol, path, journal, unwritten: str | None, unclosed
     if error.startswith("interrupted"):
         last_words(f"dsarsa master: interrupted; wrote {n} finished run(s) and the partial one to {path}")
         return 130
-    again = "; resume it with dsarsa up --resume" if journal else ""
+    again = f"{RESUME_MARK}dsarsa up --resume" if journal else ""
     last_words(f"dsarsa master: error: {error}; wrote {n} finished run(s) to {path}{again}")
     return 1
 

@@ -622,6 +622,7 @@ def test_a_journal_that_cannot_grow_ends_the_run_in_one_line_and_its_resume_equa
     assert len(said) == 1, text
     assert f"journal {journal}: cannot write (File too large)" in said[0], said[0]
     assert f"resume the run: dsarsa up --resume {u.run_dir}" in said[0], said[0]
+    assert said[0].count("--resume") == 1, said[0]  # up's resume command, not the master's too
     assert "Traceback" not in text and "Traceback" not in (u.run_dir / "master.log").read_text()
     assert journal.stat().st_size <= cap
     assert not [p.name for p in [*u.run_dir.iterdir(), *u.out.parent.iterdir()] if ".tmp" in p.name]
@@ -1158,6 +1159,24 @@ def test_up_says_why_the_master_wrote_no_results_from_its_last_line(tmp_path):
     )
     log.write_text("2026 master INFO env and 4 slave(s) present\n")
     assert master_said(log) is None and master_said(tmp_path / "missing.log") is None
+
+
+@pytest.mark.parametrize("unwritten", [None, "cannot write the results to out.json (No space left on device)"])
+def test_up_gives_the_masters_reason_without_the_masters_resume_hint(tmp_path, capsys, unwritten):
+    """The master's last line ends with how to resume; `dsarsa up`, which says how with the
+    run's folder, keeps only the reason before it."""
+    from types import SimpleNamespace
+
+    from dsarsa.deploy.up import master_reason
+    from dsarsa.master.service import ending
+
+    proto = SimpleNamespace(outputs=[], error="the env service is gone")
+    assert ending(proto, tmp_path / "out.json", tmp_path / "j.dsj", unwritten) == 1
+    [line] = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("dsarsa master: ")]
+    assert "--resume" in line
+    why = master_reason(line.removeprefix("dsarsa master: "), tmp_path)
+    assert "--resume" not in why and why.startswith("error: the env service is gone"), why
+    assert master_reason(None, tmp_path) == f"see {tmp_path}/master.log"
 
 
 @pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full (Linux)")

@@ -20,6 +20,7 @@ import pytest
 
 from dsarsa.common.config import RunConfig
 from dsarsa.common.errors import ConfigError
+from dsarsa.common.fileio import RESUME_MARK
 from dsarsa.common.journal import Header, JournalWriter
 from dsarsa.common.journal import read as read_journal
 from dsarsa.common.link import Latency
@@ -979,7 +980,9 @@ def test_a_results_file_that_cannot_be_written_is_one_line_and_the_batch_ends_wi
     status = service.ending(proto, out, tmp_path / "j.dsj", proto.error)
     err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("dsarsa master:")]
     assert status == 1 and len(err) == 1
-    assert "No space left on device" in err[0] and "resume it with dsarsa up --resume" in err[0]
+    assert "No space left on device" in err[0] and err[0].endswith(
+        f"{RESUME_MARK}dsarsa up --resume (the journal {tmp_path / 'j.dsj'} holds the batch)"
+    )
 
 
 def test_a_close_record_that_cannot_be_written_is_an_error_though_the_results_are_whole(tmp_path, capsys):
