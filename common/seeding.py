@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-WORLD, DELAY_LINE, MASTER, SLAVE, LINK = 1, 2, 3, 4, 5
-_NAMES = {"world": WORLD, "delay": DELAY_LINE, "master": MASTER, "slave": SLAVE, "link": LINK}
+WORLD, DELAY_LINE, MASTER, SLAVE, LINK, WARM_UP = 1, 2, 3, 4, 5, 6
+_NAMES = {"world": WORLD, "delay": DELAY_LINE, "master": MASTER, "slave": SLAVE, "link": LINK, "warm-up": WARM_UP}
 
 
 def run_seed(root_seed: int, run: int) -> int:
@@ -19,5 +19,6 @@ def run_seed(root_seed: int, run: int) -> int:
 
 
 def generator(seed: int, component: str, k: int = 0) -> np.random.Generator:
-    """The Generator owned by `component` ('world', 'delay', 'master', 'slave', 'link')."""
+    """The Generator owned by `component` ('world', 'delay', 'master', 'slave', 'link', or
+    'warm-up': a throwaway learner's, whose draws reach nothing)."""
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=(_NAMES[component], k))))

@@ -33,6 +33,7 @@ import numpy as np
 
 from dsarsa.common.errors import require
 from dsarsa.common.messages import NO_ACTION, Feedback, Proposals
+from dsarsa.common.seeding import generator
 from dsarsa.slave import kernel as K_
 from dsarsa.slave.compiled import load
 from dsarsa.slave.policies import Policy
@@ -332,3 +333,22 @@ class DSarsaBank:
         if n != self._n:
             raise ValueError(f"predicted_states: the history holds step {self._n}, not {n}")
         return np.array([self._kernel.predict(self._ml, self._st, n, i) for i in range(len(self.ks))])
+
+
+def warm_kernel(steps: int = 400) -> bool:
+    """Load the compiled kernel's machine code now (numba loads each function's on its first
+    call, about 0.2 s in all) by running a throwaway bank of one slave through `steps`
+    steps of a fixed walk that fills its trace list and its counts table past their first
+    sizes, so that a process's first Feedback is answered at full speed. False where the
+    kernel runs interpreted (nothing to load)."""
+    if load() is None:
+        return False
+    options = LearnerOptions(alpha=0.5, gamma=0.9, lam=0.9, policy=Policy("egreedy", 0.1))
+    S, A = 97, 3  # more pairs than the first sizes hold: compact and rehash run too
+    rng = generator(0, "warm-up")  # its draws reach nothing but this bank
+    bank = DSarsaBank(S, A, [1], options, [rng], compiled=True)
+    bank.observe(Feedback(0, 0, NO_ACTION, 0.0, 0))
+    for n in range(1, steps):
+        bank.observe(Feedback(0, n, n % A, -1.0, (n * 31) % S))
+    bank.predicted_states(steps - 1)
+    return True

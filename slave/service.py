@@ -24,6 +24,7 @@ from dsarsa.common.protocols import Learner, Spaces
 from dsarsa.common.roles import slaves_name
 from dsarsa.common.transport import DropLog, Inbox, Link, Outbox, Receiver, declare_token, open_session, role_logger
 from dsarsa.common.wire import Ack, Answers, Drop, Keys, Limits, Message, Replay, Start, decode, encode
+from dsarsa.slave.bank import warm_kernel
 from dsarsa.slave.build import build_learner, check_learners
 
 
@@ -260,6 +261,8 @@ def serve(ks: Sequence[int], run_id: str, link: Link, master_timeout: float) -> 
         # A group runs the compiled kernel: its process loads numba once for G slaves (about
         # 0.5 s, and 100 MB), which one slave's process would pay for a step it spends in zenoh.
         compiled = len(ks) > 1
+        if compiled:
+            warm_kernel()  # before its tokens: the master sees it present once it answers at speed
         group = SlaveGroup([SlaveService(k, keys, out, role_logger(f"slave{k}"), compiled) for k in ks])
         tokens = [declare_token(session, keys.alive_slave(k)) for k in ks]  # once subscribed
         log.info("ready on %s", keys.root)

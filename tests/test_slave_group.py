@@ -141,3 +141,42 @@ def test_the_fault_injection_stops_the_process_hosting_its_slave(monkeypatch, tm
     assert service._stop_reading_after((0, 1, 2)) is None
     marker.touch()
     assert service._stop_reading_after((4, 5, 6)) is None  # once
+
+
+WARM = """
+import json
+from dsarsa.common.config import RunConfig
+from dsarsa.common.messages import NO_ACTION, Feedback
+from dsarsa.common.protocols import Spaces
+from dsarsa.slave.bank import warm_kernel
+from dsarsa.slave.build import build_learner
+from dsarsa.slave.compiled import load
+
+kernel = load()
+called = ("observe", "compact", "rehash", "predict")  # what a bank calls; the rest is inlined in them
+before = [n for n in called if getattr(kernel, n).signatures]
+warm_kernel()
+warmed = {n: len(getattr(kernel, n).signatures) for n in called}
+cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=7, steps=40).resolve()
+bank = build_learner(cfg, Spaces(10, 3, 10.0), 7, [0, 1, 2], compiled=True)
+for n in range(300):
+    bank.observe(Feedback(0, n, NO_ACTION if n == 0 else n % 3, -1.0, (n * 7) % 10))
+after = {n: len(getattr(kernel, n).signatures) for n in called}
+print(json.dumps([before, warmed, after]))
+"""
+
+
+def test_a_groups_process_loads_the_compiled_kernel_before_its_first_feedback():
+    """warm_kernel() loads the machine code of every kernel function a bank calls, with the
+    argument types a run's bank uses: the run's bank then loads nothing more (numba loads a
+    function's code on its first call, about 0.2 s, which would otherwise fall on the
+    process's first Feedback). In a fresh process, where nothing is loaded yet."""
+    import json
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-c", WARM], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    before, warmed, after = json.loads(proc.stdout.splitlines()[-1])
+    assert before == [] and all(v >= 1 for v in warmed.values()), (before, warmed)
+    assert after == warmed  # the run's bank uses the warmed code
