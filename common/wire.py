@@ -39,12 +39,15 @@ import msgpack
 from dsarsa.common.config import MAX_REWARD
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.messages import NO_ACK, NO_ACTION, Command, Feedback, Observation, Proposal
+from dsarsa.common.roles import MAX_K
 
 SCHEMA = 1
 MAX_MESSAGE = 1 << 20  # bytes; reports are split into parts far below this
 REPORT_PART = 2000  # list entries per EnvReport part
 RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 """What a run id may be: the key namespace dsarsa/RUN_ID."""
+_K = re.compile(r"\d{1,5}", re.ASCII)
+_RANGE = re.compile(r"(\d{1,5})-(\d{1,5})", re.ASCII)
 
 
 class Keys:
@@ -63,6 +66,7 @@ class Keys:
         self.to_slaves = f"{root}/slaves/**"
         self.obs = f"{root}/master/obs"
         self.router_note = f"{root}/master/router"
+        self.answers_prefix = f"{root}/master/answers/"  # then LO-HI: answers()
         self.to_master = f"{root}/master/**"
         self.start = f"{root}/all/start"
         self.end = f"{root}/all/end"
@@ -82,15 +86,17 @@ class Keys:
     def answers(self, lo: int, hi: int) -> str:
         """Where the group of slaves lo..hi (one process) sends its slaves' answers to a
         Feedback, as one Answers message."""
-        return f"{self.root}/master/answers/{lo}-{hi}"
+        return f"{self.answers_prefix}{lo}-{hi}"
 
     def answers_of(self, key: str) -> tuple[int, int] | None:
-        """(lo, hi) of a group's answers key (lo < hi), None for any other key."""
-        rest = str(key).removeprefix(f"{self.root}/master/answers/")
-        lo, _, hi = rest.partition("-")
-        if rest == key or not (lo.isdigit() and hi.isdigit() and len(lo) <= 5 and len(hi) <= 5):
+        """(lo, hi) of a group's answers key (lo < hi, written as answers() writes it), None
+        for any other key."""
+        key = str(key)
+        m = _RANGE.fullmatch(key.removeprefix(self.answers_prefix))
+        if m is None:
             return None
-        return (int(lo), int(hi)) if int(lo) < int(hi) else None
+        lo, hi = int(m[1]), int(m[2])
+        return (lo, hi) if lo < hi and key == self.answers(lo, hi) else None
 
     def replay(self, k: int) -> str:
         """Where the master sends a rejoining slave k the run's Feedback so far."""
@@ -110,13 +116,15 @@ class Keys:
         return f"{self.root}/alive/slave/{k}"
 
     def who(self, alive_key: str) -> tuple[str, int] | None:
-        """('env', 0), ('master', 0) or ('slave', k) for a liveliness key; None otherwise."""
-        rest = str(alive_key).removeprefix(f"{self.root}/alive/")
-        if rest in ("env", "master"):
-            return rest, 0
-        if rest.startswith("slave/") and rest[6:].isdigit():
-            return "slave", int(rest[6:])
-        return None
+        """('env', 0), ('master', 0) or ('slave', k) for a liveliness key (as alive_env,
+        alive_master or alive_slave write it); None otherwise."""
+        key = str(alive_key)
+        if key in (self.alive_env, self.alive_master):
+            return key.rsplit("/", 1)[1], 0
+        m = _K.fullmatch(key.removeprefix(f"{self.root}/alive/slave/"))
+        if m is None or key != self.alive_slave(int(m[0])):
+            return None
+        return "slave", int(m[0])
 
     def data_keys(self, kmax: int) -> list[str]:
         """Every concrete data key of the run (for tests and tools)."""
@@ -564,8 +572,18 @@ def _entries(v, sizes: tuple[int, ...]) -> list:
     return v
 
 
-MAX_ANSWERS = 1024
-"""Answers in one Answers message, at most: a group's slaves (MAX_K + 1 of them)."""
+MAX_ANSWERS = MAX_K + 1
+"""Answers in one Answers message, at most: a group's slaves."""
+
+ANSWER_BYTES, ENVELOPE_BYTES = 48, 96
+"""The most bytes one answer of an Answers message takes (a Proposal: six fields, each int
+at most 9 bytes), and its envelope (a 64-character run id)."""
+
+
+def answers_bound(n: int) -> int:
+    """The most bytes an Answers message of `n` answers takes."""
+    return ENVELOPE_BYTES + ANSWER_BYTES * n
+
 
 _ACK = KINDS.index(Ack)
 

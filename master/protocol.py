@@ -30,10 +30,21 @@ import numpy as np
 
 from dsarsa.common.config import RunConfig
 from dsarsa.common.link import DelayedIntake
-from dsarsa.common.messages import Command, Feedback, Observation
+from dsarsa.common.messages import Command, Feedback, Observation, Proposal
 from dsarsa.common.protocols import Drops, Spaces
 from dsarsa.common.seeding import generator, run_seed
-from dsarsa.common.wire import Answers, Drop, DropReport, EpisodeStart, Keys, Ready, RouterNote, decode
+from dsarsa.common.wire import (
+    Ack,
+    Answers,
+    Drop,
+    DropReport,
+    EpisodeStart,
+    Keys,
+    Ready,
+    RouterNote,
+    answers_bound,
+    decode,
+)
 from dsarsa.master.build import build_loop, build_master
 from dsarsa.master.context import ENV, Abort, Context, Idle, Journal, Phase
 from dsarsa.master.ending import Report, Stopping
@@ -131,12 +142,14 @@ class MasterProtocol:
             return
         try:
             phase = self.phase
-            body = self._admit(key, payload)
-            if type(body) is Answers:  # a group's: each answer as if on its slave's own key
-                for slave_key, answer in self._answers(key, body):
+            if key.startswith(self.ctx.keys.answers_prefix):  # a group's: each answer as if on its slave's own key
+                answers = self._answers(key, payload)
+                for slave_key, answer in answers:
                     phase.on_message(slave_key, answer, now)
+                if not answers:  # dropped: the phase sees that a message came, as for any other
+                    phase.on_message(key, None, now)
             else:
-                phase.on_message(key, body, now)
+                phase.on_message(key, self._admit(key, payload), now)
             if phase.over(now):  # the common case, a proposal of a step still open, ends here
                 self._advance(now)
         except Abort as exc:
@@ -239,6 +252,9 @@ class MasterProtocol:
             else:
                 ctx.reports[member.replace("/", "")] = body.drops
             return None
+        if type(body) is Answers:  # a group's answers come on its answers key only
+            ctx.drop(Drop("range", f"answers on {key}"), key)
+            return None
         if got.run != ctx.run:
             ctx.drop(Drop("stale", f"{type(body).__name__} of run {got.run}"), key)
             return None
@@ -252,24 +268,38 @@ class MasterProtocol:
                 return None
         return body
 
-    def _answers(self, key: str, body: Answers) -> list[tuple[str, object]]:
-        """The answers of a group's message with their slaves' own keys: those of slaves
-        the key covers (the access policy lets only that group put on it); any other is
-        dropped."""
+    def _answers(self, key: str, payload: bytes) -> list[tuple[str, Proposal | Ack]]:
+        """A group's Answers on its key, each answer with its slave's own key. The access
+        policy lets only the group LO-HI put on answers/LO-HI, so the message is taken
+        only when it holds at most one answer for each of its slaves of this run, and none
+        for any other; else it is dropped whole, counted once. Its size is checked before
+        it is decoded: a group's message costs the master in proportion to its slaves."""
         ctx = self.ctx
         group = ctx.keys.answers_of(key)
         if group is None:
             ctx.drop(Drop("range", f"answers on {key}"), key)
             return []
         lo, hi = group
-        prop_keys, out = ctx.prop_keys, []
-        for a in body.items:
-            k = a.k
-            if lo <= k <= hi and k in prop_keys:
-                out.append((prop_keys[k], a))
-            else:
-                ctx.drop(Drop("range", f"answer of slave {k} on {key}"), key)
-        return out
+        if len(payload) > answers_bound(hi - lo + 1):
+            ctx.drop(Drop("malformed", f"{len(payload)} bytes of answers on {key}"), key)
+            return []
+        got = decode(payload, ctx.keys.run_id, ctx.limits)
+        if isinstance(got, Drop):
+            ctx.drop(got, key)
+            return []
+        body = got.body
+        if type(body) is not Answers:
+            ctx.drop(Drop("kind", f"{type(body).__name__} on {key}"), key)
+            return []
+        if got.run != ctx.run:
+            ctx.drop(Drop("stale", f"Answers of run {got.run}"), key)
+            return []
+        ks = [a.k for a in body.items]
+        prop_keys = ctx.prop_keys
+        if len(set(ks)) != len(ks) or not all(lo <= k <= hi and k in prop_keys for k in ks):
+            ctx.drop(Drop("range", f"answers of slaves {ks[:8]} on {key}"), key)
+            return []
+        return [(prop_keys[a.k], a) for a in body.items]
 
     # -- phases -------------------------------------------------------------------------
     def _settle(self, now: float) -> None:

@@ -27,11 +27,20 @@ import pytest
 from dsarsa.common.credentials import Bundle
 from dsarsa.common.errors import ConfigError
 from dsarsa.common.transport import CONNECT_S
+from dsarsa.common.wire import Keys
 from dsarsa.deploy.cli import main
 from dsarsa.deploy.compose import run_once
 from dsarsa.deploy.runargs import ArgumentParser, add_run_arguments, config_from_args
-from dsarsa.deploy.up import external_processes, free_endpoint, parse_external, run_credentials, slave_groups
+from dsarsa.deploy.up import (
+    external_processes,
+    free_endpoint,
+    master_reason,
+    parse_external,
+    run_credentials,
+    slave_groups,
+)
 from dsarsa.master.results import results as payload
+from dsarsa.master.service import ending
 from tests.conftest import GRACE, HANG_CAP, Output, cpu_seconds, describe, left_behind, running, tree_bytes, wait_for
 
 # Every wait in these tests gives up on a stall (tests/conftest.py); the cap is for a hang elsewhere.
@@ -296,6 +305,10 @@ def test_slaves_four_to_a_process_equal_run_and_each_is_a_slave_of_its_own(up, t
     pids = json.loads((tmp_path / "out.run" / "pids.json").read_text())
     assert set(pids) == {"router", "env", "master", "slaves0-3", "slaves4-5"}, pids
     assert set(data["distributed"]["drops"]) >= {f"slave{k}" for k in range(6)}, data["distributed"]  # each reported
+    [limits] = json.loads((tmp_path / "out.run" / "limits.json").read_text())  # each group's key its own budget
+    rates = {r["key_expr"]: r["freq"] for r in limits["rules"]}
+    keys = Keys(data["distributed"]["run_id"])
+    assert rates[keys.answers(0, 3)] == rates[keys.answers(4, 5)] == rates[keys.obs], rates
 
 
 def test_sigkill_of_one_slave_mid_run_restarts_it_and_the_runs_equal_run(up):
@@ -1164,11 +1177,9 @@ def test_up_says_why_the_master_wrote_no_results_from_its_last_line(tmp_path):
 @pytest.mark.parametrize("unwritten", [None, "cannot write the results to out.json (No space left on device)"])
 def test_up_gives_the_masters_reason_without_the_masters_resume_hint(tmp_path, capsys, unwritten):
     """The master's last line ends with how to resume; `dsarsa up`, which says how with the
-    run's folder, keeps only the reason before it."""
+    run's folder, keeps only the reason before it. (dsarsa.master.service is imported at
+    the top: its logger takes the sys.stderr of its import, which capsys would close.)"""
     from types import SimpleNamespace
-
-    from dsarsa.deploy.up import master_reason
-    from dsarsa.master.service import ending
 
     proto = SimpleNamespace(outputs=[], error="the env service is gone")
     assert ending(proto, tmp_path / "out.json", tmp_path / "j.dsj", unwritten) == 1

@@ -310,31 +310,42 @@ class Seen(deque):
         return item
 
 
-def test_a_groups_answer_for_a_slave_its_key_does_not_cover_is_dropped_and_the_run_is_exact():
+def test_a_groups_answers_are_taken_only_for_its_own_slaves_once_each_and_the_run_is_exact():
     """A group's key is the proof of who sent it (the router's policy lets only that group
-    put on it): an answer in it for another slave is dropped as a range drop, however well
-    formed, and that slave's own answer decides."""
+    put on it): a message on it with an answer for another slave, two answers for one
+    slave, more bytes than its slaves' answers take, or on a key that is not a group's as
+    answers() writes it, is dropped whole and counted once, however well formed, before
+    the group's own slaves answer; and the run is exact."""
     cfg = RunConfig(world="cliff", algo="dsarsa-x", kmax=3, delay="1", steps=60, runs=1).resolve()
     svc, bus, clock = wire(cfg, 0.0)
     grouped(bus, [(0, 1), (2, 3)])
     keys, out = bus.keys, bus.outbox()
     lies = 0
 
-    class Liar:  # speaks for slave 2 in the name of the group 0-1, before slave 2 does
+    class Liar:  # answers each Feedback before the groups do, with the best-looking lies
         def handle(self, key, payload):
             nonlocal lies
             fb = decode(payload, RID).body
-            if key == keys.feedback and not (fb.done or fb.truncated):  # a Feedback asking for proposals
-                lie = Answers((Proposal(fb.episode, fb.step, 2, 0, 1.0), Proposal(fb.episode, fb.step, 3, 0, 1.0)))
-                out.put(keys.answers(0, 1), encode(RID, 0, lie))
-                out.put(keys.answers(9, 12), encode(RID, 0, lie))  # a key no slave is under
-                lies += 1
+            if key != keys.feedback or fb.done or fb.truncated:  # only Feedback asking for proposals
+                return
+            best = [Proposal(fb.episode, fb.step, k, 0, 1.0) for k in range(4)]
+            for where, answers in [
+                (keys.answers(0, 1), best[2:]),  # others' slaves, on its own key
+                (keys.answers(9, 12), best[2:]),  # a group no slave of the run is in
+                (keys.answers_prefix + "00-1", best[:2]),  # not as answers() writes it
+                (keys.answers_prefix + "\u00b2-3", best[2:]),  # a digit, but not an ASCII one
+                (keys.answers(0, 1), [best[0], best[0]]),  # one slave twice
+                (keys.proposal(2), best[2:]),  # a slave's own key
+                (keys.answers(0, 1), [Proposal(2**63, 2**63, 2**40, 2**63, 1.0)] * 4),  # more bytes than two take
+            ]:
+                out.put(where, encode(RID, 0, Answers(tuple(answers))))
+            lies += 1
 
     bus.slaves.insert(0, Liar())
     output, _ = svc.run()
     assert lies > 40
     assert standard(output.record) == standard(run_once(cfg, 0).record)
-    assert svc.drop.counts == {"range": 4 * lies}, svc.drop.counts
+    assert svc.drop.counts == {"range": 6 * lies, "malformed": lies}, svc.drop.counts
 
 
 @pytest.mark.parametrize("what", ["cmd", "episode", "obs", "feedback", "proposal"])

@@ -84,8 +84,12 @@ def test_a_group_sends_what_its_slaves_alone_send_and_stops_when_all_have_stoppe
     answers = [(key, body) for key, body in together.messages if isinstance(body, Answers)]
     assert {key for key, _ in answers} == {Keys(RID).answers(1, 3)}
     assert not any(key.startswith(PROPOSALS) for key, _ in together.messages)
-    steps = [(a.episode, a.step) for _, body in answers for a in body.items[:1]]
-    assert len(steps) == len(answers) == sum(1 for key, _ in messages(cfg, 30) if key == Keys(RID).feedback)
+    feedback = [decode(p, RID).body for key, p in messages(cfg, 30) if key == Keys(RID).feedback]
+    answering = [1, 2, 3] if cfg["algo"] == "dsarsa-x" else [2]  # the others sit the run out
+    assert len(answers) == len(feedback)  # one a Feedback, the resent one included
+    for (_, body), fb in zip(answers, feedback):  # each: one answer of each slave, to its Feedback
+        assert [a.k for a in body.items] == answering, body
+        assert {(a.episode, a.step) for a in body.items} == {(fb.episode, fb.step)}, (body, fb)
     reports = [(key, body) for key, _, body in together.sent if isinstance(body, DropReport)]
     assert [key for key, _ in reports] == [Keys(RID).report(f"slave/{k}") for k in (1, 2, 3)]
     assert verdicts[-1] == "stop" and set(verdicts[:-1]) == {None} and group.live == []

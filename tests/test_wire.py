@@ -15,6 +15,7 @@ from dsarsa.common.errors import ConfigError
 from dsarsa.common.messages import NO_ACTION, Command, Feedback, Observation, Proposal
 from dsarsa.common.wire import (
     KINDS,
+    MAX_ANSWERS,
     MAX_MESSAGE,
     MAX_NOTE,
     MAX_REWARD,
@@ -37,6 +38,7 @@ from dsarsa.common.wire import (
     RouterNote,
     Start,
     Stop,
+    answers_bound,
     decode,
     encode,
     report_parts,
@@ -215,6 +217,19 @@ def test_without_limits_only_types_and_signs_are_checked():
     assert decode(encode(RID, 0, Command(0, 1, 99)), RID) == Message(0, Command(0, 1, 99))
 
 
+def test_answers_bound_holds_the_largest_answers_a_group_can_send():
+    """The master refuses an Answers message longer than answers_bound(group size) before
+    decoding it: no well-formed message of a group's answers is that long, whatever its
+    run id, episode, step, k, action and confidence."""
+    run_id, huge = "r" * 64, 2**64 - 1
+    for n in (1, 2, 8, 1025):
+        props = Answers(tuple(Proposal(huge, huge, 1024, huge, 0.123456789) for _ in range(n)))
+        acks = Answers(tuple(Ack(huge, huge, 1024) for _ in range(n)))
+        for body in (props, acks):
+            assert len(encode(run_id, huge, body)) <= answers_bound(n), (n, type(body.items[0]).__name__)
+    assert MAX_ANSWERS == 1025  # a group of every k a slave's name may carry, 0..1024
+
+
 def test_report_parts_rejoin():
     lags = list(range(-1, 2 * REPORT_PART + 7))
     parts = report_parts(lags, lags, [x + 1 for x in lags], {"stale": 2})
@@ -250,9 +265,14 @@ def test_keys_are_under_the_run_namespace():
         "dsarsa/abc/master/answers/-3",
         "dsarsa/abc/master/answers/1-2/x",
         "dsarsa/xyz/master/answers/1-2",
+        "dsarsa/abc/master/answers/01-2",  # one group, one key: the policy matches keys exactly
+        "dsarsa/abc/master/answers/\u00b2-3",  # digits, but not ASCII ones
+        "dsarsa/abc/master/answers/\u0661-\u0663",
         k.proposal(1),
     ):
         assert k.answers_of(other) is None, other
+    for other in ("dsarsa/abc/alive/slave/03", "dsarsa/abc/alive/slave/\u00b2", "env", "dsarsa/abc/alive/slave/3/x"):
+        assert k.who(other) is None, other
     with pytest.raises(ValueError):
         Keys("a/b")
 
