@@ -399,8 +399,8 @@ s.close()
 def test_a_stolen_group_bundle_cannot_answer_for_slaves_outside_its_group(secure, tmp_path):
     """slaves-0-1's bundle, stolen, answers every Feedback for slaves 2 and 3 with their
     best-looking proposal, on its own answers key, the other group's and slave 2's: the
-    router refuses the last two, the master drops every answer of the first as a range
-    drop, and the run is `dsarsa run`'s."""
+    router refuses the last two, the master drops each message of the first whole as a
+    range drop, and the run is `dsarsa run`'s."""
     u = secure(*RUN, "--slaves-per-process", "2")
     bundle = u.run_dir / "credentials" / "slaves-0-1.json"
     proc = run([sys.executable, "-c", GROUP_LIAR, u.endpoint, u.run_id, str(bundle), "4"], cwd=ROOT)
@@ -411,8 +411,8 @@ def test_a_stolen_group_bundle_cannot_answer_for_slaves_outside_its_group(secure
     rc, data = u.finish()
     assert rc == 0, "".join(u.lines)
     drops = data["distributed"]["drops"]
-    assert set(drops["master"]) == {"range"} and 0 < drops["master"]["range"] <= 2 * lies, drops
-    assert drops["master"]["range"] % 2 == 0  # both answers of each lie, and nothing else
+    # each lie on its own key dropped whole, once; the router let nothing else through
+    assert set(drops["master"]) == {"range"} and 0 < drops["master"]["range"] <= lies, drops
     assert all(not d for role, d in drops.items() if role != "master"), drops
     ref = tmp_path / "ref.json"
     assert main(["run", *RUN, "--out", str(ref)]) == 0
