@@ -111,9 +111,10 @@ def access_control(keys: Keys, slave_ks: Sequence[int], groups: Sequence[Sequenc
 
 STEP_RATE = 5000.0
 """Hz: the most messages a session may put on one of a role's step keys (a slave's
-proposal key, the env's observation key) at the router. A role sends at most one on it
-per step round trip, which is at least 0.5 ms on the bare bus here (tests/bench), so
-legitimate traffic never comes 0.2 ms apart; a flood is cut to this rate."""
+proposal key, a group's answers key, the env's observation key) at the router. A role
+sends at most one on it per step round trip, which is at least 0.5 ms on the bare bus
+here (tests/bench), so live traffic never comes 0.2 ms apart (a group's answer to a
+rejoining slave's Replay may, and a resend recovers it); a flood is cut to this rate."""
 
 CONTROL_RATE = 50.0
 """Hz: the same for a role's Ready and DropReport keys, each sent once per Start or Stop
@@ -122,8 +123,9 @@ CONTROL_RATE = 50.0
 
 def rate_limits(keys: Keys, slave_ks: Sequence[int], groups: Sequence[Sequence[int]] = ()) -> list[dict]:
     """The router's `downsampling` section: on what a session puts (ingress), each key a
-    role sends on is held to STEP_RATE or CONTROL_RATE, one rule a key so that a group's
-    slaves keep their own budgets. The env's report (many parts at once) is not limited."""
+    role sends on is held to STEP_RATE or CONTROL_RATE, one rule a key so that no two keys
+    share a budget (a group's answers key is its slaves' one step key). The env's report
+    (many parts at once) is not limited."""
 
     def rule(key: str, freq: float) -> dict:
         return {"key_expr": key, "freq": freq}
