@@ -229,9 +229,10 @@ class MasterProtocol:
         return self.ctx.events.kept
 
     # -- inputs -------------------------------------------------------------------------
-    def _admit(self, key: str, payload: bytes):
+    def _admit(self, key: str, payload: bytes, answers: bool = False):
         """The body of a valid message of this run, or None when it was dropped or
-        handled here (a role's DropReport; the Ready of a role that rejoins)."""
+        handled here (a role's DropReport; the Ready of a role that rejoins). An Answers
+        is valid only where `answers` says the key is a group's."""
         ctx = self.ctx
         got = decode(payload, ctx.keys.run_id, ctx.limits)
         if isinstance(got, Drop):
@@ -252,8 +253,8 @@ class MasterProtocol:
             else:
                 ctx.reports[member.replace("/", "")] = body.drops
             return None
-        if type(body) is Answers:  # a group's answers come on its answers key only
-            ctx.drop(Drop("range", f"answers on {key}"), key)
+        if (type(body) is Answers) != answers:  # a group's answers key carries its Answers only
+            ctx.drop(Drop("range" if not answers else "kind", f"{type(body).__name__} on {key}"), key)
             return None
         if got.run != ctx.run:
             ctx.drop(Drop("stale", f"{type(body).__name__} of run {got.run}"), key)
@@ -283,16 +284,8 @@ class MasterProtocol:
         if len(payload) > answers_bound(hi - lo + 1):
             ctx.drop(Drop("malformed", f"{len(payload)} bytes of answers on {key}"), key)
             return []
-        got = decode(payload, ctx.keys.run_id, ctx.limits)
-        if isinstance(got, Drop):
-            ctx.drop(got, key)
-            return []
-        body = got.body
-        if type(body) is not Answers:
-            ctx.drop(Drop("kind", f"{type(body).__name__} on {key}"), key)
-            return []
-        if got.run != ctx.run:
-            ctx.drop(Drop("stale", f"Answers of run {got.run}"), key)
+        body = self._admit(key, payload, answers=True)
+        if body is None:
             return []
         ks = [a.k for a in body.items]
         prop_keys = ctx.prop_keys

@@ -14,6 +14,8 @@ import os
 import signal
 import time
 from collections.abc import Sequence
+from itertools import groupby
+from operator import itemgetter
 from pathlib import Path
 
 from dsarsa.common.config import RunConfig
@@ -184,16 +186,11 @@ class SlaveGroup:
 
     def _send_held(self) -> None:
         """The answers held by the slaves, one Answers message per run they are of."""
-        held, key = self.held, self.answers_key
+        key = self.answers_key
         assert key is not None, "only a group of two or more holds answers"
-        i = 0
-        while i < len(held):
-            run, j = held[i][0], i
-            while j < len(held) and held[j][0] == run:
-                j += 1
-            self.out.put(key, encode(self.run_id, run, Answers(tuple(a for _, a in held[i:j]))))
-            i = j
-        held.clear()
+        for run, part in groupby(self.held, key=itemgetter(0)):
+            self.out.put(key, encode(self.run_id, run, Answers(tuple(a for _, a in part))))
+        self.held.clear()
 
     def _shared(self) -> None:
         """Whether the live slaves decode with the same limits, and which."""

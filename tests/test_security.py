@@ -356,24 +356,32 @@ def test_outsiders_are_refused_and_a_slave_cannot_speak_for_another(secure, tmp_
     assert all(ours[k] == theirs[k] for k in theirs)
 
 
-GROUP_LIAR = r"""
+# A probe's zenoh client session on mutual TLS with a bundle's certificate, as a role's:
+# the prelude of the probe scripts below.
+TLS_CLIENT = r"""
 import base64, json, sys, time, zenoh
+
+def session(endpoint, path):
+    b = json.load(open(path))
+    enc = lambda s: json.dumps(base64.b64encode(s.encode()).decode())
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("connect/timeout_ms", "60000")
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("transport/link/tls/root_ca_certificate_base64", enc(b["ca"]))
+    conf.insert_json5("transport/link/tls/connect_certificate_base64", enc(b["cert"]))
+    conf.insert_json5("transport/link/tls/connect_private_key_base64", enc(b["key"]))
+    conf.insert_json5("transport/link/tls/enable_mtls", "true")
+    return zenoh.open(conf)
+"""
+
+GROUP_LIAR = r"""
 from dsarsa.common.messages import Feedback, Proposal
 from dsarsa.common.wire import Answers, Keys, decode, encode
 endpoint, run_id, bundle, seconds = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4])
-b = json.load(open(bundle))
-enc = lambda s: json.dumps(base64.b64encode(s.encode()).decode())
-conf = zenoh.Config()
-conf.insert_json5("mode", '"client"')
-conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-conf.insert_json5("connect/timeout_ms", "60000")
-conf.insert_json5("scouting/multicast/enabled", "false")
-conf.insert_json5("transport/link/tls/root_ca_certificate_base64", enc(b["ca"]))
-conf.insert_json5("transport/link/tls/connect_certificate_base64", enc(b["cert"]))
-conf.insert_json5("transport/link/tls/connect_private_key_base64", enc(b["key"]))
-conf.insert_json5("transport/link/tls/enable_mtls", "true")
 keys, lies = Keys(run_id), [0]
-s = zenoh.open(conf)
+s = session(endpoint, bundle)
 
 def answer(sample):  # each Feedback asking for proposals: the best-looking answer of slaves 2 and 3
     got = decode(sample.payload.to_bytes(), run_id)
@@ -403,7 +411,7 @@ def test_a_stolen_group_bundle_cannot_answer_for_slaves_outside_its_group(secure
     range drop, and the run is `dsarsa run`'s."""
     u = secure(*RUN, "--slaves-per-process", "2")
     bundle = u.run_dir / "credentials" / "slaves-0-1.json"
-    proc = run([sys.executable, "-c", GROUP_LIAR, u.endpoint, u.run_id, str(bundle), "4"], cwd=ROOT)
+    proc = run([sys.executable, "-c", TLS_CLIENT + GROUP_LIAR, u.endpoint, u.run_id, str(bundle), "4"], cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-3000:]
     lies = int(proc.stdout.split()[-1])
     assert lies > 100, proc.stdout
@@ -542,32 +550,17 @@ def test_insecure_says_so_on_its_first_line(tmp_path):
 
 
 GROUP_PROBE = r"""
-import base64, json, sys, time, zenoh
 from dsarsa.common.wire import Keys
 endpoint, run_id, master, group = sys.argv[1:5]
 ks = [int(k) for k in sys.argv[5].split(",")]
 
-def session(path):
-    b = json.load(open(path))
-    enc = lambda s: json.dumps(base64.b64encode(s.encode()).decode())
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("connect/timeout_ms", "60000")
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("transport/link/tls/root_ca_certificate_base64", enc(b["ca"]))
-    conf.insert_json5("transport/link/tls/connect_certificate_base64", enc(b["cert"]))
-    conf.insert_json5("transport/link/tls/connect_private_key_base64", enc(b["key"]))
-    conf.insert_json5("transport/link/tls/enable_mtls", "true")
-    return zenoh.open(conf)
-
 keys = Keys(run_id)
 seen = set()
-watch = session(master)  # the master's certificate: it receives master/** and sees alive/**
+watch = session(endpoint, master)  # the master's certificate: it receives master/** and sees alive/**
 note = lambda sample: seen.add(str(sample.key_expr))
 sub = watch.declare_subscriber(keys.to_master, note)
 alive = watch.liveliness().declare_subscriber(keys.alive_any, note, history=True)
-g = session(group)
+g = session(endpoint, group)
 tokens = [g.liveliness().declare_token(keys.alive_slave(k)) for k in ks]
 own = {keys.alive_slave(0), keys.answers(ks[0], ks[-2])}
 end, after = time.monotonic() + 60, None
@@ -623,7 +616,9 @@ def test_a_group_certificate_speaks_for_its_slaves_and_for_no_other(router):
     tokens, and nothing else, which the router refuses."""
     endpoint, authority = router
     master, group = authority.bundle("master"), authority.bundle("slaves-0-2")
-    proc = run([sys.executable, "-c", GROUP_PROBE, endpoint, "r1", str(master), str(group), "0,1,2,3"], cwd=ROOT)
+    proc = run(
+        [sys.executable, "-c", TLS_CLIENT + GROUP_PROBE, endpoint, "r1", str(master), str(group), "0,1,2,3"], cwd=ROOT
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     keys = Keys("r1")
     seen = set(json.loads(proc.stdout.splitlines()[-1]))
